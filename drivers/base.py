@@ -1,0 +1,178 @@
+"""The driver interface: transports move bytes, protocols turn bytes into Samples (gpsd/pyserial style).
+
+Any protocol runs over any transport: a `StreamDevice` pairs one `Transport` with one `Protocol`.
+Sources that produce Samples without bytes (mock, replay) implement `Device` directly.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+from prosip.errors import DeviceError
+from prosip.types import Sample
+
+
+@dataclass
+class ProtocolStats:
+    """Counters every protocol keeps; they appear in the daemon's `status` topic."""
+
+    frames: int = 0  # frames that passed framing + checksum and produced samples
+    checksum_errors: int = 0
+    framing_errors: int = 0  # bad lengths, bad versions, undecodable frames
+    bytes_skipped: int = 0  # garbage discarded while resynchronising
+    rejected_values: int = 0  # checksum ok but absurd values (NaN, non-unit quaternion, out of range)
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(vars(self))
+
+
+class Transport(ABC):
+    """A byte pipe to a device: serial port, USB bulk endpoints, HID device."""
+
+    #: True when every read() returns exactly one device message (HID reports), False for byte streams.
+    message_oriented: bool = False
+
+    def __init__(self, address: str) -> None:
+        self.address = address
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def read(self, timeout: float) -> bytes:
+        """Return available bytes (or one report), b"" on timeout; raise DeviceError when the device is gone."""
+
+    @abstractmethod
+    def write(self, data: bytes) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def __enter__(self) -> Transport:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Protocol(ABC):
+    """Parses a device's bytes into Samples. Never raises on bad input: it counts and resynchronises."""
+
+    name: str = "protocol"
+
+    def __init__(self) -> None:
+        self.stats = ProtocolStats()
+
+    @abstractmethod
+    def feed(self, data: bytes, host_time: float) -> list[Sample]:
+        """Consume bytes (or one HID report) that arrived at host_time; return complete samples."""
+
+    def start(self, transport: Transport) -> None:  # noqa: B027 - optional hook
+        """Optional start-up exchange (configure output, rate, baud); default: nothing to do."""
+
+
+class Device(ABC):
+    """Anything that yields Samples: the daemon only sees this."""
+
+    name: str = "device"
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def read(self, timeout: float) -> list[Sample]:
+        """Samples that arrived within `timeout` seconds (maybe none); DeviceError when the device is gone."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def status(self) -> dict[str, Any]:
+        return {"name": self.name}
+
+    def __enter__(self) -> Device:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class StreamDevice(Device):
+    """A protocol over a transport."""
+
+    transport: Transport
+    protocol: Protocol
+    name: str = ""
+    _open: bool = field(default=False, init=False)
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            self.name = f"{self.protocol.name}:{self.transport.address}"
+
+    def open(self) -> None:
+        self.transport.open()
+        self._open = True
+        self.protocol.start(self.transport)
+
+    def read(self, timeout: float) -> list[Sample]:
+        import time
+
+        data = self.transport.read(timeout)
+        if not data:
+            return []
+        return self.protocol.feed(data, time.monotonic())
+
+    def close(self) -> None:
+        if self._open:
+            self.transport.close()
+            self._open = False
+
+    def status(self) -> dict[str, Any]:
+        return {"name": self.name, **self.protocol.stats.as_dict()}
+
+
+# --- device specs ---------------------------------------------------------------------------------
+# A spec names protocol, transport and address: "witmotion:/dev/ttyUSB3@115200", "xsens:/dev/ttyUSB0",
+# "slimevr-hid:1209:7690", "hub-usb:1209:0001", "mock", "mock:CLIP.bvh", "replay:FILE". A bare
+# serial path means the prosip hub protocol over serial. Factories are imported lazily so that a
+# missing optional library only matters for the device that needs it.
+DEVICE_FACTORIES: dict[str, str] = {
+    "hub": "prosip.drivers.hub:open_hub_serial",
+    "hub-usb": "prosip.drivers.hub:open_hub_usb",
+    "mock": "prosip.drivers.mock:open_mock",
+    "replay": "prosip.drivers.replay:open_replay",
+    "witmotion": "prosip.drivers.witmotion:open_witmotion",
+    "xsens": "prosip.drivers.xsens:open_xsens",
+    "bno08x": "prosip.drivers.bno08x:open_bno08x",
+    "slimevr-hid": "prosip.drivers.slimevr:open_slimevr_hid",
+}
+
+
+def split_spec(spec: str) -> tuple[str, str]:
+    """'witmotion:/dev/ttyUSB3@115200' -> ('witmotion', '/dev/ttyUSB3@115200'); '/dev/ttyUSB0' -> ('hub', …)."""
+    spec = spec.strip()
+    if not spec:
+        raise DeviceError("empty device spec")
+    if spec.startswith(("/", ".")) or spec.upper().startswith("COM"):
+        return "hub", spec
+    scheme, _, rest = spec.partition(":")
+    if scheme not in DEVICE_FACTORIES:
+        known = ", ".join(sorted(DEVICE_FACTORIES))
+        raise DeviceError(f"device spec {spec!r}: unknown protocol {scheme!r} (known: {known}, or a serial path)")
+    return scheme, rest
+
+
+def open_device(spec: str, **options: Any) -> Device:
+    """Build (not yet open) the Device a spec names. Options pass through to the factory."""
+    scheme, address = split_spec(spec)
+    module_name, _, func_name = DEVICE_FACTORIES[scheme].partition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), func_name)
+    except ImportError as exc:
+        raise DeviceError(f"device spec {spec!r}: driver unavailable ({exc})") from None
+    return factory(address, **options)

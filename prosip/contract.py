@@ -1,0 +1,102 @@
+"""The versioned model contract: what an exported ONNX model promises to its consumers.
+
+`prosip-export` writes it as JSON into the ONNX metadata under the key ``prosip_contract``; the
+daemon and the evaluator read *only* this to know how to feed the model and read its output.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from prosip import skeleton
+from prosip.errors import ContractError, InputFileError
+from prosip.features import ACC_SCALE, DEFAULT_LAYOUT, LAYOUTS
+
+CONTRACT_VERSION = 1
+METADATA_KEY = "prosip_contract"
+
+
+@dataclass
+class ModelContract:
+    input_layout: str = DEFAULT_LAYOUT
+    acc_scale: float = ACC_SCALE
+    fps: int = skeleton.FPS
+    window_past: int = skeleton.WINDOW_PAST
+    window_future: int = skeleton.WINDOW_FUTURE
+    sensor_sites: list[str] = field(default_factory=lambda: list(skeleton.SENSOR_SITES))
+    sensor_joints: list[int] = field(default_factory=lambda: list(skeleton.SENSOR_JOINTS))
+    reduced_joints: list[int] = field(default_factory=lambda: list(skeleton.REDUCED_JOINTS))
+    ignored_joints: list[int] = field(default_factory=lambda: list(skeleton.IGNORED_JOINTS))
+    #: ONNX tensor names. Input: float32 [batch, time, features]. Output: float32 [batch, out_time, 15, 3, 3].
+    input_name: str = "imu"
+    output_name: str = "reduced_rot"
+    #: "root_relative_global_rotmat": reduced joints' global rotations relative to the root (conventions §5).
+    output_convention: str = "root_relative_global_rotmat"
+    #: None: one output per input time step. An int k: the graph returns only window index k (out_time = 1).
+    output_time_index: int | None = None
+    #: Which graph this is, e.g. "prior_mean_decoder" (full sequence) or "deploy_window" (current frame only).
+    graph: str = "prior_mean_decoder"
+    model: dict[str, Any] = field(default_factory=dict)  # architecture hyper-parameters
+    training: dict[str, Any] = field(default_factory=dict)  # data, steps, validation loss, date, …
+    contract_version: int = CONTRACT_VERSION
+
+    @property
+    def window_length(self) -> int:
+        return self.window_past + 1 + self.window_future
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model") -> ModelContract:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ContractError(f"{source}: contract is not valid JSON ({exc.msg})") from None
+        if not isinstance(data, dict):
+            raise ContractError(f"{source}: contract is not a JSON object")
+        version = data.get("contract_version")
+        if version != CONTRACT_VERSION:
+            raise ContractError(f"{source}: contract_version {version!r} is not supported (expected {CONTRACT_VERSION})")
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ContractError(f"{source}: unknown contract field(s) {', '.join(unknown)}")
+        contract = cls(**data)
+        contract.validate(source)
+        return contract
+
+    def validate(self, source: str = "model") -> None:
+        """Reject contracts this build of prosip cannot serve, naming the field."""
+        if self.input_layout not in LAYOUTS:
+            raise ContractError(f"{source}: contract field input_layout={self.input_layout!r} is unknown")
+        if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
+            raise ContractError(f"{source}: contract field sensor_sites {self.sensor_sites} differs from the canonical order")
+        if list(self.reduced_joints) != list(skeleton.REDUCED_JOINTS):
+            raise ContractError(f"{source}: contract field reduced_joints does not match SMPL-24 reduced set")
+        if self.output_convention != "root_relative_global_rotmat":
+            raise ContractError(f"{source}: contract field output_convention={self.output_convention!r} is unknown")
+        if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
+            raise ContractError(f"{source}: contract fields fps/window_past/window_future are out of range")
+        if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
+            raise ContractError(f"{source}: contract field output_time_index={self.output_time_index} is outside the window")
+
+
+def read_onnx_contract(path: str | Path) -> ModelContract:
+    """Read the contract of an ONNX file without torch (via onnxruntime's metadata reader)."""
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "model file not found")
+    try:
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises several types for corrupt files
+        raise InputFileError(path, f"not a loadable ONNX model ({str(exc).splitlines()[0][:160]})") from None
+    meta = session.get_modelmeta().custom_metadata_map
+    if METADATA_KEY not in meta:
+        raise InputFileError(path, f"ONNX metadata has no '{METADATA_KEY}' entry (not exported by prosip-export?)")
+    return ModelContract.from_json(meta[METADATA_KEY], source=str(path))

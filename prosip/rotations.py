@@ -1,0 +1,202 @@
+"""Rotation maths for the runtime (numpy only; the torch twins live in prosip.models.rotations).
+
+Conventions: rotations act on column vectors; quaternions are (w, x, y, z), unit norm;
+axis-angle is the rotation vector (axis * angle, radians); 6D is the first two *columns* of R.
+Every function accepts leading batch dimensions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_EPS = 1e-12
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a ⊗ b (apply b first, then a)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    q = np.array(q, dtype=np.float64)
+    q[..., 1:] *= -1.0
+    return q
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix (normalises first)."""
+    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
+    m = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )  # fmt: skip
+    return m.reshape(*m.shape[:-1], 3, 3)
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    r = np.asarray(r, dtype=np.float64)
+    batch = r.shape[:-2]
+    m = r.reshape(-1, 3, 3)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # Four candidate formulas; pick the numerically largest denominator per matrix.
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
+    choice = np.argmax(cand, axis=-1)
+    q = np.empty((m.shape[0], 4))
+    for k in range(4):
+        sel = choice == k
+        if not np.any(sel):
+            continue
+        s = m[sel]
+        if k == 0:
+            t = np.sqrt(np.maximum(1.0 + tr[sel], _EPS)) * 2
+            q[sel] = np.stack([0.25 * t, (s[:, 2, 1] - s[:, 1, 2]) / t,
+                               (s[:, 0, 2] - s[:, 2, 0]) / t, (s[:, 1, 0] - s[:, 0, 1]) / t], -1)
+        elif k == 1:
+            t = np.sqrt(np.maximum(1.0 + s[:, 0, 0] - s[:, 1, 1] - s[:, 2, 2], _EPS)) * 2
+            q[sel] = np.stack([(s[:, 2, 1] - s[:, 1, 2]) / t, 0.25 * t,
+                               (s[:, 0, 1] + s[:, 1, 0]) / t, (s[:, 0, 2] + s[:, 2, 0]) / t], -1)
+        elif k == 2:
+            t = np.sqrt(np.maximum(1.0 + s[:, 1, 1] - s[:, 0, 0] - s[:, 2, 2], _EPS)) * 2
+            q[sel] = np.stack([(s[:, 0, 2] - s[:, 2, 0]) / t, (s[:, 0, 1] + s[:, 1, 0]) / t,
+                               0.25 * t, (s[:, 1, 2] + s[:, 2, 1]) / t], -1)
+        else:
+            t = np.sqrt(np.maximum(1.0 + s[:, 2, 2] - s[:, 0, 0] - s[:, 1, 1], _EPS)) * 2
+            q[sel] = np.stack([(s[:, 1, 0] - s[:, 0, 1]) / t, (s[:, 0, 2] + s[:, 2, 0]) / t,
+                               (s[:, 1, 2] + s[:, 2, 1]) / t, 0.25 * t], -1)
+    q = np.where(q[:, :1] < 0, -q, q)
+    return quat_normalize(q).reshape(*batch, 4)
+
+
+def axis_angle_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Rotation vector -> matrix (Rodrigues), exact near zero."""
+    v = np.asarray(v, dtype=np.float64)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(θ/2)/θ with its series near zero keeps small rotations exact.
+    small = angle < 1e-6
+    scale = np.where(small, 0.5 - angle**2 / 48.0, np.sin(half) / np.where(small, 1.0, angle))
+    q = np.concatenate([np.cos(half), v * scale], axis=-1)
+    return quat_to_matrix(q)
+
+
+def matrix_to_axis_angle(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> rotation vector with angle in [0, π]."""
+    q = matrix_to_quat(r)
+    return quat_to_axis_angle(q)
+
+
+def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
+    q = quat_normalize(q)
+    q = np.where(q[..., :1] < 0, -q, q)
+    vec = q[..., 1:]
+    sin_half = np.linalg.norm(vec, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, q[..., :1])
+    small = sin_half < 1e-8
+    scale = np.where(small, 2.0, angle / np.where(small, 1.0, sin_half))
+    return vec * scale
+
+
+def axis_angle_to_quat(v: np.ndarray) -> np.ndarray:
+    return matrix_to_quat(axis_angle_to_matrix(v))
+
+
+def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
+    """6D (first two columns, column 0 then column 1) -> rotation matrix by Gram-Schmidt."""
+    d6 = np.asarray(d6, dtype=np.float64)
+    a, b = d6[..., 0:3], d6[..., 3:6]
+    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), _EPS)
+    b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
+    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), _EPS)
+    c2 = np.cross(c0, c1)
+    return np.stack([c0, c1, c2], axis=-1)
+
+
+def matrix_to_sixd(r: np.ndarray) -> np.ndarray:
+    r = np.asarray(r, dtype=np.float64)
+    return np.concatenate([r[..., :, 0], r[..., :, 1]], axis=-1)
+
+
+def project_to_so3(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to an arbitrary 3x3 matrix, via SVD with det = +1."""
+    m = np.asarray(m, dtype=np.float64)
+    u, _, vt = np.linalg.svd(m)
+    det = np.linalg.det(u @ vt)
+    d = np.ones(m.shape[:-1])
+    d[..., -1] = np.sign(det) + (det == 0)
+    return (u * d[..., None, :]) @ vt
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray | float) -> np.ndarray:
+    """Spherical linear interpolation along the shorter arc; t in [0, 1] broadcasts."""
+    q0, q1 = quat_normalize(q0), quat_normalize(q1)
+    t = np.asarray(t, dtype=np.float64)[..., None] if np.ndim(t) else np.float64(t)
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_theta = np.sin(theta)
+    near = sin_theta < 1e-6
+    safe = np.where(near, 1.0, sin_theta)
+    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
+    w1 = np.where(near, t, np.sin(t * theta) / safe)
+    return quat_normalize(w0 * q0 + w1 * q1)
+
+
+def geodesic_angle(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    """Angle (radians) of the relative rotation Raᵀ Rb, robust near 0 and π."""
+    rel = np.swapaxes(np.asarray(ra, dtype=np.float64), -1, -2) @ np.asarray(rb, dtype=np.float64)
+    return np.linalg.norm(matrix_to_axis_angle(rel), axis=-1)
+
+
+def rot_x(angle: np.ndarray | float) -> np.ndarray:
+    return axis_angle_to_matrix(np.multiply.outer(np.asarray(angle, float), [1.0, 0.0, 0.0]))
+
+
+def rot_y(angle: np.ndarray | float) -> np.ndarray:
+    return axis_angle_to_matrix(np.multiply.outer(np.asarray(angle, float), [0.0, 1.0, 0.0]))
+
+
+def rot_z(angle: np.ndarray | float) -> np.ndarray:
+    return axis_angle_to_matrix(np.multiply.outer(np.asarray(angle, float), [0.0, 0.0, 1.0]))
+
+
+_AXIS_FN = {"x": rot_x, "y": rot_y, "z": rot_z}
+
+
+def euler_to_matrix(angles: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles (radians) in the given axis order, e.g. "ZYX" = Rz @ Ry @ Rx.
+
+    This is the BVH/ASF convention: channels listed first are applied outermost.
+    """
+    angles = np.asarray(angles, dtype=np.float64)
+    if len(order) != angles.shape[-1]:
+        raise ValueError(f"Euler order {order!r} does not match {angles.shape[-1]} angles")
+    out = np.broadcast_to(np.eye(3), (*angles.shape[:-1], 3, 3)).copy()
+    for i, axis in enumerate(order.lower()):
+        out = out @ _AXIS_FN[axis](angles[..., i])
+    return out
+
+
+def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniformly distributed random rotation matrices (n, 3, 3)."""
+    return quat_to_matrix(quat_normalize(rng.normal(size=(n, 4))))
