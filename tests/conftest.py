@@ -1,0 +1,33 @@
+"""Shared fixtures: where the shared data lives, and a tiny exported model for pipeline tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DIR = REPO_ROOT.parent / "shared"
+CMU_DIR = SHARED_DIR / "data" / "cmu"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def cmu_dir() -> Path:
+    """The real CMU subset (../shared/data/cmu), present for developers and in CI."""
+    assert (CMU_DIR / "index.tsv").is_file(), f"shared CMU data not found at {CMU_DIR}"
+    return CMU_DIR
+
+
+@pytest.fixture(scope="session")
+def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ProSIP model with seeded random weights, exported with its contract (the deploy graph)."""
+    from prosip.models.export import build_tiny_onnx
+
+    path = tmp_path_factory.mktemp("model") / "tiny.onnx"
+    build_tiny_onnx(path, layout="prosip60", seed=0)
+    return path
