@@ -60,7 +60,9 @@ class ModelContract:
             raise ContractError(f"{source}: contract is not a JSON object")
         version = data.get("contract_version")
         if version != CONTRACT_VERSION:
-            raise ContractError(f"{source}: contract_version {version!r} is not supported (expected {CONTRACT_VERSION})")
+            raise ContractError(
+                f"{source}: contract_version {version!r} is not supported (expected {CONTRACT_VERSION})"
+            )
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(data) - known)
         if unknown:
@@ -74,7 +76,9 @@ class ModelContract:
         if self.input_layout not in LAYOUTS:
             raise ContractError(f"{source}: contract field input_layout={self.input_layout!r} is unknown")
         if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
-            raise ContractError(f"{source}: contract field sensor_sites {self.sensor_sites} differs from the canonical order")
+            raise ContractError(
+                f"{source}: contract field sensor_sites {self.sensor_sites} differs from the canonical order"
+            )
         if list(self.reduced_joints) != list(skeleton.REDUCED_JOINTS):
             raise ContractError(f"{source}: contract field reduced_joints does not match SMPL-24 reduced set")
         if self.output_convention != "root_relative_global_rotmat":
@@ -82,7 +86,9 @@ class ModelContract:
         if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
             raise ContractError(f"{source}: contract fields fps/window_past/window_future are out of range")
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
-            raise ContractError(f"{source}: contract field output_time_index={self.output_time_index} is outside the window")
+            raise ContractError(
+                f"{source}: contract field output_time_index={self.output_time_index} is outside the window"
+            )
 
 
 def read_onnx_contract(path: str | Path) -> ModelContract:
