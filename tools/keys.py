@@ -1,0 +1,56 @@
+"""prosip-keys: make ZeroMQ CURVE key pairs for an encrypted, authenticated pose stream.
+
+The daemon serves with its secret key and accepts only clients whose public keys are in an
+authorised-keys folder; each client needs the daemon's public key and its own key pair. The files
+are pyzmq's own certificate format (zmq.auth.create_certificates), so zmq tooling reads them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from pathlib import Path
+
+import zmq
+import zmq.auth
+
+from prosip.errors import ProsipError, cli_entry
+
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def make_keypair(directory: Path, name: str) -> tuple[Path, Path]:
+    """Write NAME.key (public) and NAME.key_secret (owner-only) into directory."""
+    if not _NAME.match(name):
+        raise ProsipError(f"key name {name!r}: use letters, digits, '.', '_' or '-' only")
+    if not zmq.has("curve"):
+        raise ProsipError("this libzmq was built without CURVE support")
+    directory.mkdir(parents=True, exist_ok=True)
+    for suffix in (".key", ".key_secret"):
+        if (directory / f"{name}{suffix}").exists():
+            raise ProsipError(f"{directory / (name + suffix)}: already exists (refusing to overwrite a key)")
+    public, secret = zmq.auth.create_certificates(str(directory), name)
+    os.chmod(secret, 0o600)
+    return Path(public), Path(secret)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return _main(argv)
+
+
+@cli_entry("prosip-keys")
+def _main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prosip-keys", description=__doc__.splitlines()[0])
+    parser.add_argument("name", nargs="+", help="key pair name(s), e.g. 'server' and one per client")
+    parser.add_argument("-d", "--dir", type=Path, default=Path("keys"), help="output folder (default: keys/)")
+    args = parser.parse_args(argv)
+    for name in args.name:
+        public, secret = make_keypair(args.dir, name)
+        print(f"{name}: public {public}  secret {secret}")
+    print("Copy the clients' .key files into the daemon's authorised-keys folder (prosipd --curve-clients DIR).")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
