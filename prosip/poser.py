@@ -1,0 +1,304 @@
+"""Run an exported ProSIP ONNX model on calibrated IMU readings (numpy + onnxruntime, no torch).
+
+One class for everyone who runs the network — the daemon (streaming, `OnlineWindow`) and the
+evaluator (whole sequences, `OnnxPoser.predict_sequence`) — so both run the same graph with the
+same window (conventions §8.3):
+
+* online 20/1/5: a 26-frame window (20 past, current, 5 future); the first call fills the window
+  with 26 copies of the first frame, every further call drops the oldest frame and appends the new
+  one; the pose is read at window index 20 (or the graph's ``output_time_index``), so the output of
+  call k is the estimate for input frame k − 5. A whole sequence is padded with 5 copies of its last
+  frame and the first 5 outputs are discarded, leaving one pose per input frame.
+* offline: the whole sequence through the graph at once (full-sequence graphs only).
+
+Reconstruction to 24 local rotations is `prosip.features.reduced_to_full_local` with the root taken
+from the pelvis sensor's R_5 of the output frame (conventions §5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prosip.contract import METADATA_KEY, ModelContract
+from prosip.errors import ContractError, InputFileError
+from prosip.features import normalize_imu, num_features, reduced_to_full_local
+from prosip.skeleton import NUM_SENSORS, ROOT_SENSOR
+
+NUM_REDUCED = 15
+
+
+def _dim_is(dim: Any, value: int) -> bool:
+    """A static ONNX dimension equal to value, or a symbolic/unknown one (accepts anything)."""
+    return not isinstance(dim, int) or dim == value
+
+
+class OnnxPoser:
+    """An ONNX Runtime session of a prosip-exported model, with its validated contract.
+
+    `threads` sets ONNX Runtime's intra-op thread count (inter-op is 1: the graphs are sequential).
+    """
+
+    def __init__(self, model_path: str | Path, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(model_path)
+        if not self.path.is_file():
+            raise InputFileError(self.path, "model file not found")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = max(1, int(threads))
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several types for corrupt files
+            problem = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+            raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if METADATA_KEY not in meta:
+            raise InputFileError(self.path, f"ONNX metadata has no '{METADATA_KEY}' entry (not a prosip export?)")
+        self.contract: ModelContract = ModelContract.from_json(meta[METADATA_KEY], source=str(self.path))
+        self.threads = max(1, int(threads))
+        self.num_features = num_features(self.contract.input_layout)
+        self._check_graph()
+
+    # --- contract ------------------------------------------------------------------------------
+    def _check_graph(self) -> None:
+        """The graph's tensors must be what the contract says (names, feature count, output shape)."""
+        c, src = self.contract, str(self.path)
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if c.input_name not in inputs:
+            raise ContractError(f"{src}: contract input_name {c.input_name!r} is no graph input ({', '.join(inputs)})")
+        if c.output_name not in outputs:
+            raise ContractError(
+                f"{src}: contract output_name {c.output_name!r} is not a graph output ({', '.join(outputs)})"
+            )
+        in_shape = inputs[c.input_name].shape
+        if len(in_shape) != 3 or not _dim_is(in_shape[2], self.num_features):
+            raise ContractError(
+                f"{src}: graph input {c.input_name} has shape {in_shape}, expected [batch, time, {self.num_features}]"
+            )
+        out_shape = outputs[c.output_name].shape
+        expected_tail = (NUM_REDUCED, 3, 3)
+        tail_ok = len(out_shape) == 5 and all(_dim_is(d, v) for d, v in zip(out_shape[2:], expected_tail, strict=True))
+        if not tail_ok:
+            raise ContractError(f"{src}: graph output {c.output_name} has shape {out_shape}, expected [B, T, 15, 3, 3]")
+        if c.output_time_index is not None and not _dim_is(out_shape[1], 1):
+            raise ContractError(f"{src}: contract output_time_index is set but the graph outputs {out_shape[1]} steps")
+        self._fixed_time = in_shape[1] if isinstance(in_shape[1], int) else None
+        if self._fixed_time is not None and self._fixed_time != c.window_length:
+            raise ContractError(
+                f"{src}: graph input time dimension is {self._fixed_time}, contract window is {c.window_length}"
+            )
+
+    @property
+    def window_length(self) -> int:
+        return self.contract.window_length
+
+    @property
+    def read_index(self) -> int:
+        """Window index the pose is read at: the graph's output_time_index, else window_past (20)."""
+        c = self.contract
+        return c.window_past if c.output_time_index is None else c.output_time_index
+
+    @property
+    def delay(self) -> int:
+        """Frames between the newest input and the frame being output (5 for 20/1/5)."""
+        return self.window_length - 1 - self.read_index
+
+    @property
+    def full_sequence(self) -> bool:
+        """True when the graph returns one output per input step (usable offline on whole sequences)."""
+        return self.contract.output_time_index is None and self._fixed_time is None
+
+    def summary(self) -> dict[str, Any]:
+        """What the status topic and logs say about the model."""
+        c = self.contract
+        return {
+            "path": str(self.path),
+            "graph": c.graph,
+            "input_layout": c.input_layout,
+            "acc_scale": c.acc_scale,
+            "fps": c.fps,
+            "window": [c.window_past, 1, c.window_future],
+            "output_time_index": c.output_time_index,
+            "threads": self.threads,
+        }
+
+    # --- running the graph ---------------------------------------------------------------------
+    def features(self, ori: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """Calibrated readings (…, 6, 3, 3), (…, 6, 3) -> network input (…, F) as the contract says."""
+        return normalize_imu(ori, acc, self.contract.input_layout, self.contract.acc_scale)
+
+    def run(self, windows: np.ndarray) -> np.ndarray:
+        """Raw graph call: input [B, T, F] float32 -> reduced rotations [B, out_T, 15, 3, 3] float32."""
+        windows = np.ascontiguousarray(windows, dtype=np.float32)
+        return self.session.run([self.contract.output_name], {self.contract.input_name: windows})[0]
+
+    def run_windows(self, windows: np.ndarray, batch_size: int = 256) -> np.ndarray:
+        """Windows [B, L, F] -> the reduced rotations at the read index [B, 15, 3, 3]."""
+        out = np.empty((windows.shape[0], NUM_REDUCED, 3, 3), dtype=np.float32)
+        pick = 0 if self.contract.output_time_index is not None else self.read_index
+        for start in range(0, windows.shape[0], batch_size):
+            result = self.run(windows[start : start + batch_size])
+            out[start : start + result.shape[0]] = result[:, pick]
+        return out
+
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True,
+                        batch_size: int = 256) -> np.ndarray:
+        """Whole sequence (N, 6, 3, 3), (N, 6, 3) -> reduced rotations (N, 15, 3, 3), one per input frame."""
+        ori = np.asarray(ori)
+        n = ori.shape[0]
+        if ori.shape[1:] != (NUM_SENSORS, 3, 3) or np.shape(acc) != (n, NUM_SENSORS, 3):
+            raise ValueError(f"expected ori (N, 6, 3, 3) and acc (N, 6, 3), got {ori.shape} and {np.shape(acc)}")
+        if n == 0:
+            return np.zeros((0, NUM_REDUCED, 3, 3), dtype=np.float32)
+        feats = self.features(ori, acc)
+        if not online:
+            if not self.full_sequence:
+                raise ContractError(f"{self.path}: graph {self.contract.graph!r} only serves windows; use online=True")
+            return self.run(feats[None])[0]
+        # Window of output frame n: padded frames [n - r, n - r + L); clamping at 0 is the initial fill
+        # with copies of the first frame, clamping at N-1 the padding with copies of the last frame.
+        offsets = np.arange(self.window_length) - self.read_index
+        index = np.clip(np.arange(n)[:, None] + offsets[None, :], 0, n - 1)
+        out = np.empty((n, NUM_REDUCED, 3, 3), dtype=np.float32)
+        for start in range(0, n, batch_size):
+            out[start : start + batch_size] = self.run_windows(feats[index[start : start + batch_size]], batch_size)
+        return out
+
+    def predict_sequence(self, ori: np.ndarray, acc: np.ndarray, online: bool = True,
+                         batch_size: int = 256) -> np.ndarray:
+        """Whole sequence -> 24 SMPL local rotations (N, 24, 3, 3); root = the pelvis sensor's R_5."""
+        reduced = self.predict_reduced(ori, acc, online=online, batch_size=batch_size)
+        return reduced_to_full_local(reduced, np.asarray(ori, dtype=np.float64)[:, ROOT_SENSOR])
+
+    def online_window(self) -> OnlineWindow:
+        return OnlineWindow(self)
+
+
+@dataclass(slots=True)
+class WindowOutput:
+    """One pose from the streaming window: for the frame pushed `delay` calls ago."""
+
+    local_rot: np.ndarray  # (24, 3, 3) float64, SMPL local rotations, root = that frame's R_5
+    tag: Any  # what was pushed with that frame (e.g. its CalibratedFrame)
+    infer_ms: float  # time spent in the ONNX Runtime call
+
+
+class OnlineWindow:
+    """The streaming 20/1/5 window on a preallocated ring buffer (no per-frame feature allocation).
+
+    `push(ori, acc, tag)` appends one calibrated frame. The very first push fills the window with
+    copies of that frame; while fewer than `delay` further frames have arrived the output would be
+    for a frame before the first, so push returns None (exactly the 5 outputs the evaluation
+    discards). `flush()` pads with copies of the last frame to emit the remaining `delay` poses.
+    """
+
+    def __init__(self, poser: OnnxPoser) -> None:
+        self.poser = poser
+        c = poser.contract
+        self.length = poser.window_length
+        self.read_index = poser.read_index
+        self.delay = poser.delay
+        self._layout = c.input_layout
+        self._inv_scale = np.float32(1.0 / c.acc_scale)
+        self._scale = np.float32(c.acc_scale)
+        # Each frame is written twice (slot s and s + L) so the window is always one contiguous slice.
+        self._feat = np.zeros((2 * self.length, poser.num_features), dtype=np.float32)
+        self._root = np.zeros((2 * self.length, 3, 3), dtype=np.float64)
+        self._tags: list[Any] = [None] * self.length
+        self._slot = -1
+        self.pushed = 0
+        self._last: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._ori32 = np.empty((NUM_SENSORS, 3, 3), dtype=np.float32)
+        self._acc32 = np.empty((NUM_SENSORS, 3), dtype=np.float32)
+        self._rel_ori = np.empty((ROOT_SENSOR, 3, 3), dtype=np.float32)
+        self._diff = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
+        self._rel_acc = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
+        self._root_acc = np.empty(3, dtype=np.float32)
+        self._pick = 0 if c.output_time_index is not None else self.read_index
+        self._input_name = c.input_name
+        self._output_names = [c.output_name]
+
+    def reset(self) -> None:
+        self._slot = -1
+        self.pushed = 0
+        self._last = None
+        self._tags = [None] * self.length
+
+    def _write_features(self, row: np.ndarray, ori: np.ndarray, acc: np.ndarray) -> None:
+        """normalize_imu for one frame, written into `row` in place (same formulas, conventions §4)."""
+        np.copyto(self._ori32, ori, casting="same_kind")
+        np.copyto(self._acc32, acc, casting="same_kind")
+        root = self._ori32[ROOT_SENSOR]
+        np.matmul(root.T, self._ori32[:ROOT_SENSOR], out=self._rel_ori)  # R_5ᵀ R_i
+        np.subtract(self._acc32[:ROOT_SENSOR], self._acc32[ROOT_SENSOR], out=self._diff)
+        np.matmul(self._diff, root, out=self._rel_acc)  # rows (R_5ᵀ (a_i − a_5))ᵀ
+        np.divide(self._rel_acc, self._scale, out=self._rel_acc)
+        if self._layout == "prosip60":
+            per_sensor = row.reshape(ROOT_SENSOR, 12)
+            per_sensor[:, :9] = self._rel_ori.reshape(ROOT_SENSOR, 9)
+            per_sensor[:, 9:] = self._rel_acc
+        else:  # transpose72
+            np.matmul(self._acc32[ROOT_SENSOR], root, out=self._root_acc)
+            np.divide(self._root_acc, self._scale, out=self._root_acc)
+            row[:15] = self._rel_acc.reshape(15)
+            row[15:18] = self._root_acc
+            row[18:63] = self._rel_ori.reshape(45)
+            row[63:72] = root.reshape(9)
+
+    def _append(self, ori: np.ndarray, acc: np.ndarray, tag: Any) -> None:
+        length = self.length
+        if self._slot < 0:  # first frame: the whole window is copies of it
+            self._write_features(self._feat[0], ori, acc)
+            self._feat[:] = self._feat[0]
+            self._root[:] = ori[ROOT_SENSOR]
+            self._tags = [tag] * length
+            self._slot = length - 1
+        else:
+            s = (self._slot + 1) % length
+            self._write_features(self._feat[s], ori, acc)
+            self._feat[s + length] = self._feat[s]
+            self._root[s] = self._root[s + length] = ori[ROOT_SENSOR]
+            self._tags[s] = tag
+            self._slot = s
+        self.pushed += 1
+        self._last = (ori, acc, tag)
+
+    def _infer(self) -> WindowOutput:
+        import time
+
+        start = self._slot + 1  # window (oldest … newest) = slots start … start + L − 1
+        window = self._feat[start : start + self.length][None]
+        t0 = time.perf_counter()
+        reduced = self.poser.session.run(self._output_names, {self._input_name: window})[0][0, self._pick]
+        infer_ms = (time.perf_counter() - t0) * 1e3
+        k = start + self.read_index
+        local = reduced_to_full_local(reduced, self._root[k])
+        return WindowOutput(local_rot=local, tag=self._tags[k % self.length], infer_ms=infer_ms)
+
+    def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None) -> WindowOutput | None:
+        """Append one calibrated frame (6, 3, 3), (6, 3); the pose for the frame `delay` pushes ago."""
+        self._append(ori, acc, tag)
+        if self.pushed <= self.delay:
+            return None
+        return self._infer()
+
+    def flush(self) -> list[WindowOutput]:
+        """End of stream: pad with copies of the last frame, return the poses still owed."""
+        if self._last is None:
+            return []
+        ori, acc, _ = self._last
+        outputs = []
+        for _ in range(self.delay):
+            self._append(ori, acc, None)
+            if self.pushed > self.delay:
+                outputs.append(self._infer())
+        self._last = None
+        return outputs
