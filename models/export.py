@@ -1,0 +1,164 @@
+"""`prosip-export`: a checkpoint -> an ONNX model carrying its contract (prosip.contract).
+
+Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference rule):
+  * ``full``  : input [batch, time, F] of any length, output [batch, time, 15, 3, 3] (offline use).
+  * ``deploy``: input one online window [batch, 26, F], output [batch, 1, 15, 3, 3] for window index
+    20 only (conventions §8.3). It computes only what that frame needs: the μ half of F_φ (no
+    log-variance, no posterior) and the decoder MLP + 6D decoding at one time step.
+
+The exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
+LSTM nodes like the dynamo exporter does, but in about a second instead of fifteen. The dynamo
+exporter stays available with ``--exporter dynamo``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from prosip import skeleton
+from prosip.contract import METADATA_KEY, ModelContract
+from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.features import ACC_SCALE
+from prosip.models.checkpoint import load_checkpoint, read_checkpoint
+from prosip.models.network import ModelConfig, ProSIP
+
+__all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MODEL_CONFIG"]
+
+OPSET = 18
+GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder"}
+
+#: The tiny random-weight model the pipeline tests run (fast to build, fast to run).
+TINY_MODEL_CONFIG = {"width": 32, "lstm_hidden": 16, "latent": 16, "encoder_blocks": 1}
+
+
+class FullGraph(nn.Module):
+    """Every time step: decode the prior mean."""
+
+    def __init__(self, model: ProSIP):
+        super().__init__()
+        self.model = model
+
+    def forward(self, imu: torch.Tensor) -> torch.Tensor:
+        return self.model(imu)
+
+
+class DeployGraph(nn.Module):
+    """One online window -> the pose at window index `index` only."""
+
+    def __init__(self, model: ProSIP, index: int = skeleton.WINDOW_PAST):
+        super().__init__()
+        self.model = model
+        self.index = index
+
+    def forward(self, imu: torch.Tensor) -> torch.Tensor:
+        m = self.model
+        z = m.prior_mean(imu) if m.has_latent else None
+        features = m.decoder.features(m.decoder_input(imu, z))
+        return m.decoder.head(features[:, self.index : self.index + 1])
+
+
+def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,
+                  exporter: str = "torchscript") -> ModelContract:
+    model_info = {**cfg.to_dict(), "output_representation": "6d_gram_schmidt", "exporter": exporter,
+                  "opset": OPSET}
+    return ModelContract(
+        input_layout=cfg.input_layout,
+        acc_scale=ACC_SCALE,
+        fps=skeleton.FPS,
+        window_past=skeleton.WINDOW_PAST,
+        window_future=skeleton.WINDOW_FUTURE,
+        output_time_index=skeleton.WINDOW_PAST if graph == "deploy" else None,
+        graph=GRAPHS[graph],
+        model=model_info,
+        training=dict(training or {}),
+    )
+
+
+def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training: dict[str, Any] | None = None,
+                exporter: str = "torchscript") -> ModelContract:
+    """Export `model` to `path` with its contract in the metadata; returns the contract written."""
+    import onnx
+
+    if graph not in GRAPHS:
+        raise ProsipError(f"unknown graph {graph!r} (expected one of {', '.join(GRAPHS)})")
+    if exporter not in ("torchscript", "dynamo"):
+        raise ProsipError(f"unknown exporter {exporter!r} (expected torchscript or dynamo)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    contract = make_contract(model.cfg, graph, training, exporter)
+    contract.validate(str(path))
+    model = model.eval()
+    wrapper = DeployGraph(model) if graph == "deploy" else FullGraph(model)
+    window = contract.window_length
+    example = torch.zeros(1, window, model.cfg.input_features)
+    names = {"input_names": [contract.input_name], "output_names": [contract.output_name]}
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per batch
+        if exporter == "torchscript":
+            axes = {contract.input_name: {0: "batch"}, contract.output_name: {0: "batch"}}
+            if graph == "full":
+                axes = {contract.input_name: {0: "batch", 1: "time"}, contract.output_name: {0: "batch", 1: "time"}}
+            torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=False,
+                              dynamic_axes=axes, **names)
+        else:
+            dims: dict[int, Any] = {0: torch.export.Dim("batch")}
+            if graph == "full":
+                dims[1] = torch.export.Dim("time", min=2)
+            torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=True,
+                              dynamic_shapes={"imu": dims}, external_data=False, **names)
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, contract.to_json()
+    proto.producer_name = "prosip-export"
+    onnx.save(proto, str(path))
+    return contract
+
+
+def build_tiny_onnx(path: str | Path, layout: str = "prosip60", seed: int = 0, graph: str = "deploy",
+                    **model_overrides: Any) -> ModelContract:
+    """A tiny ProSIP with seeded random weights, exported (tests and pipeline bring-up use this)."""
+    cfg = ModelConfig(**{**TINY_MODEL_CONFIG, "input_layout": layout, **model_overrides})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = ProSIP(cfg)
+    training = {"note": "random weights (build_tiny_onnx), not trained", "seed": seed}
+    return export_onnx(model, path, graph=graph, training=training)
+
+
+def checkpoint_training_summary(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
+    summary = dict(state.get("summary") or {})
+    summary["checkpoint"] = checkpoint.name
+    summary["exported"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return summary
+
+
+@cli_entry("prosip-export")
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prosip-export", description="Export a ProSIP checkpoint to ONNX.")
+    parser.add_argument("checkpoint", type=Path, help="checkpoint written by prosip-train (.pt)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
+    parser.add_argument("--graph", choices=sorted(GRAPHS), default="deploy",
+                        help="deploy: 26-frame window -> pose at index 20 (default); full: pose at every step")
+    parser.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript")
+    args = parser.parse_args(argv)
+    state = read_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(args.checkpoint)
+    try:
+        contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter,
+                               training=checkpoint_training_summary(state, args.checkpoint))
+    except OSError as exc:
+        raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    index = contract.output_time_index
+    out_time = "time" if index is None else f"1 (window index {index})"
+    print(f"wrote {args.output}: graph={contract.graph}, layout={contract.input_layout}, "
+          f"input {contract.input_name}[batch, {'26' if args.graph == 'deploy' else 'time'}, "
+          f"{model.cfg.input_features}], output {contract.output_name}[batch, {out_time}, 15, 3, 3]")
+    return 0

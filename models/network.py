@@ -1,0 +1,249 @@
+"""The ProSIP network (Methodology / Model Implementation of ../shared/paper/ProSIP.md) in one file.
+
+    prior      p_φ(z|X)   : E_φ(X)      -> BiLSTM M_φ -> F_φ -> (μ_φ, log σ²_φ)     (1024 + 1024)
+    posterior  q_ψ(z|X,Y) : E_ψ([X, Y]) -> BiLSTM M_ψ -> F_ψ -> (μ_ψ, log σ²_ψ)     (training only)
+    decoder    p_θ(Y|X,z) : E_θ([X, z]) -> BiLSTM M_θ -> residual MLP F_θ -> 15 × 6D -> 15 × 3×3
+
+X is the normalised IMU window from prosip.features.normalize_imu (60 or 72 features per frame); Y
+the 15 reduced joints' root-relative global rotations (prosip.features.pose_targets), 15 × 9.
+
+Choices where the paper is silent or ambiguous (all configurable in ModelConfig):
+  * "a bidirectional LSTM ... with an output dimension of 256": hidden size 128 per direction, so the
+    concatenated forward/backward output is 256 (`lstm_hidden`).
+  * E (encoders) = a linear layer to 256 followed by `encoder_blocks` residual blocks h + ReLU(W h).
+  * F_θ, "a three-layer fully connected layer with residual connections": two residual 256 -> 256
+    layers and a linear output layer (`mlp_layers` = 3 counts all three).
+  * The decoder outputs 6D per joint (first two columns, Zhou et al. 2019) and Gram-Schmidt turns it
+    into a rotation matrix, so every output is a proper rotation (TransPose does the same).
+  * Reconstruction norm ‖·‖ of Eq. 4 and 6: squared L2 over the 15 × 9 matrix entries of a frame,
+    averaged over frames and batch (the 1/T of Eq. 4). KL: summed over the 1024 latent dimensions of
+    a frame, averaged over frames and batch (the 1/T Σ_t of Eq. 4).
+  * ``prior = "fixed"``: p(z) = N(0, I) (the paper's ablation); the prior encoder does not exist and
+    inference decodes z = 0.
+  * ``arch = "regressor"``: the plain baseline X -> E -> BiLSTM -> MLP -> pose, same widths and depths,
+    no latent variable and only the reconstruction loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn import functional
+
+from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
+from prosip.models.rotations import sixd_to_matrix
+from prosip.skeleton import REDUCED_JOINTS
+
+NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
+POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
+
+
+@dataclass
+class ModelConfig:
+    arch: str = "prosip"  # "prosip" | "regressor"
+    prior: str = "learned"  # "learned" | "fixed" (N(0, I) ablation)
+    input_layout: str = DEFAULT_LAYOUT  # "prosip60" | "transpose72"
+    width: int = 256  # feature size of every E, of the BiLSTM output and of the MLP
+    lstm_hidden: int = 128  # per direction; bidirectional output = 2 * lstm_hidden
+    lstm_layers: int = 2
+    latent: int = 1024  # length of μ and of σ
+    encoder_blocks: int = 2  # residual blocks after the input layer of each E
+    mlp_layers: int = 3  # layers of F_θ, the last one linear to 15 × 6
+    lambda_kl: float = 1e-3
+    lambda_exp: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.arch not in ("prosip", "regressor"):
+            raise ValueError(f"model field arch={self.arch!r} must be 'prosip' or 'regressor'")
+        if self.prior not in ("learned", "fixed"):
+            raise ValueError(f"model field prior={self.prior!r} must be 'learned' or 'fixed'")
+        if self.input_layout not in LAYOUTS:
+            raise ValueError(f"model field input_layout={self.input_layout!r} must be one of {', '.join(LAYOUTS)}")
+        for name in ("width", "lstm_hidden", "lstm_layers", "latent", "mlp_layers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"model field {name}={getattr(self, name)!r} must be a positive integer")
+        if self.encoder_blocks < 0:
+            raise ValueError(f"model field encoder_blocks={self.encoder_blocks!r} must be >= 0")
+        if self.mlp_layers < 2:
+            raise ValueError(f"model field mlp_layers={self.mlp_layers!r} must be >= 2")
+
+    @property
+    def input_features(self) -> int:
+        return num_features(self.input_layout)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown model field(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        return cls(**data)
+
+
+class ResidualStack(nn.Module):
+    """Linear(in -> width) + ReLU, then residual layers h + ReLU(W h), then an optional linear output."""
+
+    def __init__(self, in_features: int, width: int, residual_layers: int, out_features: int | None = None):
+        super().__init__()
+        self.input = nn.Linear(in_features, width)
+        self.residual = nn.ModuleList(nn.Linear(width, width) for _ in range(residual_layers))
+        self.output = nn.Linear(width, out_features) if out_features is not None else None
+        self.input_is_residual = in_features == width
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = functional.relu(self.input(x))
+        if self.input_is_residual:
+            h = h + x
+        for layer in self.residual:
+            h = h + functional.relu(layer(h))
+        return self.output(h) if self.output is not None else h
+
+
+class SequenceEncoder(nn.Module):
+    """E -> 2-layer BiLSTM: per-frame features -> temporal features of size 2 * lstm_hidden."""
+
+    def __init__(self, in_features: int, cfg: ModelConfig):
+        super().__init__()
+        self.embed = ResidualStack(in_features, cfg.width, cfg.encoder_blocks)
+        self.lstm = nn.LSTM(cfg.width, cfg.lstm_hidden, num_layers=cfg.lstm_layers, bidirectional=True,
+                            batch_first=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lstm(self.embed(x))[0]
+
+
+class GaussianEncoder(nn.Module):
+    """E -> BiLSTM -> F: the prior p_φ and the posterior q_ψ (same structure, different inputs)."""
+
+    def __init__(self, in_features: int, cfg: ModelConfig):
+        super().__init__()
+        self.body = SequenceEncoder(in_features, cfg)
+        self.head = nn.Linear(2 * cfg.lstm_hidden, 2 * cfg.latent)  # F: [μ | log σ²]
+        self.latent = cfg.latent
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        stats = self.head(self.body(x))
+        return stats[..., : self.latent], stats[..., self.latent :]
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        """Only the μ half of F (what inference needs)."""
+        weight, bias = self.head.weight[: self.latent], self.head.bias[: self.latent]
+        return functional.linear(self.body(x), weight, bias)
+
+
+class PoseDecoder(nn.Module):
+    """E_θ -> BiLSTM M_θ -> residual MLP F_θ -> 15 rotation matrices."""
+
+    def __init__(self, in_features: int, cfg: ModelConfig):
+        super().__init__()
+        self.body = SequenceEncoder(in_features, cfg)
+        self.mlp = ResidualStack(2 * cfg.lstm_hidden, cfg.width, cfg.mlp_layers - 2, NUM_OUTPUT_JOINTS * 6)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+    def head(self, features: torch.Tensor) -> torch.Tensor:
+        """Temporal features (…, 2H) -> rotations (…, 15, 3, 3)."""
+        d6 = self.mlp(features)
+        return sixd_to_matrix(d6.reshape(*d6.shape[:-1], NUM_OUTPUT_JOINTS, 6))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor) -> torch.Tensor:
+    """Closed-form KL(N(μ_q, σ_q²) ‖ N(μ_p, σ_p²)) of diagonal Gaussians, summed over the last axis."""
+    var_ratio = torch.exp(logvar_q - logvar_p)
+    mean_term = (mu_q - mu_p).pow(2) * torch.exp(-logvar_p)
+    return 0.5 * (var_ratio + mean_term - 1.0 - (logvar_q - logvar_p)).sum(dim=-1)
+
+
+def reconstruction_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Squared L2 over the 15 × 9 rotation-matrix entries per frame, averaged over frames and batch."""
+    return (pred - target).pow(2).flatten(-3).sum(dim=-1).mean()
+
+
+class ProSIP(nn.Module):
+    """ProSIP (arch="prosip") or the plain BiLSTM regressor baseline (arch="regressor").
+
+    Shapes: x (B, T, F) normalised IMU input; y (B, T, 15, 3, 3) targets; outputs (B, T, 15, 3, 3).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        feats = cfg.input_features
+        if cfg.arch == "regressor":
+            self.prior_encoder = None
+            self.posterior_encoder = None
+            self.decoder = PoseDecoder(feats, cfg)
+            return
+        self.prior_encoder = GaussianEncoder(feats, cfg) if cfg.prior == "learned" else None
+        self.posterior_encoder = GaussianEncoder(feats + POSE_FEATURES, cfg)
+        self.decoder = PoseDecoder(feats + cfg.latent, cfg)
+
+    @property
+    def has_latent(self) -> bool:
+        return self.cfg.arch == "prosip"
+
+    # --- the three modules ----------------------------------------------------------------------
+    def prior(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(μ_φ, log σ²_φ) per frame; N(0, I) for the fixed-prior ablation."""
+        if self.prior_encoder is None:
+            zeros = x.new_zeros(*x.shape[:-1], self.cfg.latent)
+            return zeros, zeros
+        return self.prior_encoder(x)
+
+    def prior_mean(self, x: torch.Tensor) -> torch.Tensor:
+        if self.prior_encoder is None:
+            return x.new_zeros(*x.shape[:-1], self.cfg.latent)
+        return self.prior_encoder.mean(x)
+
+    def posterior(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        assert self.posterior_encoder is not None, "the regressor has no posterior"
+        return self.posterior_encoder(torch.cat([x, y.flatten(-3)], dim=-1))
+
+    def decoder_input(self, x: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        return x if z is None else torch.cat([x, z], dim=-1)
+
+    def decode(self, x: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        return self.decoder(self.decoder_input(x, z))
+
+    # --- inference ------------------------------------------------------------------------------
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Inference: decode the prior mean (the paper's test-time rule)."""
+        return self.decode(x, self.prior_mean(x) if self.has_latent else None)
+
+    @torch.no_grad()
+    def sample(self, x: torch.Tensor, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Poses decoded from z ~ p_φ(z|X) (paper Fig. 7): (num_samples, B, T, 15, 3, 3)."""
+        if not self.has_latent:
+            raise ValueError("the regressor architecture has no latent variable to sample")
+        mu, logvar = self.prior(x)
+        std = torch.exp(0.5 * logvar)
+        out = []
+        for _ in range(num_samples):
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+            out.append(self.decode(x, mu + std * eps))
+        return torch.stack(out)
+
+    # --- training objective (Eq. 4-7) -------------------------------------------------------------
+    def loss(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp. Noise comes from torch's global RNG."""
+        if not self.has_latent:
+            rec = reconstruction_error(self.decode(x, None), y)
+            return {"total": rec, "rec": rec}
+        mu_q, logvar_q = self.posterior(x, y)
+        mu_p, logvar_p = self.prior(x)
+        z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)  # reparameterisation trick
+        rec = reconstruction_error(self.decode(x, z), y)
+        kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p).mean()
+        exp = reconstruction_error(self.decode(x, mu_q), y)
+        total = rec + self.cfg.lambda_kl * kl + self.cfg.lambda_exp * exp
+        return {"total": total, "rec": rec, "kl": kl, "exp": exp}

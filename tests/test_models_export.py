@@ -1,0 +1,88 @@
+"""ONNX export: ONNX Runtime matches torch, the deploy graph equals the full graph at index 20,
+and the contract survives the round trip through the ONNX metadata."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from prosip.contract import read_onnx_contract
+from prosip.models.export import TINY_MODEL_CONFIG, build_tiny_onnx, export_onnx
+from prosip.models.network import ModelConfig, ProSIP
+
+
+def run_onnx(path: Path, x: np.ndarray) -> np.ndarray:
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(None, {"imu": x})[0]
+
+
+@pytest.fixture(scope="module")
+def model() -> ProSIP:
+    torch.manual_seed(5)
+    return ProSIP(ModelConfig(**TINY_MODEL_CONFIG)).eval()
+
+
+@pytest.fixture(scope="module")
+def exported(model: ProSIP, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("export")
+    paths = {graph: folder / f"{graph}.onnx" for graph in ("deploy", "full")}
+    for graph, path in paths.items():
+        export_onnx(model, path, graph=graph, training={"steps": 0})
+    return paths
+
+
+def test_full_graph_matches_torch_at_any_length(model: ProSIP, exported: dict[str, Path]) -> None:
+    rng = np.random.default_rng(0)
+    for shape in [(2, 26, 60), (1, 97, 60)]:
+        x = rng.normal(size=shape).astype(np.float32)
+        expected = model(torch.from_numpy(x)).detach().numpy()
+        got = run_onnx(exported["full"], x)
+        assert got.shape == (*shape[:2], 15, 3, 3)
+        assert np.abs(got - expected).max() < 1e-4
+
+
+def test_deploy_graph_is_the_full_graph_at_index_20(model: ProSIP, exported: dict[str, Path]) -> None:
+    x = np.random.default_rng(1).normal(size=(3, 26, 60)).astype(np.float32)
+    deploy = run_onnx(exported["deploy"], x)
+    full = run_onnx(exported["full"], x)
+    torch_out = model(torch.from_numpy(x)).detach().numpy()
+    assert deploy.shape == (3, 1, 15, 3, 3)
+    assert np.abs(deploy[:, 0] - full[:, 20]).max() < 1e-5
+    assert np.abs(deploy[:, 0] - torch_out[:, 20]).max() < 1e-4
+    # outputs are rotations
+    r = deploy.reshape(-1, 3, 3).astype(np.float64)
+    assert np.allclose(r @ np.swapaxes(r, -1, -2), np.eye(3), atol=1e-5)
+    assert np.allclose(np.linalg.det(r), 1.0, atol=1e-5)
+
+
+def test_contract_round_trip(exported: dict[str, Path]) -> None:
+    deploy = read_onnx_contract(exported["deploy"])
+    full = read_onnx_contract(exported["full"])
+    assert (deploy.output_time_index, deploy.graph) == (20, "deploy_window")
+    assert (full.output_time_index, full.graph) == (None, "prior_mean_decoder")
+    for contract in (deploy, full):
+        assert contract.input_layout == "prosip60" and contract.acc_scale == 30.0
+        assert (contract.window_past, contract.window_future, contract.fps) == (20, 5, 60)
+        assert contract.model["latent"] == TINY_MODEL_CONFIG["latent"]
+        assert contract.training == {"steps": 0}
+
+
+def test_build_tiny_onnx_is_seeded_and_serves_both_layouts(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "a.onnx", tmp_path / "b.onnx", tmp_path / "c.onnx"
+    build_tiny_onnx(a, seed=3)
+    build_tiny_onnx(b, seed=3)
+    contract = build_tiny_onnx(c, layout="transpose72", seed=3)
+    x = np.random.default_rng(2).normal(size=(1, 26, 60)).astype(np.float32)
+    assert np.array_equal(run_onnx(a, x), run_onnx(b, x))
+    assert contract.input_layout == "transpose72" == read_onnx_contract(c).input_layout
+    out = run_onnx(c, np.zeros((2, 26, 72), np.float32))
+    assert out.shape == (2, 1, 15, 3, 3) and np.isfinite(out).all()
+
+
+def test_tiny_model_fixture_is_a_deploy_model(tiny_model_path: Path) -> None:
+    contract = read_onnx_contract(tiny_model_path)
+    assert contract.output_time_index == 20 and contract.input_name == "imu"
