@@ -15,6 +15,10 @@ from prosip.errors import DeviceError
 from prosip.types import Sample
 
 
+class EndOfStream(DeviceError):
+    """A finite source (a replay, a mock without looping) has delivered its last sample: stop, do not reopen."""
+
+
 @dataclass
 class ProtocolStats:
     """Counters every protocol keeps; they appear in the daemon's `status` topic."""
