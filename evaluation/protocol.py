@@ -23,16 +23,12 @@ PROTOCOLS = ("online", "offline")
 
 
 class WindowModel(Protocol):
-    """A model the protocols can drive: its contract plus batched window and whole-sequence calls."""
+    """A model the protocols can drive (prosip.poser.OnnxPoser is one; checkpoints are adapted to it)."""
 
     contract: ModelContract
 
-    def predict_windows(self, windows: np.ndarray) -> np.ndarray:
-        """(B, window_length, F) float32 -> (B, 15, 3, 3): the pose at window index `window_past`."""
-        ...
-
-    def predict_sequence(self, features: np.ndarray) -> np.ndarray:
-        """(N, F) float32 -> (N, 15, 3, 3): one pose per input frame (offline protocol)."""
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
+        """Whole sequence (N, 6, 3, 3), (N, 6, 3) -> reduced rotations (N, 15, 3, 3), one per input frame."""
         ...
 
 
@@ -49,21 +45,11 @@ def sequence_features(seq: ImuSequence, contract: ModelContract) -> np.ndarray:
     return normalize_imu(seq.ori, seq.acc, contract.input_layout, contract.acc_scale)
 
 
-def predict_reduced(model: WindowModel, seq: ImuSequence, protocol: str = "online",
-                    batch_windows: int = 256) -> np.ndarray:
-    """Reduced-joint rotations (N, 15, 3, 3) for a sequence under the given protocol."""
-    features = sequence_features(seq, model.contract)
-    if protocol == "offline":
-        return np.asarray(model.predict_sequence(features))
-    if protocol != "online":
-        raise ValueError(f"unknown protocol {protocol!r} (expected one of {', '.join(PROTOCOLS)})")
-    index = online_window_indices(len(features), model.contract.window_past, model.contract.window_future)
-    chunks = [model.predict_windows(features[index[i : i + batch_windows]])
-              for i in range(0, len(index), batch_windows)]
-    return np.concatenate(chunks, axis=0)
-
-
 def predict_pose(model: WindowModel, seq: ImuSequence, protocol: str = "online") -> np.ndarray:
     """Full SMPL local pose (N, 24, 3, 3) for a sequence, root from the pelvis sensor (conventions §5)."""
-    reduced = predict_reduced(model, seq, protocol)
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (expected one of {', '.join(PROTOCOLS)})")
+    reduced = np.asarray(model.predict_reduced(seq.ori, seq.acc, online=protocol == "online"))
+    if reduced.shape != (len(seq), 15, 3, 3):
+        raise ValueError(f"model returned {reduced.shape} for {len(seq)} frames of {seq.name!r}")
     return reduced_to_full_local(reduced, seq.ori[:, ROOT_SENSOR])

@@ -1,0 +1,172 @@
+"""prosip-eval: the field's metrics for one or more models on a prepared cache (Table 1, Fig. 4, 5, 7).
+
+    prosip-eval MODEL [MODEL ...] --cache cache.npz [--split test] [--online|--offline]
+                [--smpl SMPL_male.pkl] [--out DIR] [--threads N] [--label NAME ...]
+
+MODEL is an exported ONNX file (run through the daemon's own poser) or a training checkpoint.
+The table goes to stdout; with --out, DIR gets results.md, results.json and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.evaluation import plots
+from prosip.evaluation.evaluate import evaluate_sequences, load_model
+from prosip.evaluation.metrics import root_relative
+from prosip.evaluation.report import ModelEvaluation, markdown_tables, write_outputs
+from prosip.types import ImuSequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="prosip-eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("models", nargs="+", metavar="MODEL", help="exported .onnx model(s) or training checkpoint(s)")
+    p.add_argument("--cache", required=True, help="prepared cache file (prosip-prepare)")
+    p.add_argument("--split", default="test", help="which split of the cache to evaluate (default: test)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--online", dest="protocol", action="store_const", const="online",
+                      help="20 past / 1 current / 5 future frames per output, the paper's Table 1 (default)")
+    mode.add_argument("--offline", dest="protocol", action="store_const", const="offline",
+                      help="whole sequence through the bidirectional network at once")
+    p.set_defaults(protocol="online")
+    p.add_argument("--smpl", help="SMPL model file (.pkl/.npz) for the mesh vertex error; skipped without it")
+    p.add_argument("--out", help="folder for results.md, results.json and the figures")
+    p.add_argument("--label", action="append", default=None,
+                   help="name of each model in tables and plots (repeat once per MODEL; default: file name)")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads per model (default 1)")
+    p.add_argument("--sequence", help="sequence for the error-over-time and skeleton figures (default: longest)")
+    p.add_argument("--render-frames", type=int, default=5, help="frames in the skeleton figure (default 5)")
+    p.add_argument("--prior-samples", type=int, default=0, metavar="S",
+                   help="also draw S poses from the learned prior of the first model (checkpoint only; Fig. 7)")
+    p.add_argument("--no-plots", action="store_true", help="write only the table and the JSON")
+    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N sequences (quick checks)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def load_body(smpl: str | None):
+    """The mesh body from an SMPL file when given, else the built-in skeleton (VPE then skipped)."""
+    from prosip.motion.body import builtin_body, load_smpl
+
+    if smpl:
+        return load_smpl(smpl), f"SMPL ({Path(smpl).name}, mean shape, no pose blendshapes)"
+    return builtin_body(), "built-in SMPL-24 skeleton (no mesh)"
+
+
+def load_split(cache: str, split: str, limit: int = 0) -> list[ImuSequence]:
+    from prosip.motion.cache import load_sequences
+
+    path = Path(cache)
+    if not path.is_file():
+        raise InputFileError(path, "cache file not found (build one with prosip-prepare)")
+    sequences = list(load_sequences(path, split))
+    if not sequences:
+        raise InputFileError(path, f"split {split!r} has no sequences")
+    sequences.sort(key=lambda s: (s.subject, s.name))
+    return sequences[:limit] if limit > 0 else sequences
+
+
+def _labels(args: argparse.Namespace) -> list[str]:
+    if args.label is None:
+        labels = [Path(m).stem for m in args.models]
+    elif len(args.label) != len(args.models):
+        raise ProsipError(f"--label given {len(args.label)} time(s) for {len(args.models)} model(s)")
+    else:
+        labels = list(args.label)
+    if len(set(labels)) != len(labels):
+        raise ProsipError(f"model labels must differ (got {', '.join(labels)}); use --label")
+    return labels
+
+
+def _render_frames(num_frames: int, count: int) -> list[int]:
+    """Evenly spread frames, away from the very start and end."""
+    count = max(1, min(count, num_frames))
+    return [int(x) for x in np.linspace(0.1 * (num_frames - 1), 0.9 * (num_frames - 1), count).round()]
+
+
+def write_figures(evaluations: list[ModelEvaluation], poses: dict[str, dict[str, np.ndarray]],
+                  focus: ImuSequence, body, out: Path, render_frames: int) -> list[Path]:
+    """Fig. 5 histogram, per-joint bars, error over time and Fig. 4 skeletons into out/."""
+    written = []
+    per_frame = {ev.label: np.concatenate([s.frame_jae for s in ev.sequences]) for ev in evaluations}
+    written.append(plots.error_histogram(per_frame, out / "error_histogram.png",
+                                         title="Per-frame JAE, all test frames (cf. paper Fig. 5)"))
+    per_joint = {ev.label: {"angle_deg": np.mean([s.joint_jae for s in ev.sequences], axis=0),
+                            "position_cm": np.mean([s.joint_jpe for s in ev.sequences], axis=0)}
+                 for ev in evaluations}
+    written.append(plots.per_joint_bars(per_joint, out / "per_joint_error.png"))
+    curves = {}
+    for ev in evaluations:
+        seq_result = next(s for s in ev.sequences if s.name == focus.name)
+        curves[ev.label] = {"jae": seq_result.frame_jae, "jpe": seq_result.frame_jpe}
+    written.append(plots.error_over_time(curves, focus.fps, out / "error_over_time.png",
+                                         title=f"Error over time: {focus.name} (subject {focus.subject})"))
+    _, true_joints = body.forward(root_relative(focus.pose))
+    predicted = {label: body.forward(root_relative(p[focus.name]))[1] for label, p in poses.items()}
+    written.append(plots.skeleton_frames(true_joints, predicted, _render_frames(len(focus), render_frames),
+                                         focus.fps, out / "skeletons.png",
+                                         title=f"{focus.name}: true (grey) vs predicted, {evaluations[0].protocol}"))
+    return written
+
+
+def write_prior_samples(model_path: str, focus: ImuSequence, body, out: Path, num_samples: int,
+                        threads: int) -> Path:
+    """Fig. 7: poses decoded from z ~ p_φ(z|X) at one frame of the focus sequence."""
+    from prosip.evaluation.adapters import sample_prior_poses
+
+    frame = _render_frames(len(focus), 1)[0]
+    mean_pose, samples = sample_prior_poses(model_path, focus, frame, num_samples, threads=threads)
+    _, true_joints = body.forward(root_relative(focus.pose[frame : frame + 1]))
+    _, mean_joints = body.forward(root_relative(mean_pose[None]))
+    _, sample_joints = body.forward(root_relative(samples))
+    return plots.prior_samples(true_joints[0], mean_joints[0], sample_joints, out / "prior_samples.png",
+                               title=f"{focus.name}, t = {frame / focus.fps:.2f} s: samples from p(z|X) "
+                                     "(whole-sequence context)")
+
+
+@cli_entry("prosip-eval")
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads < 1:
+        raise ProsipError(f"--threads must be at least 1 (got {args.threads})")
+    labels = _labels(args)
+    models = [load_model(m, threads=args.threads) for m in args.models]
+    sequences = load_split(args.cache, args.split, args.limit)
+    body, body_name = load_body(args.smpl)
+    if args.sequence:
+        matches = [s for s in sequences if s.name == args.sequence]
+        if not matches:
+            raise ProsipError(f"--sequence {args.sequence!r} is not in split {args.split!r} of {args.cache}")
+        focus = matches[0]
+    else:
+        focus = max(sequences, key=len)
+    evaluations, poses = [], {}
+    for label, path, model in zip(labels, args.models, models, strict=True):
+        ev, kept = evaluate_sequences(model, sequences, body, protocol=args.protocol, label=label,
+                                      model_path=str(path), split=args.split, cache=str(args.cache),
+                                      body_name=body_name, keep_poses=lambda s: s.name == focus.name,
+                                      progress=not args.quiet and sys.stderr.isatty())
+        evaluations.append(ev)
+        poses[label] = kept
+    table = markdown_tables(evaluations)
+    print(table, end="")
+    if args.out:
+        out = Path(args.out)
+        written = list(write_outputs(evaluations, out).values())
+        if not args.no_plots:
+            written += write_figures(evaluations, poses, focus, body, out, args.render_frames)
+            if args.prior_samples > 0:
+                written.append(write_prior_samples(args.models[0], focus, body, out, args.prior_samples,
+                                                   args.threads))
+        print("\nwrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

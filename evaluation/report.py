@@ -1,0 +1,131 @@
+"""Evaluation results: per-sequence metrics, per-subject and pooled summaries, Markdown table and JSON.
+
+"Pooled" is the field's dataset figure: the unweighted mean over all sequences of the split
+(conventions §8.2); a subject's figure is the same mean over that subject's sequences.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from prosip.evaluation.metrics import JITTER_UNIT, METRICS, aggregate
+
+
+@dataclass
+class SequenceResult:
+    """One evaluated sequence: its metrics plus the per-frame curves the plots need."""
+
+    name: str
+    subject: str
+    frames: int
+    metrics: dict[str, tuple[float, float]]
+    frame_jae: np.ndarray  # (N,) mean angular error over the 24 joints per frame, deg
+    frame_jpe: np.ndarray  # (N,) mean joint position error per frame, cm
+    joint_jae: np.ndarray  # (24,) mean angular error per joint over the sequence, deg
+    joint_jpe: np.ndarray  # (24,) mean position error per joint over the sequence, cm
+
+
+@dataclass
+class ModelEvaluation:
+    """Everything prosip-eval measured for one model on one split under one protocol."""
+
+    label: str
+    model_path: str
+    protocol: str
+    split: str
+    cache: str
+    body: str
+    mesh: bool
+    sequences: list[SequenceResult] = field(default_factory=list)
+    info: dict = field(default_factory=dict)  # model contract summary, timing, …
+
+    def subjects(self) -> list[str]:
+        return sorted({s.subject for s in self.sequences})
+
+    def pooled(self) -> dict[str, tuple[float, float]]:
+        return aggregate([s.metrics for s in self.sequences])
+
+    def per_subject(self) -> dict[str, dict[str, tuple[float, float]]]:
+        return {subj: aggregate([s.metrics for s in self.sequences if s.subject == subj])
+                for subj in self.subjects()}
+
+    def frames(self, subject: str | None = None) -> int:
+        return sum(s.frames for s in self.sequences if subject is None or s.subject == subject)
+
+    def count(self, subject: str | None = None) -> int:
+        return sum(1 for s in self.sequences if subject is None or s.subject == subject)
+
+    def to_json(self) -> dict:
+        def pairs(m: dict[str, tuple[float, float]]) -> dict[str, dict[str, float]]:
+            return {k: {"mean": v[0], "std": v[1]} for k, v in m.items()}
+
+        return {
+            "label": self.label,
+            "model": self.model_path,
+            "protocol": self.protocol,
+            "split": self.split,
+            "cache": self.cache,
+            "body": self.body,
+            "vpe": "computed" if self.mesh else "skipped (no SMPL model file given: --smpl PATH)",
+            "units": {k: unit for k, (_, unit) in METRICS.items()} | {"jitter_true": JITTER_UNIT},
+            "aggregation": "per sequence mean / per-joint std, then unweighted mean over sequences",
+            "info": self.info,
+            "pooled": {"sequences": self.count(), "frames": self.frames(), **pairs(self.pooled())},
+            "per_subject": {subj: {"sequences": self.count(subj), "frames": self.frames(subj), **pairs(m)}
+                            for subj, m in self.per_subject().items()},
+            "per_sequence": [{"name": s.name, "subject": s.subject, "frames": s.frames, **pairs(s.metrics)}
+                             for s in self.sequences],
+        }
+
+
+def _cell(values: dict[str, tuple[float, float]], key: str) -> str:
+    if key not in values:
+        return "skipped"
+    mean, std = values[key]
+    if not np.isfinite(mean):
+        return "n/a"
+    return f"{mean:.2f} (± {std:.2f})" if np.isfinite(std) else f"{mean:.2f}"
+
+
+def _header(with_subject: bool) -> list[str]:
+    cols = ["Method"] + (["Subject", "Seqs", "Frames"] if with_subject else ["Seqs", "Frames"])
+    cols += [f"{name} ({unit})" for name, unit in METRICS.values()]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    return lines
+
+
+def markdown_tables(evaluations: list[ModelEvaluation]) -> str:
+    """Table 1 style: pooled results per model, then the same per test subject."""
+    if not evaluations:
+        return ""
+    first = evaluations[0]
+    out = [f"Split `{first.split}` of `{first.cache}`, {first.protocol} protocol"
+           + (" (20 past / 1 current / 5 future frames)" if first.protocol == "online" else "")
+           + f", body model: {first.body}. Mean (± std): per sequence, then averaged over sequences.", ""]
+    if not first.mesh:
+        out += ["VPE skipped: no SMPL model file was given (`--smpl PATH`).", ""]
+    out += ["**Pooled**", ""] + _header(False)
+    for ev in evaluations:
+        pooled = ev.pooled()
+        out.append("| " + " | ".join([ev.label, str(ev.count()), str(ev.frames())]
+                                     + [_cell(pooled, k) for k in METRICS]) + " |")
+    out += ["", "**Per subject**", ""] + _header(True)
+    for ev in evaluations:
+        for subj, m in ev.per_subject().items():
+            out.append("| " + " | ".join([ev.label, subj, str(ev.count(subj)), str(ev.frames(subj))]
+                                         + [_cell(m, k) for k in METRICS]) + " |")
+    return "\n".join(out) + "\n"
+
+
+def write_outputs(evaluations: list[ModelEvaluation], out_dir: Path) -> dict[str, Path]:
+    """results.md and results.json into out_dir; returns the paths written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "results.md"
+    md.write_text(markdown_tables(evaluations))
+    js = out_dir / "results.json"
+    js.write_text(json.dumps({"models": [ev.to_json() for ev in evaluations]}, indent=1))
+    return {"table": md, "json": js}

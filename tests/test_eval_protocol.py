@@ -1,0 +1,73 @@
+"""The online 20/1/5 protocol: N outputs for N frames, output k the estimate of frame k, same graph as the daemon."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from prosip.evaluation.protocol import online_window_indices, predict_pose
+from prosip.features import normalize_imu, reduced_to_full_local
+from prosip.poser import OnnxPoser
+from prosip.rotations import random_rotations
+from prosip.types import ImuSequence
+
+
+def _sequence(n: int, seed: int) -> ImuSequence:
+    rng = np.random.default_rng(seed)
+    return ImuSequence(name=f"seq{seed}", ori=random_rotations(n * 6, rng).reshape(n, 6, 3, 3),
+                       acc=rng.normal(scale=3.0, size=(n, 6, 3)),
+                       pose=random_rotations(n * 24, rng).reshape(n, 24, 3, 3), trans=np.zeros((n, 3)), subject="x")
+
+
+def test_window_indices_pad_with_first_and_last_frame():
+    index = online_window_indices(8, 20, 5)
+    assert index.shape == (8, 26)
+    assert np.all(index[:, 20] == np.arange(8))  # output k is read at window index 20 = frame k
+    assert np.all(index[0, :21] == 0) and list(index[0, 21:]) == [1, 2, 3, 4, 5]
+    assert list(index[7, 15:20]) == [2, 3, 4, 5, 6] and np.all(index[7, 20:] == 7)
+    with pytest.raises(ValueError):
+        online_window_indices(0, 20, 5)
+
+
+def test_online_outputs_align_with_frames_and_match_the_streaming_daemon_window(tiny_model_path):
+    poser = OnnxPoser(tiny_model_path)
+    seq = _sequence(40, 1)
+    pred = predict_pose(poser, seq, "online")
+    assert pred.shape == (40, 24, 3, 3)
+    # output k = the graph on frames k-20 … k+5 (clamped), root from frame k's pelvis sensor
+    feats = normalize_imu(seq.ori, seq.acc, poser.contract.input_layout, poser.contract.acc_scale)
+    for k in (0, 3, 20, 34, 39):
+        window = feats[np.clip(np.arange(k - 20, k + 6), 0, 39)][None]
+        expected = reduced_to_full_local(poser.run(window)[0, 0], seq.ori[k, 5])
+        assert np.allclose(pred[k], expected, atol=1e-5)
+    # the daemon's streaming window (push every frame, flush the 5 owed poses) gives the same N poses
+    stream = poser.online_window()
+    outputs = [o for frame in range(40) if (o := stream.push(seq.ori[frame], seq.acc[frame], frame)) is not None]
+    outputs += stream.flush()
+    assert [o.tag for o in outputs[:35]] == list(range(35))
+    assert len(outputs) == 40
+    streamed = np.stack([o.local_rot for o in outputs])
+    assert np.allclose(streamed, pred, atol=1e-5)
+
+
+def test_checkpoint_and_its_onnx_export_evaluate_alike(tmp_path):
+    torch = pytest.importorskip("torch")
+    from prosip.evaluation.adapters import CheckpointWindowModel
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
+    from prosip.models.network import ModelConfig, ProSIP
+
+    torch.manual_seed(3)
+    model = ProSIP(ModelConfig(**TINY_MODEL_CONFIG)).eval()
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, model)
+    export_onnx(model, tmp_path / "deploy.onnx", graph="deploy")
+    export_onnx(model, tmp_path / "full.onnx", graph="full")
+    seq = _sequence(30, 2)
+    from_ckpt = CheckpointWindowModel(ckpt)
+    online_ckpt = predict_pose(from_ckpt, seq, "online")
+    assert np.allclose(online_ckpt, predict_pose(OnnxPoser(tmp_path / "deploy.onnx"), seq, "online"), atol=1e-4)
+    full = OnnxPoser(tmp_path / "full.onnx")
+    assert np.allclose(predict_pose(from_ckpt, seq, "offline"), predict_pose(full, seq, "offline"), atol=1e-4)
+    # a bidirectional model sees the whole sequence offline: the two protocols differ
+    assert not np.allclose(predict_pose(full, seq, "offline"), online_ckpt, atol=1e-4)
