@@ -1,0 +1,327 @@
+"""Subscribe to the daemon's pose stream, and capture it to a file the export tool can read.
+
+The daemon publishes on a ZeroMQ PUB socket, multipart ``[topic, msgpack payload]``:
+``b"pose"`` once per frame (schema version 1: ``v, seq, t, pose[72], joints[72], stale[6], latency_ms``,
+optionally ``trans[3]``) and ``b"status"`` about once a second (a free-form dict). Every client
+(viewer, VMC sender, capture) goes through this module so the schema is checked in one place.
+
+Capture file (``*.posestream``): a plain msgpack stream. The first object is a header
+``{"format": "prosip-posestream", "version": 1, "endpoint": ..., "created": ...}``, then one object
+per received message ``{"topic": "pose"|"status", "recv": host_time, "msg": payload}`` with the
+payload exactly as the daemon sent it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zmq
+
+from prosip.errors import ContractError, InputFileError
+from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, slerp
+from prosip.skeleton import FPS, NUM_JOINTS, NUM_SENSORS
+from prosip.types import MotionClip, PoseFrame
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+POSE_TOPIC = b"pose"
+STATUS_TOPIC = b"status"
+SCHEMA_VERSION = 1
+CAPTURE_FORMAT = "prosip-posestream"
+CAPTURE_VERSION = 1
+CAPTURE_SUFFIX = ".posestream"
+
+
+def decode_pose(msg: dict) -> PoseFrame:
+    """A decoded ``pose`` payload -> PoseFrame; ContractError naming the bad field otherwise."""
+    if not isinstance(msg, dict):
+        raise ContractError(f"pose message is a {type(msg).__name__}, expected a map")
+    version = msg.get("v")
+    if version != SCHEMA_VERSION:
+        raise ContractError(f"pose message schema version {version!r}, this client reads {SCHEMA_VERSION}")
+
+    def floats(name: str, count: int) -> np.ndarray:
+        value = msg.get(name)
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ContractError(f"pose message field {name!r} is not numeric") from None
+        if arr.shape != (count,):
+            raise ContractError(f"pose message field {name!r} has {arr.size} values, expected {count}")
+        if not np.all(np.isfinite(arr)):
+            raise ContractError(f"pose message field {name!r} holds NaN or infinite values")
+        return arr
+
+    pose = floats("pose", NUM_JOINTS * 3).reshape(NUM_JOINTS, 3)
+    joints = floats("joints", NUM_JOINTS * 3).reshape(NUM_JOINTS, 3)
+    stale = np.asarray(msg.get("stale"), dtype=bool)
+    if stale.shape != (NUM_SENSORS,):
+        raise ContractError(f"pose message field 'stale' has {stale.size} values, expected {NUM_SENSORS}")
+    for name in ("seq", "t", "latency_ms"):
+        if not isinstance(msg.get(name), int | float) or isinstance(msg.get(name), bool):
+            raise ContractError(f"pose message field {name!r} is missing or not a number")
+    return PoseFrame(
+        seq=int(msg["seq"]),
+        time=float(msg["t"]),
+        local_rot=axis_angle_to_matrix(pose),
+        joints=joints,
+        stale=stale,
+        latency_ms=float(msg["latency_ms"]),
+    )
+
+
+def message_trans(msg: dict) -> np.ndarray | None:
+    """The optional pelvis translation (3,) of a pose message, None when the daemon sends none."""
+    trans = msg.get("trans")
+    if trans is None:
+        return None
+    arr = np.asarray(trans, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ContractError("pose message field 'trans' must be 3 finite numbers")
+    return arr
+
+
+def open_subscriber(context: zmq.Context, endpoint: str) -> zmq.Socket:
+    """A SUB socket connected to the daemon's pose and status topics (the daemon may start later)."""
+    sock = context.socket(zmq.SUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.RCVHWM, 120)  # two seconds of poses: a stalled client drops, never buffers minutes
+    for topic in (POSE_TOPIC, STATUS_TOPIC):
+        sock.setsockopt(zmq.SUBSCRIBE, topic)
+    try:
+        sock.connect(endpoint)
+    except zmq.ZMQError as exc:
+        sock.close()
+        raise ContractError(f"cannot connect to pose stream {endpoint!r}: {exc}") from None
+    return sock
+
+
+def split_message(parts: list[bytes]) -> tuple[str, dict] | None:
+    """Multipart ``[topic, msgpack]`` -> (topic, payload); None (logged) for anything malformed."""
+    if len(parts) != 2:
+        log.warning("ignoring a %d-part message on the pose stream", len(parts))
+        return None
+    topic, raw = parts
+    try:
+        payload = msgpack.unpackb(raw, raw=False)
+    except (msgpack.UnpackException, ValueError) as exc:
+        log.warning("ignoring an undecodable %r message: %s", topic, exc)
+        return None
+    return topic.decode("ascii", "replace"), payload
+
+
+def iter_messages(sock: zmq.Socket, timeout_s: float | None = None) -> Iterator[tuple[str, dict]]:
+    """(topic, payload) as they arrive; stops after `timeout_s` of silence (None: never)."""
+    poller = zmq.Poller()
+    poller.register(sock, zmq.POLLIN)
+    wait_ms = None if timeout_s is None else int(timeout_s * 1000)
+    while True:
+        if not poller.poll(wait_ms):
+            return
+        message = split_message(sock.recv_multipart())
+        if message is not None:
+            yield message
+
+
+# --- capture files -----------------------------------------------------------------------------
+
+
+class CaptureWriter:
+    """Appends received messages to a capture file; the header is written on open."""
+
+    def __init__(self, path: str | Path, endpoint: str = "") -> None:
+        self.path = Path(path)
+        try:
+            self._file = self.path.open("wb")
+        except OSError as exc:
+            raise InputFileError(self.path, f"cannot write capture: {exc.strerror}") from None
+        header = {
+            "format": CAPTURE_FORMAT,
+            "version": CAPTURE_VERSION,
+            "endpoint": endpoint,
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        self._file.write(msgpack.packb(header))
+        self.poses = 0
+
+    def write(self, topic: str, payload: dict, recv_time: float | None = None) -> None:
+        recv = time.time() if recv_time is None else recv_time
+        self._file.write(msgpack.packb({"topic": topic, "recv": recv, "msg": payload}))
+        self.poses += topic == "pose"
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> CaptureWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass(slots=True)
+class CapturedStream:
+    """What a capture file holds: decoded poses (in arrival order), their translations, status dicts."""
+
+    header: dict
+    poses: list[PoseFrame] = field(default_factory=list)
+    trans: list[np.ndarray | None] = field(default_factory=list)
+    payloads: list[dict] = field(default_factory=list)  # the pose messages as the daemon sent them
+    statuses: list[dict] = field(default_factory=list)
+
+
+def is_capture_file(path: str | Path) -> bool:
+    """True when the file starts with a prosip pose-stream capture header."""
+    try:
+        with Path(path).open("rb") as fh:
+            unpacker = msgpack.Unpacker(fh, raw=False, max_buffer_size=1 << 20)
+            header = next(unpacker)
+    except (OSError, StopIteration, ValueError, msgpack.UnpackException):
+        return False
+    return isinstance(header, dict) and header.get("format") == CAPTURE_FORMAT
+
+
+def read_capture(path: str | Path) -> CapturedStream:
+    """Read a capture file; InputFileError naming the file and the problem when it is not one."""
+    path = Path(path)
+    try:
+        fh = path.open("rb")
+    except OSError as exc:
+        raise InputFileError(path, f"cannot read: {exc.strerror}") from None
+    with fh:
+        unpacker = msgpack.Unpacker(fh, raw=False)
+        try:
+            header = next(unpacker)
+        except StopIteration:
+            raise InputFileError(path, "empty file, not a pose-stream capture") from None
+        except (ValueError, msgpack.UnpackException):
+            raise InputFileError(path, "not a pose-stream capture (no msgpack header)") from None
+        if not isinstance(header, dict) or header.get("format") != CAPTURE_FORMAT:
+            raise InputFileError(path, f"not a pose-stream capture (header format is not {CAPTURE_FORMAT!r})")
+        if header.get("version") != CAPTURE_VERSION:
+            raise InputFileError(path, f"capture version {header.get('version')!r} is not supported")
+        stream = CapturedStream(header=header)
+        index = 0
+        try:
+            for index, record in enumerate(unpacker, start=1):
+                topic = record.get("topic") if isinstance(record, dict) else None
+                if topic == "pose":
+                    try:
+                        stream.poses.append(decode_pose(record["msg"]))
+                        stream.trans.append(message_trans(record["msg"]))
+                        stream.payloads.append(record["msg"])
+                    except ContractError as exc:
+                        raise InputFileError(path, f"record {index}: {exc}") from None
+                elif topic == "status":
+                    stream.statuses.append(record.get("msg"))
+                else:
+                    raise InputFileError(path, f"record {index} has no topic 'pose' or 'status'")
+        except (ValueError, msgpack.UnpackException) as exc:
+            raise InputFileError(path, f"record {index + 1} is corrupt ({exc})") from None
+    if not stream.poses:
+        raise InputFileError(path, "capture holds no pose messages")
+    return stream
+
+
+def poses_to_clip(poses: list[PoseFrame], trans: list[np.ndarray | None] | None = None,
+                  name: str = "capture", fps: float = FPS) -> MotionClip:
+    """Poses (any order, possibly with dropped frames) -> a gap-free MotionClip on the `seq` grid.
+
+    Frames missing between two received ones (a subscriber that fell behind) are filled by
+    slerp per joint and linear translation; how many were filled is kept in `meta["filled"]`.
+    Joint positions of received frames are kept in `meta["joints"]` (N, 24, 3; NaN where filled)
+    so the exporter can recover the daemon's skeleton.
+    """
+    if not poses:
+        raise ValueError("no poses to convert")
+    trans = trans if trans is not None else [None] * len(poses)
+    by_seq: dict[int, tuple[PoseFrame, np.ndarray | None]] = {}
+    for pose, tr in zip(poses, trans, strict=True):
+        by_seq.setdefault(pose.seq, (pose, tr))
+    seqs = sorted(by_seq)
+    first, last = seqs[0], seqs[-1]
+    n = last - first + 1
+    quats = np.zeros((n, NUM_JOINTS, 4))
+    positions = np.zeros((n, 3))
+    joints = np.full((n, NUM_JOINTS, 3), np.nan)
+    stale = np.zeros((n, NUM_SENSORS), dtype=bool)
+    have = np.zeros(n, dtype=bool)
+    has_trans = any(tr is not None for _, tr in by_seq.values())
+    for seq, (pose, tr) in by_seq.items():
+        i = seq - first
+        quats[i] = matrix_to_quat(pose.local_rot)
+        joints[i] = pose.joints
+        stale[i] = pose.stale
+        positions[i] = tr if tr is not None else 0.0
+        have[i] = True
+    received = np.flatnonzero(have)
+    for a, b in zip(received[:-1], received[1:], strict=True):
+        for i in range(a + 1, b):
+            w = (i - a) / (b - a)
+            quats[i] = slerp(quats[a], quats[b], w)
+            positions[i] = (1 - w) * positions[a] + w * positions[b]
+            stale[i] = stale[a] | stale[b]
+    return MotionClip(
+        name=name,
+        local_rot=quat_to_matrix(quats),
+        trans=positions,
+        fps=fps,
+        source="posestream",
+        meta={
+            "filled": int(n - received.size),
+            "first_seq": first,
+            "has_trans": has_trans,
+            "joints": joints,
+            "stale": stale,
+            "latency_ms": np.array([by_seq[s][0].latency_ms for s in seqs]),
+        },
+    )
+
+
+def capture_to_clip(path: str | Path) -> MotionClip:
+    """Read a capture file straight into a MotionClip."""
+    stream = read_capture(path)
+    return poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+
+
+def capture(endpoint: str, path: str | Path, *, frames: int | None = None, duration_s: float | None = None,
+            idle_timeout_s: float = 5.0, context: zmq.Context | None = None) -> int:
+    """Subscribe and write everything received to `path` until `frames` poses, `duration_s`, or silence.
+
+    Returns the number of poses written; `idle_timeout_s` without any message ends the capture
+    (without error), so a capture of a replay ends by itself when the replay does.
+    """
+    ctx = context or zmq.Context.instance()
+    sock = open_subscriber(ctx, endpoint)
+    poller = zmq.Poller()
+    poller.register(sock, zmq.POLLIN)
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        with CaptureWriter(path, endpoint) as writer:
+            while frames is None or writer.poses < frames:
+                wait_s = idle_timeout_s if deadline is None else min(idle_timeout_s, deadline - time.monotonic())
+                if wait_s <= 0 or not poller.poll(int(wait_s * 1000)):
+                    break
+                message = split_message(sock.recv_multipart())
+                if message is None:
+                    continue
+                topic, payload = message
+                if topic == "pose":
+                    try:
+                        decode_pose(payload)
+                    except ContractError as exc:
+                        log.warning("skipping a malformed pose message: %s", exc)
+                        continue
+                if topic in ("pose", "status"):
+                    writer.write(topic, payload)
+            return writer.poses
+    finally:
+        sock.close()

@@ -1,0 +1,286 @@
+// prosip viewer: draws the daemon's pose stream (via prosip-view's WebSocket bridge) with three.js.
+// Frame M of the pose stream is three.js's world frame: right-handed, y up; the body faces +z and
+// +x is the body's left, so the "front" camera sits on +z looking back at the body.
+import * as THREE from "three";
+import { OrbitControls } from "./OrbitControls.js";
+
+const state = {
+  frames: 0, drawn: 0, lastSeq: -1, connected: false, webgl: true, hello: null, pose: null, error: "",
+};
+window.prosip = state; // read by the headless-browser test and handy in the console
+
+const el = (id) => document.getElementById(id);
+const LEFT_COLOR = 0x58a6ff, RIGHT_COLOR = 0xf0883e, CENTER_COLOR = 0xc9d1d9;
+const SENSOR_OK = 0x3fb950, SENSOR_STALE = 0xf85149;
+
+// --- scene ---------------------------------------------------------------------------------------
+let renderer;
+try {
+  renderer = new THREE.WebGLRenderer({ antialias: true });
+} catch (err) {
+  state.webgl = false;
+  state.error = "WebGL is not available: " + err.message;
+  el("error").textContent = state.error;
+  throw err;
+}
+renderer.setPixelRatio(window.devicePixelRatio || 1);
+renderer.setSize(window.innerWidth, window.innerHeight);
+el("view").appendChild(renderer.domElement);
+
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x1d2026);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x30343c, 2.2));
+const sun = new THREE.DirectionalLight(0xffffff, 1.6);
+sun.position.set(1.5, 3.0, 2.5);
+scene.add(sun);
+const grid = new THREE.GridHelper(6, 24, 0x586069, 0x3a3f47);
+scene.add(grid);
+const axes = new THREE.AxesHelper(0.3); // x red (body left), y green (up), z blue (body front)
+axes.position.set(-2.6, 0.001, -2.6);
+scene.add(axes);
+
+const camera = new THREE.PerspectiveCamera(40, window.innerWidth / window.innerHeight, 0.05, 100);
+const controls = new OrbitControls(camera, renderer.domElement);
+const TARGET = new THREE.Vector3(0, 0.9, 0);
+const VIEWS = { front: [0, 1.1, 4.2], side: [4.2, 1.1, 0], back: [0, 1.1, -4.2] };
+function setView(name) {
+  camera.position.set(...VIEWS[name]);
+  controls.target.copy(TARGET);
+  controls.update();
+}
+setView("front");
+for (const name of Object.keys(VIEWS)) el(name).addEventListener("click", () => setView(name));
+window.addEventListener("resize", () => {
+  camera.aspect = window.innerWidth / window.innerHeight;
+  camera.updateProjectionMatrix();
+  renderer.setSize(window.innerWidth, window.innerHeight);
+});
+
+// --- body: one capsule per bone, a head, six sensor markers ---------------------------------------
+const body = new THREE.Group();
+scene.add(body);
+let bones = [];        // {joint, parent, mesh, length}
+let sensorMarkers = []; // {joint, child, along, offset, mesh}
+let headMesh = null;
+const UP = new THREE.Vector3(0, 1, 0);
+
+function sideColor(name) {
+  if (name.startsWith("left_")) return LEFT_COLOR;
+  if (name.startsWith("right_")) return RIGHT_COLOR;
+  return CENTER_COLOR;
+}
+
+function boneRadius(name) {
+  if (/hip|knee/.test(name)) return 0.062;
+  if (/ankle|foot/.test(name)) return 0.045;
+  if (/spine|pelvis/.test(name)) return 0.1;
+  if (/collar/.test(name)) return 0.05;
+  if (/neck|head/.test(name)) return 0.05;
+  if (/shoulder|elbow/.test(name)) return 0.045;
+  return 0.035; // wrists, hands
+}
+
+function jointVec(joints, j) {
+  return new THREE.Vector3(joints[3 * j], joints[3 * j + 1], joints[3 * j + 2]);
+}
+
+// Extra capsules that give the torso some volume: across the hips and across the collar bones.
+const TORSO_BARS = [["left_hip", "right_hip", 0.085], ["left_collar", "right_collar", 0.07]];
+
+function addCapsule(from, to, radius, color, joints, clampToLength) {
+  const length = jointVec(joints, to).distanceTo(jointVec(joints, from));
+  const r = clampToLength ? Math.min(radius, length * 0.45) : radius;
+  const geometry = new THREE.CapsuleGeometry(r, Math.max(length - 2 * r, 0.001), 6, 14);
+  const mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color, roughness: 0.6 }));
+  body.add(mesh);
+  bones.push({ joint: to, parent: from, mesh, length });
+}
+
+function buildBody(hello, joints) {
+  body.clear();
+  bones = [];
+  sensorMarkers = [];
+  const { joint_names: names, parents } = hello;
+  for (let j = 1; j < parents.length; j++) {
+    const length = jointVec(joints, j).distanceTo(jointVec(joints, parents[j]));
+    if (length < 0.01) continue;
+    // A bone takes its child joint's side colour; spine bones are fat and may overlap their ends.
+    const byChild = names[parents[j]] === "pelvis" || /collar/.test(names[j]);
+    const name = byChild ? names[j] : names[parents[j]];
+    const torso = /spine/.test(name);
+    addCapsule(parents[j], j, torso ? 0.095 : boneRadius(name), sideColor(names[j]), joints, !torso);
+  }
+  for (const [a, b, radius] of TORSO_BARS) {
+    addCapsule(names.indexOf(a), names.indexOf(b), radius, CENTER_COLOR, joints, false);
+  }
+  headMesh = new THREE.Mesh(new THREE.SphereGeometry(0.1, 24, 16),
+    new THREE.MeshStandardMaterial({ color: CENTER_COLOR, roughness: 0.6 }));
+  body.add(headMesh);
+  hello.sensor_joints.forEach((joint, slot) => {
+    const child = parents.indexOf(joint);
+    const site = hello.sensor_sites[slot];
+    const along = site.includes("forearm") ? 0.75 : site.includes("leg") ? 0.35 : 0.0;
+    const offset = site.includes("forearm") ? [0, 0.045, 0] : site.includes("leg") ? [0, 0, 0.07]
+      : site === "head" ? [0, 0.2, 0] : [0, 0.02, -0.11];
+    const mesh = new THREE.Mesh(new THREE.BoxGeometry(0.07, 0.035, 0.05),
+      new THREE.MeshStandardMaterial({ color: SENSOR_OK, emissive: 0x000000 }));
+    body.add(mesh);
+    sensorMarkers.push({ joint, child, along, offset: new THREE.Vector3(...offset), mesh });
+  });
+}
+
+function needsRebuild(joints) {
+  if (bones.length === 0) return true;
+  return bones.some((b) => Math.abs(jointVec(joints, b.joint).distanceTo(jointVec(joints, b.parent)) - b.length) > 0.01);
+}
+
+function drawPose(pose) {
+  const { joints, quats, stale } = pose;
+  if (needsRebuild(joints)) buildBody(state.hello, joints);
+  // Root position: the daemon's translation when it sends one, else the lowest joint on the floor.
+  if (pose.trans) {
+    body.position.set(pose.trans[0], pose.trans[1], pose.trans[2]);
+  } else {
+    let minY = Infinity;
+    for (let j = 0; j < joints.length / 3; j++) minY = Math.min(minY, joints[3 * j + 1]);
+    body.position.set(0, -minY + 0.03, 0);
+  }
+  for (const b of bones) {
+    const a = jointVec(joints, b.parent), c = jointVec(joints, b.joint);
+    const dir = c.clone().sub(a);
+    b.mesh.position.copy(a).addScaledVector(dir, 0.5);
+    b.mesh.quaternion.setFromUnitVectors(UP, dir.normalize());
+  }
+  const head = state.hello.joint_names.indexOf("head");
+  const headRot = new THREE.Quaternion().fromArray(quats, 4 * head);
+  headMesh.position.copy(jointVec(joints, head)).add(new THREE.Vector3(0, 0.09, 0.02).applyQuaternion(headRot));
+  sensorMarkers.forEach((m, slot) => {
+    const rot = new THREE.Quaternion().fromArray(quats, 4 * m.joint);
+    const p = jointVec(joints, m.joint);
+    if (m.child >= 0 && m.along > 0) p.lerp(jointVec(joints, m.child), m.along);
+    m.mesh.position.copy(p).add(m.offset.clone().applyQuaternion(rot));
+    m.mesh.quaternion.copy(rot);
+    const isStale = stale[slot];
+    m.mesh.material.color.setHex(isStale ? SENSOR_STALE : SENSOR_OK);
+    m.mesh.material.emissive.setHex(isStale ? 0x661111 : 0x000000);
+  });
+}
+
+// --- panel ---------------------------------------------------------------------------------------
+const arrivals = [];  // pose message arrival times (ms) over the last second
+const latencies = [];
+const renders = [];
+function windowed(list, now) { while (list.length && now - list[0][0] > 1000) list.shift(); }
+
+function buildSensorTable(hello) {
+  const table = el("sensors");
+  table.innerHTML = "";
+  hello.sensor_sites.forEach((site, slot) => {
+    const row = table.insertRow();
+    row.className = "sensor unknown";
+    row.id = "sensor-" + slot;
+    row.insertCell().innerHTML = `<span class="dot"></span>${site.replace(/_/g, " ")}`;
+    const info = row.insertCell();
+    info.className = "v";
+    info.textContent = "–";
+  });
+}
+
+function updateSensors(stale) {
+  stale.forEach((isStale, slot) => {
+    const row = el("sensor-" + slot);
+    if (!row) return;
+    row.className = "sensor " + (isStale ? "stale" : "ok");
+    if (!row.dataset.rate) row.cells[1].textContent = isStale ? "stale" : "ok";
+  });
+}
+
+function pick(obj, keys) {
+  for (const k of keys) if (obj && obj[k] !== undefined && obj[k] !== null) return obj[k];
+  return undefined;
+}
+
+function showStatus(status) {
+  // The status topic is free-form; show per-sensor rate/drops when present, then model/calibration.
+  const sensors = pick(status, ["sensors", "per_sensor"]);
+  if (sensors && state.hello) {
+    state.hello.sensor_sites.forEach((site, slot) => {
+      const info = Array.isArray(sensors) ? sensors[slot] : pick(sensors, [site, String(slot)]);
+      const row = el("sensor-" + slot);
+      if (!row || info === undefined) return;
+      const rate = typeof info === "object" ? pick(info, ["rate_hz", "rate", "hz"]) : info;
+      const drops = typeof info === "object" ? pick(info, ["drops", "dropped"]) : undefined;
+      const parts = [];
+      if (typeof rate === "number") parts.push(rate.toFixed(0) + " Hz");
+      if (typeof drops === "number") parts.push(drops + " drop");
+      if (parts.length) { row.dataset.rate = "1"; row.cells[1].textContent = parts.join(" · "); }
+    });
+  }
+  const extra = [];
+  const model = pick(status, ["model", "model_name"]);
+  if (model !== undefined) extra.push("model: " + (typeof model === "object" ? (pick(model, ["name", "path"]) ?? JSON.stringify(model)) : model));
+  const calib = pick(status, ["calibration", "calibrated"]);
+  if (calib !== undefined) extra.push("calibration: " + (typeof calib === "object" ? (pick(calib, ["name", "path", "state"]) ?? JSON.stringify(calib)) : calib));
+  el("status-extra").textContent = extra.join("\n");
+}
+
+// --- stream --------------------------------------------------------------------------------------
+function connect() {
+  const ws = new WebSocket(`ws://${location.host}/ws`);
+  ws.onopen = () => { state.connected = true; el("conn").textContent = "connected"; el("conn").className = "up"; };
+  ws.onclose = () => {
+    state.connected = false;
+    el("conn").textContent = "reconnecting…";
+    el("conn").className = "down";
+    setTimeout(connect, 1000);
+  };
+  ws.onmessage = (event) => {
+    const msg = JSON.parse(event.data);
+    if (msg.type === "hello") {
+      state.hello = msg;
+      bones = [];
+      buildSensorTable(msg);
+      document.title = `prosip viewer · ${msg.source}`;
+    } else if (msg.type === "pose" && state.hello) {
+      const now = performance.now();
+      state.frames += 1;
+      state.lastSeq = msg.seq;
+      state.pose = msg;
+      arrivals.push([now]);
+      latencies.push([now, msg.latency_ms]);
+      windowed(arrivals, now);
+      windowed(latencies, now);
+      el("frames").textContent = state.frames;
+      el("frames").dataset.count = state.frames;
+      el("delivery").textContent = Math.max(0, Date.now() - msg.sent_ms).toFixed(0) + " ms";
+      updateSensors(msg.stale);
+      document.title = `prosip viewer · ${state.frames} frames`;
+    } else if (msg.type === "status") {
+      showStatus(msg.status);
+    }
+  };
+}
+connect();
+
+let drawnSeq = -1;
+function animate() {
+  requestAnimationFrame(animate);
+  const now = performance.now();
+  if (state.pose && state.pose.seq !== drawnSeq) {
+    drawPose(state.pose);
+    drawnSeq = state.pose.seq;
+    state.drawn += 1;
+  }
+  renders.push([now]);
+  windowed(renders, now);
+  windowed(arrivals, now);
+  if (arrivals.length) el("fps").textContent = arrivals.length + " fps";
+  el("render-fps").textContent = renders.length + " fps";
+  if (latencies.length) {
+    const mean = latencies.reduce((s, x) => s + x[1], 0) / latencies.length;
+    el("latency").textContent = mean.toFixed(1) + " ms";
+  }
+  controls.update();
+  renderer.render(scene, camera);
+}
+animate();

@@ -1,0 +1,248 @@
+"""prosip-view: a local web page that draws the daemon's pose stream live in 3D.
+
+One asyncio process serves the bundled page (clients/static: index.html, app.js, three.js) and a
+WebSocket at ``/ws`` on the same port; a bridge task subscribes to the daemon's ZeroMQ ``pose`` and
+``status`` topics and forwards each message to every open page as JSON. A page that cannot keep up
+skips frames instead of building a backlog, so the view never lags behind the body.
+With ``--play FILE`` the bridge replays a captured pose stream (prosip-export-motion --capture)
+instead of subscribing, looping, at the rate it was recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import mimetypes
+import time
+from collections.abc import AsyncIterator, Callable
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import zmq
+import zmq.asyncio
+from websockets.asyncio.server import ServerConnection, broadcast, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from prosip.clients.posestream import (
+    DEFAULT_ENDPOINT,
+    decode_pose,
+    message_trans,
+    open_subscriber,
+    read_capture,
+    split_message,
+)
+from prosip.errors import ContractError, ProsipError, cli_entry
+from prosip.features import local_to_global
+from prosip.rotations import matrix_to_quat
+from prosip.skeleton import FPS, JOINT_NAMES, PARENTS, SENSOR_JOINTS, SENSOR_SITES
+
+log = logging.getLogger("prosip-view")
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+#: A page whose socket holds more than this many unsent bytes skips frames until it drains.
+MAX_CLIENT_BACKLOG = 256 * 1024
+_STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
+
+
+def static_dir() -> Path:
+    """The bundled page and JavaScript (package data of prosip.clients)."""
+    return Path(str(resources.files("prosip.clients") / "static"))
+
+
+def pose_to_browser(payload: dict, sent_ms: float) -> dict:
+    """A validated pose payload -> what the page draws: joints (metres, M), global quaternions, stale.
+
+    Global joint quaternions (x, y, z, w as three.js wants them) let the page orient sensor markers
+    and, with a mesh, skin it; joint positions are rounded to 0.1 mm to keep messages small.
+    """
+    frame = decode_pose(payload)
+    glob = local_to_global(frame.local_rot)
+    quat_wxyz = matrix_to_quat(glob)
+    trans = message_trans(payload)
+    return {
+        "type": "pose",
+        "seq": frame.seq,
+        "t": frame.time,
+        "joints": np.round(frame.joints, 4).ravel().tolist(),
+        "quats": np.round(quat_wxyz[:, [1, 2, 3, 0]], 5).ravel().tolist(),
+        "trans": None if trans is None else np.round(trans, 4).tolist(),
+        "stale": [bool(s) for s in frame.stale],
+        "latency_ms": frame.latency_ms,
+        "sent_ms": sent_ms,
+    }
+
+
+def hello_message(source: str) -> dict:
+    """What the page needs to build the body: the skeleton and sensor layout, from prosip.skeleton."""
+    return {
+        "type": "hello",
+        "source": source,
+        "joint_names": list(JOINT_NAMES),
+        "parents": list(PARENTS),
+        "sensor_sites": list(SENSOR_SITES),
+        "sensor_joints": list(SENSOR_JOINTS),
+    }
+
+
+class Bridge:
+    """Fans messages from one pose source out to every connected page."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.clients: set[ServerConnection] = set()
+        self.forwarded = 0
+        self.rejected = 0
+        self.last_status: dict | None = None
+
+    def publish(self, topic: str, payload: dict) -> None:
+        now_ms = time.time() * 1000.0
+        if topic == "pose":
+            try:
+                message = pose_to_browser(payload, now_ms)
+            except ContractError as exc:
+                self.rejected += 1
+                if self.rejected in (1, 10, 100) or self.rejected % 1000 == 0:
+                    log.warning("dropping a malformed pose message (%d so far): %s", self.rejected, exc)
+                return
+            self.forwarded += 1
+        elif topic == "status":
+            message = {"type": "status", "status": payload, "sent_ms": now_ms}
+            self.last_status = message
+        else:
+            return
+        text = json.dumps(message, default=str, allow_nan=False)
+        for client in list(self.clients):
+            transport = client.transport
+            if transport is None or transport.is_closing():
+                continue
+            if transport.get_write_buffer_size() > MAX_CLIENT_BACKLOG:
+                continue  # this page is behind: skip the frame rather than queue it
+            with contextlib.suppress(ConnectionClosed, RuntimeError):
+                broadcast([client], text)
+
+    async def handle(self, connection: ServerConnection) -> None:
+        self.clients.add(connection)
+        try:
+            await connection.send(json.dumps(hello_message(self.source)))
+            if self.last_status is not None:
+                await connection.send(json.dumps(self.last_status, default=str))
+            async for _ in connection:  # the page sends nothing we need; wait for it to close
+                pass
+        except ConnectionClosed:
+            pass
+        finally:
+            self.clients.discard(connection)
+
+
+async def zmq_messages(endpoint: str) -> AsyncIterator[tuple[str, dict]]:
+    """Messages from the daemon, forever (ZeroMQ reconnects by itself when the daemon restarts)."""
+    ctx = zmq.asyncio.Context.instance()
+    sock = open_subscriber(ctx, endpoint)  # type: ignore[arg-type]
+    try:
+        while True:
+            message = split_message(await sock.recv_multipart())
+            if message is not None:
+                yield message
+    finally:
+        sock.close()
+
+
+async def capture_messages(path: Path, loop_forever: bool = True) -> AsyncIterator[tuple[str, dict]]:
+    """Replay a capture file's pose messages at their recorded pace (60 Hz when times are missing)."""
+    payloads = read_capture(path).payloads
+    times = np.array([p["t"] for p in payloads])
+    steps = np.diff(times, prepend=times[0])
+    steps = np.where((steps > 0) & (steps < 1.0), steps, 1.0 / FPS)
+    seq_offset = 0
+    while True:
+        started = time.monotonic()
+        elapsed = 0.0
+        for payload, step in zip(payloads, steps, strict=True):
+            elapsed += float(step)
+            delay = started + elapsed - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            yield "pose", {**payload, "seq": payload["seq"] + seq_offset}
+        if not loop_forever:
+            return
+        seq_offset += payloads[-1]["seq"] - payloads[0]["seq"] + 1
+
+
+async def pump(bridge: Bridge, messages: AsyncIterator[tuple[str, dict]]) -> None:
+    async for topic, payload in messages:
+        bridge.publish(topic, payload)
+
+
+def static_response(request: Request, root: Path) -> Response | None:
+    """Serve files of the static folder over plain HTTP; None lets the /ws upgrade go ahead."""
+    path = request.path.split("?", 1)[0]
+    if path == "/ws":
+        return None
+    name = "index.html" if path in ("/", "/index.html") else path.lstrip("/")
+    file = (root / name).resolve()
+    if root.resolve() not in file.parents or not file.is_file():
+        return Response(404, "Not Found", Headers([("Content-Type", "text/plain")]), b"not found\n")
+    kind = _STATIC_TYPES.get(file.suffix) or mimetypes.guess_type(file.name)[0] or "application/octet-stream"
+    headers = Headers([("Content-Type", kind), ("Cache-Control", "no-cache")])
+    return Response(200, "OK", headers, file.read_bytes())
+
+
+async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, dict]], source: str,
+                     on_ready: Callable[[str], None] | None = None) -> None:
+    """Serve the page and bridge `messages` to it until cancelled; `on_ready` gets the page's URL."""
+    bridge = Bridge(source)
+    root = static_dir()
+
+    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        return static_response(request, root)
+
+    try:
+        server = await serve(bridge.handle, host, port, process_request=process_request,
+                             ping_interval=5, ping_timeout=10, max_size=1 << 16)
+    except OSError as exc:
+        raise ProsipError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    async with server:
+        bound = server.sockets[0].getsockname()
+        url_host = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
+        url = f"http://{url_host}:{bound[1]}/"
+        print(f"prosip-view: open {url}  (source: {source})", flush=True)
+        if on_ready is not None:
+            on_ready(url)
+        await pump(bridge, messages)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prosip-view", description=__doc__.splitlines()[0])
+    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream (ZeroMQ PUB)")
+    parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")
+    parser.add_argument("--play", type=Path, metavar="CAPTURE",
+                        help="replay a captured pose stream (.posestream) in a loop instead of subscribing")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+@cli_entry("prosip-view")
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
+    if not 0 <= args.port <= 65535:
+        raise ProsipError(f"--port {args.port} is not a TCP port")
+    if args.play is not None:
+        read_capture(args.play)  # fail now, with the file's name, rather than inside the event loop
+        messages, source = capture_messages(args.play), f"capture {args.play}"
+    else:
+        messages, source = zmq_messages(args.endpoint), args.endpoint
+    asyncio.run(run_viewer(args.host, args.port, messages, source))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

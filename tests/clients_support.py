@@ -1,0 +1,123 @@
+"""Test support for the client tests: a real ZeroMQ PUB socket speaking the daemon's pose schema.
+
+Until (and besides) the real daemon, the client tests need a pose source whose motion is known
+exactly; this one publishes a seeded, smooth motion (arms waving, knees bending, the body turning a
+little) with joint positions from forward kinematics on an SMPL-like rest skeleton.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import zmq
+
+from prosip.features import local_to_global
+from prosip.rotations import matrix_to_axis_angle, rot_x, rot_y, rot_z
+from prosip.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
+
+#: Approximate SMPL neutral rest offsets (child joint minus parent joint, metres, M axes).
+REST_OFFSETS = np.array([
+    [0.0, 0.0, 0.0], [0.06, -0.09, -0.01], [-0.06, -0.09, -0.01], [0.0, 0.11, -0.03],
+    [0.04, -0.38, 0.0], [-0.04, -0.38, 0.0], [0.0, 0.14, 0.01], [-0.01, -0.40, -0.04],
+    [0.01, -0.40, -0.04], [0.0, 0.06, 0.0], [0.02, -0.06, 0.12], [-0.02, -0.06, 0.12],
+    [0.0, 0.21, -0.03], [0.08, 0.12, -0.02], [-0.08, 0.12, -0.02], [0.0, 0.09, 0.05],
+    [0.12, 0.04, -0.01], [-0.12, 0.04, -0.01], [0.26, -0.01, -0.02], [-0.26, -0.01, -0.02],
+    [0.25, 0.01, 0.0], [-0.25, 0.01, 0.0], [0.08, -0.01, -0.01], [-0.08, -0.01, -0.01],
+])  # fmt: skip
+
+J = {name: i for i, name in enumerate(JOINT_NAMES)}
+
+
+def forward_kinematics(local_rot: np.ndarray, offsets: np.ndarray = REST_OFFSETS) -> np.ndarray:
+    """Root-relative joint positions (24, 3) in M axes, root rotation included."""
+    glob = local_to_global(local_rot)
+    joints = np.zeros((NUM_JOINTS, 3))
+    for j in range(1, NUM_JOINTS):
+        joints[j] = joints[PARENTS[j]] + glob[PARENTS[j]] @ offsets[j]
+    return joints
+
+
+def wave_pose(t: float, amplitude: float = 1.0) -> np.ndarray:
+    """Local rotations (24, 3, 3) of a smooth test motion at time t (s); t = 0 is exactly the T-pose."""
+    local = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3)).copy()
+    s = amplitude * np.sin(2 * np.pi * 0.5 * t)
+    local[J["left_shoulder"]] = rot_z(0.7 * s)  # +z rotation lifts the left arm (+x) towards +y
+    local[J["right_shoulder"]] = rot_z(0.5 * s)
+    local[J["left_elbow"]] = rot_y(-0.6 * abs(s))
+    local[J["left_knee"]] = rot_x(0.5 * abs(s))  # +x rotation swings the shank backwards
+    local[J["left_hip"]] = rot_x(-0.4 * abs(s))
+    local[J["spine2"]] = rot_x(0.1 * s)
+    local[J["head"]] = rot_y(0.3 * s)
+    local[0] = rot_y(0.25 * s)
+    return local
+
+
+def pose_message(seq: int, t: float, local_rot: np.ndarray, stale=(False,) * 6, latency_ms: float = 4.5,
+                 trans: np.ndarray | None = None) -> dict:
+    """A pose payload exactly as the daemon publishes it (schema version 1)."""
+    msg = {
+        "v": 1,
+        "seq": seq,
+        "t": t,
+        "pose": matrix_to_axis_angle(local_rot).ravel().tolist(),
+        "joints": forward_kinematics(local_rot).ravel().tolist(),
+        "stale": [bool(s) for s in stale],
+        "latency_ms": latency_ms,
+    }
+    if trans is not None:
+        msg["trans"] = [float(x) for x in trans]
+    return msg
+
+
+class FakeDaemon:
+    """Publishes `wave_pose` at `fps` on a real PUB socket in a thread, plus a status once a second."""
+
+    def __init__(self, endpoint: str = "tcp://127.0.0.1:*", fps: float = 60.0, stale_slot: int | None = None,
+                 amplitude: float = 1.0, frozen: bool = False) -> None:
+        self._ctx = zmq.Context()
+        self._sock = self._ctx.socket(zmq.PUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.bind(endpoint)
+        self.endpoint = self._sock.getsockopt(zmq.LAST_ENDPOINT).decode()
+        self.fps = fps
+        self.stale_slot = stale_slot
+        self.amplitude = amplitude
+        self.frozen = frozen
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> FakeDaemon:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._sock.close()
+        self._ctx.term()
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        last_status = -1.0
+        seq = 0
+        while not self._stop.is_set():
+            t = seq / self.fps
+            stale = [i == self.stale_slot for i in range(6)]
+            pose = wave_pose(0.0 if self.frozen else t, self.amplitude)
+            payload = pose_message(seq, t, pose, stale=stale)
+            self._sock.send_multipart([b"pose", msgpack.packb(payload)])
+            self.sent += 1
+            now = time.monotonic()
+            if now - last_status >= 1.0:
+                status = {"sensors": [{"site": i, "rate_hz": 0.0 if i == self.stale_slot else 60.0, "drops": 0}
+                                      for i in range(6)], "model": "test-wave", "calibration": "identity"}
+                self._sock.send_multipart([b"status", msgpack.packb(status)])
+                last_status = now
+            seq += 1
+            delay = start + seq / self.fps - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
