@@ -1,0 +1,287 @@
+"""Samples -> Frames on a fixed 60 Hz grid (one stage: alignment; no calibration here).
+
+Every sensor reports at its own rate and phase; the model wants six readings per 1/60 s tick. For
+each tick time T the assembler takes, per slot, the two samples around T and interpolates (slerp for
+the orientation, lerp for the acceleration). A slot with no sample at or after T when the tick has to
+go out is *held*: its last value is repeated and the slot is flagged stale (we hold, we never
+extrapolate). A tick goes out as soon as every slot has a sample at or after T, or when the newest
+sample of any slot is `late_tolerance` past T (that slot is late: the others moved on).
+
+The grid runs on the capture clock — the device clock (single device: `clock="device"`, fully
+deterministic for a given sample sequence, so a replay assembles identical frames) or, for several
+devices with their own crystals, the host clock estimated per sensor by
+`prosip.drivers.clock.ClockAligner` (`clock="aligned"`). Emission is driven by sample times only,
+never by the wall clock, so replays at any speed produce the same frames.
+
+Counters: `late` (a sample arrived for a tick already sent), `dropped` (out of order or duplicate
+timestamps, discarded), `unmapped` (a sensor no slot is configured for), `stale_frames`, and
+`resyncs` (the capture clock jumped by more than `resync_after`, the grid was re-anchored).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from prosip.rotations import slerp
+from prosip.skeleton import FPS, NUM_SENSORS, SENSOR_SITES
+from prosip.types import AccFrame, Frame, Sample
+
+_HISTORY = 16  # samples kept per slot: enough to bracket a tick for sensors up to ~16x the grid rate
+
+
+@dataclass
+class SiteMapping:
+    """Which slot a sample goes to: per device a fixed site, or per sensor id, else the sample's own site.
+
+    `device_sites[d]` maps every sample of device d to one slot (a one-sensor device given as
+    `--device head=witmotion:/dev/ttyUSB3`); `sensor_sites` maps sensor ids ("hub:3") to slots and
+    overrides what a device reports; otherwise `Sample.site` is used.
+    """
+
+    device_sites: dict[int, int]
+    sensor_sites: dict[str, int]
+
+    @classmethod
+    def default(cls) -> SiteMapping:
+        return cls(device_sites={}, sensor_sites={})
+
+    def slot(self, device: int, sample: Sample) -> int:
+        if device in self.device_sites:
+            return self.device_sites[device]
+        if sample.sensor_id in self.sensor_sites:
+            return self.sensor_sites[sample.sensor_id]
+        if sample.site is not None and 0 <= sample.site < NUM_SENSORS:
+            return int(sample.site)
+        return -1
+
+
+class _SlotHistory:
+    """The last few samples of one slot, preallocated."""
+
+    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id")
+
+    def __init__(self) -> None:
+        self.t = np.full(_HISTORY, -np.inf)
+        self.quat = np.zeros((_HISTORY, 4))
+        self.quat[:, 0] = 1.0
+        self.acc = np.zeros((_HISTORY, 3))
+        self.arrival = np.zeros(_HISTORY)
+        self.count = 0
+        self.head = -1  # index of the newest sample
+        self.acc_world = False
+        self.acc_gravity = True
+        self.sensor_id: str | None = None
+
+    def clear(self) -> None:
+        self.t[:] = -np.inf
+        self.count = 0
+        self.head = -1
+
+    @property
+    def last_t(self) -> float:
+        return float(self.t[self.head]) if self.count else -math.inf
+
+    def push(self, t: float, sample: Sample) -> None:
+        self.head = (self.head + 1) % _HISTORY
+        self.t[self.head] = t
+        self.quat[self.head] = sample.quat
+        self.acc[self.head] = sample.acc
+        self.arrival[self.head] = sample.host_time
+        self.count = min(self.count + 1, _HISTORY)
+        self.acc_world = sample.acc_frame == AccFrame.WORLD or sample.acc_frame == "world"
+        self.acc_gravity = bool(sample.acc_includes_gravity)
+        self.sensor_id = sample.sensor_id
+
+    def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray) -> tuple[bool, float]:
+        """Write the value at time t; return (fresh, arrival). Not fresh = held (no sample at/after t)."""
+        newest = self.head
+        if self.t[newest] < t:  # nothing at or after t: hold the last value
+            quat_out[:] = self.quat[newest]
+            acc_out[:] = self.acc[newest]
+            return False, float(self.arrival[newest])
+        after = newest
+        for k in range(1, self.count):
+            i = (newest - k) % _HISTORY
+            if self.t[i] <= t:
+                t0, t1 = self.t[i], self.t[after]
+                w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
+                if w <= 0.0:
+                    quat_out[:] = self.quat[i]
+                    acc_out[:] = self.acc[i]
+                else:
+                    quat_out[:] = slerp(self.quat[i], self.quat[after], w)
+                    acc_out[:] = self.acc[i] + w * (self.acc[after] - self.acc[i])
+                return True, float(self.arrival[after])
+            after = i
+        # every kept sample is after t (the slot started after this tick): use the earliest one
+        quat_out[:] = self.quat[after]
+        acc_out[:] = self.acc[after]
+        return True, float(self.arrival[after])
+
+
+class FrameAssembler:
+    """Feed Samples with `add`, collect the Frames that became complete (returned by `add`)."""
+
+    def __init__(self, mapping: SiteMapping | None = None, fps: float = FPS, late_tolerance: float = 0.05,
+                 resync_after: float = 1.0, clock: str = "device") -> None:
+        if clock not in ("device", "aligned"):
+            raise ValueError(f"clock must be 'device' or 'aligned', got {clock!r}")
+        self.mapping = mapping or SiteMapping.default()
+        self.fps = float(fps)
+        self.period = 1.0 / self.fps
+        self.late_tolerance = float(late_tolerance)
+        self.resync_after = float(resync_after)
+        self.clock = clock
+        self._aligner = None
+        if clock == "aligned":
+            from prosip.drivers.clock import ClockAligner
+
+            self._aligner = ClockAligner()
+        self._slots = [_SlotHistory() for _ in range(NUM_SENSORS)]
+        self._slot_cache: dict[tuple[int, str], int] = {}
+        self._t0: float | None = None  # capture time of grid tick 0 (after the latest resync)
+        self._tick = 0  # next tick to emit, counted from _t0
+        self._index_base = 0  # Frame.index of _t0's tick (index keeps counting across resyncs)
+        self._newest = -math.inf  # newest sample time over all slots
+        self.frames = 0
+        self.samples = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.late = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.dropped = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.stale_frames = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.unmapped = 0
+        self.resyncs = 0
+        self._interval = np.full(NUM_SENSORS, np.nan)  # smoothed sample interval per slot (rate display)
+
+    # --- input ---------------------------------------------------------------------------------
+    def _slot_of(self, device: int, sample: Sample) -> int:
+        key = (device, sample.sensor_id)
+        slot = self._slot_cache.get(key)
+        if slot is None:
+            slot = self.mapping.slot(device, sample)
+            self._slot_cache[key] = slot
+        return slot
+
+    def _capture_time(self, sample: Sample) -> float:
+        if self._aligner is not None:
+            return self._aligner.capture_time(sample)
+        return float(sample.device_time)
+
+    def add(self, sample: Sample, device: int = 0) -> list[Frame]:
+        """Take one sample; return the frames (0, 1 or a few) that it completed."""
+        slot = self._slot_of(device, sample)
+        if slot < 0:
+            self.unmapped += 1
+            return []
+        t = self._capture_time(sample)
+        hist = self._slots[slot]
+        if not math.isfinite(t):
+            self.dropped[slot] += 1
+            return []
+        if self._t0 is None:
+            self._anchor(t)
+        elif abs(t - self._next_time()) > self.resync_after + self.late_tolerance and (
+            t > self._newest or t < hist.last_t - self.resync_after
+        ):
+            self._resync(t)
+        if hist.count and t <= hist.last_t:
+            self.dropped[slot] += 1  # duplicate or out-of-order timestamp
+            return []
+        if self._tick > 0 and t < self._time_of(self._tick - 1):
+            self.late[slot] += 1  # its tick is gone; it still serves as the value to hold
+        if hist.count:
+            dt = t - hist.last_t
+            prev = self._interval[slot]
+            self._interval[slot] = dt if math.isnan(prev) else 0.9 * prev + 0.1 * dt
+        hist.push(t, sample)
+        self.samples[slot] += 1
+        if t > self._newest:
+            self._newest = t
+        return self._emit_ready()
+
+    # --- grid ----------------------------------------------------------------------------------
+    def _anchor(self, t: float) -> None:
+        self._t0 = t
+        self._tick = 0
+
+    def _resync(self, t: float) -> None:
+        """The capture clock jumped: forget the histories and restart the grid at t."""
+        self.resyncs += 1
+        self._index_base += self._tick
+        for hist in self._slots:
+            hist.clear()
+        self._newest = -math.inf
+        self._anchor(t)
+
+    def _time_of(self, tick: int) -> float:
+        assert self._t0 is not None
+        return self._t0 + tick * self.period
+
+    def _next_time(self) -> float:
+        return self._time_of(self._tick)
+
+    def _emit_ready(self) -> list[Frame]:
+        frames: list[Frame] = []
+        while True:
+            t = self._next_time()
+            seen = [h for h in self._slots if h.count]
+            if not seen:
+                break
+            all_ready = len(seen) == NUM_SENSORS and all(h.last_t >= t for h in self._slots)
+            if not all_ready and self._newest < t + self.late_tolerance:
+                break
+            frames.append(self._make_frame(t))
+            self._tick += 1
+        return frames
+
+    def _make_frame(self, t: float) -> Frame:
+        quat = np.zeros((NUM_SENSORS, 4))
+        quat[:, 0] = 1.0
+        acc = np.zeros((NUM_SENSORS, 3))
+        acc_world = np.zeros(NUM_SENSORS, dtype=bool)
+        acc_gravity = np.ones(NUM_SENSORS, dtype=bool)
+        stale = np.ones(NUM_SENSORS, dtype=bool)
+        arrival = -math.inf
+        for slot, hist in enumerate(self._slots):
+            if not hist.count:
+                continue  # never seen: identity, zero, stale
+            fresh, arr = hist.value_at(t, quat[slot], acc[slot])
+            stale[slot] = not fresh
+            acc_world[slot] = hist.acc_world
+            acc_gravity[slot] = hist.acc_gravity
+            arrival = max(arrival, arr)
+        self.stale_frames += stale
+        self.frames += 1
+        return Frame(index=self._index_base + self._tick, time=t, quat=quat, acc=acc, acc_world=acc_world,
+                     acc_gravity=acc_gravity, stale=stale, arrival=arrival)
+
+    # --- reporting -----------------------------------------------------------------------------
+    def sensor_ids(self) -> list[str | None]:
+        """The sensor id currently feeding each slot (None: never seen)."""
+        return [h.sensor_id for h in self._slots]
+
+    def status(self) -> dict[str, Any]:
+        sensors = []
+        for slot, hist in enumerate(self._slots):
+            interval = self._interval[slot]
+            sensors.append({
+                "slot": slot,
+                "site": SENSOR_SITES[slot],
+                "sensor_id": hist.sensor_id,
+                "rate_hz": None if math.isnan(interval) or interval <= 0 else round(1.0 / interval, 2),
+                "samples": int(self.samples[slot]),
+                "late": int(self.late[slot]),
+                "dropped": int(self.dropped[slot]),
+                "stale_frames": int(self.stale_frames[slot]),
+            })
+        return {"frames": self.frames, "unmapped": self.unmapped, "resyncs": self.resyncs,
+                "clock": self.clock, "sensors": sensors}
+
+
+def mapping_from_sites(sensor_sites: Mapping[str, int] | None = None,
+                       device_sites: Mapping[int, int] | None = None) -> SiteMapping:
+    return SiteMapping(device_sites=dict(device_sites or {}), sensor_sites=dict(sensor_sites or {}))
