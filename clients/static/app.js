@@ -42,7 +42,7 @@ scene.add(axes);
 const camera = new THREE.PerspectiveCamera(40, window.innerWidth / window.innerHeight, 0.05, 100);
 const controls = new OrbitControls(camera, renderer.domElement);
 const TARGET = new THREE.Vector3(0, 0.9, 0);
-const VIEWS = { front: [0, 1.1, 4.2], side: [4.2, 1.1, 0], back: [0, 1.1, -4.2] };
+const VIEWS = { front: [0, 1.15, 3.5], side: [3.5, 1.15, 0], back: [0, 1.15, -3.5] };
 function setView(name) {
   camera.position.set(...VIEWS[name]);
   controls.target.copy(TARGET);
@@ -87,13 +87,17 @@ function jointVec(joints, j) {
 // Extra capsules that give the torso some volume: across the hips and across the collar bones.
 const TORSO_BARS = [["left_hip", "right_hip", 0.085], ["left_collar", "right_collar", 0.07]];
 
-function addCapsule(from, to, radius, color, joints, clampToLength) {
+// Limb capsules span joint to joint; torso pieces are longer than their bone so they overlap into
+// one trunk, are flattened front-to-back, and turn with the parent joint (so the flat side stays front).
+function addCapsule(from, to, radius, color, joints, { clamp = true, torso = false } = {}) {
   const length = jointVec(joints, to).distanceTo(jointVec(joints, from));
-  const r = clampToLength ? Math.min(radius, length * 0.45) : radius;
-  const geometry = new THREE.CapsuleGeometry(r, Math.max(length - 2 * r, 0.001), 6, 14);
+  const r = clamp ? Math.min(radius, length * 0.45) : radius;
+  const cylinder = torso ? length : Math.max(length - 2 * r, 0.001);
+  const geometry = new THREE.CapsuleGeometry(r, cylinder, 6, 16);
   const mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color, roughness: 0.6 }));
+  if (torso) mesh.scale.set(1.45, 1, 0.8);
   body.add(mesh);
-  bones.push({ joint: to, parent: from, mesh, length });
+  bones.push({ joint: to, parent: from, mesh, length, torso });
 }
 
 function buildBody(hello, joints) {
@@ -108,10 +112,10 @@ function buildBody(hello, joints) {
     const byChild = names[parents[j]] === "pelvis" || /collar/.test(names[j]);
     const name = byChild ? names[j] : names[parents[j]];
     const torso = /spine/.test(name);
-    addCapsule(parents[j], j, torso ? 0.095 : boneRadius(name), sideColor(names[j]), joints, !torso);
+    addCapsule(parents[j], j, torso ? 0.085 : boneRadius(name), sideColor(names[j]), joints, { clamp: !torso, torso });
   }
   for (const [a, b, radius] of TORSO_BARS) {
-    addCapsule(names.indexOf(a), names.indexOf(b), radius, CENTER_COLOR, joints, false);
+    addCapsule(names.indexOf(a), names.indexOf(b), radius, CENTER_COLOR, joints, { clamp: false });
   }
   headMesh = new THREE.Mesh(new THREE.SphereGeometry(0.1, 24, 16),
     new THREE.MeshStandardMaterial({ color: CENTER_COLOR, roughness: 0.6 }));
@@ -149,7 +153,12 @@ function drawPose(pose) {
     const a = jointVec(joints, b.parent), c = jointVec(joints, b.joint);
     const dir = c.clone().sub(a);
     b.mesh.position.copy(a).addScaledVector(dir, 0.5);
-    b.mesh.quaternion.setFromUnitVectors(UP, dir.normalize());
+    if (b.torso) {
+      // the rest spine points up (+y of the parent's frame); follow the parent's full rotation
+      b.mesh.quaternion.fromArray(quats, 4 * b.parent);
+    } else {
+      b.mesh.quaternion.setFromUnitVectors(UP, dir.normalize());
+    }
   }
   const head = state.hello.joint_names.indexOf("head");
   const headRot = new THREE.Quaternion().fromArray(quats, 4 * head);

@@ -1,0 +1,272 @@
+"""prosip-view: static page, WebSocket bridge, and the page itself in headless Chromium.
+
+The browser test drives Chromium through the DevTools protocol (a few JSON messages over a
+WebSocket): it reads the page's frame counter, takes two screenshots and checks the body moved.
+Set PROSIP_VIEWER_SCREENSHOT=path to keep the screenshot (docs/viewer.png was made that way).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import io
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from clients_support import FakeDaemon, forward_kinematics, wave_pose
+from websockets.sync.client import connect
+
+from prosip.clients.posestream import capture
+from prosip.clients.viewer import run_viewer, static_dir, zmq_messages
+
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--window-size=1000,700", "--remote-debugging-port=0", "--remote-allow-origins=*",
+]  # fmt: skip
+
+
+class ViewerThread:
+    """prosip-view's server and bridge in a background event loop, on a free port."""
+
+    def __init__(self, messages_factory, source: str = "test") -> None:
+        self.url: str | None = None
+        self._ready = threading.Event()
+        self._loop = asyncio.new_event_loop()
+        self._factory = messages_factory
+        self._source = source
+        self._task: asyncio.Task | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+
+        def ready(url: str) -> None:
+            self.url = url
+            self._ready.set()
+
+        self._task = self._loop.create_task(run_viewer("127.0.0.1", 0, self._factory(), self._source, ready))
+        with contextlib.suppress(asyncio.CancelledError):
+            self._loop.run_until_complete(self._task)
+
+    def __enter__(self) -> ViewerThread:
+        self._thread.start()
+        assert self._ready.wait(10), "viewer did not start"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._loop.call_soon_threadsafe(self._task.cancel)
+        self._thread.join(timeout=5)
+
+
+def test_static_page_is_bundled_and_offline():
+    root = static_dir()
+    for name in ("index.html", "app.js", "three.module.min.js", "OrbitControls.js", "THREE_LICENSE"):
+        assert (root / name).is_file(), name
+    html = (root / "index.html").read_text()
+    assert not re.search(r"(src|href)=\"(https?:)?//", html), "the page must not load anything remote"
+    assert '"three": "./three.module.min.js"' in html
+    assert "import" in (root / "OrbitControls.js").read_text()
+    total = sum(p.stat().st_size for p in root.iterdir())
+    assert total < 1_000_000, f"bundled static files are {total} bytes"
+
+
+def test_bridge_serves_page_and_forwards_poses():
+    with FakeDaemon(stale_slot=3) as daemon, ViewerThread(lambda: zmq_messages(daemon.endpoint)) as viewer:
+        with urllib.request.urlopen(viewer.url) as resp:
+            assert resp.headers["Content-Type"] == "text/html" and b"app.js" in resp.read()
+        with urllib.request.urlopen(viewer.url + "three.module.min.js") as resp:
+            assert resp.headers["Content-Type"] == "text/javascript"
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            urllib.request.urlopen(viewer.url + "..%2F..%2Fpyproject.toml")
+        with connect(viewer.url.replace("http", "ws") + "ws", open_timeout=5) as ws:
+            hello = json.loads(ws.recv(timeout=5))
+            assert hello["type"] == "hello" and hello["parents"][:3] == [-1, 0, 0]
+            assert hello["sensor_sites"][0] == "left_forearm"
+            poses = []
+            deadline = time.monotonic() + 10
+            while len(poses) < 20 and time.monotonic() < deadline:
+                msg = json.loads(ws.recv(timeout=5))
+                if msg["type"] == "pose":
+                    poses.append(msg)
+    seqs = [p["seq"] for p in poses]
+    assert len(poses) == 20 and seqs == sorted(seqs)
+    for msg in poses:
+        expected = forward_kinematics(wave_pose(msg["t"]))
+        np.testing.assert_allclose(np.reshape(msg["joints"], (24, 3)), expected, atol=1e-4)
+        assert msg["stale"] == [False, False, False, True, False, False]
+        assert np.allclose(np.linalg.norm(np.reshape(msg["quats"], (24, 4)), axis=1), 1, atol=1e-4)
+
+
+def test_view_cli_rejects_bad_capture(tmp_path):
+    bad = tmp_path / "nope.posestream"
+    bad.write_text("hello")
+    result = subprocess.run([sys.executable, "-m", "prosip.clients.viewer", "--play", str(bad)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and str(bad) in result.stderr, result.stderr
+
+
+# --- headless Chromium ---------------------------------------------------------------------------
+
+
+def chromium_binary() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    if os.environ.get("CI"):
+        pytest.fail("chromium is not installed: CI must run `apt-get install -y chromium` first")
+    pytest.skip("chromium is not installed (Debian: apt-get update && apt-get install -y chromium)")
+
+
+class DevTools:
+    """The smallest DevTools-protocol client: call(method, **params) -> result."""
+
+    def __init__(self, ws) -> None:
+        self._ws = ws
+        self._id = 0
+
+    def call(self, method: str, timeout: float = 30.0, **params):
+        self._id += 1
+        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        deadline = time.monotonic() + timeout
+        while True:
+            msg = json.loads(self._ws.recv(timeout=max(0.1, deadline - time.monotonic())))
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg["result"]
+
+    def evaluate(self, expression: str):
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
+        return result["result"].get("value")
+
+    def screenshot(self) -> np.ndarray:
+        from PIL import Image
+
+        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")), data
+
+
+def start_chromium(url: str, profile: Path) -> tuple[subprocess.Popen, str]:
+    """Chromium on `url` with its DevTools port open; returns the process and the page's DevTools URL."""
+    proc = subprocess.Popen([chromium_binary(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", url],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    port_file = profile / "DevToolsActivePort"
+    deadline = time.monotonic() + 60
+    while not port_file.is_file() or len(port_file.read_text().split()) < 2:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("chromium did not open its DevTools port")
+        time.sleep(0.1)
+    port = int(port_file.read_text().split()[0])
+    while True:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as resp:
+            pages = [t for t in json.load(resp) if t["type"] == "page" and t["url"].startswith(url)]
+        if pages or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert pages, "chromium has no page for the viewer"
+    return proc, pages[0]["webSocketDebuggerUrl"]
+
+
+def wait_for(tools: DevTools, expression: str, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = tools.evaluate(expression)
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"page never satisfied {expression}; state: {tools.evaluate('JSON.stringify(window.prosip)')}")
+
+
+def drive_page(url: str, profile: Path, stale_slot: int | None) -> dict:
+    """Load the viewer page, check frames arrive and the body moves, return what was seen."""
+    proc, devtools_url = start_chromium(url, profile)
+    try:
+        with connect(devtools_url, max_size=None, open_timeout=20) as ws:
+            return _inspect_page(DevTools(ws))
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _inspect_page(tools: DevTools) -> dict:
+    """Frame counter, two screenshots, the stale rows and a side-view screenshot."""
+    assert wait_for(tools, "window.prosip && window.prosip.webgl && window.prosip.frames > 20") is True
+    frames_a = tools.evaluate("window.prosip.frames")
+    first, png = tools.screenshot()
+    time.sleep(0.6)
+    second, _ = tools.screenshot()
+    frames_b = tools.evaluate("window.prosip.frames")
+    stale_rows = tools.evaluate("[...document.querySelectorAll('#sensors tr.stale')].map(r => r.id)")
+    title = tools.evaluate("document.title")
+    tools.evaluate("document.getElementById('side').click()")
+    time.sleep(0.3)
+    side, _ = tools.screenshot()
+    return {"frames": (frames_a, frames_b), "first": first, "second": second, "side": side, "png": png,
+            "stale_rows": stale_rows, "title": title,
+            "drawn": tools.evaluate("window.prosip.drawn")}
+
+
+def body_pixels(image: np.ndarray) -> np.ndarray:
+    """Mask of pixels in the body's colours (blue left side, orange right side), panel excluded."""
+    r, g, b = (image[..., i].astype(int) for i in range(3))
+    mask = ((b > 180) & (r < 140)) | ((r > 190) & (g > 100) & (g < 170) & (b < 110))
+    mask[:, :300] = False  # the status panel
+    return mask
+
+
+@pytest.mark.slow
+def test_viewer_in_headless_chromium(tmp_path):
+    with FakeDaemon(stale_slot=1) as daemon, ViewerThread(lambda: zmq_messages(daemon.endpoint)) as viewer:
+        seen = drive_page(viewer.url, tmp_path / "profile", stale_slot=1)
+    frames_a, frames_b = seen["frames"]
+    assert frames_b > frames_a > 20, "pose frames keep arriving in the page"
+    assert seen["drawn"] > 10 and seen["title"].endswith("frames"), "frames are drawn and counted"
+    assert seen["stale_rows"] == ["sensor-1"], "the stale right-forearm sensor is highlighted"
+    first = body_pixels(seen["first"])
+    assert first.sum() > 2000, "the body is drawn in the front view"
+    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
+    assert changed[:, 300:].sum() > 500, "the body moved between the two screenshots"
+    # front view: the body's left (blue) is on the screen's right, its right (orange) on the left
+    blue = seen["first"][..., 2].astype(int) > 180
+    cols = np.nonzero(first & blue)[1]
+    orange_cols = np.nonzero(first & ~blue)[1]
+    assert cols.mean() > orange_cols.mean(), "the front view shows the body facing the camera"
+    assert not np.array_equal(seen["side"], seen["second"]), "the side button moves the camera"
+    (tmp_path / "viewer.png").write_bytes(seen["png"])
+    keep = os.environ.get("PROSIP_VIEWER_SCREENSHOT")
+    if keep:
+        Path(keep).write_bytes(seen["png"])
+
+
+@pytest.mark.slow
+def test_viewer_plays_a_capture_in_chromium(tmp_path):
+    from prosip.clients.viewer import capture_messages
+
+    path = tmp_path / "wave.posestream"
+    with FakeDaemon() as daemon:
+        assert capture(daemon.endpoint, path, frames=90) == 90
+    with ViewerThread(lambda: capture_messages(path), source="capture") as viewer:
+        seen = drive_page(viewer.url, tmp_path / "profile", stale_slot=None)
+    frames_a, frames_b = seen["frames"]
+    assert frames_b > frames_a > 20
+    assert seen["stale_rows"] == []
+    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
+    assert changed[:, 300:].sum() > 500
