@@ -1,0 +1,404 @@
+"""`prosip-train --config FILE.toml`: single-stage ProSIP training (paper: Single-stage Training Strategy).
+
+Adamax (lr 1e-3, betas 0.9/0.999, weight decay 1e-4), batch 128 mixing the datasets at a fixed ratio,
+early stopping on a validation split kept apart by subject. Seeded and deterministic on CPU: batch and
+noise of step k depend only on (seed, rank, k), so `--resume` continues bit-for-bit. The same entry point
+runs under ``torchrun --nproc_per_node=N`` with DistributedDataParallel (gloo on CPU, nccl on GPUs);
+the global batch is split across the processes and rank 0 validates, logs and writes checkpoints.
+
+Files in the output folder: ``last.pt`` (every validation and at the end, for --resume), ``best.pt``
+(lowest validation loss; export this), ``log.csv`` (one row per validation).
+
+Config (TOML; relative paths are relative to the current directory):
+
+    [model]                       # prosip.models.network.ModelConfig fields
+    [data]   window, val_fraction | val_subjects, val_max_windows
+    [[data.sources]]  name, path (a prosip-prepare cache) + split, or generated = {sequences, frames, seed}
+                      weight (share of every batch)
+    [[data.validation]]           # optional explicit validation sources (else split the sources by subject)
+    [train]  seed, batch_size, lr, betas, weight_decay, max_steps, max_minutes, eval_every, patience, out_dir
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as _dt
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomllib
+import torch
+from torch import distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.models.checkpoint import read_checkpoint, save_checkpoint
+from prosip.models.data import DEFAULT_WINDOW, MixedBatches, WindowSource, generate_sequences, split_by_subject
+from prosip.models.network import ModelConfig, ProSIP, reconstruction_error
+from prosip.models.rotations import geodesic_angle
+from prosip.types import ImuSequence
+
+
+@dataclass
+class SourceConfig:
+    name: str
+    weight: float = 1.0
+    path: str | None = None
+    split: str | None = "train"
+    generated: dict[str, int] | None = None  # generate_sequences(**generated), for tests and bring-up
+
+
+@dataclass
+class DataConfig:
+    sources: list[SourceConfig] = field(default_factory=list)
+    validation: list[SourceConfig] = field(default_factory=list)
+    window: int = DEFAULT_WINDOW
+    val_fraction: float = 0.1
+    val_subjects: list[str] = field(default_factory=list)
+    val_max_windows: int = 2048
+
+
+@dataclass
+class OptimConfig:
+    seed: int = 0
+    batch_size: int = 128
+    lr: float = 1e-3
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    weight_decay: float = 1e-4
+    max_steps: int = 0  # 0: until early stopping
+    max_minutes: float = 0.0  # 0: no wall-time limit; stop cleanly (checkpoint) when reached
+    eval_every: int = 500
+    patience: int = 20  # validations without improvement before stopping
+    out_dir: str = "runs/prosip"
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig
+    data: DataConfig
+    train: OptimConfig
+    source_file: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (stored in checkpoints, which must load with weights_only=True)."""
+        return {"model": self.model.to_dict(), "data": asdict(self.data), "train": asdict(self.train),
+                "source_file": self.source_file}
+
+
+def _build(cls: type, data: Any, where: str, path: Path) -> Any:
+    if not isinstance(data, dict):
+        raise InputFileError(path, f"[{where}] must be a table")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise InputFileError(path, f"unknown field {where}.{unknown[0]} (known: {', '.join(sorted(known))})")
+    try:
+        obj = cls(**data)
+    except (TypeError, ValueError) as exc:
+        raise InputFileError(path, f"[{where}] {str(exc).splitlines()[0]}") from None
+    for f in fields(cls):
+        value = getattr(obj, f.name)
+        expected = {int: int, float: (int, float), str: str}.get(type(f.default)) if not callable(f.default) else None
+        if expected is not None and (not isinstance(value, expected) or isinstance(value, bool)):
+            raise InputFileError(path, f"field {where}.{f.name}={value!r} must be {type(f.default).__name__}")
+    return obj
+
+
+def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
+    unknown = sorted(set(data) - {"model", "data", "train"})
+    if unknown:
+        raise InputFileError(path, f"unknown section [{unknown[0]}] (expected [model], [data], [train])")
+    model = _build(ModelConfig, data.get("model", {}), "model", path)
+    raw_data = dict(data.get("data", {}))
+    sources = [_build(SourceConfig, s, f"data.sources[{i}]", path) for i, s in enumerate(raw_data.pop("sources", []))]
+    validation = [_build(SourceConfig, s, f"data.validation[{i}]", path)
+                  for i, s in enumerate(raw_data.pop("validation", []))]
+    data_cfg = _build(DataConfig, raw_data, "data", path)
+    data_cfg.sources, data_cfg.validation = sources, validation
+    train = _build(OptimConfig, data.get("train", {}), "train", path)
+    if not sources:
+        raise InputFileError(path, "no [[data.sources]] given")
+    for i, src in enumerate([*sources, *validation]):
+        if (src.path is None) == (src.generated is None):
+            raise InputFileError(path, f"data source {src.name!r} (#{i}) needs exactly one of path or generated")
+    checks = [("data.window", data_cfg.window >= 2), ("train.batch_size", train.batch_size >= 1),
+              ("train.eval_every", train.eval_every >= 1), ("train.patience", train.patience >= 1),
+              ("train.lr", train.lr > 0), ("train.betas", len(train.betas) == 2),
+              ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0)]
+    for name, ok in checks:
+        if not ok:
+            raise InputFileError(path, f"field {name} is out of range")
+    return TrainConfig(model=model, data=data_cfg, train=train, source_file=str(path))
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "config file not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"not valid TOML ({exc})") from None
+    return parse_config(data, path)
+
+
+def load_source(src: SourceConfig, config_path: str) -> list[ImuSequence]:
+    if src.generated is not None:
+        try:
+            return generate_sequences(source=f"generated:{src.name}", **src.generated)
+        except TypeError as exc:
+            raise InputFileError(config_path, f"data source {src.name!r}: bad generated table ({exc})") from None
+    path = Path(src.path)  # type: ignore[arg-type]
+    if not path.is_file():
+        raise InputFileError(path, f"dataset {src.name!r} (from {config_path}): cache file not found")
+    try:
+        from prosip.motion.cache import load_sequences
+    except ImportError:
+        raise ProsipError("the dataset cache reader prosip.motion.cache is not installed") from None
+    return list(load_sequences(path, split=src.split))
+
+
+@dataclass
+class Datasets:
+    train: list[WindowSource]
+    weights: list[float]
+    val: list[WindowSource]
+    summary: dict[str, Any]
+
+
+def prepare_datasets(cfg: TrainConfig) -> Datasets:
+    d = cfg.data
+    layout, window = cfg.model.input_layout, d.window
+    train, val, info = [], [], []
+    for src in d.sources:
+        sequences = load_source(src, cfg.source_file)
+        if d.validation:
+            train_seqs, val_seqs = sequences, []
+        else:
+            train_seqs, val_seqs = split_by_subject(sequences, d.val_subjects, d.val_fraction, cfg.train.seed)
+        if not train_seqs:
+            raise ProsipError(f"dataset {src.name!r}: no training sequences left after the validation split")
+        source = WindowSource(src.name, train_seqs, window, layout)
+        train.append(source)
+        if val_seqs:
+            val.append(WindowSource(f"{src.name}:val", val_seqs, window, layout))
+        info.append({"name": src.name, "path": src.path, "split": src.split, "weight": src.weight,
+                     "sequences": source.num_sequences, "frames": source.num_frames,
+                     "val_subjects": sorted({s.subject for s in val_seqs})})
+    for src in d.validation:
+        val.append(WindowSource(f"{src.name}:val", load_source(src, cfg.source_file), window, layout))
+    if not val:
+        raise ProsipError(f"{cfg.source_file}: no validation data (set data.val_fraction, data.val_subjects "
+                          "or [[data.validation]])")
+    summary = {"sources": info, "val_frames": sum(v.num_frames for v in val)}
+    return Datasets(train, [s.weight for s in d.sources], val, summary)
+
+
+class Objective(nn.Module):
+    """The training loss as a module, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, model: ProSIP):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.model.loss(x, y)
+
+
+@torch.no_grad()
+def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: int = 256) -> dict[str, float]:
+    """Inference-path loss (decoded from the prior mean) and mean joint angle error over the reduced joints."""
+    model.eval()
+    total_rec, total_angle, count = 0.0, 0.0, 0
+    per_source = max(1, max_windows // len(val))
+    for source in val:
+        xs, ys = source.tiled_windows(per_source)
+        for start in range(0, len(xs), chunk):
+            x, y = torch.from_numpy(xs[start : start + chunk]), torch.from_numpy(ys[start : start + chunk])
+            pred = model(x)
+            n = len(x)
+            total_rec += float(reconstruction_error(pred, y)) * n
+            total_angle += float(geodesic_angle(pred.double(), y.double()).mean()) * n
+            count += n
+    model.train()
+    return {"val_loss": total_rec / count, "val_angle_deg": math.degrees(total_angle / count)}
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _seed_for(seed: int, rank: int, step: int) -> int:
+    return int(np.random.SeedSequence([seed, rank, step, 7]).generate_state(1)[0])
+
+
+def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run (or continue) a training; returns the summary also stored in the checkpoints."""
+    rank, world = _distributed()
+    t = cfg.train
+    if t.batch_size % world:
+        raise ProsipError(f"train.batch_size={t.batch_size} is not divisible by the {world} processes")
+    torch.use_deterministic_algorithms(True)
+    out_dir = Path(t.out_dir)
+    data = prepare_datasets(cfg)
+    torch.manual_seed(t.seed)
+    model = ProSIP(cfg.model)
+    optimizer = torch.optim.Adamax(model.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
+    trainer = {"step": 0, "best_val": math.inf, "best_step": 0, "evals_since_best": 0, "elapsed_s": 0.0,
+               "frames": 0}
+    if resume is not None:
+        state = read_checkpoint(resume)
+        if state.get("model_config") != cfg.model.to_dict():
+            raise InputFileError(resume, "checkpoint model does not match [model] of the config")
+        model.load_state_dict(state["model_state"])
+        optimizer.load_state_dict(state["optimizer_state"])
+        trainer.update(state["trainer"])
+    objective: nn.Module = Objective(model)
+    if world > 1:
+        objective = nn.parallel.DistributedDataParallel(objective)
+    batches = MixedBatches(data.train, data.weights, t.batch_size // world, seed=t.seed, rank=rank)
+    is_main = rank == 0
+    log_path = out_dir / "log.csv"
+    if is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    elapsed_before = float(trainer["elapsed_s"])
+    window_terms: dict[str, float] = {}
+    window_steps = 0
+    stop_reason = ""
+    bar = tqdm(total=t.max_steps or None, initial=int(trainer["step"]), disable=not (progress and is_main),
+               desc="prosip-train", unit="step", dynamic_ncols=True)
+    summary: dict[str, Any] = {}
+
+    def make_summary(reason: str) -> dict[str, Any]:
+        return {"steps": int(trainer["step"]), "best_val_loss": float(trainer["best_val"]),
+                "best_step": int(trainer["best_step"]), "stop_reason": reason, "world_size": world,
+                "train_frames_seen": int(trainer["frames"]), "data": data.summary, "config": cfg.source_file,
+                "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "val_angle_deg": float(trainer.get("best_val_angle_deg", math.nan))}
+
+    def save(name: str, reason: str) -> None:
+        save_checkpoint(out_dir / name, model, config=cfg.to_dict(), optimizer_state=optimizer.state_dict(),
+                        trainer=dict(trainer), summary=make_summary(reason))
+
+    model.train()
+    while True:
+        step = int(trainer["step"])
+        elapsed = elapsed_before + time.monotonic() - started
+        if t.max_steps and step >= t.max_steps:
+            stop_reason = "max_steps"
+        elif t.max_minutes and elapsed >= 60 * t.max_minutes:
+            stop_reason = "max_minutes"
+        if world > 1:  # every process must stop at the same step
+            flag = torch.tensor([1.0 if stop_reason else 0.0])
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            stop_reason = stop_reason or ("max_minutes" if flag.item() > 0 else "")
+        if stop_reason:
+            break
+        x, y = batches.batch(step)
+        torch.manual_seed(_seed_for(t.seed, rank, step))
+        terms = objective(x, y)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        optimizer.step()
+        trainer["step"] = step + 1
+        trainer["frames"] = int(trainer["frames"]) + x.shape[0] * x.shape[1] * world
+        for k, v in terms.items():
+            window_terms[k] = window_terms.get(k, 0.0) + float(v.detach())
+        window_steps += 1
+        bar.update(1)
+        bar.set_postfix({k: f"{v.detach().item():.4g}" for k, v in terms.items()}, refresh=False)
+        if trainer["step"] % t.eval_every == 0:
+            stop = torch.tensor([0.0])
+            if is_main:
+                result = validate(model, data.val, cfg.data.val_max_windows)
+                improved = result["val_loss"] < trainer["best_val"]
+                if improved:
+                    trainer.update(best_val=result["val_loss"], best_step=trainer["step"], evals_since_best=0,
+                                   best_val_angle_deg=result["val_angle_deg"])
+                else:
+                    trainer["evals_since_best"] = int(trainer["evals_since_best"]) + 1
+                trainer["elapsed_s"] = elapsed_before + time.monotonic() - started
+                row = {"step": trainer["step"], "elapsed_s": round(trainer["elapsed_s"], 2),
+                       **{f"train_{k}": v / window_steps for k, v in window_terms.items()}, **result,
+                       "best_val_loss": trainer["best_val"]}
+                _append_csv(log_path, row)
+                if improved:
+                    save("best.pt", "running")
+                save("last.pt", "running")
+                bar.write(f"step {trainer['step']}: val_loss {result['val_loss']:.4f}, "
+                          f"val angle {result['val_angle_deg']:.2f} deg" + (" (best)" if improved else ""))
+                if trainer["evals_since_best"] >= t.patience:
+                    stop[0] = 1.0
+            window_terms, window_steps = {}, 0
+            if world > 1:
+                dist.broadcast(stop, src=0)
+            if stop.item() > 0:
+                stop_reason = "early_stopping"
+                break
+    bar.close()
+    trainer["elapsed_s"] = elapsed_before + time.monotonic() - started
+    summary = make_summary(stop_reason)
+    if is_main:
+        save("last.pt", stop_reason)
+        if not (out_dir / "best.pt").exists():
+            save("best.pt", stop_reason)  # no validation yet: the last weights are the best we have
+    if world > 1:
+        dist.barrier()
+    return summary
+
+
+def _append_csv(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+@cli_entry("prosip-train")
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prosip-train", description="Train ProSIP from a TOML config.")
+    parser.add_argument("--config", type=Path, required=True, help="training config (TOML)")
+    parser.add_argument("--out", type=Path, help="output folder (overrides train.out_dir)")
+    parser.add_argument("--resume", nargs="?", const="last", metavar="CHECKPOINT",
+                        help="continue from CHECKPOINT (default: OUT/last.pt)")
+    parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (overrides config)")
+    parser.add_argument("--max-minutes", type=float, help="stop cleanly after this wall time (overrides config)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads per process")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    cfg = load_config(args.config)
+    if args.out is not None:
+        cfg.train.out_dir = str(args.out)
+    if args.max_steps is not None:
+        cfg.train.max_steps = args.max_steps
+    if args.max_minutes is not None:
+        cfg.train.max_minutes = args.max_minutes
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    resume = None
+    if args.resume is not None:
+        resume = Path(cfg.train.out_dir) / "last.pt" if args.resume == "last" else Path(args.resume)
+    summary = train(cfg, resume=resume, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"prosip-train: {summary['stop_reason']} after {summary['steps']} steps; best val_loss "
+              f"{summary['best_val_loss']:.4f} at step {summary['best_step']}; checkpoints in {cfg.train.out_dir}")
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":  # torchrun --nproc_per_node=2 -m prosip.models.train --config FILE
+    raise SystemExit(main())

@@ -1,0 +1,165 @@
+"""Training: the data interface, loss going down, determinism and resume, DDP with two gloo processes,
+and the prosip-train / prosip-export command lines end to end."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomllib
+import torch
+
+from prosip.contract import read_onnx_contract
+from prosip.models.checkpoint import load_checkpoint, read_checkpoint
+from prosip.models.data import MixedBatches, WindowSource, generate_sequences, split_by_subject, split_counts
+from prosip.models.export import main as export_main
+from prosip.models.train import load_config, parse_config, train
+from prosip.models.train import main as train_main
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_TOML = REPO / "models" / "configs" / "tiny.toml"
+BIN = Path(sys.executable).parent
+
+
+def tiny_config(out: Path, **train_overrides):
+    data = tomllib.loads(TINY_TOML.read_text())
+    data["train"].update(out_dir=str(out), **train_overrides)
+    return parse_config(data, TINY_TOML)
+
+
+# --- data interface -----------------------------------------------------------------------------
+def test_batches_mix_sources_at_the_fixed_ratio() -> None:
+    assert split_counts(128, [0.8, 0.2]) == [102, 26]
+    assert sum(split_counts(7, [1, 1, 1])) == 7
+    synthetic = WindowSource("synthetic", generate_sequences(3, 80, seed=1), window=20)
+    real = WindowSource("real", [s for s in generate_sequences(2, 80, seed=9)], window=20)
+    real.inputs = [x + 100.0 for x in real.inputs]  # mark the real windows
+    batches = MixedBatches([synthetic, real], [0.8, 0.2], batch_size=10, seed=4)
+    x, y = batches.batch(0)
+    assert x.shape == (10, 20, 60) and y.shape == (10, 20, 15, 3, 3) and x.dtype == torch.float32
+    assert int((x.mean(dim=(1, 2)) > 50).sum()) == 2
+    assert torch.equal(batches.batch(5)[0], batches.batch(5)[0])
+    assert not torch.equal(batches.batch(5)[0], batches.batch(6)[0])
+    other_rank = MixedBatches([synthetic, real], [0.8, 0.2], batch_size=10, seed=4, rank=1)
+    assert not torch.equal(other_rank.batch(0)[0], x)
+
+
+def test_windows_hold_normalised_inputs_and_targets() -> None:
+    from prosip.features import normalize_imu, pose_targets
+
+    seqs = generate_sequences(2, 50, seed=3)
+    source = WindowSource("g", seqs + generate_sequences(1, 10, seed=4), window=25)
+    assert source.skipped == 1 and source.num_sequences == 2
+    x, y = source.tiled_windows()
+    assert x.shape == (4, 25, 60)
+    assert np.allclose(x[1], normalize_imu(seqs[0].ori, seqs[0].acc)[25:50], atol=1e-6)
+    assert np.allclose(y[2], pose_targets(seqs[1].pose)[:25], atol=1e-6)
+
+
+def test_split_by_subject_keeps_subjects_apart() -> None:
+    seqs = generate_sequences(8, 30, seed=0, subjects=4)
+    train_part, val_part = split_by_subject(seqs, val_fraction=0.25, seed=0)
+    assert len(val_part) == 2 and {s.subject for s in train_part}.isdisjoint({s.subject for s in val_part})
+    train_part, val_part = split_by_subject(seqs, val_subjects=["s1", "s3"])
+    assert {s.subject for s in val_part} == {"s1", "s3"} and len(train_part) == 4
+
+
+# --- training -----------------------------------------------------------------------------------
+def test_tiny_training_lowers_the_loss(tmp_path: Path) -> None:
+    summary = train(tiny_config(tmp_path, max_steps=30, eval_every=10), progress=False)
+    rows = (tmp_path / "log.csv").read_text().splitlines()
+    header, values = rows[0].split(","), [dict(zip(rows[0].split(","), r.split(","), strict=True)) for r in rows[1:]]
+    assert {"train_rec", "train_kl", "train_exp", "val_loss", "val_angle_deg"} <= set(header)
+    first, last = float(values[0]["val_loss"]), float(values[-1]["val_loss"])
+    assert last < 0.85 * first
+    assert float(values[-1]["train_total"]) < float(values[0]["train_total"])
+    assert summary["steps"] == 30 and summary["stop_reason"] == "max_steps"
+    state = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert state["input_layout"] == "prosip60" and state["config"]["model"]["latent"] == 16
+
+
+def test_training_is_deterministic_and_resumes_exactly(tmp_path: Path) -> None:
+    train(tiny_config(tmp_path / "a", max_steps=8, eval_every=4), progress=False)
+    train(tiny_config(tmp_path / "b", max_steps=4, eval_every=4), progress=False)
+    train(tiny_config(tmp_path / "b", max_steps=8, eval_every=4), resume=tmp_path / "b" / "last.pt", progress=False)
+    a = read_checkpoint(tmp_path / "a" / "last.pt")
+    b = read_checkpoint(tmp_path / "b" / "last.pt")
+    assert a["trainer"]["step"] == b["trainer"]["step"] == 8
+    for key, value in a["model_state"].items():
+        assert torch.equal(value, b["model_state"][key]), key
+    assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 3  # header + 2 validations
+
+
+def test_early_stopping_and_wall_time(tmp_path: Path) -> None:
+    summary = train(tiny_config(tmp_path / "es", max_steps=0, eval_every=1, patience=1, lr=1e-9), progress=False)
+    assert summary["stop_reason"] == "early_stopping" and summary["steps"] < 20
+    summary = train(tiny_config(tmp_path / "wt", max_steps=0, max_minutes=1e-9), progress=False)
+    assert summary["stop_reason"] == "max_minutes"
+    assert (tmp_path / "wt" / "last.pt").is_file() and (tmp_path / "wt" / "best.pt").is_file()
+
+
+@pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}])
+def test_ablation_switches_train_and_load(tmp_path: Path, switch: dict) -> None:
+    data = tomllib.loads(TINY_TOML.read_text())
+    data["model"].update(switch)
+    data["train"].update(out_dir=str(tmp_path), max_steps=4, eval_every=2)
+    train(parse_config(data, TINY_TOML), progress=False)
+    model, cfg = load_checkpoint(tmp_path / "best.pt")
+    assert {k: getattr(cfg, k) for k in switch} == switch
+    assert model(torch.zeros(1, 26, 60)).shape == (1, 26, 15, 3, 3)
+
+
+def test_ddp_two_gloo_processes(tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m", "prosip.models.train",
+           "--config", str(TINY_TOML), "--out", str(tmp_path), "--max-steps", "4", "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    state = read_checkpoint(tmp_path / "last.pt")
+    assert state["summary"]["world_size"] == 2 and state["trainer"]["step"] == 4
+    assert state["trainer"]["frames"] == 4 * 16 * 30  # the global batch of 16 split over 2 processes
+
+
+# --- command lines ------------------------------------------------------------------------------
+def test_train_and_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "run"), "--max-steps", "10",
+                       "--no-progress"]) == 0
+    for graph in ("deploy", "full"):
+        onnx_path = tmp_path / f"{graph}.onnx"
+        assert export_main([str(tmp_path / "run" / "best.pt"), "-o", str(onnx_path), "--graph", graph]) == 0
+        contract = read_onnx_contract(onnx_path)
+        assert contract.training["steps"] == 10 and contract.training["checkpoint"] == "best.pt"
+        assert contract.output_time_index == (20 if graph == "deploy" else None)
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    cases = {
+        "not valid TOML": "[model\n",
+        "unknown field model.widht": "[model]\nwidht = 3\n",
+        "arch='gan'": '[model]\narch = "gan"\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "train.batch_size": '[train]\nbatch_size = "big"\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "cache file not found": '[[data.sources]]\nname="cmu"\npath="/nonexistent/cmu.npz"\n',
+        "no [[data.sources]]": "[train]\nseed = 1\n",
+        "bad generated table": '[[data.sources]]\nname="g"\ngenerated={ frams = 3 }\n',
+    }
+    for expected, text in cases.items():
+        bad.write_text(text)
+        assert train_main(["--config", str(bad), "--out", str(tmp_path / "o")]) != 0, expected
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and expected in err and str(bad) in err, err
+    assert train_main(["--config", str(tmp_path / "absent.toml")]) != 0
+    assert "config file not found" in capsys.readouterr().err
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert export_main([str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")]) != 0
+    assert "not a readable checkpoint" in capsys.readouterr().err
+    # the installed console script really exits non-zero with one line on stderr
+    done = subprocess.run([str(BIN / "prosip-export"), str(tmp_path / "missing.pt"), "-o", str(tmp_path / "m.onnx")],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "checkpoint file not found" in done.stderr
+    assert load_config(TINY_TOML).model.width == 32
