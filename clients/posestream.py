@@ -25,8 +25,9 @@ import numpy as np
 import zmq
 
 from prosip.errors import ContractError, InputFileError
+from prosip.features import local_to_global
 from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, slerp
-from prosip.skeleton import FPS, NUM_JOINTS, NUM_SENSORS
+from prosip.skeleton import FPS, NUM_JOINTS, NUM_SENSORS, PARENTS
 from prosip.types import MotionClip, PoseFrame
 
 log = logging.getLogger(__name__)
@@ -284,6 +285,39 @@ def poses_to_clip(poses: list[PoseFrame], trans: list[np.ndarray | None] | None 
             "latency_ms": np.array([by_seq[s][0].latency_ms for s in seqs]),
         },
     )
+
+
+def skeleton_from_joints(local_rot: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """The daemon's rest skeleton from posed frames: offset_j = G_parentᵀ (p_j − p_parent).
+
+    `local_rot` (N, 24, 3, 3) or (24, 3, 3) and root-relative `joints` (N, 24, 3) of the same frames;
+    frames whose joints are NaN (filled gaps) are ignored; the median over frames is returned (24, 3)
+    with row 0 zero. This is exact for a rigid skeleton, so exports use the body the daemon drew.
+    """
+    local_rot = np.asarray(local_rot, dtype=np.float64).reshape(-1, NUM_JOINTS, 3, 3)
+    joints = np.asarray(joints, dtype=np.float64).reshape(-1, NUM_JOINTS, 3)
+    keep = ~np.isnan(joints).any(axis=(1, 2))
+    if not keep.any():
+        raise ValueError("no frame with joint positions to recover the skeleton from")
+    glob = local_to_global(local_rot[keep])
+    parents = np.asarray(PARENTS[1:])
+    rel = joints[keep][:, 1:] - joints[keep][:, parents]
+    offsets = np.zeros((NUM_JOINTS, 3))
+    offsets[1:] = np.median(np.einsum("nkji,nkj->nki", glob[:, parents], rel), axis=0)
+    return offsets
+
+
+def rest_joints(offsets: np.ndarray) -> np.ndarray:
+    """Joint positions (24, 3) in the zero pose, pelvis at the origin, from per-joint rest offsets."""
+    rest = np.zeros((NUM_JOINTS, 3))
+    for j in range(1, NUM_JOINTS):
+        rest[j] = rest[PARENTS[j]] + offsets[j]
+    return rest
+
+
+def standing_pelvis_height(offsets: np.ndarray) -> float:
+    """Pelvis height above the floor in the T-pose: the lowest rest joint (a foot) touches the floor."""
+    return float(-rest_joints(offsets)[:, 1].min())
 
 
 def capture_to_clip(path: str | Path) -> MotionClip:
