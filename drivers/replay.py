@@ -1,0 +1,166 @@
+"""Replay a session recording as a live device ("replay:FILE").
+
+Samples come out in file order with their recorded device times; host times are re-based to when the
+replay started. Pacing follows the recorded host-time gaps divided by `speed`; `speed=0` (or "fast")
+delivers one arrival (all samples that shared a host time) per read without sleeping, on a virtual
+clock that keeps the recorded gaps, so replaying a file twice gives identical input to the pipeline.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from prosip.drivers.base import Device, EndOfStream
+from prosip.errors import ProsipError
+from prosip.recording import TornTail, iter_records
+from prosip.types import Sample
+
+
+def parse_speed(speed: float | str) -> float:
+    """1.0 real time, 2 twice as fast, 0 / "fast" / "max" as fast as possible."""
+    if isinstance(speed, str):
+        text = speed.strip().lower()
+        if text in ("fast", "max", "0"):
+            return 0.0
+        try:
+            speed = float(text.rstrip("x"))
+        except ValueError:
+            raise ProsipError(f"replay speed {speed!r}: expected a number or 'fast'") from None
+    if speed < 0 or speed != speed:
+        raise ProsipError(f"replay speed {speed}: must be >= 0 (0 = as fast as possible)")
+    return float(speed)
+
+
+class ReplayDevice(Device):
+    """Yields the Samples of a recording; raises EndOfStream at the end unless `loop`."""
+
+    def __init__(self, path: str | Path, speed: float | str = 1.0, loop: bool = False) -> None:
+        self.path = Path(path)
+        self.speed = parse_speed(speed)
+        self.loop = loop
+        self.name = f"replay:{self.path}"
+        self.metadata: dict[str, Any] = {}
+        self.calibration: dict[str, Any] | None = None  # the last calibration seen in the stream so far
+        self.events: list[dict[str, Any]] = []
+        self.torn: TornTail | None = None
+        self.samples_delivered = 0
+        self.passes = 0
+        self._records: Iterator[tuple[str, Any]] | None = None
+        self._pending: Sample | None = None
+        self._first_host: float | None = None
+        self._t0 = 0.0
+        self._offset = 0.0  # added to re-based host times for each further pass of a looped replay
+        self._last_rebased = 0.0
+
+    def open(self) -> None:
+        self._start_pass()
+        self._t0 = time.monotonic()
+        self._offset = 0.0
+        self.passes = 1
+
+    def _start_pass(self) -> None:
+        self._records = iter_records(self.path)
+        kind, meta = next(self._records)
+        assert kind == "metadata"
+        self.metadata = meta
+        self._pending = None
+        self._first_host = None
+
+    def _next_sample(self) -> Sample | None:
+        """The next Sample of the file (None at its end), collecting calibrations and events on the way."""
+        if self._pending is not None:
+            sample, self._pending = self._pending, None
+            return sample
+        for kind, item in self._records:
+            if kind == "sample":
+                return item
+            if kind == "calibration":
+                self.calibration = item
+            elif kind == "event":
+                self.events.append(item)
+            elif kind == "torn_tail":
+                self.torn = item
+        return None
+
+    def _rebased(self, sample: Sample) -> float:
+        if self._first_host is None:
+            self._first_host = sample.host_time
+        return self._offset + (sample.host_time - self._first_host)
+
+    def _emit(self, sample: Sample, elapsed: float) -> Sample:
+        """Virtual elapsed recording time -> host time on this machine's clock."""
+        scale = 1.0 / self.speed if self.speed > 0 else 1.0
+        self._last_rebased = elapsed
+        self.samples_delivered += 1
+        return Sample(
+            sensor_id=sample.sensor_id, site=sample.site, device_time=sample.device_time,
+            host_time=self._t0 + elapsed * scale, quat=sample.quat, acc=sample.acc,
+            acc_frame=sample.acc_frame, acc_includes_gravity=sample.acc_includes_gravity, gyro=sample.gyro,
+        )  # fmt: skip
+
+    def _peek(self) -> Sample | None:
+        sample = self._next_sample()
+        if sample is None and self.loop and self.samples_delivered:
+            # next pass continues one nominal frame after the last sample, keeping host time increasing
+            self._offset = self._last_rebased + 1.0 / 60.0
+            self._start_pass()
+            self.passes += 1
+            sample = self._next_sample()
+        return sample
+
+    def read(self, timeout: float) -> list[Sample]:
+        if self._records is None:
+            self.open()
+        first = self._peek()
+        if first is None:
+            raise EndOfStream(f"{self.name}: end of recording after {self.samples_delivered} samples")
+        elapsed = self._rebased(first)
+        if self.speed > 0:
+            wait = self._t0 + elapsed / self.speed - time.monotonic()
+            if wait > timeout:
+                self._pending = first
+                time.sleep(max(timeout, 0.0))
+                return []
+            if wait > 0:
+                time.sleep(wait)
+        out = [self._emit(first, elapsed)]
+        # everything that arrived at the same recorded instant, plus (in real time) whatever is now due
+        while True:
+            nxt = self._next_sample()
+            if nxt is None:
+                break
+            when = self._rebased(nxt)
+            due = when <= elapsed if self.speed == 0 else self._t0 + when / self.speed <= time.monotonic()
+            if not due:
+                self._pending = nxt
+                break
+            out.append(self._emit(nxt, when))
+        return out
+
+    def close(self) -> None:
+        if self._records is not None:
+            self._records.close()
+        self._records = None
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "samples": self.samples_delivered, "passes": self.passes,
+            "speed": self.speed or "fast", "torn_tail": self.torn is not None,
+        }  # fmt: skip
+
+
+def open_replay(
+    path: str, speed: float | str = 1.0, loop: bool = False, fast: bool = False, **_ignored: Any
+) -> ReplayDevice:
+    """Factory for "replay:FILE" (`fast=True` means speed 0). Options meant for other devices are ignored.
+
+    Fails early with InputFileError when the file is not a readable recording.
+    """
+    device = ReplayDevice(path, speed=0.0 if fast else speed, loop=loop)
+    records = iter_records(device.path)
+    next(records)  # validate the header now, not at the first read
+    records.close()
+    return device
