@@ -1,0 +1,100 @@
+"""Mirroring and speed/frame-rate resampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from prosip.motion.augment import change_speed, mirror, resample
+from prosip.motion.body import BodyModel, builtin_body
+from prosip.motion.imu import synthesize
+from prosip.rotations import axis_angle_to_matrix, rot_y, rot_z
+from prosip.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
+from prosip.types import MotionClip
+
+P = MIRROR_REFLECTION
+
+
+def _clip(n=60, seed=0) -> MotionClip:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 60.0
+    aa = 0.6 * np.sin(t[:, None, None] * rng.uniform(1, 4, (1, 24, 3)) + rng.uniform(0, 6, (1, 24, 3)))
+    return MotionClip(name="c", local_rot=axis_angle_to_matrix(aa),
+                      trans=np.stack([np.sin(t), 0.9 + 0.1 * t, t], -1), subject="s", source="test")
+
+
+def _symmetric_body() -> BodyModel:
+    """The built-in skeleton made exactly left/right symmetric (mirroring then commutes with FK)."""
+    body = builtin_body()
+    off = body.bone_offsets
+    sym = 0.5 * (off + off[list(MIRROR_JOINTS)] @ P)
+    rest = np.zeros_like(off)
+    for j in range(1, 24):
+        rest[j] = rest[body.parents[j]] + sym[j]
+    sensor = 0.5 * (body.sensor_offsets + body.sensor_offsets[list(MIRROR_SENSORS)] @ P)
+    return BodyModel(name="sym", parents=body.parents, rest_joints=rest, sensor_offsets=sensor)
+
+
+def test_mirror_twice_is_identity():
+    clip = _clip()
+    twice = mirror(mirror(clip))
+    np.testing.assert_allclose(twice.local_rot, clip.local_rot, atol=1e-15)
+    np.testing.assert_allclose(twice.trans, clip.trans)
+    assert twice.name == clip.name and not twice.meta["mirrored"] and mirror(clip).meta["mirrored"]
+    seq = synthesize(clip, builtin_body())
+    back = mirror(mirror(seq))
+    for field in ("ori", "acc", "pose", "trans"):
+        np.testing.assert_allclose(getattr(back, field), getattr(seq, field), atol=1e-15)
+
+
+def test_mirror_swaps_sides_and_commutes_with_synthesis():
+    body = _symmetric_body()
+    clip = _clip()
+    clip.local_rot[:, 16] = rot_z(np.full(len(clip), 1.2))  # raise the left arm
+    mirrored = mirror(clip)
+    _, joints = body.forward(clip.local_rot, clip.trans)
+    _, mjoints = body.forward(mirrored.local_rot, mirrored.trans)
+    np.testing.assert_allclose(mjoints, joints[:, list(MIRROR_JOINTS)] @ P, atol=1e-12)
+    # the left wrist went up in the original; the right wrist goes up in the mirror
+    assert joints[0, 20, 1] - joints[0, 16, 1] > 0.2
+    assert mjoints[0, 21, 1] - mjoints[0, 17, 1] > 0.2
+    a = mirror(synthesize(clip, body))
+    b = synthesize(mirrored, body)
+    np.testing.assert_allclose(b.ori, a.ori, atol=1e-12)
+    np.testing.assert_allclose(b.acc, a.acc, atol=1e-8)
+    np.testing.assert_allclose(b.ori[:, 1], P @ synthesize(clip, body).ori[:, 0] @ P, atol=1e-12)
+    assert np.allclose(np.linalg.det(b.ori), 1.0)
+    with pytest.raises(TypeError):
+        mirror("clip")
+
+
+def test_resample_120_to_60_picks_frames_and_other_rates_slerp():
+    clip = _clip(n=121)
+    clip.fps = 120.0
+    half = resample(clip, 60)
+    assert half.fps == 60 and len(half) == 61
+    np.testing.assert_array_equal(half.local_rot, clip.local_rot[::2])
+    # constant spin about y at 100 Hz -> 60 Hz: slerp keeps the angle linear in time
+    n = 101
+    spin = MotionClip(name="s", local_rot=np.broadcast_to(np.eye(3), (n, 24, 3, 3)).copy(), trans=np.zeros((n, 3)),
+                      fps=100.0)
+    spin.local_rot[:, 0] = rot_y(np.linspace(0, 2.0, n))
+    out = resample(spin, 60)
+    assert len(out) == 61
+    np.testing.assert_allclose(out.local_rot[:, 0], rot_y(2.0 * np.arange(61) / 60), atol=1e-9)
+
+
+def test_change_speed():
+    n = 61
+    clip = MotionClip(name="s", local_rot=np.broadcast_to(np.eye(3), (n, 24, 3, 3)).copy(),
+                      trans=np.stack([np.arange(n) * 0.01, np.zeros(n), np.zeros(n)], -1))
+    clip.local_rot[:, 5] = rot_y(np.linspace(0, 1.2, n))
+    fast = change_speed(clip, 2.0)
+    assert len(fast) == 31 and fast.fps == clip.fps and fast.meta["speed"] == 2.0
+    np.testing.assert_allclose(fast.local_rot, clip.local_rot[::2], atol=1e-12)
+    slow = change_speed(clip, 0.5)
+    assert len(slow) == 121
+    np.testing.assert_allclose(slow.local_rot[1, 5], rot_y(0.01), atol=1e-9)  # slerp midpoint
+    np.testing.assert_allclose(slow.trans[1], [0.005, 0, 0])
+    with pytest.raises(ValueError):
+        change_speed(clip, 0)
