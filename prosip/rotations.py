@@ -200,3 +200,25 @@ def euler_to_matrix(angles: np.ndarray, order: str) -> np.ndarray:
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
     """Uniformly distributed random rotation matrices (n, 3, 3)."""
     return quat_to_matrix(quat_normalize(rng.normal(size=(n, 4))))
+
+
+def matrix_to_euler(r: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of `euler_to_matrix` for Tait-Bryan orders (three distinct axes, e.g. "ZYX", "ZXY").
+
+    Returns intrinsic angles (radians) with the middle angle in [-π/2, π/2]; at gimbal lock (middle
+    angle ±π/2) the last angle is set to zero and the first absorbs the rest, so
+    euler_to_matrix(matrix_to_euler(r, o), o) == r always holds.
+    """
+    axes = ["xyz".index(a) for a in order.lower()]
+    if len(axes) != 3 or len(set(axes)) != 3:
+        raise ValueError(f"Euler order {order!r} must name three distinct axes (Tait-Bryan)")
+    i, j, k = axes
+    sign = 1.0 if (j - i) % 3 == 1 else -1.0  # even permutation of x, y, z
+    r = np.asarray(r, dtype=np.float64)
+    cos_middle = np.hypot(r[..., i, i], r[..., i, j])
+    middle = np.arctan2(sign * r[..., i, k], cos_middle)  # better conditioned than arcsin near ±π/2
+    locked = cos_middle < 1e-9
+    first = np.where(locked, np.arctan2(sign * r[..., k, j], r[..., j, j]),
+                     np.arctan2(-sign * r[..., j, k], r[..., k, k]))
+    last = np.where(locked, 0.0, np.arctan2(-sign * r[..., i, j], r[..., i, i]))
+    return np.stack([first, middle, last], axis=-1)
