@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from prosip.evaluation import metrics
 
+from prosip.evaluation import metrics
 from prosip.features import local_to_global
 from prosip.rotations import random_rotations, rot_x, rot_z
 from prosip.skeleton import NUM_JOINTS, PARENTS

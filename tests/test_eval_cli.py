@@ -1,0 +1,85 @@
+"""prosip-eval end to end: a tiny exported model on a tiny generated cache -> table, JSON and figures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from prosip.evaluation.cli import main
+from prosip.motion.cache import save_cache
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    from prosip.models.data import generate_sequences
+
+    sequences = generate_sequences(num_sequences=5, frames=90, seed=7, subjects=3)
+    # subjects s0, s1 -> test; s2 -> train
+    path = tmp_path_factory.mktemp("cache") / "tiny.npz"
+    save_cache(path, sequences, {"s0": "test", "s1": "test", "s2": "train"})
+    return path
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_table_json_and_figures(tiny_model_path, tiny_cache, tmp_path, capsys):
+    out = tmp_path / "eval"
+    code, stdout, _ = _run(capsys, tiny_model_path, tiny_model_path, "--label", "learned", "--label", "fixed",
+                           "--cache", tiny_cache, "--out", out, "--quiet", "--render-frames", "3")
+    assert code == 0
+    assert "**Pooled**" in stdout and "**Per subject**" in stdout and "| learned | s0 |" in stdout
+    assert "VPE skipped" in stdout
+    assert (out / "results.md").read_text() == stdout
+    data = json.loads((out / "results.json").read_text())
+    first = data["models"][0]
+    assert first["protocol"] == "online" and first["split"] == "test"
+    assert first["pooled"]["sequences"] == 4 and first["pooled"]["frames"] == 4 * 90
+    assert set(first["per_subject"]) == {"s0", "s1"}
+    assert "vpe" not in first["pooled"] and first["vpe"].startswith("skipped")
+    assert first["pooled"]["jae"]["mean"] > 0 and first["units"]["jitter"] == "10² m/s³"
+    # the same file under two labels: identical numbers
+    assert data["models"][1]["pooled"]["jae"] == first["pooled"]["jae"]
+    for name in ("error_histogram", "per_joint_error", "error_over_time", "skeletons"):
+        assert (out / f"{name}.png").stat().st_size > 5000, name
+
+
+def test_checkpoint_offline_and_prior_samples(tiny_cache, tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.export import TINY_MODEL_CONFIG
+    from prosip.models.network import ModelConfig, ProSIP
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, ProSIP(ModelConfig(**TINY_MODEL_CONFIG)))
+    out = tmp_path / "eval"
+    code, stdout, _ = _run(capsys, ckpt, "--cache", tiny_cache, "--offline", "--out", out, "--quiet",
+                           "--prior-samples", "3", "--split", "train")
+    assert code == 0
+    assert "offline protocol" in stdout
+    assert json.loads((out / "results.json").read_text())["models"][0]["pooled"]["sequences"] == 1
+    assert (out / "prior_samples.png").stat().st_size > 5000
+
+
+@pytest.mark.parametrize("case", ["no-cache", "not-onnx", "bad-split", "offline-deploy", "labels", "sequence"])
+def test_bad_inputs_give_one_line_errors(case, tiny_model_path, tiny_cache, tmp_path, capsys):
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    argv = {
+        "no-cache": [tiny_model_path, "--cache", tmp_path / "missing.npz"],
+        "not-onnx": [junk, "--cache", tiny_cache],
+        "bad-split": [tiny_model_path, "--cache", tiny_cache, "--split", "nope"],
+        "offline-deploy": [tiny_model_path, "--cache", tiny_cache, "--offline"],
+        "labels": [tiny_model_path, "--cache", tiny_cache, "--label", "a", "--label", "b"],
+        "sequence": [tiny_model_path, "--cache", tiny_cache, "--sequence", "absent"],
+    }[case]
+    code, _, err = _run(capsys, *argv, "--quiet")
+    assert code != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("prosip-eval: error:"), err
+    assert "Traceback" not in err
