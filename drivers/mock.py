@@ -40,6 +40,9 @@ from prosip.types import AccFrame, MotionClip, Sample
 
 #: Bundled motion (SMPL-24 local rotations as quaternions), see prosip/assets/README.md.
 BUNDLED_CLIP = "mock_clip.npz"
+#: The CMU trial it is converted from (subject 03, "walk on uneven terrain") and how much of it.
+BUNDLED_TRIAL = "03/03_03.amc"
+BUNDLED_SECONDS = 16.0
 
 #: z-up ENU world (x east, y north, z up) expressed in M (y up): east -> +x, north -> -z, up -> +y.
 _ENU_IN_M = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -159,26 +162,73 @@ def save_clip_npz(clip: MotionClip, path: str | Path) -> None:
     )
 
 
-def with_tpose_intro(clip: MotionClip, tpose_seconds: float, blend_seconds: float = 1.0) -> MotionClip:
-    """Prepend a still T-pose (all local rotations I, root facing +z) that blends into the clip.
+def build_bundled_clip(cmu_dir: str | Path, out: str | Path) -> MotionClip:
+    """Regenerate prosip/assets/mock_clip.npz from the shared CMU data (B1's importer, 60 Hz SMPL-24)."""
+    from prosip.motion.load import load_motion
 
-    The root heading of the clip is kept as is (the T-pose faces +z), and the pelvis is held at the
-    clip's first position so the intro adds no translation.
+    clip = load_motion(Path(cmu_dir) / BUNDLED_TRIAL)
+    n = round(BUNDLED_SECONDS * clip.fps)
+    clip = MotionClip(
+        name=f"cmu_{Path(BUNDLED_TRIAL).stem}", local_rot=clip.local_rot[:n], trans=clip.trans[:n], fps=clip.fps,
+        subject=clip.subject, source=f"cmu:{BUNDLED_TRIAL}",
+    )  # fmt: skip
+    save_clip_npz(clip, out)
+    return clip
+
+
+def _hermite(p0: np.ndarray, v0: np.ndarray, p1: np.ndarray, v1: np.ndarray, n: int, fps: float) -> np.ndarray:
+    """n positions strictly between p0 (velocity v0) and p1 (velocity v1), one frame apart (cubic Hermite)."""
+    duration = (n + 1) / fps
+    u = (np.arange(1, n + 1) / (n + 1))[:, None]
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    return h00 * p0 + h10 * duration * v0 + h01 * p1 + h11 * duration * v1
+
+
+def loopable_stream_clip(
+    clip: MotionClip, tpose_seconds: float, blend_seconds: float = 1.0, loop_seconds: float = 0.5
+) -> tuple[MotionClip, int, int, int]:
+    """The clip as the mock streams it: still T-pose, blend into the motion, the motion, a blend back.
+
+    * T-pose: every local rotation I (root facing +z), pelvis at the clip's first position.
+    * Blend-in: frame j mixes the T-pose with clip frame j (slerp and lerp with smoothstep weights), so
+      the body speeds up smoothly instead of jumping to the clip's walking speed.
+    * Blend-back: from the last frame to the loop-start frame; the pelvis keeps moving (IMUs cannot see
+      absolute position, so each further pass is the same motion shifted).
+    * A few frames of the next pass pad the end so accelerations at the seam are right.
+
+    Returns (clip, tpose_frames, loop_start, frames_per_pass); rows >= frames_per_pass are padding.
     """
     fps = clip.fps
-    n_still, n_blend = round(tpose_seconds * fps), round(blend_seconds * fps)
-    first = matrix_to_quat(clip.local_rot[0])  # (24, 4)
-    ident = np.zeros_like(first)
+    n_still, n_blend, n_back = round(tpose_seconds * fps), round(blend_seconds * fps), round(loop_seconds * fps)
+    pad = 8
+    if len(clip) < n_blend + pad + 2:
+        raise InputFileError(clip.name, f"clip too short for the mock ({len(clip)} frames)")
+    quat = matrix_to_quat(clip.local_rot)  # (N, 24, 4)
+    trans = np.asarray(clip.trans, dtype=np.float64)
+    ident = np.zeros_like(quat[0])
     ident[:, 0] = 1.0
-    weights = _smoothstep((np.arange(n_blend) + 1) / (n_blend + 1))
-    blend = slerp(ident[None], first[None], weights[:, None]) if n_blend else np.zeros((0, 24, 4))
-    intro = np.concatenate([np.broadcast_to(ident, (n_still, 24, 4)), blend])
-    local = np.concatenate([quat_to_matrix(intro), clip.local_rot])
-    trans = np.concatenate([np.broadcast_to(clip.trans[0], (len(intro), 3)), clip.trans])
-    return MotionClip(
-        name=f"{clip.name}+tpose", local_rot=local, trans=trans, fps=fps, subject=clip.subject,
-        source=clip.source, betas=clip.betas, meta={**clip.meta, "intro_frames": len(intro)},
+    w = _smoothstep((np.arange(n_blend) + 1) / (n_blend + 1))
+    blend_q = slerp(ident[None], quat[:n_blend], w[:, None])
+    blend_t = trans[0] + w[:, None] * (trans[:n_blend] - trans[0])
+    body_q, body_t = quat[n_blend:], trans[n_blend:]
+    # blend back to the loop-start frame (clip frame n_blend), continuing the pelvis path
+    v_end = (trans[-1] - trans[-2]) * fps
+    v_start = (trans[n_blend + 1] - trans[n_blend]) * fps
+    target = trans[-1] + 0.5 * (v_end + v_start) * (n_back + 1) / fps
+    target[1] = trans[n_blend, 1]
+    shift = target - trans[n_blend]
+    wb = _smoothstep((np.arange(n_back) + 1) / (n_back + 1))
+    back_q = slerp(np.broadcast_to(quat[-1], (n_back, 24, 4)), quat[n_blend][None], wb[:, None])
+    back_t = _hermite(trans[-1], v_end, target, v_start, n_back, fps)
+    pad_q, pad_t = quat[n_blend : n_blend + pad], trans[n_blend : n_blend + pad] + shift
+    all_q = np.concatenate([np.broadcast_to(ident, (n_still, 24, 4)), blend_q, body_q, back_q, pad_q])
+    all_t = np.concatenate([np.broadcast_to(trans[0], (n_still, 3)), blend_t, body_t, back_t, pad_t])
+    stream = MotionClip(
+        name=f"{clip.name}+tpose+loop", local_rot=quat_to_matrix(all_q), trans=all_t, fps=fps,
+        subject=clip.subject, source=clip.source, betas=clip.betas, meta=dict(clip.meta),
     )  # fmt: skip
+    return stream, n_still, n_still + n_blend, len(all_q) - pad
 
 
 def _synthesize(clip: MotionClip) -> tuple[np.ndarray, np.ndarray]:
@@ -192,13 +242,12 @@ def _synthesize(clip: MotionClip) -> tuple[np.ndarray, np.ndarray]:
 
 def clip_truth(clip: MotionClip, tpose_seconds: float, blend_seconds: float = 1.0):
     """Truth from a motion clip: (ori, acc, tpose_frames, loop_start) as `analytic_truth`."""
-    full = with_tpose_intro(clip, tpose_seconds, blend_seconds)
-    ori, acc = _synthesize(full)
-    tpose = round(tpose_seconds * clip.fps)
-    # Synthesis leaves the still frames with a tiny finite-difference acceleration at the edge; the
-    # T-pose must be exactly still, so zero it (orientations there are exactly I already).
+    stream, tpose, loop_start, n = loopable_stream_clip(clip, tpose_seconds, blend_seconds)
+    ori, acc = _synthesize(stream)
+    # The finite-difference smoothing reaches a few frames into the still T-pose; it must be exactly
+    # still (orientations there are exactly I already).
     acc[:tpose] = 0.0
-    return ori, acc, tpose, full.meta["intro_frames"]
+    return ori[:n], acc[:n], tpose, loop_start
 
 
 class MockDevice(Device):
@@ -344,3 +393,10 @@ class MockDevice(Device):
 def open_mock(address: str = "", **options: Any) -> MockDevice:
     """Factory for the "mock" / "mock:CLIP" device specs; options go to MockDevice."""
     return MockDevice(clip=address or None, **options)
+
+
+if __name__ == "__main__":  # python -m prosip.drivers.mock CMU_DIR OUT.npz: rebuild the bundled clip
+    import sys
+
+    built = build_bundled_clip(sys.argv[1], sys.argv[2])
+    print(f"{sys.argv[2]}: {built.name}, {len(built)} frames at {built.fps:g} Hz from {built.source}")

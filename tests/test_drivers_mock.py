@@ -98,3 +98,28 @@ def test_real_time_pacing_and_device_spec() -> None:
     times = [s.host_time for s in samples[::6]]
     assert np.allclose(np.diff(times), 1 / 60)
     assert max(times) <= time.monotonic()
+
+
+def test_default_clip_is_the_bundled_cmu_trial_and_loops_smoothly() -> None:
+    dev = MockDevice(seed=0, fast=True)
+    tr = dev.truth
+    assert tr.source == "clip:cmu_03_03" and tr.clip is not None and len(tr.clip) == 960
+    rows = [tr.row(k) for k in range(2 * len(tr.ori))]  # two passes, across the loop seam
+    ori, acc = tr.ori[rows], tr.acc[rows]
+    step = np.degrees(geodesic_angle(ori[1:], ori[:-1]))
+    assert step.max() < 15.0  # no orientation jump between consecutive frames (60 Hz)
+    assert np.abs(np.diff(acc, axis=0)).max() < 25.0  # no acceleration spikes at blend or seam
+    assert np.abs(acc).max() < 60.0
+
+
+def test_analytic_fallback_and_explicit_clip(tmp_path) -> None:
+    from prosip.drivers.mock import load_bundled_clip, save_clip_npz
+
+    analytic = MockDevice(seed=0, fast=True, analytic=True)
+    assert analytic.truth.source == "analytic" and analytic.truth.tpose_frames == 180
+    clip = load_bundled_clip()
+    short = type(clip)(name="short", local_rot=clip.local_rot[:300], trans=clip.trans[:300], fps=60.0)
+    path = tmp_path / "short.npz"
+    save_clip_npz(short, path)
+    dev = open_device(f"mock:{path}", fast=True)
+    assert dev.truth.source == "clip:short" and len(dev.truth.ori) < len(analytic.truth.ori) + 300
