@@ -1,0 +1,258 @@
+"""prosip-export-motion: a captured pose stream or a recorded session -> BVH and AMASS-style .npz.
+
+Inputs
+  * a pose-stream capture (``*.posestream``, written by ``prosip-export-motion --capture``): the
+    poses the daemon published, gaps filled by slerp on the 60 Hz ``seq`` grid;
+  * a recorded session (prosip.recording, raw sensor samples): run through the same pipeline as the
+    live daemon, offline, with ``--model`` (and the recording's own calibration).
+
+Outputs (by the suffix of each ``-o``)
+  * ``.bvh``: the SMPL-24 skeleton (joint names as prosip.skeleton.JOINT_NAMES), 60 fps, root with
+    6 channels, every joint with 3 rotation channels (``--order``, default ZYX), angles in degrees.
+    Rest offsets are the daemon's own skeleton, recovered from the stream's joint positions (the
+    built-in body for recordings). All bone frames are aligned with the world in the rest pose
+    (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local rotation.
+  * ``.npz``: AMASS-style ``poses`` (N, 72: SMPL, not SMPL-H's 156), ``trans`` (N, 3),
+    ``betas`` (10,), ``mocap_framerate``, ``gender``; like AMASS, in a z-up world
+    (root rotation and translation multiplied by Aᵀ, A = [[1,0,0],[0,0,1],[0,−1,0]]), so AMASS
+    loaders, prosip.motion.amass included, read it back unchanged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from prosip.clients.posestream import (
+    CAPTURE_SUFFIX,
+    DEFAULT_ENDPOINT,
+    capture,
+    capture_to_clip,
+    is_capture_file,
+    skeleton_from_joints,
+    standing_pelvis_height,
+)
+from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.rotations import matrix_to_axis_angle, matrix_to_euler
+from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS, PARENTS
+from prosip.types import MotionClip
+
+log = logging.getLogger("prosip-export-motion")
+
+UNITS = {"m": 1.0, "cm": 100.0}
+BVH_ORDERS = ("ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX")
+#: AMASS's z-up world -> prosip's y-up frame M (prosip.motion.amass uses the same matrix).
+AMASS_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+#: End Sites of the leaf joints, as a fraction of the joint's own bone continued (head: straight up).
+_END_SITE_FRACTION = 0.5
+_HEAD_END = np.array([0.0, 0.18, 0.0])
+
+
+def builtin_offsets() -> np.ndarray:
+    """Rest offsets (24, 3) of prosip's built-in body (prosip.motion.body), pelvis row zero."""
+    from prosip.motion.body import builtin_body
+
+    return builtin_body().bone_offsets
+
+
+def clip_offsets(clip: MotionClip) -> np.ndarray:
+    """The skeleton to export with: the daemon's own (from the stream's joints) or the built-in body."""
+    joints = clip.meta.get("joints")
+    if joints is not None and not np.isnan(joints).all():
+        return skeleton_from_joints(clip.local_rot, joints)
+    return builtin_offsets()
+
+
+def pelvis_path(clip: MotionClip, offsets: np.ndarray) -> np.ndarray:
+    """Pelvis positions (N, 3) in M: the daemon's translation, else standing still at pelvis height."""
+    if clip.meta.get("has_trans", True) and np.any(clip.trans):
+        return np.asarray(clip.trans, dtype=np.float64)
+    path = np.zeros((len(clip), 3))
+    path[:, 1] = standing_pelvis_height(offsets)
+    return path + clip.trans
+
+
+# --- BVH -----------------------------------------------------------------------------------------
+
+
+def _children(joint: int) -> list[int]:
+    return [j for j in range(NUM_JOINTS) if PARENTS[j] == joint]
+
+
+def bvh_joint_order() -> list[int]:
+    """SMPL joints in the depth-first order a BVH hierarchy (and each MOTION line) lists them."""
+    order: list[int] = []
+
+    def visit(j: int) -> None:
+        order.append(j)
+        for c in _children(j):
+            visit(c)
+
+    visit(0)
+    return order
+
+
+def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: str = "m",
+              order: str = "ZYX") -> None:
+    """Write `clip` as a BVH of the SMPL-24 skeleton with the given rest offsets (metres, M)."""
+    if units not in UNITS:
+        raise ProsipError(f"unknown BVH units {units!r} (expected {', '.join(UNITS)})")
+    if order.upper() not in BVH_ORDERS:
+        raise ProsipError(f"BVH channel order {order!r} must be one of {', '.join(BVH_ORDERS)}")
+    order = order.upper()
+    scale = UNITS[units]
+    rot_channels = " ".join(f"{axis}rotation" for axis in order)
+    lines = ["HIERARCHY"]
+
+    def fmt(v: np.ndarray) -> str:
+        return " ".join(f"{x:.6f}" for x in v)
+
+    def emit(j: int, depth: int) -> None:
+        pad = "\t" * depth
+        if j == 0:
+            lines.append(f"ROOT {JOINT_NAMES[0]}")
+            lines.append("{")
+            lines.append(f"\tOFFSET {fmt(np.zeros(3))}")
+            lines.append(f"\tCHANNELS 6 Xposition Yposition Zposition {rot_channels}")
+        else:
+            lines.append(f"{pad}JOINT {JOINT_NAMES[j]}")
+            lines.append(f"{pad}{{")
+            lines.append(f"{pad}\tOFFSET {fmt(offsets[j] * scale)}")
+            lines.append(f"{pad}\tCHANNELS 3 {rot_channels}")
+        kids = _children(j)
+        for c in kids:
+            emit(c, depth + 1)
+        if not kids:
+            end = _HEAD_END if JOINT_NAMES[j] == "head" else offsets[j] * _END_SITE_FRACTION
+            lines.append(f"{pad}\tEnd Site")
+            lines.append(f"{pad}\t{{")
+            lines.append(f"{pad}\t\tOFFSET {fmt(end * scale)}")
+            lines.append(f"{pad}\t}}")
+        lines.append(f"{pad}}}")
+
+    emit(0, 0)
+    joint_order = bvh_joint_order()
+    euler = np.degrees(matrix_to_euler(clip.local_rot[:, joint_order], order))  # (N, 24, 3)
+    root = pelvis_path(clip, offsets) * scale
+    lines += ["MOTION", f"Frames: {len(clip)}", f"Frame Time: {1.0 / clip.fps:.9f}"]
+    for i in range(len(clip)):
+        lines.append(fmt(root[i]) + " " + fmt(euler[i].ravel()))
+    _write_text(path, "\n".join(lines) + "\n")
+
+
+# --- AMASS-style npz -------------------------------------------------------------------------------
+
+
+def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gender: str = "neutral") -> None:
+    """Write `clip` as an AMASS-style .npz (SMPL 72 poses, z-up world like AMASS)."""
+    local = np.array(clip.local_rot, dtype=np.float64, copy=True)
+    local[:, 0] = AMASS_TO_Y_UP.T @ local[:, 0]
+    poses = matrix_to_axis_angle(local).reshape(len(clip), NUM_JOINTS * 3)
+    trans = pelvis_path(clip, offsets) @ AMASS_TO_Y_UP  # row-vector form of Aᵀ·t
+    betas = np.zeros(10) if clip.betas is None else np.asarray(clip.betas, dtype=np.float64)[:10]
+    try:
+        with Path(path).open("wb") as fh:
+            np.savez(fh, poses=poses, trans=trans, betas=betas, mocap_framerate=np.float64(clip.fps),
+                     gender=np.str_(gender), surface_model_type=np.str_("smpl"))
+    except OSError as exc:
+        raise InputFileError(path, f"cannot write: {exc.strerror}") from None
+
+
+def _write_text(path: str | Path, text: str) -> None:
+    try:
+        Path(path).write_text(text)
+    except OSError as exc:
+        raise InputFileError(path, f"cannot write: {exc.strerror}") from None
+
+
+# --- inputs ----------------------------------------------------------------------------------------
+
+
+def load_input(path: Path, model: Path | None = None, calibration: Path | None = None) -> MotionClip:
+    """A capture or a recording as a MotionClip on the 60 Hz grid."""
+    if not path.is_file():
+        raise InputFileError(path, "no such file")
+    if is_capture_file(path):
+        return capture_to_clip(path)
+    return recording_to_clip(path, model, calibration)
+
+
+def recording_to_clip(path: Path, model: Path | None, calibration: Path | None) -> MotionClip:
+    """Run a raw recording through the daemon's pipeline offline (prosip.daemon.offline.pose_recording)."""
+    try:
+        from prosip.daemon.offline import pose_recording
+    except ImportError:
+        raise ProsipError(f"{path}: not a pose-stream capture, and this prosip has no offline pipeline for "
+                          "recordings; replay it with `prosip-replay` and capture with --capture") from None
+    if model is None:
+        raise ProsipError(f"{path}: a recording needs --model MODEL.onnx to estimate poses")
+    return pose_recording(path, model, calibration=calibration)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prosip-export-motion", description=__doc__.splitlines()[0])
+    parser.add_argument("input", type=Path, nargs="?",
+                        help="a pose-stream capture (.posestream) or a recorded session")
+    parser.add_argument("-o", "--output", type=Path, action="append", default=[],
+                        help="output file, .bvh or .npz (repeat for both)")
+    parser.add_argument("--model", type=Path, help="ONNX model for recordings")
+    parser.add_argument("--calibration", type=Path, help="calibration for recordings (default: the recording's)")
+    parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
+    parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
+    parser.add_argument("--gender", default="neutral", help="gender field of the .npz")
+    grab = parser.add_argument_group("capturing the live stream")
+    grab.add_argument("--capture", type=Path, metavar="FILE",
+                      help=f"subscribe to the daemon and write its pose stream to FILE ({CAPTURE_SUFFIX})")
+    grab.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream")
+    grab.add_argument("--frames", type=int, help="stop the capture after this many poses")
+    grab.add_argument("--duration", type=float, help="stop the capture after this many seconds")
+    grab.add_argument("--idle-timeout", type=float, default=5.0, help="stop after this many silent seconds")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+@cli_entry("prosip-export-motion")
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
+    if args.capture is not None:
+        if args.input is not None:
+            raise ProsipError("give either --capture FILE or an INPUT to export, not both")
+        count = capture(args.endpoint, args.capture, frames=args.frames, duration_s=args.duration,
+                        idle_timeout_s=args.idle_timeout)
+        if count == 0:
+            raise ProsipError(f"no pose arrived from {args.endpoint} within {args.idle_timeout:g} s "
+                              "(is prosipd running?)")
+        print(f"captured {count} poses to {args.capture}")
+        if not args.output:
+            return 0
+        args.input = args.capture
+    if args.input is None:
+        raise ProsipError("nothing to export: give INPUT (or --capture FILE)")
+    if not args.output:
+        raise ProsipError("give at least one output with -o FILE.bvh or -o FILE.npz")
+    for out in args.output:
+        if out.suffix.lower() not in (".bvh", ".npz"):
+            raise ProsipError(f"{out}: unknown output type {out.suffix or '(none)'!r} (expected .bvh or .npz)")
+    clip = load_input(args.input, args.model, args.calibration)
+    if abs(clip.fps - FPS) > 1e-6:
+        raise ProsipError(f"{args.input}: {clip.fps:g} fps, the exporter expects prosip's {FPS} fps")
+    offsets = clip_offsets(clip)
+    for out in args.output:
+        if out.suffix.lower() == ".bvh":
+            write_bvh(clip, out, offsets, units=args.units, order=args.order)
+        else:
+            write_amass_npz(clip, out, offsets, gender=args.gender)
+        print(f"wrote {out} ({len(clip)} frames, {clip.fps:g} fps)")
+    filled = clip.meta.get("filled", 0)
+    if filled:
+        log.info("%d dropped frames were filled by interpolation", filled)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,122 @@
+"""prosip-export-motion: capture -> BVH / AMASS-style npz, read back by prosip.motion's own readers."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from clients_support import REST_OFFSETS, FakeDaemon, pose_message, wave_pose
+
+from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, write_bvh
+from prosip.clients.posestream import CaptureWriter, capture_to_clip, decode_pose, poses_to_clip
+from prosip.motion.amass import load_amass
+from prosip.motion.bvh import read_bvh
+from prosip.rotations import euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
+from prosip.skeleton import JOINT_NAMES
+
+
+def write_capture(path, frames: int = 120, start_seq: int = 0, skip=()) -> None:
+    with CaptureWriter(path, "test") as writer:
+        for seq in range(start_seq, start_seq + frames):
+            if seq in skip:
+                continue
+            writer.write("pose", pose_message(seq, seq / 60, wave_pose(seq / 60)))
+
+
+@pytest.mark.parametrize("order", ["ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX"])
+def test_matrix_to_euler_inverts_euler_to_matrix(order):
+    rot = random_rotations(500, np.random.default_rng(1))
+    assert np.max(geodesic_angle(euler_to_matrix(matrix_to_euler(rot, order), order), rot)) < 1e-9
+    locked = euler_to_matrix(np.array([[0.3, np.pi / 2, -0.4], [1.0, -np.pi / 2, 0.2]]), order)
+    assert np.max(geodesic_angle(euler_to_matrix(matrix_to_euler(locked, order), order), locked)) < 1e-9
+
+
+def test_skeleton_is_recovered_from_the_stream(tmp_path):
+    write_capture(tmp_path / "a.posestream", frames=30)
+    offsets = clip_offsets(capture_to_clip(tmp_path / "a.posestream"))
+    np.testing.assert_allclose(offsets[1:], REST_OFFSETS[1:], atol=1e-9)
+
+
+@pytest.mark.parametrize(("order", "units"), [("ZYX", "m"), ("ZXY", "cm")])
+def test_bvh_round_trip_through_the_motion_parser(tmp_path, order, units):
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=150, skip={40, 41, 97})
+    out = tmp_path / "wave.bvh"
+    assert main([str(capture), "-o", str(out), "--order", order, "--units", units]) == 0
+    clip = capture_to_clip(capture)
+    motion = read_bvh(out)
+    assert motion.fps == pytest.approx(60.0, abs=1e-5)
+    assert len(motion) == len(clip) == 150
+    names = motion.skeleton.names
+    assert [n for n, end in zip(names, motion.skeleton.is_end, strict=True) if not end] == [
+        JOINT_NAMES[j] for j in bvh_joint_order()
+    ]
+    rows = [names.index(name) for name in JOINT_NAMES]
+    worst = np.max(geodesic_angle(motion.local_rot[:, rows], clip.local_rot))
+    assert worst < 1e-4, f"round-trip error {worst} rad"
+    scale = 100.0 if units == "cm" else 1.0
+    np.testing.assert_allclose(motion.skeleton.offsets[rows][1:] / scale, REST_OFFSETS[1:], atol=1e-6)
+    # the body stands on the floor: pelvis at the skeleton's standing height, feet at y = 0 at rest
+    np.testing.assert_allclose(motion.root_pos / scale, [[0.0, 0.93, 0.0]] * len(motion), atol=1e-6)
+    # and the posed joints the BVH describes are the ones the daemon streamed (root-relative)
+    received = [s for s in range(150) if s not in {40, 41, 97}]
+    positions = motion.global_positions()[received][:, rows] / scale
+    expected = np.array([pose_message(s, 0, wave_pose(s / 60))["joints"] for s in received]).reshape(-1, 24, 3)
+    np.testing.assert_allclose(positions - positions[:, :1], expected, atol=1e-5)
+
+
+def test_npz_is_amass_style_and_loads_back(tmp_path):
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=90)
+    out = tmp_path / "wave.npz"
+    assert main([str(capture), "-o", str(out), "--gender", "male"]) == 0
+    with np.load(out) as data:
+        assert data["poses"].shape == (90, 72) and data["trans"].shape == (90, 3)
+        assert data["betas"].shape == (10,) and float(data["mocap_framerate"]) == 60.0
+        assert str(data["gender"]) == "male"
+        np.testing.assert_allclose(data["trans"][:, 2], 0.93)  # AMASS is z-up: the height is z
+    clip = capture_to_clip(capture)
+    back = load_amass(out)
+    assert len(back) == 90 and back.fps == 60
+    assert np.max(geodesic_angle(back.local_rot, clip.local_rot)) < 1e-6
+    np.testing.assert_allclose(back.trans, [[0.0, 0.93, 0.0]] * 90, atol=1e-9)
+
+
+def test_live_capture_then_export(tmp_path):
+    capture = tmp_path / "live.posestream"
+    bvh, npz = tmp_path / "live.bvh", tmp_path / "live.npz"
+    with FakeDaemon() as daemon:
+        assert main(["--capture", str(capture), "--endpoint", daemon.endpoint, "--frames", "60",
+                     "-o", str(bvh), "-o", str(npz)]) == 0
+    motion = read_bvh(bvh)
+    assert len(motion) >= 60
+    with np.load(npz) as data:
+        assert data["poses"].shape == (len(motion), 72)
+
+
+def test_gap_filled_clip_writes_every_frame(tmp_path):
+    poses = [decode_pose(pose_message(s, s / 60, wave_pose(s / 60))) for s in (0, 1, 5)]
+    clip = poses_to_clip(poses)
+    out = tmp_path / "gap.bvh"
+    write_bvh(clip, out, clip_offsets(clip))
+    assert len(read_bvh(out)) == 6
+
+
+@pytest.mark.parametrize(
+    ("args", "problem"),
+    [(["missing.posestream", "-o", "x.bvh"], "no such file"),
+     (["{capture}", "-o", "x.fbx"], "unknown output type '.fbx'"),
+     (["{capture}"], "at least one output"),
+     (["{capture}", "-o", "x.bvh", "--order", "ZYZ"], "channel order"),
+     (["{notcapture}", "-o", "x.bvh"], "notcapture.bin")],
+)
+def test_bad_input_is_a_one_line_error(tmp_path, args, problem):
+    write_capture(tmp_path / "c.posestream", frames=5)
+    (tmp_path / "notcapture.bin").write_bytes(b"\x00garbage")
+    args = [a.format(capture=tmp_path / "c.posestream", notcapture=tmp_path / "notcapture.bin") for a in args]
+    result = subprocess.run([sys.executable, "-m", "prosip.clients.export_motion", *args], cwd=tmp_path,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert problem in result.stderr and result.stderr.count("\n") == 1, result.stderr
