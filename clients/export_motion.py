@@ -28,9 +28,10 @@ import numpy as np
 
 from prosip.clients.posestream import (
     CAPTURE_SUFFIX,
-    DEFAULT_ENDPOINT,
+    add_stream_arguments,
     capture,
     capture_to_clip,
+    curve_from_args,
     is_capture_file,
     skeleton_from_joints,
     standing_pelvis_height,
@@ -206,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     grab = parser.add_argument_group("capturing the live stream")
     grab.add_argument("--capture", type=Path, metavar="FILE",
                       help=f"subscribe to the daemon and write its pose stream to FILE ({CAPTURE_SUFFIX})")
-    grab.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream")
+    add_stream_arguments(grab)
     grab.add_argument("--frames", type=int, help="stop the capture after this many poses")
     grab.add_argument("--duration", type=float, help="stop the capture after this many seconds")
     grab.add_argument("--idle-timeout", type=float, default=5.0, help="stop after this many silent seconds")
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.input is not None:
             raise ProsipError("give either --capture FILE or an INPUT to export, not both")
         count = capture(args.endpoint, args.capture, frames=args.frames, duration_s=args.duration,
-                        idle_timeout_s=args.idle_timeout)
+                        idle_timeout_s=args.idle_timeout, curve=curve_from_args(args))
         if count == 0:
             raise ProsipError(f"no pose arrived from {args.endpoint} within {args.idle_timeout:g} s "
                               "(is prosipd running?)")

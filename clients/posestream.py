@@ -13,6 +13,7 @@ payload exactly as the daemon sent it.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
 from collections.abc import Iterator
@@ -66,16 +67,19 @@ def decode_pose(msg: dict) -> PoseFrame:
     stale = np.asarray(msg.get("stale"), dtype=bool)
     if stale.shape != (NUM_SENSORS,):
         raise ContractError(f"pose message field 'stale' has {stale.size} values, expected {NUM_SENSORS}")
-    for name in ("seq", "t", "latency_ms"):
+    for name in ("seq", "t"):
         if not isinstance(msg.get(name), int | float) or isinstance(msg.get(name), bool):
             raise ContractError(f"pose message field {name!r} is missing or not a number")
+    latency = msg.get("latency_ms")  # None when the daemon could not measure it
+    if latency is not None and (not isinstance(latency, int | float) or isinstance(latency, bool)):
+        raise ContractError("pose message field 'latency_ms' is not a number")
     return PoseFrame(
         seq=int(msg["seq"]),
         time=float(msg["t"]),
         local_rot=axis_angle_to_matrix(pose),
         joints=joints,
         stale=stale,
-        latency_ms=float(msg["latency_ms"]),
+        latency_ms=float("nan") if latency is None else float(latency),
     )
 
 
@@ -90,10 +94,58 @@ def message_trans(msg: dict) -> np.ndarray | None:
     return arr
 
 
-def open_subscriber(context: zmq.Context, endpoint: str) -> zmq.Socket:
+@dataclass(frozen=True, slots=True)
+class CurveKeys:
+    """CURVE keys of an encrypted stream (prosip-keys): the daemon's public key and our own pair."""
+
+    server_public: bytes
+    client_public: bytes
+    client_secret: bytes
+
+    @classmethod
+    def load(cls, server_key: str | Path, client_key: str | Path) -> CurveKeys:
+        import zmq.auth
+
+        def load(path: str | Path, need_secret: bool) -> tuple[bytes, bytes | None]:
+            try:
+                public, secret = zmq.auth.load_certificate(str(path))
+            except (OSError, ValueError) as exc:
+                raise InputFileError(path, f"cannot load CURVE key ({exc})") from None
+            if need_secret and secret is None:
+                raise InputFileError(path, "holds no secret key (give this client's .key_secret file)")
+            return public, secret
+
+        server_public, _ = load(server_key, need_secret=False)
+        client_public, client_secret = load(client_key, need_secret=True)
+        assert client_secret is not None
+        return cls(server_public, client_public, client_secret)
+
+
+def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
+    """The pose-stream options every client shares: endpoint and the optional CURVE keys."""
+    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream (ZeroMQ PUB)")
+    parser.add_argument("--server-key", type=Path, metavar="FILE.key",
+                        help="the daemon's CURVE public key, for an encrypted stream (with --client-key)")
+    parser.add_argument("--client-key", type=Path, metavar="FILE.key_secret",
+                        help="this client's CURVE key pair (prosip-keys), for an encrypted stream")
+
+
+def curve_from_args(args: argparse.Namespace) -> CurveKeys | None:
+    if (args.server_key is None) != (args.client_key is None):
+        raise ContractError("an encrypted stream needs both --server-key and --client-key")
+    if args.server_key is None:
+        return None
+    return CurveKeys.load(args.server_key, args.client_key)
+
+
+def open_subscriber(context: zmq.Context, endpoint: str, curve: CurveKeys | None = None) -> zmq.Socket:
     """A SUB socket connected to the daemon's pose and status topics (the daemon may start later)."""
     sock = context.socket(zmq.SUB)
     sock.setsockopt(zmq.LINGER, 0)
+    if curve is not None:
+        sock.curve_serverkey = curve.server_public
+        sock.curve_publickey = curve.client_public
+        sock.curve_secretkey = curve.client_secret
     sock.setsockopt(zmq.RCVHWM, 120)  # two seconds of poses: a stalled client drops, never buffers minutes
     for topic in (POSE_TOPIC, STATUS_TOPIC):
         sock.setsockopt(zmq.SUBSCRIBE, topic)
@@ -327,14 +379,15 @@ def capture_to_clip(path: str | Path) -> MotionClip:
 
 
 def capture(endpoint: str, path: str | Path, *, frames: int | None = None, duration_s: float | None = None,
-            idle_timeout_s: float = 5.0, context: zmq.Context | None = None) -> int:
+            idle_timeout_s: float = 5.0, context: zmq.Context | None = None,
+            curve: CurveKeys | None = None) -> int:
     """Subscribe and write everything received to `path` until `frames` poses, `duration_s`, or silence.
 
     Returns the number of poses written; `idle_timeout_s` without any message ends the capture
     (without error), so a capture of a replay ends by itself when the replay does.
     """
     ctx = context or zmq.Context.instance()
-    sock = open_subscriber(ctx, endpoint)
+    sock = open_subscriber(ctx, endpoint, curve)
     poller = zmq.Poller()
     poller.register(sock, zmq.POLLIN)
     deadline = None if duration_s is None else time.monotonic() + duration_s

@@ -30,7 +30,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from prosip.clients.posestream import (
-    DEFAULT_ENDPOINT,
+    CurveKeys,
+    add_stream_arguments,
+    curve_from_args,
     decode_pose,
     message_trans,
     open_subscriber,
@@ -74,7 +76,7 @@ def pose_to_browser(payload: dict, sent_ms: float) -> dict:
         "quats": np.round(quat_wxyz[:, [1, 2, 3, 0]], 5).ravel().tolist(),
         "trans": None if trans is None else np.round(trans, 4).tolist(),
         "stale": [bool(s) for s in frame.stale],
-        "latency_ms": frame.latency_ms,
+        "latency_ms": frame.latency_ms if np.isfinite(frame.latency_ms) else None,
         "sent_ms": sent_ms,
     }
 
@@ -141,10 +143,10 @@ class Bridge:
             self.clients.discard(connection)
 
 
-async def zmq_messages(endpoint: str) -> AsyncIterator[tuple[str, dict]]:
+async def zmq_messages(endpoint: str, curve: CurveKeys | None = None) -> AsyncIterator[tuple[str, dict]]:
     """Messages from the daemon, forever (ZeroMQ reconnects by itself when the daemon restarts)."""
     ctx = zmq.asyncio.Context.instance()
-    sock = open_subscriber(ctx, endpoint)  # type: ignore[arg-type]
+    sock = open_subscriber(ctx, endpoint, curve)  # type: ignore[arg-type]
     try:
         while True:
             message = split_message(await sock.recv_multipart())
@@ -220,7 +222,7 @@ async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, di
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-view", description=__doc__.splitlines()[0])
-    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream (ZeroMQ PUB)")
+    add_stream_arguments(parser)
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")
     parser.add_argument("--play", type=Path, metavar="CAPTURE",
@@ -239,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         read_capture(args.play)  # fail now, with the file's name, rather than inside the event loop
         messages, source = capture_messages(args.play), f"capture {args.play}"
     else:
-        messages, source = zmq_messages(args.endpoint), args.endpoint
+        messages, source = zmq_messages(args.endpoint, curve_from_args(args)), args.endpoint
     asyncio.run(run_viewer(args.host, args.port, messages, source))
     return 0
 

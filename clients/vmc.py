@@ -30,7 +30,9 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import UDPClient
 
 from prosip.clients.posestream import (
-    DEFAULT_ENDPOINT,
+    CurveKeys,
+    add_stream_arguments,
+    curve_from_args,
     decode_pose,
     iter_messages,
     message_trans,
@@ -147,9 +149,9 @@ def _message(address: str, *args):
 
 
 def relay(endpoint: str, sender: VmcSender, max_frames: int | None = None, idle_timeout_s: float | None = None,
-          context: zmq.Context | None = None) -> int:
+          context: zmq.Context | None = None, curve: CurveKeys | None = None) -> int:
     """Forward poses from the daemon to the VMC receiver; returns how many frames were sent."""
-    sock = open_subscriber(context or zmq.Context.instance(), endpoint)
+    sock = open_subscriber(context or zmq.Context.instance(), endpoint, curve)
     rejected = 0
     try:
         for topic, payload in iter_messages(sock, timeout_s=idle_timeout_s):
@@ -173,7 +175,7 @@ def relay(endpoint: str, sender: VmcSender, max_frames: int | None = None, idle_
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-vmc", description=__doc__.splitlines()[0])
-    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help="the daemon's pose stream (ZeroMQ PUB)")
+    add_stream_arguments(parser)
     parser.add_argument("--target", default=DEFAULT_TARGET, help="VMC receiver HOST:PORT (UDP)")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many frames (default: run)")
     parser.add_argument("--idle-timeout", type=float, default=None, metavar="S",
@@ -187,9 +189,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
     host, port = parse_target(args.target)
+    curve = curve_from_args(args)
     sender = VmcSender(host, port)
     log.info("relaying %s -> VMC %s:%d", args.endpoint, host, port)
-    sent = relay(args.endpoint, sender, max_frames=args.frames, idle_timeout_s=args.idle_timeout)
+    sent = relay(args.endpoint, sender, max_frames=args.frames, idle_timeout_s=args.idle_timeout,
+                 curve=curve)
     log.info("sent %d frames", sent)
     return 0
 

@@ -76,10 +76,17 @@ class FakeDaemon:
     """Publishes `wave_pose` at `fps` on a real PUB socket in a thread, plus a status once a second."""
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:*", fps: float = 60.0, stale_slot: int | None = None,
-                 amplitude: float = 1.0, frozen: bool = False) -> None:
+                 amplitude: float = 1.0, frozen: bool = False, curve_secret_file=None) -> None:
         self._ctx = zmq.Context()
         self._sock = self._ctx.socket(zmq.PUB)
         self._sock.setsockopt(zmq.LINGER, 0)
+        if curve_secret_file is not None:  # encrypted like prosipd --curve-secret-key (any client key)
+            from zmq.auth import load_certificate
+
+            public, secret = load_certificate(str(curve_secret_file))
+            self._sock.curve_secretkey = secret
+            self._sock.curve_publickey = public
+            self._sock.curve_server = True
         self._sock.bind(endpoint)
         self.endpoint = self._sock.getsockopt(zmq.LAST_ENDPOINT).decode()
         self.fps = fps

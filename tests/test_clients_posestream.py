@@ -40,6 +40,11 @@ def test_decode_pose_names_the_bad_field(change, field):
         decode_pose(msg)
 
 
+def test_unmeasured_latency_is_nan():
+    frame = decode_pose({**pose_message(0, 0.0, wave_pose(0.0)), "latency_ms": None})
+    assert np.isnan(frame.latency_ms)
+
+
 def test_capture_over_zmq_and_read_back(tmp_path):
     path = tmp_path / "live.posestream"
     with FakeDaemon(stale_slot=2) as daemon:
@@ -56,6 +61,22 @@ def test_capture_over_zmq_and_read_back(tmp_path):
     clip = capture_to_clip(path)
     assert len(clip) == stream.poses[-1].seq - stream.poses[0].seq + 1
     assert clip.fps == 60
+
+
+def test_capture_of_an_encrypted_stream(tmp_path):
+    import zmq.auth
+
+    from prosip.clients.posestream import CurveKeys
+
+    server_public, server_secret = zmq.auth.create_certificates(str(tmp_path), "server")
+    _, client_secret = zmq.auth.create_certificates(str(tmp_path), "viewer")
+    keys = CurveKeys.load(server_public, client_secret)
+    with FakeDaemon(curve_secret_file=server_secret) as daemon:
+        assert capture(daemon.endpoint, tmp_path / "a.posestream", frames=10, curve=keys) == 10
+        # without keys the handshake never completes: nothing arrives
+        assert capture(daemon.endpoint, tmp_path / "b.posestream", frames=10, idle_timeout_s=0.5) == 0
+    with pytest.raises(InputFileError, match="no secret key"):
+        CurveKeys.load(server_public, server_public)
 
 
 def test_gaps_are_filled_by_slerp():

@@ -256,7 +256,7 @@ function connect() {
       state.lastSeq = msg.seq;
       state.pose = msg;
       arrivals.push([now]);
-      latencies.push([now, msg.latency_ms]);
+      if (typeof msg.latency_ms === "number") latencies.push([now, msg.latency_ms]);
       windowed(arrivals, now);
       windowed(latencies, now);
       el("frames").textContent = state.frames;
