@@ -1,0 +1,327 @@
+"""prosip-prepare: a folder of motion or IMU data -> one cache file for training and evaluation.
+
+    prosip-prepare SRC -o cache.npz [--format auto|cmu|amass|dip|totalcapture] [--smpl PATH]
+                   [--noise/--no-noise] [--mirror] [--jobs N] [--seed S] [--test-subjects A,B]
+
+* cmu: a folder with ``index.tsv`` (../shared/data/cmu); motions via prosip.motion.load, virtual IMUs
+  synthesised. Default split: test = subjects 02, 05, 08, 13 (the CMU README's suggestion).
+* amass: a tree of AMASS ``*_poses.npz`` (subject = the file's folder path); all train by default.
+* dip: DIP-IMU ``s_XX/*.pkl`` (real IMUs); test = s_09, s_10.
+* totalcapture: DIP-format TotalCapture ``*.pkl`` (real IMUs), all test; ``--tc-positions`` adds the
+  official translations.
+
+Files are processed in parallel (``--jobs``) in a fixed order with a per-file seed, so the cache is
+the same whatever the number of workers. A bad file is reported by name and skipped; sequences of
+12 frames or fewer are left out. Synthetic sequences get the sensor error model unless ``--no-noise``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import re
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from prosip.errors import ProsipError, cli_entry
+from prosip.motion.augment import mirror, resample
+from prosip.motion.body import BodyModel, load_body
+from prosip.motion.cache import cache_summary, save_cache
+from prosip.motion.imu import synthesize
+from prosip.motion.sensor_noise import SensorNoise
+from prosip.rotations import geodesic_angle
+from prosip.skeleton import FPS
+from prosip.types import ImuSequence, MotionClip
+
+MIN_FRAMES = 13  # sequences with <= 12 frames are left out
+#: Leading frames that still blend from a converter's rest pose into the motion are cut: some BVH
+#: conversions (the CMU "daz" rig) blend over ~4 frames at 120 Hz after the rest frame, which turns into
+#: accelerations of ~1000 m/s². A frame is cut while some joint turns more than this per 60 Hz frame
+#: (8° per frame = 480°/s; the blend decelerates 35°, 32°, 23°, 9°, then the capture moves 2–5°).
+LEAD_JUMP_DEG = 8.0
+LEAD_MAX_FRAMES = 10
+#: A root that moves further than this between two 60 Hz frames (30 m/s) is a broken capture.
+MAX_ROOT_STEP_M = 0.5
+CMU_TEST_SUBJECTS = ("02", "05", "08", "13")
+FORMATS = ("cmu", "amass", "dip", "totalcapture")
+
+
+@dataclass(frozen=True)
+class Options:
+    fmt: str
+    smpl: str | None = None
+    height: float | None = None
+    noise: bool = True
+    mirror: bool = False
+    seed: int = 0
+    test_subjects: tuple[str, ...] | None = None
+    tc_positions: str | None = None
+
+
+@dataclass(frozen=True)
+class WorkItem:
+    index: int
+    path: str
+    name: str
+    subject: str
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class ItemResult:
+    index: int
+    sequences: list[ImuSequence]
+    skipped: list[tuple[str, str]]  # (file or sequence, reason)
+
+
+# --- discovering the work ------------------------------------------------------------------
+def detect_format(src: Path) -> str:
+    if src.is_dir() and (src / "index.tsv").is_file():
+        return "cmu"
+    if src.is_file():
+        if src.suffix == ".npz":
+            return "amass"
+        return "dip" if re.fullmatch(r"s_\d+", src.parent.name) else "totalcapture"
+    if next(iter(sorted(src.rglob("*.npz"))), None) is not None:
+        return "amass"
+    pkls = sorted(src.rglob("*.pkl"))
+    if pkls:
+        return "dip" if any(re.fullmatch(r"s_\d+", p.parent.name) for p in pkls) else "totalcapture"
+    raise ProsipError(f"{src}: no index.tsv, *.npz or *.pkl found; give --format or a data folder")
+
+
+def _files(src: Path, pattern: str) -> list[Path]:
+    return [src] if src.is_file() else sorted(p for p in src.rglob(pattern) if p.is_file())
+
+
+def discover(src: Path, options: Options) -> list[WorkItem]:
+    """The files to process, in a fixed (sorted) order."""
+    if options.fmt == "cmu":
+        from prosip.motion.load import load_cmu_index
+
+        rows = load_cmu_index(src)
+        return [WorkItem(i, str(src / row["file"]), f"cmu/{Path(row['file']).with_suffix('')}",
+                         str(row.get("subject", "")), {"row": dict(row)}) for i, row in enumerate(rows)]
+    if options.fmt == "amass":
+        files = [p for p in _files(src, "*.npz") if p.name != "shape.npz"]
+        base = src if src.is_dir() else src.parent
+        return [WorkItem(i, str(p), str(p.relative_to(base).with_suffix("")).removesuffix("_poses"),
+                         str(p.parent.relative_to(base)) if src.is_dir() else p.parent.name)
+                for i, p in enumerate(files)]
+    files = _files(src, "*.pkl")
+    if options.fmt == "dip":
+        return [WorkItem(i, str(p), f"dip/{p.parent.name}/{p.stem}", p.parent.name) for i, p in enumerate(files)]
+    return [WorkItem(i, str(p), f"totalcapture/{p.stem}", "") for i, p in enumerate(files)]
+
+
+# --- processing one file (runs in a worker) ------------------------------------------------
+_BODY: BodyModel | None = None
+_OPTIONS: Options | None = None
+
+
+def _init_worker(options: Options) -> None:
+    global _BODY, _OPTIONS
+    _OPTIONS = options
+    _BODY = load_body(options.smpl, height=options.height) if options.fmt in ("cmu", "amass") else None
+
+
+def _split(subject: str, options: Options, default: str) -> str:
+    if options.test_subjects is not None:
+        return "test" if subject in options.test_subjects else "train"
+    return default
+
+
+def _load_clip(item: WorkItem, options: Options) -> MotionClip:
+    if options.fmt == "amass":
+        from prosip.motion.amass import load_amass
+
+        return load_amass(item.path, name=item.name, subject=item.subject)
+    from prosip.motion.load import load_motion
+
+    row = item.extra["row"]
+    clip = load_motion(item.path, rig=row.get("rig") or None, skeleton=row.get("skeleton_path"),
+                       fps=row.get("fps") or None, drop_rest_frame=bool(row.get("first_frame_is_rest_pose")))
+    clip.name, clip.subject = item.name, item.subject
+    clip.source = clip.source or f"cmu:{row.get('rig', '')}"
+    return clip
+
+
+def trim_leading_transition(clip: MotionClip, max_jump_deg: float = LEAD_JUMP_DEG,
+                            max_frames: int = LEAD_MAX_FRAMES) -> MotionClip:
+    """Drop leading frames whose joint rotations jump implausibly (a rest-pose blend-in), at most `max_frames`."""
+    if len(clip) < 2:
+        return clip
+    head = np.asarray(clip.local_rot[: max_frames + 1])
+    jump = np.degrees(geodesic_angle(head[1:], head[:-1])).max(axis=-1)  # (k,) per-frame max over joints
+    cut = 0
+    while cut < len(jump) and jump[cut] > max_jump_deg:
+        cut += 1
+    if cut == 0:
+        return clip
+    meta = dict(clip.meta, trimmed_leading_frames=cut)
+    return dataclasses.replace(clip, local_rot=clip.local_rot[cut:], trans=clip.trans[cut:], meta=meta)
+
+
+def _load_real(item: WorkItem, options: Options) -> ImuSequence:
+    if options.fmt == "dip":
+        from prosip.motion.dip import load_dip
+
+        return load_dip(item.path, subject=item.subject, name=item.name)
+    from prosip.motion.totalcapture import load_totalcapture, positions_file_for
+
+    positions = positions_file_for(options.tc_positions, item.path) if options.tc_positions else None
+    return load_totalcapture(item.path, positions_path=positions, name=item.name)
+
+
+def process_item(item: WorkItem) -> ItemResult:
+    """Load one file and turn it into its sequence(s); every failure becomes a named skip."""
+    options, body = _OPTIONS, _BODY
+    assert options is not None
+    label = item.path
+    try:
+        if options.fmt in ("cmu", "amass"):
+            assert body is not None
+            clip = _load_clip(item, options)
+            if not np.isclose(clip.fps, FPS):
+                clip = resample(clip, FPS)
+            clip = trim_leading_transition(clip)
+            step = np.linalg.norm(np.diff(clip.trans, axis=0), axis=-1)
+            if step.size and step.max() > MAX_ROOT_STEP_M:
+                k = int(step.argmax())
+                return ItemResult(item.index, [], [(label, f"implausible motion: the root moves {step[k]:.2f} m "
+                                                           f"between frames {k} and {k + 1}")])
+            if len(clip) < MIN_FRAMES:
+                return ItemResult(item.index, [], [(label, f"too short ({len(clip)} frames <= {MIN_FRAMES - 1})")])
+            default = "test" if options.fmt == "cmu" and item.subject in CMU_TEST_SUBJECTS else "train"
+            clip.meta["split"] = _split(item.subject, options, default)
+            noise = SensorNoise() if options.noise else None
+            clips = [clip, mirror(clip)] if options.mirror else [clip]
+            sequences = [synthesize(c, body, noise, np.random.default_rng([options.seed, item.index, k]))
+                         for k, c in enumerate(clips)]
+        else:
+            seq = _load_real(item, options)
+            if len(seq) < MIN_FRAMES:
+                return ItemResult(item.index, [], [(label, f"too short ({len(seq)} frames <= {MIN_FRAMES - 1})")])
+            default = seq.meta.get("split", "train")
+            seq.meta["split"] = _split(seq.subject, options, default)
+            sequences = [seq, mirror(seq)] if options.mirror else [seq]
+        return ItemResult(item.index, sequences, [])
+    except ProsipError as exc:
+        reason = str(exc)
+        if reason.startswith(f"{label}: "):
+            reason = reason[len(label) + 2:]
+        return ItemResult(item.index, [], [(label, reason)])
+    except Exception as exc:  # noqa: BLE001 - one bad file must not kill a long run
+        return ItemResult(item.index, [], [(label, f"unexpected {type(exc).__name__}: {exc}")])
+
+
+def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool = True) -> Iterator[ItemResult]:
+    """Results in item order (deterministic), computed by `jobs` worker processes."""
+    bar = tqdm(total=len(items), desc="prosip-prepare", unit="file", disable=not progress or None)
+    try:
+        if jobs <= 1 or len(items) <= 1:
+            _init_worker(options)
+            results: Iterable[ItemResult] = map(process_item, items)
+            for result in results:
+                bar.update(1)
+                yield result
+            return
+        with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(options,)) as pool:
+            for result in pool.map(process_item, items, chunksize=1):
+                bar.update(1)
+                yield result
+    finally:
+        bar.close()
+
+
+def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1,
+            progress: bool = True) -> dict:
+    """Build the cache; returns its summary plus the skipped files and the wall time."""
+    src = Path(src)
+    if not src.exists():
+        raise ProsipError(f"{src}: no such file or folder")
+    started = time.perf_counter()
+    items = discover(src, options)
+    if not items:
+        raise ProsipError(f"{src}: no {options.fmt} files found")
+    sequences: list[ImuSequence] = []
+    skipped: list[tuple[str, str]] = []
+    for result in run_items(items, options, jobs, progress):
+        sequences.extend(result.sequences)
+        skipped.extend(result.skipped)
+    if not sequences:
+        detail = f"; first problem: {skipped[0][0]}: {skipped[0][1]}" if skipped else ""
+        raise ProsipError(f"{src}: no usable sequences ({len(skipped)} files skipped){detail}")
+    info = {
+        "format": options.fmt, "src": str(src), "body": sequences[0].meta.get("body", "real"),
+        "noise": bool(options.noise and options.fmt in ("cmu", "amass")), "mirror": options.mirror,
+        "seed": options.seed, "files": len(items), "skipped": [{"file": f, "reason": r} for f, r in skipped],
+    }
+    save_cache(output, sequences, {}, info=info)
+    summary = cache_summary(output)
+    summary["seconds"] = round(time.perf_counter() - started, 2)
+    summary["skipped"] = skipped
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"wrote {summary['path']}: {summary['sequences']} sequences, {summary['minutes']:.1f} min "
+             f"({summary['frames']} frames) in {summary['seconds']:.1f} s"]
+    for name, part in summary["splits"].items():
+        lines.append(f"  {name}: {part['sequences']} sequences, {part['minutes']:.1f} min, "
+                     f"subjects {', '.join(part['subjects'])}")
+    skipped = summary["skipped"]
+    lines.append(f"  skipped: {len(skipped)} file(s)")
+    lines += [f"    {path}: {reason}" for path, reason in skipped]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="prosip-prepare", description=__doc__.split("\n\n")[0])
+    p.add_argument("src", help="data folder (CMU with index.tsv, AMASS tree, DIP-IMU, TotalCapture) or one file")
+    p.add_argument("-o", "--output", required=True, help="cache file to write (.npz)")
+    p.add_argument("--format", choices=("auto", *FORMATS), default="auto")
+    p.add_argument("--smpl", help="SMPL model file (.pkl/.npz); default: the built-in skeleton")
+    p.add_argument("--height", type=float, help="body height in metres for the built-in skeleton")
+    p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
+                   help="apply the sensor error model to synthetic IMUs (default: on)")
+    p.add_argument("--mirror", action="store_true", help="also add the left/right mirror of every sequence")
+    p.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1), help="worker processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test-subjects", help="comma-separated subjects for the test split (overrides the default)")
+    p.add_argument("--tc-positions", help="TotalCapture root with S1..S5/<motion>/gt_skel_gbl_pos.txt")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+@cli_entry("prosip-prepare")
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    src = Path(args.src)
+    if not src.exists():
+        raise ProsipError(f"{src}: no such file or folder")
+    fmt = detect_format(src) if args.format == "auto" else args.format
+    if args.jobs < 1:
+        raise ProsipError(f"--jobs must be at least 1, got {args.jobs}")
+    test_subjects = None
+    if args.test_subjects is not None:
+        test_subjects = tuple(s.strip() for s in args.test_subjects.split(",") if s.strip())
+    options = Options(fmt=fmt, smpl=args.smpl, height=args.height, noise=args.noise, mirror=args.mirror,
+                      seed=args.seed, test_subjects=test_subjects, tc_positions=args.tc_positions)
+    if args.smpl:
+        load_body(args.smpl)  # fail early, with one line, on a bad model file
+    summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)
+    print(format_summary(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
