@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cobs import cobs
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from prosip.drivers.hub import (
     FORMAT_F32,
@@ -204,3 +206,15 @@ def test_status_reports_counters() -> None:
     proto.feed(b"\x01\x02\x00" + encode_frame(0, 0, [HubReading([1, 0, 0, 0], [0, 0, 9.81])]), 0.0)
     status = proto.status()
     assert status["frames"] == 1 and status["framing_errors"] == 1 and "dropped_frames" in status
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=2000), st.integers(min_value=1, max_value=64))
+def test_arbitrary_bytes_never_raise(data: bytes, chunk: int) -> None:
+    proto = HubProtocol()
+    for i in range(0, len(data), chunk):
+        for s in proto.feed(data[i : i + chunk], 0.0):
+            assert np.all(np.isfinite(s.quat)) and abs(np.linalg.norm(s.quat) - 1) < 1e-9
+    # after any garbage, a delimiter-led frame decodes
+    good = encode_frame(9, 9, [HubReading([1, 0, 0, 0], [0, 0, 9.81])] * 6)
+    assert len(proto.feed(good, 0.0)) == 6

@@ -209,3 +209,9 @@ def test_hid_open_failure_is_device_error() -> None:
 
     with pytest.raises(DeviceError, match="cannot open"):
         HidTransport("1209:7690", device=Refuses([])).open()
+
+
+def test_usb_without_a_custom_backend_fails_cleanly() -> None:
+    # the system libusb either is missing or has no such device; both are one-line DeviceErrors
+    with pytest.raises(DeviceError, match="USB device 1209:7fff"):
+        UsbBulkTransport("1209:7fff").open()

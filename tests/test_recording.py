@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from prosip.errors import InputFileError, ProsipError
 from prosip.recording import RecordingError, RecordingWriter, iter_records, read_recording
@@ -171,3 +173,16 @@ def test_write_failures_raise_recording_error(tmp_path: Path) -> None:
         w = RecordingWriter("/dev/full", {})
         for s in make_samples(10):
             w.write_sample(s)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=600))
+def test_arbitrary_bytes_after_the_header_are_a_torn_tail_or_records(tmp_path: Path, tail: bytes) -> None:
+    path = tmp_path / "fuzz.prec"
+    with RecordingWriter(path, {"k": 1}) as w:
+        w.write_sample(make_samples(1)[0])
+    with open(path, "ab") as f:
+        f.write(tail)
+    rec = read_recording(path)  # never raises for a good header
+    assert len(rec.samples) >= 1
+    assert rec.torn_tail == bool(tail)
