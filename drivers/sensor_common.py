@@ -17,7 +17,6 @@ import numpy as np
 
 from prosip.drivers.base import StreamDevice, Transport
 from prosip.errors import DeviceError
-from prosip.rotations import quat_multiply
 from prosip.skeleton import NUM_SENSORS, site_index
 from prosip.types import Sample
 
@@ -50,21 +49,25 @@ def implausible(
     return None
 
 
-def _axis_quat(axis: int, angle: float) -> np.ndarray:
-    q = np.zeros(4)
-    q[0] = math.cos(angle / 2)
-    q[1 + axis] = math.sin(angle / 2)
-    return q
-
-
 def zyx_euler_to_quat(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """Yaw about z, then pitch about the new y, then roll about the newest x (radians), w-first.
 
     R = Rz(yaw) · Ry(pitch) · Rx(roll) — the aerospace order both WitMotion and the BNO08x RVC
     mode document ("rotations apply in the order yaw, pitch, roll"); equals
-    `prosip.rotations.euler_to_matrix([yaw, pitch, roll], "ZYX")`.
+    `prosip.rotations.euler_to_matrix([yaw, pitch, roll], "ZYX")`. Closed form of qz ⊗ qy ⊗ qx
+    (scalar maths: this runs for every sample of every sensor).
     """
-    q = quat_multiply(_axis_quat(2, yaw), quat_multiply(_axis_quat(1, pitch), _axis_quat(0, roll)))
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    q = np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
     return q if q[0] >= 0 else -q
 
 
