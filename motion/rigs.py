@@ -1,0 +1,198 @@
+"""Joint-mapping tables: how each source rig's joints drive the 24 SMPL joints, plus auto-detection.
+
+A table row per SMPL joint names
+  * ``drive`` – the source joint whose *global* rotation becomes the SMPL joint's global rotation
+    (after the rest-pose alignment in prosip.motion.retarget),
+  * ``at`` – the source joint that sits where the SMPL joint sits (rest-pose bone directions are
+    measured between the ``at`` joints of an SMPL joint and of its child); defaults to ``drive``,
+  * ``twist`` – optionally a child of ``drive`` whose local twist about the bone's axis is added
+    to the SMPL joint. Used for the elbows: rigs converted from CMU keep the forearm's pronation in
+    the wrist/hand joint (conventions §6.6), but the forearm sensor near the wrist turns with it,
+    and SMPL's elbow joint is the one that carries forearm twist.
+
+CMU-derived rigs put the twist in a joint of its own: ``cmu_asf``/``cmu_amc2bvh`` have ``lwrist``
+(dof ``ry`` only = twist about the forearm), so the elbow is *driven* by ``lwrist``;
+``cmu_mb2_renamed``, ``daz`` and ``iclone_cc`` keep it in the hand, so the elbow takes the hand's twist.
+
+To add a rig (e.g. Mixamo, see docs/MOTION_IMPORT.md): add a RigMap with its 24 rows, the metres
+per translation unit, and register it in RIGS. Detection needs every ``drive``/``at``/``twist``
+name to be present in the file (names compare case-insensitively, with any ``prefix:`` dropped).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from prosip.errors import InputFileError
+from prosip.skeleton import JOINT_NAMES
+
+CMU_UNIT_METRES = 0.0254 / 0.45  # CMU's ASF ":units length 0.45" (inches × 0.45), 0.056444 m
+
+
+@dataclass(frozen=True, slots=True)
+class JointMap:
+    drive: str
+    at: str | None = None
+    twist: str | None = None
+
+    @property
+    def location(self) -> str:
+        return self.at or self.drive
+
+
+@dataclass(frozen=True, slots=True)
+class RigMap:
+    name: str
+    description: str
+    joints: tuple[JointMap, ...]  # 24 rows in SMPL order
+    translation_metres: float | None  # metres per file unit of the root translation; None: the file says
+    formats: tuple[str, ...] = ("bvh",)
+    #: True for motion already retargeted onto a character of another size (iClone's ~2 m CC body):
+    #: the root path is scaled by (built-in leg length / the rig's leg length) so feet stay grounded.
+    translation_to_body: bool = False
+
+    def __post_init__(self) -> None:
+        if len(self.joints) != len(JOINT_NAMES):
+            raise ValueError(f"rig {self.name}: {len(self.joints)} rows, expected {len(JOINT_NAMES)}")
+
+    def names(self) -> set[str]:
+        out: set[str] = set()
+        for row in self.joints:
+            out.update(n for n in (row.drive, row.at, row.twist) if n)
+        return out
+
+
+def _table(rows: dict[str, tuple]) -> tuple[JointMap, ...]:
+    missing = [n for n in JOINT_NAMES if n not in rows]
+    if missing:
+        raise ValueError(f"mapping misses SMPL joints {missing}")
+    return tuple(JointMap(*rows[n]) for n in JOINT_NAMES)
+
+
+def _cmu_rows(root: str) -> dict[str, tuple]:
+    """CMU bone names (ASF and cgspeed's amc2bvh): a joint named after a bone sits at the bone's start."""
+    rows: dict[str, tuple] = {
+        "pelvis": (root,), "spine1": ("lowerback",), "spine2": ("upperback",), "spine3": ("thorax",),
+        "neck": ("lowerneck",), "head": ("head",),
+    }  # fmt: skip
+    for side, s in (("left", "l"), ("right", "r")):
+        rows |= {
+            f"{side}_hip": (f"{s}femur",), f"{side}_knee": (f"{s}tibia",), f"{side}_ankle": (f"{s}foot",),
+            f"{side}_foot": (f"{s}toes",), f"{side}_collar": (f"{s}clavicle",),
+            f"{side}_shoulder": (f"{s}humerus",),
+            # the elbow is driven by the distal forearm bone (lwrist: the twist dof) from the elbow on
+            f"{side}_elbow": (f"{s}wrist", f"{s}radius"), f"{side}_wrist": (f"{s}hand",),
+            f"{side}_hand": (f"{s}fingers",),
+        }  # fmt: skip
+    return rows
+
+
+def _mb2_renamed_rows() -> dict[str, tuple]:
+    rows: dict[str, tuple] = {
+        "pelvis": ("hip",), "spine1": ("lowerback",), "spine2": ("abdomen",), "spine3": ("chest",),
+        "neck": ("neck",), "head": ("head",),
+    }  # fmt: skip
+    for side, s in (("left", "l"), ("right", "r")):
+        rows |= {
+            f"{side}_hip": (f"{s}hip",), f"{side}_knee": (f"{s}knee",), f"{side}_ankle": (f"{s}foot",),
+            f"{side}_foot": (f"{side}toebase",), f"{side}_collar": (f"{s}collar",),
+            f"{side}_shoulder": (f"{s}shoulder",), f"{side}_elbow": (f"{s}elbow", None, f"{s}hand"),
+            f"{side}_wrist": (f"{s}hand",), f"{side}_hand": (f"{side}handindex1",),
+        }  # fmt: skip
+    return rows
+
+
+def _daz_rows() -> dict[str, tuple]:
+    # Daz has two spine bones: abdomen (waist) and chest; SMPL spine2 and spine3 both follow chest.
+    rows: dict[str, tuple] = {
+        "pelvis": ("hip",), "spine1": ("abdomen",), "spine2": ("chest",), "spine3": ("chest",),
+        "neck": ("neck",), "head": ("head",),
+    }  # fmt: skip
+    for side, s in (("left", "l"), ("right", "r")):
+        rows |= {
+            f"{side}_hip": (f"{s}Thigh",), f"{side}_knee": (f"{s}Shin",), f"{side}_ankle": (f"{s}Foot",),
+            # no toe joint: the SMPL foot sits at the foot's end site and follows the foot
+            f"{side}_foot": (f"{s}Foot", f"{s}Foot_end"), f"{side}_collar": (f"{s}Collar",),
+            f"{side}_shoulder": (f"{s}Shldr",), f"{side}_elbow": (f"{s}ForeArm", None, f"{s}Hand"),
+            f"{side}_wrist": (f"{s}Hand",), f"{side}_hand": (f"{s}Mid1",),
+        }  # fmt: skip
+    return rows
+
+
+def _makehuman_rows() -> dict[str, tuple]:
+    """The Daz-friendly skeleton with MakeHuman-style names (49_04: lhip lknee ..., toe3-1.l)."""
+    rows: dict[str, tuple] = {
+        "pelvis": ("hip",), "spine1": ("abdomen",), "spine2": ("chest",), "spine3": ("chest",),
+        "neck": ("neck",), "head": ("head",),
+    }  # fmt: skip
+    for side, s in (("left", "l"), ("right", "r")):
+        rows |= {
+            f"{side}_hip": (f"{s}hip",), f"{side}_knee": (f"{s}knee",), f"{side}_ankle": (f"{s}foot",),
+            f"{side}_foot": (f"{s}foot", f"toe3-1.{s}"), f"{side}_collar": (f"{s}collar",),
+            f"{side}_shoulder": (f"{s}shoulder",), f"{side}_elbow": (f"{s}elbow", None, f"{s}hand"),
+            f"{side}_wrist": (f"{s}hand",), f"{side}_hand": (f"finger3-1.{s}",),
+        }  # fmt: skip
+    return rows
+
+
+def _iclone_rows() -> dict[str, tuple]:
+    p = "CC_Base_"
+    rows: dict[str, tuple] = {
+        "pelvis": (p + "Pelvis",), "spine1": (p + "Waist",), "spine2": (p + "Spine01",),
+        "spine3": (p + "Spine02",), "neck": (p + "NeckTwist01",), "head": (p + "Head",),
+    }  # fmt: skip
+    for side, s in (("left", "L"), ("right", "R")):
+        q = f"{p}{s}_"
+        rows |= {
+            f"{side}_hip": (q + "Thigh",), f"{side}_knee": (q + "Calf",), f"{side}_ankle": (q + "Foot",),
+            f"{side}_foot": (q + "ToeBase",), f"{side}_collar": (q + "Clavicle",),
+            f"{side}_shoulder": (q + "Upperarm",), f"{side}_elbow": (q + "Forearm", None, q + "Hand"),
+            f"{side}_wrist": (q + "Hand",), f"{side}_hand": (q + "Mid1",),
+        }  # fmt: skip
+    return rows
+
+
+RIGS: dict[str, RigMap] = {
+    "cmu_asf": RigMap("cmu_asf", "CMU ASF/AMC (per-subject skeleton, CMU bone names)",
+                      _table(_cmu_rows("root")), None, ("amc",)),
+    "cmu_amc2bvh": RigMap("cmu_amc2bvh", "CMU bone names in BVH (amc2bvh), CMU units",
+                          _table(_cmu_rows("hip")), CMU_UNIT_METRES),
+    "cmu_mb2_renamed": RigMap("cmu_mb2_renamed", "MotionBuilder-style CMU skeleton, renamed joints",
+                              _table(_mb2_renamed_rows()), CMU_UNIT_METRES),
+    "daz": RigMap("daz", "Daz-friendly CMU conversion (hip abdomen chest lShldr lForeArm ...), cm",
+                  _table(_daz_rows()), 0.01),
+    "makehuman": RigMap("makehuman", "the Daz-friendly skeleton with MakeHuman names (lhip lknee toe3-1.l), cm",
+                        _table(_makehuman_rows()), 0.01),
+    "iclone_cc": RigMap("iclone_cc", "Reallusion iClone CC_Base rig, cm", _table(_iclone_rows()), 0.01,
+                        translation_to_body=True),
+}
+
+
+def normalize_name(name: str) -> str:
+    """Case-insensitive joint name without a namespace prefix ("mixamorig:Hips" -> "hips")."""
+    return name.rsplit(":", 1)[-1].strip().lower()
+
+
+def detect_rig(names: list[str], fmt: str, path: object = "") -> RigMap:
+    """The rig whose every mapped joint is present (the most specific one if several are)."""
+    have = {normalize_name(n) for n in names}
+    candidates = [r for r in RIGS.values() if fmt in r.formats]
+    matching = [r for r in candidates if {normalize_name(n) for n in r.names()} <= have]
+    if matching:
+        return max(matching, key=lambda r: len(r.names()))
+    if not candidates:
+        raise InputFileError(path, f"no rig mapping for format {fmt!r}")
+    nearest = min(candidates, key=lambda r: len({normalize_name(n) for n in r.names()} - have))
+    missing = sorted({normalize_name(n) for n in nearest.names()} - have)
+    raise InputFileError(
+        path, f"unknown skeleton: no rig table matches its joint names (nearest {nearest.name!r} "
+              f"lacks {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}); "
+              "see docs/MOTION_IMPORT.md to add a rig",
+    )
+
+
+def get_rig(name: str) -> RigMap:
+    try:
+        return RIGS[name]
+    except KeyError:
+        raise InputFileError(name, f"unknown rig (known: {', '.join(RIGS)})") from None
