@@ -123,3 +123,12 @@ def test_analytic_fallback_and_explicit_clip(tmp_path) -> None:
     save_clip_npz(short, path)
     dev = open_device(f"mock:{path}", fast=True)
     assert dev.truth.source == "clip:short" and len(dev.truth.ori) < len(analytic.truth.ori) + 300
+
+
+def test_mock_plays_a_cmu_motion_file(cmu_dir) -> None:
+    pytest.importorskip("prosip.motion.load")
+    dev = open_device(f"mock:{cmu_dir / '12' / '12_01.bvh'}", fast=True, seed=4)
+    assert dev.truth.source.startswith("clip:") and dev.truth.tpose_frames == 180
+    frames = read_frames(dev, dev.truth.tpose_frames + 60)
+    assert all(len(f) == 6 for f in frames)
+    np.testing.assert_allclose(np.linalg.norm([s.acc for s in frames[0]], axis=-1), 9.80665, atol=1e-9)
