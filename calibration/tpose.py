@@ -167,9 +167,9 @@ class Calibration:
                     "slot": slot,
                     "site": SENSOR_SITES[slot],
                     "sensor_id": self.sensor_ids[slot],
-                    "r_mi": np.round(self.r_mi[slot], 12).tolist(),
-                    "r_sb": np.round(self.r_sb[slot], 12).tolist(),
-                    "acc_offset": np.round(self.acc_offset[slot], 9).tolist(),
+                    "r_mi": self.r_mi[slot].tolist(),
+                    "r_sb": self.r_sb[slot].tolist(),
+                    "acc_offset": self.acc_offset[slot].tolist(),
                 }
                 for slot in range(NUM_SENSORS)
             ],

@@ -31,6 +31,7 @@ from prosip.rotations import slerp
 from prosip.skeleton import FPS, NUM_SENSORS, SENSOR_SITES
 from prosip.types import AccFrame, Frame, Sample
 
+_SNAP = 1e-7  # s: a sample this close to a tick is taken as on the tick (grid times carry rounding)
 _HISTORY = 16  # samples kept per slot: enough to bracket a tick for sensors up to ~16x the grid rate
 
 
@@ -100,20 +101,23 @@ class _SlotHistory:
     def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray) -> tuple[bool, float]:
         """Write the value at time t; return (fresh, arrival). Not fresh = held (no sample at/after t)."""
         newest = self.head
-        if self.t[newest] < t:  # nothing at or after t: hold the last value
+        if self.t[newest] < t - _SNAP:  # nothing at or after t: hold the last value
             quat_out[:] = self.quat[newest]
             acc_out[:] = self.acc[newest]
             return False, float(self.arrival[newest])
         after = newest
         for k in range(1, self.count):
             i = (newest - k) % _HISTORY
-            if self.t[i] <= t:
+            if self.t[i] <= t + _SNAP:
                 t0, t1 = self.t[i], self.t[after]
-                w = 0.0 if t1 <= t0 else (t - t0) / (t1 - t0)
-                if w <= 0.0:
+                if t1 - t <= _SNAP:  # a sample on the tick (up to rounding): no interpolation needed
+                    quat_out[:] = self.quat[after]
+                    acc_out[:] = self.acc[after]
+                elif t - t0 <= _SNAP:
                     quat_out[:] = self.quat[i]
                     acc_out[:] = self.acc[i]
                 else:
+                    w = (t - t0) / (t1 - t0)
                     quat_out[:] = slerp(self.quat[i], self.quat[after], w)
                     acc_out[:] = self.acc[i] + w * (self.acc[after] - self.acc[i])
                 return True, float(self.arrival[after])
@@ -231,7 +235,8 @@ class FrameAssembler:
             seen = [h for h in self._slots if h.count]
             if not seen:
                 break
-            all_ready = len(seen) == NUM_SENSORS and all(h.last_t >= t for h in self._slots)
+            ready_time = t - _SNAP
+            all_ready = len(seen) == NUM_SENSORS and all(h.last_t >= ready_time for h in self._slots)
             if not all_ready and self._newest < t + self.late_tolerance:
                 break
             frames.append(self._make_frame(t))

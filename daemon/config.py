@@ -1,0 +1,326 @@
+"""prosipd configuration: a TOML file plus command-line overrides, checked strictly (docs/PROTOCOL.md).
+
+Example (every key optional; `prosipd --help` lists the command-line equivalents)::
+
+    log_level = "info"
+
+    [model]
+    path = "models/default.onnx"   # default: the packaged prosip.models/default.onnx
+    threads = 1
+    # expectations checked against the model's contract at start (mismatch: exit 2)
+    input_layout = "prosip60"
+    window = [20, 1, 5]
+
+    [calibration]
+    file = "calibration.json"      # absent: capture a T-pose when the stream starts
+    method = "gravity_heading"
+    heading_axis = "+z"            # pelvis sensor axis pointing forward (gravity_heading)
+    capture_seconds = 2.0
+
+    [publisher]
+    endpoint = "tcp://127.0.0.1:5555"
+    allow_remote = false           # true is required to bind anything but loopback
+    sndhwm = 1000
+    status_interval = 1.0
+    curve_secret_key = "server.key_secret"   # optional CURVE encryption (prosip-keys)
+    curve_clients = "authorized_keys/"        # allowed client public keys (absent: any CURVE client)
+
+    [recording]
+    path = "session.prosiprec"
+
+    [assembler]
+    fps = 60
+    late_tolerance_ms = 50
+    clock = "auto"                 # auto: device clock for one device, host-aligned for several
+
+    [[devices]]
+    spec = "/dev/ttyUSB0"          # hub protocol; sensors report their own sites
+    [devices.sites]                # optional: sensor id -> body site
+    "hub:0" = "left_forearm"
+
+    [[devices]]
+    spec = "witmotion:/dev/ttyUSB3"
+    site = "head"                  # every sample of this device is the head sensor
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from prosip.errors import InputFileError, ProsipError
+from prosip.skeleton import FPS, SENSOR_SITES, WINDOW_FUTURE, WINDOW_PAST, site_index
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class ConfigError(ProsipError):
+    """A bad configuration value; the message names the file (or option) and the field."""
+
+
+@dataclass
+class DeviceConfig:
+    spec: str
+    site: int | None = None  # every sample of this device goes to this slot
+    sensor_sites: dict[str, int] = field(default_factory=dict)  # sensor id -> slot
+    options: dict[str, Any] = field(default_factory=dict)  # passed to the device factory
+
+
+@dataclass
+class DaemonConfig:
+    devices: list[DeviceConfig] = field(default_factory=list)
+    model: Path | None = None  # None: the packaged default model
+    threads: int = 1
+    expect_layout: str | None = None
+    expect_window: tuple[int, int, int] = (WINDOW_PAST, 1, WINDOW_FUTURE)
+    calibration: Path | None = None
+    calibrate_on_start: bool = False
+    calibration_method: str = "gravity_heading"
+    heading_axis: str | None = None  # None: a device's own hint (the mock knows its mounting), else "+z"
+    capture_seconds: float = 2.0
+    endpoint: str = DEFAULT_ENDPOINT
+    allow_remote: bool = False
+    sndhwm: int = 1000
+    status_interval: float = 1.0
+    curve_secret_key: Path | None = None
+    curve_clients: Path | None = None
+    record: Path | None = None
+    fps: float = FPS
+    late_tolerance: float = 0.05
+    clock: str = "auto"
+    log_level: str = "info"
+    wait_subscriber: float = 0.0  # seconds to wait for a first subscriber before reading devices
+    body_height: float | None = None
+    exit_at_end: bool = True  # a finite source (replay) ending stops the daemon
+    source: str = "<command line>"
+
+
+# --- parsing helpers ----------------------------------------------------------------------------
+def _site(value: Any, where: str) -> int:
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < len(SENSOR_SITES):
+        return value
+    if isinstance(value, str):
+        try:
+            return site_index(value)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    raise ConfigError(f"{where}: expected a body site name ({', '.join(SENSOR_SITES)}) or slot 0..5")
+
+
+def _typed(table: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    value = table[key]
+    ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, float, (int, float)))
+    if not ok:
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise ConfigError(f"{where}.{key}: expected {names}, got {value!r}")
+    return value
+
+
+def _check_keys(table: Any, allowed: set[str], where: str) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(allowed))})")
+    return table
+
+
+def parse_device_arg(text: str, where: str = "--device") -> DeviceConfig:
+    """'SPEC' or 'SITE=SPEC' (a one-sensor device worn at SITE)."""
+    text = text.strip()
+    if not text:
+        raise ConfigError(f"{where}: empty device spec")
+    head, sep, rest = text.partition("=")
+    if sep and head and "/" not in head and ":" not in head:
+        return DeviceConfig(spec=rest.strip(), site=_site(head, f"{where} {text!r}"))
+    return DeviceConfig(spec=text)
+
+
+def load_config_file(path: str | Path) -> DaemonConfig:
+    """Read a TOML config; any problem is a one-line ConfigError naming the file and the field."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except FileNotFoundError:
+        raise InputFileError(path, "config file not found") from None
+    except OSError as exc:
+        raise InputFileError(path, f"cannot read config ({exc.strerror or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputFileError(path, f"not valid TOML ({exc})") from None
+    try:
+        cfg = config_from_dict(data, str(path))
+        validate(cfg)
+        return cfg
+    except ConfigError as exc:
+        raise InputFileError(path, str(exc)) from None
+
+
+def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConfig:
+    cfg = DaemonConfig(source=source)
+    top = _check_keys(data, {"log_level", "model", "calibration", "publisher", "recording", "assembler",
+                             "devices", "body_height"}, "top level")
+    if "log_level" in top:
+        cfg.log_level = _typed(top, "log_level", str, "top level").lower()
+    if "body_height" in top:
+        cfg.body_height = float(_typed(top, "body_height", (int, float), "top level"))
+    if "model" in top:
+        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window"}, "[model]")
+        if "path" in t:
+            cfg.model = Path(_typed(t, "path", str, "model"))
+        if "threads" in t:
+            cfg.threads = _typed(t, "threads", int, "model")
+        if "input_layout" in t:
+            cfg.expect_layout = _typed(t, "input_layout", str, "model")
+        if "window" in t:
+            w = t["window"]
+            if not (isinstance(w, list) and len(w) == 3 and all(isinstance(v, int) for v in w) and w[1] == 1):
+                raise ConfigError(f"model.window: expected [past, 1, future], got {w!r}")
+            cfg.expect_window = (w[0], w[1], w[2])
+    if "calibration" in top:
+        t = _check_keys(top["calibration"], {"file", "on_start", "method", "heading_axis", "capture_seconds"},
+                        "[calibration]")
+        if "file" in t:
+            cfg.calibration = Path(_typed(t, "file", str, "calibration"))
+        if "on_start" in t:
+            cfg.calibrate_on_start = _typed(t, "on_start", bool, "calibration")
+        if "method" in t:
+            cfg.calibration_method = _typed(t, "method", str, "calibration")
+        if "heading_axis" in t:
+            cfg.heading_axis = _typed(t, "heading_axis", str, "calibration")
+        if "capture_seconds" in t:
+            cfg.capture_seconds = float(_typed(t, "capture_seconds", (int, float), "calibration"))
+    if "publisher" in top:
+        t = _check_keys(top["publisher"], {"endpoint", "allow_remote", "sndhwm", "status_interval",
+                                           "curve_secret_key", "curve_clients", "wait_subscriber"}, "[publisher]")
+        if "endpoint" in t:
+            cfg.endpoint = _typed(t, "endpoint", str, "publisher")
+        if "allow_remote" in t:
+            cfg.allow_remote = _typed(t, "allow_remote", bool, "publisher")
+        if "sndhwm" in t:
+            cfg.sndhwm = _typed(t, "sndhwm", int, "publisher")
+        if "status_interval" in t:
+            cfg.status_interval = float(_typed(t, "status_interval", (int, float), "publisher"))
+        if "curve_secret_key" in t:
+            cfg.curve_secret_key = Path(_typed(t, "curve_secret_key", str, "publisher"))
+        if "curve_clients" in t:
+            cfg.curve_clients = Path(_typed(t, "curve_clients", str, "publisher"))
+        if "wait_subscriber" in t:
+            cfg.wait_subscriber = float(_typed(t, "wait_subscriber", (int, float), "publisher"))
+    if "recording" in top:
+        t = _check_keys(top["recording"], {"path"}, "[recording]")
+        if "path" in t:
+            cfg.record = Path(_typed(t, "path", str, "recording"))
+    if "assembler" in top:
+        t = _check_keys(top["assembler"], {"fps", "late_tolerance_ms", "clock"}, "[assembler]")
+        if "fps" in t:
+            cfg.fps = float(_typed(t, "fps", (int, float), "assembler"))
+        if "late_tolerance_ms" in t:
+            cfg.late_tolerance = float(_typed(t, "late_tolerance_ms", (int, float), "assembler")) / 1000.0
+        if "clock" in t:
+            cfg.clock = _typed(t, "clock", str, "assembler")
+    if "devices" in top:
+        devices = top["devices"]
+        if not isinstance(devices, list):
+            raise ConfigError("devices: expected an array of tables ([[devices]])")
+        for i, entry in enumerate(devices):
+            where = f"devices[{i}]"
+            t = _check_keys(entry, {"spec", "site", "sites", "options"}, where)
+            if "spec" not in t:
+                raise ConfigError(f"{where}: missing key spec")
+            dev = DeviceConfig(spec=_typed(t, "spec", str, where))
+            if "site" in t:
+                dev.site = _site(t["site"], f"{where}.site")
+            if "sites" in t:
+                sites = _check_keys(t["sites"], set(t["sites"]) if isinstance(t["sites"], dict) else set(),
+                                    f"{where}.sites")
+                dev.sensor_sites = {str(k): _site(v, f"{where}.sites.{k}") for k, v in sites.items()}
+            if "options" in t:
+                dev.options = dict(_check_keys(t["options"], set(t["options"]) if isinstance(t["options"], dict)
+                                               else set(), f"{where}.options"))
+            cfg.devices.append(dev)
+    return cfg
+
+
+def validate(cfg: DaemonConfig) -> None:
+    """Cross-field checks; messages name the field (callers add the file or 'command line')."""
+    if cfg.log_level not in LOG_LEVELS:
+        raise ConfigError(f"log_level {cfg.log_level!r} is not one of {', '.join(LOG_LEVELS)}")
+    if cfg.threads < 1:
+        raise ConfigError(f"model.threads must be at least 1, got {cfg.threads}")
+    if cfg.sndhwm < 1:
+        raise ConfigError(f"publisher.sndhwm must be at least 1, got {cfg.sndhwm}")
+    if not cfg.status_interval > 0:
+        raise ConfigError("publisher.status_interval must be positive")
+    if not cfg.fps > 0:
+        raise ConfigError("assembler.fps must be positive")
+    if not cfg.late_tolerance >= 0:
+        raise ConfigError("assembler.late_tolerance_ms must not be negative")
+    if cfg.clock not in ("auto", "device", "aligned"):
+        raise ConfigError(f"assembler.clock {cfg.clock!r} is not one of auto, device, aligned")
+    if cfg.calibration_method != "gravity_heading":
+        raise ConfigError(f"calibration.method {cfg.calibration_method!r}: the daemon captures "
+                          "gravity_heading at start; make a held calibration with prosip-calibrate")
+    if not cfg.capture_seconds > 0:
+        raise ConfigError("calibration.capture_seconds must be positive")
+    if cfg.heading_axis is not None:
+        from prosip.calibration.tpose import parse_axis
+
+        try:
+            parse_axis(cfg.heading_axis)
+        except ValueError as exc:
+            raise ConfigError(f"calibration.heading_axis: {exc}") from None
+    if not cfg.endpoint or "://" not in cfg.endpoint:
+        raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} is not a ZeroMQ endpoint (tcp://HOST:PORT)")
+
+
+# --- command line -------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options prosipd shares with prosip-replay."""
+    parser.add_argument("--config", type=Path, help="TOML configuration file")
+    parser.add_argument("--model", type=Path, help="ONNX model (default: packaged models/default.onnx)")
+    parser.add_argument("--calibration", type=Path, help="calibration JSON made by prosip-calibrate")
+    parser.add_argument("--calibrate-on-start", action="store_true",
+                        help="capture a T-pose when the stream starts (even if a calibration file is set)")
+    parser.add_argument("--heading-axis", help="pelvis sensor axis pointing forward, e.g. +z or 0,0,1")
+    parser.add_argument("--record", type=Path, help="record raw samples + calibration to this file")
+    parser.add_argument("--endpoint", help=f"ZeroMQ PUB endpoint to bind (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow binding an endpoint other than loopback (logged)")
+    parser.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default 1)")
+    parser.add_argument("--sndhwm", type=int, help="ZeroMQ send high-water mark per subscriber (messages)")
+    parser.add_argument("--wait-subscriber", type=float, metavar="SECONDS",
+                        help="wait up to SECONDS for a first subscriber before reading the devices")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, help="logging level (default info)")
+
+
+def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = None) -> DaemonConfig:
+    """Config file (if any) with the command line on top."""
+    cfg = load_config_file(args.config) if args.config else DaemonConfig()
+    if devices:
+        cfg.devices = devices
+    overrides = {
+        "model": args.model, "calibration": args.calibration, "record": args.record, "endpoint": args.endpoint,
+        "threads": args.threads, "sndhwm": args.sndhwm, "log_level": args.log_level,
+        "heading_axis": args.heading_axis, "wait_subscriber": args.wait_subscriber,
+    }  # fmt: skip
+    for key, value in overrides.items():
+        if value is not None:
+            setattr(cfg, key, value)
+    if args.calibrate_on_start:
+        cfg.calibrate_on_start = True
+    if args.allow_remote:
+        cfg.allow_remote = True
+    cfg.source = str(args.config) if args.config else "command line"
+    try:
+        validate(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"command line: {exc}") from None
+    if not cfg.devices:
+        raise ConfigError("no device given (use --device SPEC, e.g. --device mock or --device /dev/ttyUSB0)")
+    return cfg

@@ -1,0 +1,441 @@
+"""The daemon's data flow: devices -> assembler -> calibration -> OnnxPoser -> publisher (+ recorder).
+
+Threads: one reader per device (opens it, reads Samples, reopens it with exponential backoff when it
+vanishes) feeding one queue; the main loop does everything else in order, so the pipeline is
+deterministic for a given sample sequence (a replay publishes identical poses every time).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prosip import skeleton
+from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis
+from prosip.daemon.assembler import FrameAssembler, SiteMapping
+from prosip.daemon.config import DaemonConfig, DeviceConfig
+from prosip.daemon.publisher import Publisher, pose_payload
+from prosip.drivers.base import Device, EndOfStream, open_device, split_spec
+from prosip.errors import ContractError, DeviceError, InputFileError, ProsipError
+from prosip.poser import OnnxPoser
+from prosip.types import Frame, PoseFrame, Sample
+
+log = logging.getLogger("prosip.daemon")
+
+DEFAULT_MODEL_NAME = "default.onnx"
+_END = object()  # queue marker: a finite device delivered its last sample
+
+
+def default_model_path() -> Path:
+    """The packaged model prosip.models/default.onnx (made by prosip-export)."""
+    return Path(str(resources.files("prosip.models") / DEFAULT_MODEL_NAME))
+
+
+def load_model(cfg: DaemonConfig) -> OnnxPoser:
+    """Open the model and check its contract against the configuration (ContractError: exit 2)."""
+    path = cfg.model or default_model_path()
+    if not Path(path).is_file():
+        hint = " (the default model is made by prosip-export; or pass --model)" if cfg.model is None else ""
+        raise InputFileError(path, f"model file not found{hint}")
+    poser = OnnxPoser(path, threads=cfg.threads)
+    check_contract(poser, cfg)
+    return poser
+
+
+def check_contract(poser: OnnxPoser, cfg: DaemonConfig) -> None:
+    c, src = poser.contract, str(poser.path)
+    if abs(c.fps - cfg.fps) > 1e-6:
+        raise ContractError(f"{src}: model runs at {c.fps} fps but the daemon is configured for {cfg.fps:g} Hz")
+    window = (c.window_past, 1, c.window_future)
+    if window != tuple(cfg.expect_window):
+        raise ContractError(f"{src}: model window {list(window)} differs from the configured {list(cfg.expect_window)}")
+    if cfg.expect_layout is not None and c.input_layout != cfg.expect_layout:
+        raise ContractError(f"{src}: model input layout {c.input_layout!r} differs from the configured "
+                            f"{cfg.expect_layout!r}")
+    if list(c.sensor_sites) != list(skeleton.SENSOR_SITES) or list(c.sensor_joints) != list(skeleton.SENSOR_JOINTS):
+        raise ContractError(f"{src}: model sensor order {c.sensor_sites} differs from the daemon's "
+                            f"{list(skeleton.SENSOR_SITES)}")
+
+
+def recorded_calibration(path: Path) -> dict[str, Any] | None:
+    """The first calibration stored in a recording (scans only up to it)."""
+    from prosip.recording import iter_records
+
+    for kind, item in iter_records(path):
+        if kind == "calibration":
+            return item
+    return None
+
+
+def heading_hint(device: Device) -> np.ndarray | None:
+    """A device that knows its pelvis mounting (the mock simulator) says which sensor axis is forward."""
+    truth = getattr(device, "truth", None)
+    r_sb = getattr(truth, "R_SB", None)
+    if r_sb is not None:
+        return np.asarray(r_sb)[skeleton.ROOT_SENSOR][:, 2]
+    return None
+
+
+class DeviceReader(threading.Thread):
+    """Reads one device into the shared queue; a vanished device is reopened with backoff."""
+
+    def __init__(self, index: int, spec: DeviceConfig, device: Device, out: queue.SimpleQueue,
+                 stop: threading.Event, backoff_initial: float = 0.25, backoff_max: float = 5.0) -> None:
+        super().__init__(name=f"device-{index}", daemon=True)
+        self.index = index
+        self.spec = spec
+        self.device = device
+        self.out = out
+        self.stop_event = stop
+        self.backoff_initial = backoff_initial
+        self.backoff_max = backoff_max
+        self.connected = False
+        self.ended = False
+        self.opens = 0
+        self.reconnects = 0
+        self.last_error: str | None = None
+        self.samples = 0
+
+    def _open(self) -> bool:
+        try:
+            self.device.open()
+        except (DeviceError, OSError) as exc:
+            self.last_error = str(exc)
+            return False
+        self.opens += 1
+        if self.opens > 1:
+            self.reconnects += 1
+            log.warning("device %s reopened (reconnect %d)", self.spec.spec, self.reconnects)
+        self.connected = True
+        return True
+
+    def run(self) -> None:
+        delay = self.backoff_initial
+        while not self.stop_event.is_set():
+            if not self.connected:
+                if not self._open():
+                    log.warning("device %s unavailable (%s); retrying in %.2g s", self.spec.spec, self.last_error,
+                                delay)
+                    self.stop_event.wait(delay)
+                    delay = min(delay * 2.0, self.backoff_max)
+                    continue
+                delay = self.backoff_initial
+            try:
+                samples = self.device.read(0.05)
+            except EndOfStream as exc:
+                log.info("%s", exc)
+                self.ended = True
+                self.connected = False
+                self.out.put((self.index, _END))
+                return
+            except (DeviceError, OSError) as exc:
+                self.last_error = str(exc)
+                log.warning("device %s lost: %s", self.spec.spec, exc)
+                self._close()
+                continue
+            except Exception as exc:  # a driver bug must not kill the daemon; treat it as a lost device
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                log.exception("device %s failed", self.spec.spec)
+                self._close()
+                continue
+            if samples:
+                self.samples += len(samples)
+                self.out.put((self.index, samples))
+        self._close()
+
+    def _close(self) -> None:
+        self.connected = False
+        try:
+            self.device.close()
+        except Exception:  # closing a vanished device may fail in many ways; nothing to do about it
+            log.debug("closing %s failed", self.spec.spec, exc_info=True)
+
+    def status(self) -> dict[str, Any]:
+        try:
+            dev = self.device.status()
+        except Exception as exc:  # status must never break the status topic
+            dev = {"error": str(exc)}
+        return {"spec": self.spec.spec, "connected": self.connected, "ended": self.ended,
+                "reconnects": self.reconnects, "last_error": self.last_error, "samples": self.samples,
+                "device": dev}
+
+
+class Pipeline:
+    """Owns the devices, the stages and the sockets; `run()` until `stop()` or the sources end."""
+
+    def __init__(self, cfg: DaemonConfig, poser: OnnxPoser | None = None) -> None:
+        from prosip.motion.body import builtin_body
+
+        self.cfg = cfg
+        self.poser = poser or load_model(cfg)
+        self.window = self.poser.online_window()
+        self.body = builtin_body(cfg.body_height)
+        self.devices = [open_device(d.spec, **d.options) for d in cfg.devices]
+        self.calibration: Calibration | None = None
+        self.calibration_source = "none"
+        self._load_calibration()
+        heading = cfg.heading_axis
+        hint = heading_hint(self.devices[0]) if heading is None else None
+        self.heading_axis = parse_axis(heading) if heading is not None else (hint if hint is not None
+                                                                             else parse_axis("+z"))
+        clock = cfg.clock if cfg.clock != "auto" else ("device" if len(self.devices) == 1 else "aligned")
+        device_sites = {i: d.site for i, d in enumerate(cfg.devices) if d.site is not None}
+        sensor_sites = {k: v for d in cfg.devices for k, v in d.sensor_sites.items()}
+        self.assembler = FrameAssembler(SiteMapping(device_sites, sensor_sites), fps=cfg.fps,
+                                        late_tolerance=cfg.late_tolerance, clock=clock)
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop_event = threading.Event()
+        self.readers = [DeviceReader(i, d, dev, self.queue, self.stop_event)
+                        for i, (d, dev) in enumerate(zip(cfg.devices, self.devices, strict=True))]
+        self.publisher: Publisher | None = None
+        self.recorder = None
+        self.recording_error: str | None = None
+        self.seq = 0
+        self.state = "starting"
+        self._capture: list[Frame] = []
+        self._capture_needed = max(1, round(cfg.capture_seconds * cfg.fps))
+        self.calibration_error: str | None = None
+        self._ids_checked = False
+        self._resyncs_seen = 0
+        self._infer_ms_sum = 0.0
+        self._infer_ms_max = 0.0
+        self._latency_ms_max = 0.0
+        self._last_arrival = math.nan
+        self._started = time.monotonic()
+        self.ended = False
+
+    # --- set-up -----------------------------------------------------------------------------------
+    def _load_calibration(self) -> None:
+        cfg = self.cfg
+        if cfg.calibrate_on_start:
+            return
+        if cfg.calibration is not None:
+            self.calibration = Calibration.load(cfg.calibration)
+            self.calibration_source = str(cfg.calibration)
+            return
+        for d in cfg.devices:  # a recording carries the calibration it was made with
+            scheme, address = split_spec(d.spec)
+            if scheme == "replay":
+                data = recorded_calibration(Path(address))
+                if data is not None:
+                    self.calibration = Calibration.from_dict(data, source=f"{address} (recorded calibration)")
+                    self.calibration_source = f"recording {address}"
+                    return
+
+    def _start_recording(self) -> None:
+        from prosip.recording import RecordingWriter
+
+        meta = {
+            "created_by": "prosipd",
+            "devices": [{"spec": d.spec, "site": d.site, "sites": d.sensor_sites} for d in self.cfg.devices],
+            "fps": self.cfg.fps,
+            "clock": self.assembler.clock,
+            "model": self.poser.summary(),
+            "heading_axis": [float(v) for v in self.heading_axis],
+        }
+        self.recorder = RecordingWriter(self.cfg.record, meta)
+        log.info("recording raw samples to %s", self.cfg.record)
+        if self.calibration is not None:
+            self._record(lambda r: r.write_calibration(self.calibration.to_dict()))
+
+    def _record(self, action) -> None:
+        if self.recorder is None:
+            return
+        try:
+            action(self.recorder)
+        except ProsipError as exc:  # RecordingError: disk full, path vanished — stop recording, keep streaming
+            self.recording_error = str(exc)
+            log.error("recording stopped: %s", exc)
+            with contextlib.suppress(ProsipError):
+                self.recorder.close()
+            self.recorder = None
+
+    # --- per sample / per frame -------------------------------------------------------------------
+    def _on_samples(self, device: int, samples: list[Sample]) -> None:
+        for sample in samples:
+            if self.recorder is not None:
+                slot = self.assembler._slot_of(device, sample)
+                rec = sample if slot < 0 or sample.site == slot else replace(sample, site=slot)
+                self._record(lambda r, s=rec: r.write_sample(s))
+            for frame in self.assembler.add(sample, device):
+                self._on_frame(frame)
+
+    def _on_frame(self, frame: Frame) -> None:
+        if self.calibration is None:
+            self._capture_frame(frame)
+            return
+        if not self._ids_checked and not frame.stale.any():
+            self.calibration.check_sensor_ids(self.assembler.sensor_ids(), self.calibration_source)
+            self._ids_checked = True
+        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped: start a fresh window
+            self._resyncs_seen = self.assembler.resyncs
+            self.window.reset()
+        cal = self.calibration.apply(frame)
+        out = self.window.push(cal.ori, cal.acc, cal)
+        self._last_arrival = frame.arrival
+        if out is not None:
+            self._publish(out, frame.arrival)
+
+    def _capture_frame(self, frame: Frame) -> None:
+        if self.state != "calibrating":
+            self.state = "calibrating"
+            log.info("no calibration: stand still in a T-pose — capturing %.1f s", self._capture_needed / self.cfg.fps)
+        self._capture.append(frame)
+        if len(self._capture) < self._capture_needed:
+            return
+        frames, self._capture = self._capture, []
+        try:
+            cal = calibrate_tpose(frames, method="gravity_heading", heading_axis=self.heading_axis,
+                                  sensor_ids=self.assembler.sensor_ids(), source="prosipd T-pose at start")
+        except CalibrationError as exc:
+            self.calibration_error = str(exc)
+            log.warning("calibration refused, trying again: %s", exc)
+            return
+        self.calibration = cal
+        self.calibration_source = "T-pose at start"
+        self.calibration_error = None
+        self._ids_checked = True
+        self.state = "running"
+        log.info("calibrated from a %d-frame T-pose; streaming poses", len(frames))
+        self._record(lambda r: r.write_calibration(cal.to_dict()))
+
+    def _publish(self, out, arrival: float) -> None:
+        tag = out.tag
+        _, joints = self.body.forward(out.local_rot)
+        pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
+                         latency_ms=0.0)
+        payload = pose_payload(pose)
+        payload["latency_ms"] = round((time.monotonic() - arrival) * 1e3, 4) if math.isfinite(arrival) else None
+        assert self.publisher is not None
+        self.publisher.publish_payload(payload)
+        self.seq += 1
+        self._infer_ms_sum += out.infer_ms
+        self._infer_ms_max = max(self._infer_ms_max, out.infer_ms)
+        if payload["latency_ms"] is not None:
+            self._latency_ms_max = max(self._latency_ms_max, payload["latency_ms"])
+        if self.state != "running":
+            self.state = "running"
+
+    # --- status -----------------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        asm = self.assembler.status()
+        cal: dict[str, Any]
+        if self.calibration is not None:
+            cal = {"state": "calibrated", "source": self.calibration_source, **self.calibration.summary()}
+        else:
+            cal = {"state": "capturing", "frames": len(self._capture), "needed": self._capture_needed,
+                   "last_error": self.calibration_error}
+        rec = {"active": self.recorder is not None, "path": str(self.cfg.record) if self.cfg.record else None,
+               "records": self.recorder.records_written if self.recorder is not None else None,
+               "error": self.recording_error}
+        return {
+            "t": time.monotonic(),
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "state": self.state,
+            "frames": asm["frames"],
+            "poses": self.seq,
+            "sensors": asm["sensors"],
+            "assembler": {k: asm[k] for k in ("unmapped", "resyncs", "clock")},
+            "devices": [r.status() for r in self.readers],
+            "model": self.poser.summary(),
+            "inference_ms": {"mean": round(self._infer_ms_sum / self.seq, 4) if self.seq else None,
+                             "max": round(self._infer_ms_max, 4)},
+            "latency_ms_max": round(self._latency_ms_max, 4),
+            "calibration": cal,
+            "recording": rec,
+            "publisher": self.publisher.status() if self.publisher is not None else None,
+        }
+
+    # --- running ----------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def open_sockets(self) -> Publisher:
+        if self.publisher is None:
+            cfg = self.cfg
+            self.publisher = Publisher(cfg.endpoint, sndhwm=cfg.sndhwm, allow_remote=cfg.allow_remote,
+                                       curve_secret_key=cfg.curve_secret_key, curve_clients=cfg.curve_clients)
+        return self.publisher
+
+    def run(self) -> None:
+        cfg = self.cfg
+        publisher = self.open_sockets()
+        log.info("publishing on %s (topics pose, status)", publisher.bound_endpoint)
+        log.info("model %s (%s, %s, threads %d)", self.poser.path, self.poser.contract.graph,
+                 self.poser.contract.input_layout, self.poser.threads)
+        log.info("calibration: %s", self.calibration_source if self.calibration else "T-pose capture at start")
+        try:
+            if cfg.record is not None:
+                self._start_recording()
+            if cfg.wait_subscriber > 0 and not publisher.wait_for_subscriber(cfg.wait_subscriber):
+                log.warning("no subscriber after %.1f s; starting anyway", cfg.wait_subscriber)
+            self.state = "running" if self.calibration is not None else "waiting for data"
+            for reader in self.readers:
+                reader.start()
+            self._loop()
+        finally:
+            self.shutdown()
+
+    def _loop(self) -> None:
+        finite_left = len(self.readers)
+        next_status = time.monotonic()
+        while not self.stop_event.is_set():
+            try:
+                device, samples = self.queue.get(timeout=0.05)
+            except queue.Empty:
+                samples = None
+            if samples is _END:
+                finite_left -= 1
+                if finite_left == 0 and self.cfg.exit_at_end:
+                    self._flush_window()
+                    self.ended = True
+                    self.state = "ended"
+                    break
+            elif samples:
+                self._on_samples(device, samples)
+                while True:  # drain whatever else is queued before looking at the clock
+                    try:
+                        device, samples = self.queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if samples is _END:
+                        self.queue.put((device, samples))
+                        break
+                    self._on_samples(device, samples)
+            now = time.monotonic()
+            if now >= next_status:
+                self.publisher.publish_status(self.status())
+                next_status = now + self.cfg.status_interval
+
+    def _flush_window(self) -> None:
+        """End of a finite source: pad the window so every assembled frame gets its pose."""
+        if self.calibration is None:
+            return
+        for out in self.window.flush():
+            self._publish(out, self._last_arrival)
+
+    def shutdown(self) -> None:
+        self.stop_event.set()
+        for reader in self.readers:
+            if reader.is_alive():
+                reader.join(timeout=2.0)
+        if self.publisher is not None:
+            try:
+                self.publisher.publish_status(self.status())
+            finally:
+                self.publisher.close()
+                self.publisher = None
+        if self.recorder is not None:
+            self._record(lambda r: r.close())
+            self.recorder = None
+            log.info("recording %s closed", self.cfg.record)

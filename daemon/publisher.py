@@ -1,0 +1,186 @@
+"""ZeroMQ publishing of poses and status (schema: docs/PROTOCOL.md).
+
+One XPUB socket (a PUB that also tells us when subscribers come and go), multipart
+[topic, msgpack payload], topics b"pose" and b"status". Sends never block the pipeline: each
+subscriber has a send high-water mark (`sndhwm` messages); ZeroMQ drops messages for a subscriber
+whose queue is full, and that subscriber sees the gap in `seq`. Sends that fail outright (EAGAIN)
+are counted in `dropped`.
+
+Security: the endpoint must be loopback (127.0.0.0/8, ::1, localhost, ipc://, inproc://) unless
+`allow_remote` is set, and then the bind is logged as a warning. Optional CURVE encryption: give the
+server secret key file (from `prosip-keys` or pyzmq's `zmq.auth.create_certificates`) and optionally
+a directory of allowed client public keys (any client with a valid CURVE handshake otherwise).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+
+from prosip.errors import ProsipError
+from prosip.rotations import matrix_to_axis_angle
+from prosip.types import PoseFrame
+
+SCHEMA_VERSION = 1
+TOPIC_POSE = b"pose"
+TOPIC_STATUS = b"status"
+
+log = logging.getLogger("prosip.daemon.publisher")
+
+
+class EndpointError(ProsipError):
+    """The endpoint cannot be bound (in use, refused as non-loopback, malformed)."""
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for endpoints only this machine can reach."""
+    scheme, _, rest = endpoint.partition("://")
+    if scheme in ("ipc", "inproc"):
+        return True
+    if scheme != "tcp":
+        return False
+    host = rest.rsplit(":", 1)[0].strip("[]")
+    if host.lower() == "localhost":
+        return True
+    if "*" in host:
+        return False
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # an interface name or hostname: may be reachable from outside
+
+
+def pose_payload(pose: PoseFrame) -> dict[str, Any]:
+    """The `pose` message body (docs/PROTOCOL.md)."""
+    return {
+        "v": SCHEMA_VERSION,
+        "seq": int(pose.seq),
+        "t": float(pose.time),
+        "pose": matrix_to_axis_angle(pose.local_rot).reshape(72).tolist(),
+        "joints": np.asarray(pose.joints, dtype=np.float64).reshape(72).tolist(),
+        "stale": [bool(s) for s in pose.stale],
+        "latency_ms": round(float(pose.latency_ms), 4) if math.isfinite(pose.latency_ms) else None,
+    }
+
+
+class Publisher:
+    """Binds the endpoint and sends pose/status messages without ever blocking."""
+
+    def __init__(self, endpoint: str, sndhwm: int = 1000, allow_remote: bool = False,
+                 curve_secret_key: Path | None = None, curve_clients: Path | None = None,
+                 context: zmq.Context | None = None) -> None:
+        if not is_loopback_endpoint(endpoint):
+            if not allow_remote:
+                raise EndpointError(f"endpoint {endpoint}: not a loopback address; binding other interfaces "
+                                    "needs --allow-remote (or publisher.allow_remote = true)")
+            log.warning("binding %s: reachable from other machines%s", endpoint,
+                        "" if curve_secret_key else " without encryption (set publisher.curve_secret_key)")
+        self.endpoint = endpoint
+        self.sndhwm = int(sndhwm)
+        self._own_context = context is None
+        self.context = context or zmq.Context()
+        self._auth = None
+        self.socket = self.context.socket(zmq.XPUB)
+        self.socket.setsockopt(zmq.SNDHWM, self.sndhwm)
+        self.socket.setsockopt(zmq.LINGER, 200)  # ms: flush briefly on close, never hang at exit
+        self.socket.setsockopt(zmq.XPUB_VERBOSE, 1)  # see every subscription (counted in status)
+        if curve_secret_key is not None:
+            self._setup_curve(Path(curve_secret_key), curve_clients)
+        try:
+            self.socket.bind(endpoint)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise EndpointError(f"endpoint {endpoint}: cannot bind ({exc.strerror})") from None
+        # the endpoint actually bound (resolves tcp://127.0.0.1:* to a port)
+        self.bound_endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT) or endpoint
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self.sent = {"pose": 0, "status": 0}
+        self.dropped = 0
+        self.subscriptions = 0
+        self.unsubscriptions = 0
+        self.curve = curve_secret_key is not None
+
+    def _setup_curve(self, secret_file: Path, clients: Path | None) -> None:
+        import zmq.auth
+        from zmq.auth.thread import ThreadAuthenticator
+
+        try:
+            public, secret = zmq.auth.load_certificate(str(secret_file))
+        except (OSError, ValueError) as exc:
+            raise EndpointError(f"{secret_file}: cannot load CURVE secret key ({exc})") from None
+        if secret is None:
+            raise EndpointError(f"{secret_file}: holds no secret key (give the .key_secret file)")
+        self._auth = ThreadAuthenticator(self.context)
+        self._auth.start()
+        if clients is not None:
+            if not Path(clients).is_dir():
+                raise EndpointError(f"{clients}: CURVE client key directory not found")
+            self._auth.configure_curve(domain="*", location=str(clients))
+        else:
+            self._auth.configure_curve(domain="*", location=zmq.auth.CURVE_ALLOW_ANY)
+        self.socket.curve_secretkey = secret
+        self.socket.curve_publickey = public
+        self.socket.curve_server = True
+
+    def _send(self, topic: bytes, payload: dict[str, Any], name: str) -> bool:
+        try:
+            self.socket.send_multipart([topic, self._packer.pack(payload)], flags=zmq.NOBLOCK, copy=True)
+        except zmq.Again:
+            self.dropped += 1
+            return False
+        self.sent[name] += 1
+        return True
+
+    def publish_pose(self, pose: PoseFrame) -> bool:
+        return self._send(TOPIC_POSE, pose_payload(pose), "pose")
+
+    def publish_payload(self, payload: dict[str, Any]) -> bool:
+        """Send an already built pose payload (lets the caller time the publish call itself)."""
+        return self._send(TOPIC_POSE, payload, "pose")
+
+    def publish_status(self, status: dict[str, Any]) -> bool:
+        return self._send(TOPIC_STATUS, {"v": SCHEMA_VERSION, **status}, "status")
+
+    def poll_subscriptions(self) -> int:
+        """Drain subscribe/unsubscribe notices; returns the number of new subscriptions seen."""
+        new = 0
+        while True:
+            try:
+                msg = self.socket.recv(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return new
+            if msg[:1] == b"\x01":
+                self.subscriptions += 1
+                new += 1
+            elif msg[:1] == b"\x00":
+                self.unsubscriptions += 1
+
+    def wait_for_subscriber(self, timeout: float) -> bool:
+        """Block up to `timeout` s until someone subscribes (tests, soak runs: lose no first frame)."""
+        if self.subscriptions - self.unsubscriptions > 0:
+            return True
+        if self.socket.poll(int(timeout * 1000), zmq.POLLIN):
+            self.poll_subscriptions()
+        return self.subscriptions > 0
+
+    def status(self) -> dict[str, Any]:
+        self.poll_subscriptions()
+        return {"endpoint": self.bound_endpoint, "sndhwm": self.sndhwm, "sent": dict(self.sent),
+                "dropped": self.dropped, "subscribers": max(0, self.subscriptions - self.unsubscriptions),
+                "curve": self.curve}
+
+    def close(self) -> None:
+        if self.socket is not None and not self.socket.closed:
+            self.socket.close()
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        if self._own_context:
+            self.context.term()

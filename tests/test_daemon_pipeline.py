@@ -1,0 +1,134 @@
+"""The daemon pipeline in-process with real parts: mock/replay devices, ONNX Runtime, a ZeroMQ SUB socket."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from prosip.calibration.tpose import Calibration
+from prosip.daemon.config import DaemonConfig, DeviceConfig
+from prosip.daemon.pipeline import Pipeline
+from prosip.drivers.mock import MockDevice
+from prosip.poser import OnnxPoser
+from prosip.recording import read_recording
+from prosip.rotations import axis_angle_to_matrix, geodesic_angle
+
+POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
+
+
+def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0) -> tuple[list[dict], list[dict], Pipeline]:
+    """Run the pipeline until its finite source ends; return (pose payloads, status payloads)."""
+    cfg.endpoint = "tcp://127.0.0.1:*"
+    cfg.sndhwm = 100_000
+    cfg.wait_subscriber = 10.0
+    pipeline = Pipeline(cfg)
+    endpoint = pipeline.open_sockets().bound_endpoint
+    ctx = zmq.Context.instance()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.RCVHWM, 100_000)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(endpoint)
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            pipeline.run()
+        except BaseException as exc:  # surfaced in the test below
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    poses, statuses = [], []
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            if sub.poll(200):
+                topic, payload = sub.recv_multipart()
+                msg = msgpack.unpackb(payload)
+                (poses if topic == b"pose" else statuses).append(msg)
+            elif not thread.is_alive():
+                break
+    finally:
+        pipeline.stop()
+        thread.join(10)
+        sub.close(linger=0)
+    if errors:
+        raise errors[0]
+    return poses, statuses, pipeline
+
+
+def mock_config(model, **options) -> DaemonConfig:
+    return DaemonConfig(devices=[DeviceConfig("mock", options={"fast": True, "loop": False, **options})],
+                        model=model, capture_seconds=2.0)
+
+
+def test_published_pose_equals_offline_poser(tiny_model_path):
+    """Mock clip -> calibration at start -> window -> ZeroMQ equals OnnxPoser on the true readings."""
+    poses, statuses, pipeline = run_pipeline(mock_config(tiny_model_path))
+    truth = MockDevice(fast=True, loop=False).truth
+    start = pipeline._capture_needed  # frames consumed by the T-pose capture
+    assert pipeline.ended and len(poses) == len(truth.ori) - start
+    assert [p["seq"] for p in poses] == list(range(len(poses)))
+    for p in poses[:3] + poses[-3:]:
+        assert set(p) == POSE_KEYS and p["v"] == 1 and len(p["pose"]) == 72 and len(p["joints"]) == 72
+        assert len(p["stale"]) == 6 and not any(p["stale"])
+    # the calibration captured at start recovers the mock's hidden mounting
+    cal = pipeline.calibration
+    assert np.degrees(geodesic_angle(cal.r_sb, truth.R_SB)).max() < 0.01
+    expected = OnnxPoser(tiny_model_path).predict_sequence(truth.ori[start:], truth.acc[start:])
+    got = axis_angle_to_matrix(np.array([p["pose"] for p in poses]).reshape(-1, 24, 3))
+    assert np.degrees(geodesic_angle(got, expected)).max() < 0.01
+    assert np.allclose([p["t"] for p in poses], np.arange(start, len(truth.ori)) / 60.0)
+    joints = np.array(poses[10]["joints"]).reshape(24, 3)
+    assert np.allclose(joints[0], 0.0) and 0.2 < np.linalg.norm(joints[15]) < 1.0  # root-relative, head above
+    last = statuses[-1]
+    assert last["poses"] == len(poses) and last["calibration"]["state"] == "calibrated"
+    assert last["model"]["graph"] and last["sensors"][0]["site"] == "left_forearm"
+    assert last["devices"][0]["ended"] and last["publisher"]["dropped"] == 0
+
+
+def test_record_then_replay_twice_is_identical(tiny_model_path, tmp_path):
+    rec_path = tmp_path / "session.prosiprec"
+    cfg = mock_config(tiny_model_path, analytic=True)
+    cfg.record = rec_path
+    live, _, _ = run_pipeline(cfg)
+    rec = read_recording(rec_path)
+    assert rec.torn is None and len(rec.samples) == 6 * 720 and rec.calibration is not None
+    assert rec.metadata["created_by"] == "prosipd"
+    Calibration.from_dict(rec.calibration, "recorded")  # the stored calibration loads strictly
+
+    def replay() -> list[dict]:
+        cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{rec_path}", options={"speed": 0})],
+                           model=tiny_model_path)
+        poses, _, pipeline = run_pipeline(cfg)
+        assert pipeline.calibration_source.startswith("recording")
+        for p in poses:
+            p.pop("latency_ms")
+        return poses
+
+    first, second = replay(), replay()
+    assert len(first) == 720 and first == second
+    # The replay applies the recorded calibration from frame 0; the live run spent 120 frames capturing it.
+    # Once the live window holds only post-capture frames (20 frames on), both runs compute the same poses.
+    assert len(live) == 600
+    assert all(live[j]["pose"] == first[120 + j]["pose"] for j in range(20, 600))
+
+
+def test_bad_calibration_for_other_sensors_is_refused(tiny_model_path, tmp_path):
+    """A calibration made for other sensor ids stops the pipeline with a one-line ContractError."""
+    from prosip.errors import ContractError
+
+    truth = MockDevice(fast=True, analytic=True).truth
+    cal = Calibration(r_mi=np.broadcast_to(truth.R_MI, (6, 3, 3)), r_sb=truth.R_SB, acc_offset=np.zeros((6, 3)),
+                      sensor_ids=[f"other:{i}" for i in range(6)])
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    cfg = mock_config(tiny_model_path, analytic=True)
+    cfg.calibration = path
+    with pytest.raises(ContractError, match="cal.json: slot 0 .*other:0"):
+        run_pipeline(cfg)
