@@ -379,7 +379,12 @@ class MockDevice(Device):
             due = self.frame + 1
         samples: list[Sample] = []
         for frame in range(self.frame, min(due, self.frame + int(self.fps))):  # at most 1 s of backlog
-            samples.extend(self.frame_samples(frame, self._t0 + frame / self.fps))
+            try:
+                samples.extend(self.frame_samples(frame, self._t0 + frame / self.fps))
+            except EndOfStream:
+                if samples:  # deliver what came before the end; the next read raises
+                    return samples
+                raise
             self.frame = frame + 1
         return samples
 
