@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import pickle
+import struct
 import sys
 import types
 from pathlib import Path
@@ -22,6 +24,7 @@ from prosip.types import MotionClip
 NV = 6890
 
 
+@functools.lru_cache(maxsize=1)
 def _fake_smpl_arrays(seed: int = 0) -> dict[str, np.ndarray]:
     """A synthetic model with SMPL's shapes: each vertex sits near one joint and follows it rigidly."""
     rng = np.random.default_rng(seed)
@@ -100,7 +103,7 @@ def fake_foreign_modules(monkeypatch):
 
 
 def _write_official_style_pkl(path: Path, arrays: dict[str, np.ndarray], protocol: int) -> None:
-    obj = dict(arrays)
+    obj = {k: v for k, v in arrays.items() if k != "posedirs"}  # optional in the loader; keeps the test fast
     obj["shapedirs"] = _FakeCh(arrays["shapedirs"])
     obj["v_template"] = _FakeCh(arrays["v_template"])
     obj["J_regressor"] = _FakeSparse(arrays["J_regressor"])
@@ -193,3 +196,29 @@ def test_bad_model_files_give_one_line_errors(tmp_path):
         load_smpl(wrong)
     with pytest.raises(InputFileError, match="file not found"):
         load_smpl(tmp_path / "nope.pkl")
+
+
+def _py2_str(raw: bytes) -> bytes:
+    """A Python-2 ``str`` opcode (SHORT_BINSTRING / BINSTRING), which Python 3 picklers never write."""
+    return b"U" + bytes([len(raw)]) + raw if len(raw) < 256 else b"T" + struct.pack("<i", len(raw)) + raw
+
+
+def _py2_ndarray(a: np.ndarray) -> bytes:
+    """Opcodes a Python-2 numpy writes for a float64 array (raw data as a py2 str)."""
+    a = np.ascontiguousarray(a, dtype="<f8")
+    shape = b"".join(b"J" + struct.pack("<i", d) for d in a.shape) + {1: b"\x85", 2: b"\x86", 3: b"\x87"}[a.ndim]
+    return (b"cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85" + _py2_str(b"b") + b"\x87R(K\x01"
+            + shape + b"cnumpy\ndtype\n" + _py2_str(b"f8") + b"K\x00K\x01\x87R(K\x03" + _py2_str(b"<")
+            + b"NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89" + _py2_str(a.tobytes()) + b"tb")
+
+
+def test_python2_pickle_with_chumpy_newobj(tmp_path):
+    """Byte-level Python-2 protocol-2 pickle, as the official SMPL file and DIP-IMU are written."""
+    x = np.arange(6.0).reshape(2, 3)
+    chumpy = (b"cchumpy.ch\nCh\n)\x81}(" + _py2_str(b"x") + _py2_ndarray(2 * x) + _py2_str(b"_dirty_vars")
+              + b"c__builtin__\nset\n]" + _py2_str(b"x") + b"a\x85R" + _py2_str(b"_itr") + b"Nub")
+    path = tmp_path / "py2.pkl"
+    path.write_bytes(b"\x80\x02}(" + _py2_str(b"a") + _py2_ndarray(x) + _py2_str(b"shapedirs") + chumpy + b"u.")
+    loaded = safe_load_pickle(path)
+    np.testing.assert_array_equal(loaded["a"], x)
+    np.testing.assert_array_equal(loaded["shapedirs"], 2 * x)
