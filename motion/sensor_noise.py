@@ -33,22 +33,30 @@ from prosip.skeleton import GRAVITY_M, NUM_SENSORS
 class SensorNoise:
     """Parameters of the error model (standard deviations, per axis unless noted).
 
-    acc_white_std: 0.06 m/s². MPU-6050 datasheet: accelerometer noise density 400 µg/√Hz; over its
-        260 Hz low-pass bandwidth that is 400e-6·9.81·√260 ≈ 0.063 m/s² RMS (BNO055: 150 µg/√Hz,
-        Xsens MTw about the same, so this is the cheap-sensor end).
-    acc_bias_std: 0.15 m/s² (≈ 15 mg). Datasheets give zero-g offsets of ±50 mg (MPU-6050 x/y),
-        ±80 mg (MPU-6050 z, BNO055); factory/at-rest calibration and the T-pose offset subtraction
-        (TransPose, conventions §10.3) remove most of it, leaving a residual of a few tens of mg.
-    ori_white_deg: 0.3°. Frame-to-frame jitter of the fusion output; well below the static accuracy
-        figures (Xsens MTw: 0.5° roll/pitch, 1° heading; BNO055 fusion: ~1–2°), which the slow terms cover.
+    acc_white_std: 0.06 m/s². MPU-6050 datasheet (PS-MPU-6000A-00 rev 3.4, §6.2): accelerometer noise
+        power spectral density 400 µg/√Hz; over its widest 260 Hz low-pass bandwidth that is
+        400e-6 · 9.81 · √260 ≈ 0.063 m/s² RMS. Better sensors are quieter (Xsens MTi-1: 120 µg/√Hz), so
+        this is the cheap-sensor end; against ±30 m/s² of motion it hardly matters either way.
+    acc_bias_std: 0.15 m/s² (≈ 15 mg). The same datasheet gives an initial zero-g tolerance of ±50 mg
+        (x, y) and ±80 mg (z) and ±35/±60 mg over 0–70 °C; an at-rest offset calibration and the T-pose
+        offset subtraction (TransPose, conventions §10.3) remove most of it, leaving tens of mg.
+    ori_white_deg: 0.3°. Frame-to-frame jitter of the fusion output; Xsens MTi/MTx user manual:
+        repeatability 0.2°, angular resolution 0.05°.
     heading_drift_deg_per_sqrt_s: 0.3°/√s random walk about the vertical (≈ 5° after 5 min). PIP's
         demo needed an Xsens DOT heading reset about every 5 min (conventions §10.3); 6-axis fusion
-        (no magnetometer) drifts in heading only, since gravity fixes roll and pitch.
+        (no magnetometer) drifts in heading only, since gravity holds roll and pitch. For scale, the Xsens
+        MTi/MTx manual states static accuracy 0.5° roll/pitch and 1.0° heading (homogeneous magnetic
+        field) and 2° RMS dynamic accuracy for a magnetometer-aided unit.
     mount_rot_deg: 3°. Constant per-sensor rotation between the calibrated and the true bone frame:
         the user's T-pose differs from the SMPL zero pose by a few degrees per limb, and straps turn.
+        This is the largest term: 3° per axis is ≈ 5° in total, more than a good fusion filter's 2° RMS,
+        because calibration-pose and strap errors, not the filter, dominate on a body.
     placement_std_m: 0.02 m. Constant offset of the sensor from the nominal site, in the bone frame
         (straps are placed by hand; a forearm strap moves by a couple of centimetres).
     seed: default seed when no generator is passed to ``prosip.motion.imu.synthesize``.
+
+    With all defaults, on three CMU trials × 5 seeds (built-in body): orientation error 5.1° RMS
+    (95th percentile 8.6°), acceleration error 0.55 m/s² mean, 1.4 m/s² 95th percentile (docs/DATA.md).
     """
 
     acc_white_std: float = 0.06
