@@ -4,8 +4,10 @@ Every sensor reports at its own rate and phase; the model wants six readings per
 each tick time T the assembler takes, per slot, the two samples around T and interpolates (slerp for
 the orientation, lerp for the acceleration). A slot with no sample at or after T when the tick has to
 go out is *held*: its last value is repeated and the slot is flagged stale (we hold, we never
-extrapolate). A tick goes out as soon as every slot has a sample at or after T, or when the newest
-sample of any slot is `late_tolerance` past T (that slot is late: the others moved on).
+extrapolate); so is a slot whose samples around T are more than `max_gap` (0.1 s) apart — a sensor
+that was silent is not interpolated across its gap. A sample within 1 ms of T is taken as on T.
+A tick goes out as soon as every slot has a sample at or after T, or when the newest sample of any
+slot is `late_tolerance` past T (that slot is late: the others moved on).
 
 The grid runs on the capture clock — the device clock (single device: `clock="device"`, fully
 deterministic for a given sample sequence, so a replay assembles identical frames) or, for several
@@ -31,7 +33,7 @@ from prosip.rotations import slerp
 from prosip.skeleton import FPS, NUM_SENSORS, SENSOR_SITES
 from prosip.types import AccFrame, Frame, Sample
 
-_SNAP = 1e-7  # s: a sample this close to a tick is taken as on the tick (grid times carry rounding)
+_SNAP = 1e-3  # s: a sample this close to a tick is taken as on it (µs clock rounding, small jitter)
 _HISTORY = 16  # samples kept per slot: enough to bracket a tick for sensors up to ~16x the grid rate
 
 
@@ -98,8 +100,12 @@ class _SlotHistory:
         self.acc_gravity = bool(sample.acc_includes_gravity)
         self.sensor_id = sample.sensor_id
 
-    def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray) -> tuple[bool, float]:
-        """Write the value at time t; return (fresh, arrival). Not fresh = held (no sample at/after t)."""
+    def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray, max_gap: float) -> tuple[bool, float]:
+        """Write the value at time t; return (fresh, arrival).
+
+        Not fresh = held: no sample at/after t, or the samples around t are more than `max_gap` apart
+        (the sensor was silent; interpolating across the gap would invent motion).
+        """
         newest = self.head
         if self.t[newest] < t - _SNAP:  # nothing at or after t: hold the last value
             quat_out[:] = self.quat[newest]
@@ -116,6 +122,10 @@ class _SlotHistory:
                 elif t - t0 <= _SNAP:
                     quat_out[:] = self.quat[i]
                     acc_out[:] = self.acc[i]
+                elif t1 - t0 > max_gap:
+                    quat_out[:] = self.quat[i]
+                    acc_out[:] = self.acc[i]
+                    return False, float(self.arrival[i])
                 else:
                     w = (t - t0) / (t1 - t0)
                     quat_out[:] = slerp(self.quat[i], self.quat[after], w)
@@ -132,7 +142,7 @@ class FrameAssembler:
     """Feed Samples with `add`, collect the Frames that became complete (returned by `add`)."""
 
     def __init__(self, mapping: SiteMapping | None = None, fps: float = FPS, late_tolerance: float = 0.05,
-                 resync_after: float = 1.0, clock: str = "device") -> None:
+                 resync_after: float = 1.0, clock: str = "device", max_gap: float = 0.1) -> None:
         if clock not in ("device", "aligned"):
             raise ValueError(f"clock must be 'device' or 'aligned', got {clock!r}")
         self.mapping = mapping or SiteMapping.default()
@@ -140,6 +150,7 @@ class FrameAssembler:
         self.period = 1.0 / self.fps
         self.late_tolerance = float(late_tolerance)
         self.resync_after = float(resync_after)
+        self.max_gap = float(max_gap)  # longest sample gap still interpolated (s); longer: held + stale
         self.clock = clock
         self._aligner = None
         if clock == "aligned":
@@ -254,7 +265,7 @@ class FrameAssembler:
         for slot, hist in enumerate(self._slots):
             if not hist.count:
                 continue  # never seen: identity, zero, stale
-            fresh, arr = hist.value_at(t, quat[slot], acc[slot])
+            fresh, arr = hist.value_at(t, quat[slot], acc[slot], self.max_gap)
             stale[slot] = not fresh
             acc_world[slot] = hist.acc_world
             acc_gravity[slot] = hist.acc_gravity

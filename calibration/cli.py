@@ -1,0 +1,193 @@
+"""prosip-calibrate: guide the person through the calibration poses and write calibration.json.
+
+    prosip-calibrate --device /dev/ttyUSB0 --out calibration.json
+    prosip-calibrate --device mock --out cal.json --non-interactive
+    prosip-calibrate --device /dev/ttyUSB0 --method held --held-site pelvis --held-orientation left,up,forward
+
+See docs/CALIBRATION.md for the two ways of finding the world alignment and what each pose is for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from prosip.calibration.tpose import (
+    CalibrationError,
+    CaptureLimits,
+    HeldCapture,
+    calibrate_tpose,
+    parse_axis,
+    parse_held_orientation,
+)
+from prosip.daemon.assembler import FrameAssembler, SiteMapping
+from prosip.daemon.config import DeviceConfig, load_config_file, parse_device_arg
+from prosip.errors import ProsipError, cli_entry
+from prosip.skeleton import FPS, SENSOR_SITES, site_index
+from prosip.types import Frame
+
+
+class FrameSource:
+    """Devices -> readers -> assembler, as in the daemon; `capture(n)` collects the next n frames."""
+
+    def __init__(self, devices: list[DeviceConfig], fps: float = FPS) -> None:
+        from prosip.daemon.pipeline import DeviceReader
+        from prosip.drivers.base import open_device
+
+        self.devices = [open_device(d.spec, **d.options) for d in devices]
+        device_sites = {i: d.site for i, d in enumerate(devices) if d.site is not None}
+        sensor_sites = {k: v for d in devices for k, v in d.sensor_sites.items()}
+        clock = "device" if len(devices) == 1 else "aligned"
+        self.assembler = FrameAssembler(SiteMapping(device_sites, sensor_sites), fps=fps, clock=clock)
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop_event = threading.Event()
+        self.readers = [DeviceReader(i, d, dev, self.queue, self.stop_event)
+                        for i, (d, dev) in enumerate(zip(devices, self.devices, strict=True))]
+        for reader in self.readers:
+            reader.start()
+
+    def _frames(self, timeout: float) -> list[Frame]:
+        try:
+            device, samples = self.queue.get(timeout=timeout)
+        except queue.Empty:
+            return []
+        if not isinstance(samples, list):  # a finite source ended
+            raise ProsipError(f"device {self.readers[device].spec.spec} ended before the capture was complete")
+        frames: list[Frame] = []
+        for sample in samples:
+            frames += self.assembler.add(sample, device)
+        return frames
+
+    def discard(self) -> None:
+        """Drop what arrived while the person was getting ready."""
+        while True:
+            try:
+                device, samples = self.queue.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(samples, list):
+                for sample in samples:
+                    self.assembler.add(sample, device)
+
+    def capture(self, n: int, label: str, show: bool, timeout: float = 10.0) -> list[Frame]:
+        frames: list[Frame] = []
+        last = time.monotonic()
+        with tqdm(total=n, desc=label, unit="frame", disable=not show, leave=True, file=sys.stdout) as bar:
+            while len(frames) < n:
+                new = self._frames(0.1)
+                if new:
+                    last = time.monotonic()
+                    take = new[: n - len(frames)]
+                    frames += take
+                    bar.update(len(take))
+                elif time.monotonic() - last > timeout:
+                    raise ProsipError(f"no data from the devices for {timeout:.0f} s "
+                                      f"({', '.join(r.spec.spec for r in self.readers)})")
+        return frames
+
+    def close(self) -> None:
+        self.stop_event.set()
+        for reader in self.readers:
+            reader.join(timeout=2.0)
+
+
+def countdown(seconds: int, message: str, interactive: bool) -> None:
+    print(message, flush=True)
+    if not interactive:
+        return
+    input("Press Enter when ready… ")
+    for k in range(seconds, 0, -1):
+        print(f"  {k}…", flush=True)
+        time.sleep(1.0)
+    print("  hold still", flush=True)
+
+
+@cli_entry("prosip-calibrate")
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="prosip-calibrate", description="T-pose calibration (docs/CALIBRATION.md).")
+    parser.add_argument("--device", action="append", default=[], metavar="[SITE=]SPEC", help="device spec (repeatable)")
+    parser.add_argument("--config", type=Path, help="prosipd TOML config to take the devices from")
+    parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
+    parser.add_argument("--method", choices=("gravity_heading", "held"), default="gravity_heading",
+                        help="how to find the world alignment R_MI (default gravity_heading)")
+    parser.add_argument("--heading-axis", help="gravity_heading: pelvis sensor axis that points forward (default +z)")
+    parser.add_argument("--held-site", default="pelvis",
+                        help="held: the sensor held in a known orientation, or 'all' (each sensor, one at a time "
+                             "is not needed: all lie aligned together)")
+    parser.add_argument("--held-orientation", default="left,up,forward",
+                        help="held: where the held sensor's x,y,z axes point (default left,up,forward)")
+    parser.add_argument("--seconds", type=float, default=2.0, help="length of each still capture (default 2 s)")
+    parser.add_argument("--countdown", type=int, default=3, help="countdown before each capture (seconds)")
+    parser.add_argument("--no-acc-offset", action="store_true", help="do not subtract the T-pose acceleration")
+    parser.add_argument("--non-interactive", action="store_true", help="no prompts or countdowns (scripts, tests)")
+    parser.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+
+    devices = [parse_device_arg(d) for d in args.device]
+    if not devices and args.config:
+        devices = load_config_file(args.config).devices
+    if not devices:
+        raise ProsipError("no device given (use --device SPEC or --config FILE)")
+    if not args.seconds > 0:
+        raise ProsipError(f"--seconds must be positive, got {args.seconds}")
+    held_slot: int | None = None
+    r_ms = None
+    if args.method == "held":
+        try:
+            r_ms = parse_held_orientation(args.held_orientation)
+            held_slot = None if args.held_site == "all" else site_index(args.held_site)
+        except ValueError as exc:
+            raise ProsipError(str(exc)) from None
+    interactive = not args.non_interactive
+    n = max(1, round(args.seconds * FPS))
+    source = FrameSource(devices)
+    try:
+        from prosip.daemon.pipeline import heading_hint
+
+        if args.heading_axis is not None:
+            try:
+                heading = parse_axis(args.heading_axis)
+            except ValueError as exc:
+                raise ProsipError(f"--heading-axis: {exc}") from None
+        else:
+            hint = heading_hint(source.devices[0])
+            heading = hint if hint is not None else parse_axis("+z")
+        held = None
+        if args.method == "held":
+            what = "every sensor, all lying aligned" if held_slot is None else f"the {SENSOR_SITES[held_slot]} sensor"
+            axes = ", ".join(f"{a} → {d}" for a, d in zip("xyz", args.held_orientation.split(","), strict=True))
+            countdown(args.countdown, f"Step 1/2: hold {what} still with its axes {axes} (you face forward).",
+                      interactive)
+            source.discard()
+            held = HeldCapture(frames=source.capture(n, "held sensor", interactive), r_ms=r_ms, slot=held_slot)
+        step = "Step 2/2" if held else "Step 1/1"
+        countdown(args.countdown, f"{step}: stand still in a T-pose — arms straight out to the sides, palms down, "
+                                  "feet together, looking forward.", interactive)
+        source.discard()
+        frames = source.capture(n, "T-pose", interactive)
+        try:
+            cal = calibrate_tpose(frames, method=args.method, heading_axis=np.asarray(heading), held=held,
+                                  limits=CaptureLimits(), sensor_ids=source.assembler.sensor_ids(),
+                                  source=", ".join(d.spec for d in devices), apply_acc_offset=not args.no_acc_offset)
+        except CalibrationError as exc:
+            raise CalibrationError(f"capture refused: {exc}") from None
+    finally:
+        source.close()
+    cal.save(args.out)
+    spread = ", ".join(f"{site} {deg:.1f}°" for site, deg in zip(SENSOR_SITES, cal.quality["rotation_spread_deg"],
+                                                                 strict=True))
+    print(f"calibration written to {args.out} ({cal.method}; sensor stillness: {spread})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

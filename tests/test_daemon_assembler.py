@@ -1,0 +1,89 @@
+"""FrameAssembler: the 60 Hz grid, interpolation, staleness, counters and site mapping."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from prosip.daemon.assembler import FrameAssembler, SiteMapping
+from prosip.rotations import axis_angle_to_quat
+from prosip.types import Sample
+
+RATE = 1.0  # rad/s about y: the orientation at time t is Rot_y(t), the acceleration (t, 0, 0)
+
+
+def sample(slot: int, t: float, sensor_id: str | None = None, site: int | None = -1) -> Sample:
+    return Sample(sensor_id=sensor_id or f"s:{slot}", site=slot if site == -1 else site, device_time=t,
+                  host_time=t + 0.002, quat=axis_angle_to_quat(np.array([0.0, RATE * t, 0.0])),
+                  acc=np.array([t, 0.0, 0.0]))
+
+
+def feed(asm: FrameAssembler, events, device: int = 0):
+    frames = []
+    for t, slot in sorted(events):
+        frames += asm.add(sample(slot, t), device)
+    return frames
+
+
+def angle_y(quat: np.ndarray) -> float:
+    return float(2 * np.arctan2(quat[2], quat[0]))
+
+
+def test_mixed_rates_are_interpolated_onto_the_grid():
+    events = [(k / 100, 0) for k in range(200)] + [(k / 60 + 0.004, s) for k in range(120) for s in range(1, 5)]
+    events += [(k / 30 + 0.0025, 5) for k in range(60)]  # a 30 Hz pelvis sensor
+    asm = FrameAssembler()
+    frames = feed(asm, events)
+    assert len(frames) >= 115 and [f.index for f in frames] == list(range(len(frames)))
+    assert np.allclose(np.diff([f.time for f in frames]), 1 / 60)
+    for f in frames[2:]:
+        assert not f.stale.any()
+        for slot in range(6):  # slerp/lerp of a constant-rate rotation is exact
+            assert abs(angle_y(f.quat[slot]) - RATE * f.time) < 1e-9
+            assert abs(f.acc[slot, 0] - f.time) < 1e-9
+    status = asm.status()
+    assert [s["rate_hz"] for s in status["sensors"]] == [100.0, 60.0, 60.0, 60.0, 60.0, 30.0]
+
+
+def test_silent_sensor_is_held_and_flagged_then_recovers():
+    events = [(k / 60, s) for k in range(240) for s in range(6) if not (s == 3 and 60 <= k < 180)]
+    asm = FrameAssembler()
+    frames = feed(asm, events)
+    assert len(frames) == 240  # frames keep flowing while the right leg is silent
+    stale = np.array([f.stale[3] for f in frames])
+    assert not stale[:60].any() and stale[60:180].all() and not stale[180:].any()
+    held = frames[100].quat[3]
+    assert abs(angle_y(held) - RATE * 59 / 60) < 1e-9  # held: the last value, not extrapolated
+    assert asm.status()["sensors"][3]["stale_frames"] == 120
+    assert not np.array([f.stale[[0, 1, 2, 4, 5]] for f in frames]).any()
+
+
+def test_late_and_dropped_samples_are_counted():
+    asm = FrameAssembler(late_tolerance=0.02)
+    frames = feed(asm, [(k / 60, s) for k in range(30) for s in range(6)])
+    n = len(frames)
+    asm.add(sample(2, 29 / 60))  # duplicate timestamp
+    asm.add(sample(2, 10 / 60))  # out of order
+    assert asm.dropped[2] == 2
+    # slot 4 falls behind: the others move on, its samples arrive after their ticks went out
+    for k in range(30, 40):
+        for s in (0, 1, 2, 3, 5):
+            frames += asm.add(sample(s, k / 60))
+    frames += asm.add(sample(4, 31 / 60))
+    assert asm.late[4] == 1 and len(frames) > n
+
+
+def test_site_mapping_by_device_and_sensor_id():
+    mapping = SiteMapping(device_sites={1: 4}, sensor_sites={"imu-a": 0})
+    asm = FrameAssembler(mapping)
+    asm.add(sample(0, 0.0, sensor_id="imu-a", site=None))  # by sensor id
+    asm.add(sample(0, 0.0, sensor_id="x", site=None), device=1)  # by device: head
+    asm.add(sample(0, 0.0, sensor_id="nobody", site=None))  # unmapped
+    assert asm.sensor_ids()[0] == "imu-a" and asm.sensor_ids()[4] == "x" and asm.unmapped == 1
+
+
+def test_clock_jump_resyncs_the_grid():
+    asm = FrameAssembler()
+    frames = feed(asm, [(k / 60, s) for k in range(30) for s in range(6)])
+    frames += feed(asm, [(100 + k / 60, s) for k in range(30) for s in range(6)])  # device clock jumped 100 s
+    assert asm.resyncs == 1 and len(frames) == 60  # no 6000 filler frames
+    assert frames[30].time == 100.0 and not frames[30].stale.any()
