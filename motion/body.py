@@ -39,7 +39,7 @@ BUILTIN_SENSOR_SITES: tuple[tuple[int | None, float, tuple[float, float, float]]
     (None, 0.0, (0.0, 0.0, -0.10)),
 )
 
-_FRAME_CHUNK = 256  # frames skinned at once (bounds memory at ~V*12*chunk floats)
+_FRAME_CHUNK = 64  # frames skinned at once: bounds the (chunk, V, 3, 3) blend to ~32 MB for SMPL
 
 
 @dataclass
