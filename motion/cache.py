@@ -39,9 +39,9 @@ def _jsonable(value: Any) -> Any:
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+    if isinstance(value, (set, frozenset)):
+        return sorted(value, key=str)
+    return str(value)  # Paths and anything else: kept readable rather than failing a long preparation
 
 
 def split_of(seq: ImuSequence, splits: Mapping[str, str]) -> str:
