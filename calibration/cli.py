@@ -67,7 +67,8 @@ class FrameSource:
         return frames
 
     def discard(self) -> None:
-        """Drop what arrived while the person was getting ready."""
+        """Drop what arrived while the person was getting ready (interactive runs only: a scripted
+        run captures from the first frame, which is where the mock and the bundled recording stand still)."""
         while True:
             try:
                 device, samples = self.queue.get_nowait()
@@ -120,8 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="how to find the world alignment R_MI (default gravity_heading)")
     parser.add_argument("--heading-axis", help="gravity_heading: pelvis sensor axis that points forward (default +z)")
     parser.add_argument("--held-site", default="pelvis",
-                        help="held: the sensor held in a known orientation, or 'all' (each sensor, one at a time "
-                             "is not needed: all lie aligned together)")
+                        help="held: the sensor held in a known orientation (default pelvis), or 'all': every "
+                             "sensor held at once, all aligned the same way (6-axis sensors: one R_MI each)")
     parser.add_argument("--held-orientation", default="left,up,forward",
                         help="held: where the held sensor's x,y,z axes point (default left,up,forward)")
     parser.add_argument("--seconds", type=float, default=2.0, help="length of each still capture (default 2 s)")
@@ -167,12 +168,14 @@ def main(argv: list[str] | None = None) -> int:
             axes = ", ".join(f"{a} → {d}" for a, d in zip("xyz", args.held_orientation.split(","), strict=True))
             countdown(args.countdown, f"Step 1/2: hold {what} still with its axes {axes} (you face forward).",
                       interactive)
-            source.discard()
+            if interactive:
+                source.discard()
             held = HeldCapture(frames=source.capture(n, "held sensor", interactive), r_ms=r_ms, slot=held_slot)
         step = "Step 2/2" if held else "Step 1/1"
         countdown(args.countdown, f"{step}: stand still in a T-pose — arms straight out to the sides, palms down, "
                                   "feet together, looking forward.", interactive)
-        source.discard()
+        if interactive:
+            source.discard()
         frames = source.capture(n, "T-pose", interactive)
         try:
             cal = calibrate_tpose(frames, method=args.method, heading_axis=np.asarray(heading), held=held,
