@@ -3,8 +3,9 @@
 Inputs
   * a pose-stream capture (``*.posestream``, written by ``prosip-export-motion --capture``): the
     poses the daemon published, gaps filled by slerp on the 60 Hz ``seq`` grid;
-  * a recorded session (prosip.recording, raw sensor samples): run through the same pipeline as the
-    live daemon, offline, with ``--model`` (and the recording's own calibration).
+  * a recorded session (prosip.recording, raw sensor samples): run through the daemon's own pipeline
+    offline (``prosip-replay --fast`` on a private socket), with ``--model`` (default: the daemon's)
+    and the recording's own calibration (or ``--calibration``).
 
 Outputs (by the suffix of each ``-o``)
   * ``.bvh``: the SMPL-24 skeleton (joint names as prosip.skeleton.JOINT_NAMES), 60 fps, root with
@@ -22,18 +23,26 @@ from __future__ import annotations
 
 import argparse
 import logging
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+import zmq
 
 from prosip.clients.posestream import (
     CAPTURE_SUFFIX,
+    CaptureWriter,
     add_stream_arguments,
     capture,
     capture_to_clip,
     curve_from_args,
     is_capture_file,
+    open_subscriber,
     skeleton_from_joints,
+    split_message,
     standing_pelvis_height,
 )
 from prosip.errors import InputFileError, ProsipError, cli_entry
@@ -109,7 +118,7 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
     lines = ["HIERARCHY"]
 
     def fmt(v: np.ndarray) -> str:
-        return " ".join(f"{x:.6f}" for x in v)
+        return " ".join(f"{x:.6f}" for x in np.round(v, 6) + 0.0)  # + 0.0: no "-0.000000"
 
     def emit(j: int, depth: int) -> None:
         pad = "\t" * depth
@@ -181,16 +190,74 @@ def load_input(path: Path, model: Path | None = None, calibration: Path | None =
     return recording_to_clip(path, model, calibration)
 
 
-def recording_to_clip(path: Path, model: Path | None, calibration: Path | None) -> MotionClip:
-    """Run a raw recording through the daemon's pipeline offline (prosip.daemon.offline.pose_recording)."""
+def is_recording_file(path: Path) -> bool:
+    """True when the file starts with prosip's recording magic (prosip.recording)."""
+    from prosip.recording import MAGIC
+
     try:
-        from prosip.daemon.offline import pose_recording
-    except ImportError:
-        raise ProsipError(f"{path}: not a pose-stream capture, and this prosip has no offline pipeline for "
-                          "recordings; replay it with `prosip-replay` and capture with --capture") from None
-    if model is None:
-        raise ProsipError(f"{path}: a recording needs --model MODEL.onnx to estimate poses")
-    return pose_recording(path, model, calibration=calibration)
+        with path.open("rb") as fh:
+            return fh.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
+                      timeout_s: float = 600.0) -> MotionClip:
+    """Run a raw recording through the daemon's own pipeline, as fast as it goes, and collect the poses.
+
+    This is `prosip-replay --fast` publishing on a private ipc:// socket that only this process
+    subscribes to (the daemon waits for the subscriber and holds every message: no frame is lost),
+    so the poses are exactly those the live daemon would have produced from the same samples.
+    """
+    if not is_recording_file(path):
+        raise InputFileError(path, "neither a pose-stream capture nor a prosip recording")
+    from prosip.recording import read_recording
+
+    read_recording(path)  # a damaged file fails here, with its name, before the daemon starts
+    with tempfile.TemporaryDirectory(prefix="prosip-export-") as tmp:
+        endpoint = f"ipc://{tmp}/poses"
+        capture_path = Path(tmp) / "poses.posestream"
+        command = [sys.executable, "-c", "from prosip.daemon.main import replay_main; raise SystemExit(replay_main())",
+                   str(path), "--fast", "--endpoint", endpoint, "--wait-subscriber", "30",
+                   "--sndhwm", "10000000", "--log-level", "warning"]
+        if model is not None:
+            command += ["--model", str(model)]
+        if calibration is not None:
+            command += ["--calibration", str(calibration)]
+        ctx = zmq.Context.instance()
+        sock = open_subscriber(ctx, endpoint, rcvhwm=0)
+        daemon = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            count = _drain(sock, daemon, capture_path, deadline=time.monotonic() + timeout_s)
+        finally:
+            sock.close()
+            if daemon.poll() is None:
+                daemon.kill()
+            _, err = daemon.communicate()
+        if daemon.returncode != 0:
+            lines = [line for line in (err or "").splitlines() if line.strip()]
+            raise ProsipError(f"{path}: replay failed: {lines[-1] if lines else f'exit {daemon.returncode}'}")
+        if count == 0:
+            raise InputFileError(path, "the replay produced no pose (too short for calibration and one window?)")
+        clip = capture_to_clip(capture_path)
+    clip.name = path.stem
+    clip.source = f"recording:{path.name}"
+    return clip
+
+
+def _drain(sock: zmq.Socket, daemon: subprocess.Popen, capture_path: Path, deadline: float) -> int:
+    """Write the replay's messages to a capture until the daemon has exited and the socket is empty."""
+    with CaptureWriter(capture_path, "replay") as writer:
+        while True:
+            if time.monotonic() > deadline:
+                raise ProsipError("replay took too long; stopped")
+            exited = daemon.poll() is not None
+            if sock.poll(200 if not exited else 100):
+                message = split_message(sock.recv_multipart())
+                if message is not None and message[0] in ("pose", "status"):
+                    writer.write(*message)
+            elif exited:
+                return writer.poses
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -199,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="a pose-stream capture (.posestream) or a recorded session")
     parser.add_argument("-o", "--output", type=Path, action="append", default=[],
                         help="output file, .bvh or .npz (repeat for both)")
-    parser.add_argument("--model", type=Path, help="ONNX model for recordings")
+    parser.add_argument("--model", type=Path, help="ONNX model for recordings (default: the daemon's)")
     parser.add_argument("--calibration", type=Path, help="calibration for recordings (default: the recording's)")
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
     parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")

@@ -138,15 +138,20 @@ def curve_from_args(args: argparse.Namespace) -> CurveKeys | None:
     return CurveKeys.load(args.server_key, args.client_key)
 
 
-def open_subscriber(context: zmq.Context, endpoint: str, curve: CurveKeys | None = None) -> zmq.Socket:
-    """A SUB socket connected to the daemon's pose and status topics (the daemon may start later)."""
+def open_subscriber(context: zmq.Context, endpoint: str, curve: CurveKeys | None = None,
+                    rcvhwm: int = 120) -> zmq.Socket:
+    """A SUB socket connected to the daemon's pose and status topics (the daemon may start later).
+
+    `rcvhwm` (messages, 0 = unlimited): live clients keep two seconds at most, so a stalled client
+    drops frames instead of buffering minutes; offline collection of a fast replay keeps everything.
+    """
     sock = context.socket(zmq.SUB)
     sock.setsockopt(zmq.LINGER, 0)
     if curve is not None:
         sock.curve_serverkey = curve.server_public
         sock.curve_publickey = curve.client_public
         sock.curve_secretkey = curve.client_secret
-    sock.setsockopt(zmq.RCVHWM, 120)  # two seconds of poses: a stalled client drops, never buffers minutes
+    sock.setsockopt(zmq.RCVHWM, rcvhwm)
     for topic in (POSE_TOPIC, STATUS_TOPIC):
         sock.setsockopt(zmq.SUBSCRIBE, topic)
     try:
@@ -387,7 +392,7 @@ def capture(endpoint: str, path: str | Path, *, frames: int | None = None, durat
     (without error), so a capture of a replay ends by itself when the replay does.
     """
     ctx = context or zmq.Context.instance()
-    sock = open_subscriber(ctx, endpoint, curve)
+    sock = open_subscriber(ctx, endpoint, curve, rcvhwm=100_000)  # a capture keeps bursts, not just 2 s
     poller = zmq.Poller()
     poller.register(sock, zmq.POLLIN)
     deadline = None if duration_s is None else time.monotonic() + duration_s

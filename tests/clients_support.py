@@ -7,8 +7,13 @@ little) with joint positions from forward kinematics on an SMPL-like rest skelet
 
 from __future__ import annotations
 
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -128,3 +133,40 @@ class FakeDaemon:
             delay = start + seq / self.fps - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
+
+
+def free_tcp_endpoint() -> str:
+    """A loopback TCP endpoint nobody listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{sock.getsockname()[1]}"
+
+
+class RealDaemon:
+    """`prosipd --device mock` with the given model, publishing on a free loopback port."""
+
+    def __init__(self, model: Path, *extra: str) -> None:
+        self.endpoint = free_tcp_endpoint()
+        self.command = [sys.executable, "-c", "from prosip.daemon.main import main; raise SystemExit(main())",
+                        "--device", "mock", "--model", str(model), "--endpoint", self.endpoint,
+                        "--log-level", "warning", *extra]
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> RealDaemon:
+        self.proc = subprocess.Popen(self.command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        return self
+
+    def stop(self) -> str:
+        """SIGTERM (the daemon's clean stop: recording flushed) and return its stderr."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            _, err = self.proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        return err
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -7,10 +7,10 @@ import sys
 
 import numpy as np
 import pytest
-from clients_support import REST_OFFSETS, FakeDaemon, pose_message, wave_pose
+from clients_support import REST_OFFSETS, FakeDaemon, RealDaemon, pose_message, wave_pose
 
-from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, write_bvh
-from prosip.clients.posestream import CaptureWriter, capture_to_clip, decode_pose, poses_to_clip
+from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, recording_to_clip, write_bvh
+from prosip.clients.posestream import CaptureWriter, capture, capture_to_clip, decode_pose, poses_to_clip, read_capture
 from prosip.motion.amass import load_amass
 from prosip.motion.bvh import read_bvh
 from prosip.rotations import euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
@@ -94,6 +94,34 @@ def test_live_capture_then_export(tmp_path):
     assert len(motion) >= 60
     with np.load(npz) as data:
         assert data["poses"].shape == (len(motion), 72)
+
+
+@pytest.mark.slow
+def test_recording_export_matches_the_live_stream(tmp_path, tiny_model_path):
+    """A session recorded by prosipd, exported offline, gives exactly the poses the daemon streamed live."""
+    recording, live = tmp_path / "session.prosiprec", tmp_path / "live.posestream"
+    with RealDaemon(tiny_model_path, "--record", str(recording)) as daemon:
+        captured = capture(daemon.endpoint, live, frames=120, idle_timeout_s=30)
+        daemon.stop()
+    assert captured == 120
+    out_bvh, out_npz = tmp_path / "session.bvh", tmp_path / "session.npz"
+    assert main([str(recording), "--model", str(tiny_model_path), "-o", str(out_bvh), "-o", str(out_npz)]) == 0
+    clip = recording_to_clip(recording, tiny_model_path, None)
+    live_stream = read_capture(live)
+    # the offline run starts at the recording's first frame (its calibration is in the file); the live
+    # stream after the daemon's own T-pose calibration: compare the frames both have, by time
+    offline_time0 = clip.meta["first_seq"] / 60.0
+    compared = 0
+    for frame in live_stream.poses:
+        index = round((frame.time - offline_time0) * 60.0)
+        if 0 <= index < len(clip):
+            assert np.max(geodesic_angle(clip.local_rot[index], frame.local_rot)) < 1e-6
+            compared += 1
+    assert compared == 120
+    motion = read_bvh(out_bvh)
+    assert len(motion) == len(clip)
+    with np.load(out_npz) as data:
+        assert data["poses"].shape == (len(clip), 72)
 
 
 def test_gap_filled_clip_writes_every_frame(tmp_path):
