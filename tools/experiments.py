@@ -1,0 +1,130 @@
+"""Run the experiment arms of docs/RESULTS.md one after another: train -> export -> evaluate, resumable.
+
+    python -m prosip.tools.experiments [--arms arm1_prosip,arm2_fixed_prior,...] [--threads 2]
+
+Each arm is a config in models/configs/experiments/ and works in its [train] out_dir:
+  train.log / export.log / eval.log   the output of each step (appended)
+  best.pt, last.pt, log.csv           from prosip-train (a killed run resumes from last.pt)
+  model.onnx                          prosip-export of best.pt (the deploy graph the daemon runs)
+  eval/                               prosip-eval of model.onnx on the test split (online protocol)
+  done.json                           the exact commands and how long each took; an arm with it is skipped
+Kill it at any time and start it again: finished arms are skipped, a half-trained one resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import tomllib
+
+from prosip.errors import InputFileError, ProsipError, cli_entry
+
+CONFIG_DIR = Path("models/configs/experiments")
+#: Priority order: the default model first, then its ablations and the baseline, then the sweeps.
+ARMS = ("arm1_prosip", "arm2_fixed_prior", "arm3_regressor", "arm4_transpose72", "arm5_kl1e-2", "arm5_kl1e-4")
+EVAL_CACHE = "cache/cmu_eval.npz"
+TRAIN_CACHE = "cache/cmu_train.npz"
+CMU_DIR = "../shared/data/cmu"
+
+
+def _log(message: str, log: Path) -> None:
+    line = f"{time.strftime('%H:%M:%S')} {message}"
+    print(line, flush=True)
+    with log.open("a") as handle:
+        handle.write(line + "\n")
+
+
+def _run(command: list[str], log_file: Path, main_log: Path) -> float:
+    """Run one step with its output appended to log_file; raise with the log's name if it fails."""
+    _log("$ " + shlex.join(command), main_log)
+    started = time.monotonic()
+    with log_file.open("a") as handle:
+        handle.write(f"\n$ {shlex.join(command)}\n")
+        handle.flush()
+        code = subprocess.call(command, stdout=handle, stderr=subprocess.STDOUT)
+    elapsed = time.monotonic() - started
+    if code != 0:
+        raise ProsipError(f"step failed with exit code {code} after {elapsed:.0f} s; see {log_file}")
+    return elapsed
+
+
+def _bin(name: str) -> str:
+    return str(Path(sys.executable).with_name(name))
+
+
+def _training_state(out_dir: Path) -> str:
+    """'none' (no checkpoint), 'running' (interrupted: resume) or the stop reason of a finished run."""
+    last = out_dir / "last.pt"
+    if not last.is_file():
+        return "none"
+    import torch
+
+    state = torch.load(last, map_location="cpu", weights_only=True)
+    return str((state.get("summary") or {}).get("stop_reason") or "running")
+
+
+def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) -> dict:
+    config = CONFIG_DIR / f"{arm}.toml"
+    if not config.is_file():
+        raise InputFileError(config, "experiment config not found")
+    out_dir = Path(tomllib.loads(config.read_text())["train"]["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    done = out_dir / "done.json"
+    if done.is_file():
+        _log(f"{arm}: done already ({done})", main_log)
+        return json.loads(done.read_text())
+    prefix = ["nice", "-n", str(nice)] if nice else []
+    steps = {}
+    state = _training_state(out_dir)
+    train_cmd = [_bin("prosip-train"), "--config", str(config), "--threads", str(threads), "--no-progress"]
+    if state == "running":
+        train_cmd.append("--resume")
+    if state in ("none", "running"):
+        steps["train"] = _run(prefix + train_cmd, out_dir / "train.log", main_log)
+    onnx = out_dir / "model.onnx"
+    export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx)]
+    steps["export"] = _run(prefix + export_cmd, out_dir / "export.log", main_log)
+    eval_cmd = [_bin("prosip-eval"), str(onnx), "--cache", eval_cache, "--out", str(out_dir / "eval"),
+                "--threads", str(threads), "--label", arm, "--quiet"]
+    steps["eval"] = _run(prefix + eval_cmd, out_dir / "eval.log", main_log)
+    result = {"arm": arm, "config": str(config), "seconds": {k: round(v, 1) for k, v in steps.items()},
+              "commands": {"train": shlex.join(train_cmd), "export": shlex.join(export_cmd),
+                           "eval": shlex.join(eval_cmd)},
+              "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+    done.write_text(json.dumps(result, indent=1))
+    _log(f"{arm}: finished ({result['seconds']})", main_log)
+    return result
+
+
+@cli_entry("prosip-experiments")
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="prosip-experiments", description=__doc__.split("\n\n")[0])
+    p.add_argument("--arms", default=",".join(ARMS), help="comma-separated arm names, in the order to run")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--nice", type=int, default=10, help="niceness of the steps (0: none)")
+    p.add_argument("--eval-cache", default=EVAL_CACHE, help="cache with the test split (no mirrors)")
+    p.add_argument("--log", default="runs/experiments/experiments.log")
+    args = p.parse_args(argv)
+    for cache, how in ((TRAIN_CACHE, "--mirror"), (args.eval_cache, "")):
+        if not Path(cache).is_file():
+            raise InputFileError(cache, f"missing; build it with: prosip-prepare {CMU_DIR} -o {cache} {how}".strip())
+    main_log = Path(args.log)
+    main_log.parent.mkdir(parents=True, exist_ok=True)
+    failures = 0
+    for arm in [a.strip() for a in args.arms.split(",") if a.strip()]:
+        try:
+            run_arm(arm, args.threads, main_log, args.eval_cache, args.nice)
+        except ProsipError as exc:  # one failed arm must not stop the others
+            failures += 1
+            _log(f"{arm}: FAILED: {exc}", main_log)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
