@@ -192,6 +192,8 @@ def process_item(item: WorkItem) -> ItemResult:
             clip = _load_clip(item, options)
             if not np.isclose(clip.fps, FPS):
                 clip = resample(clip, FPS)
+            if not (np.isfinite(clip.local_rot).all() and np.isfinite(clip.trans).all()):
+                return ItemResult(item.index, [], [(label, "non-finite rotations or translation after import")])
             clip = trim_leading_transition(clip)
             step = np.linalg.norm(np.diff(clip.trans, axis=0), axis=-1)
             if step.size and step.max() > MAX_ROOT_STEP_M:

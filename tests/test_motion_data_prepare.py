@@ -147,3 +147,22 @@ def test_leading_rest_pose_blend_is_trimmed():
     assert len(out) == n - 3 and out.meta["trimmed_leading_frames"] == 3
     np.testing.assert_array_equal(out.local_rot, rot[3:])
     assert trim_leading_transition(out) is out
+
+
+def test_importer_nan_is_skipped_not_cached(tmp_path, monkeypatch, capsys):
+    """Whatever an importer returns, NaN never reaches the cache: the file is skipped by name."""
+    import prosip.motion.amass as amass
+
+    _amass_tree(tmp_path / "a")
+    real = amass.load_amass
+
+    def flaky(path, **kw):
+        clip = real(path, **kw)
+        if "run" in str(path):
+            clip.local_rot[3, 5] = np.nan
+        return clip
+
+    monkeypatch.setattr(amass, "load_amass", flaky)
+    assert main([str(tmp_path / "a"), "-o", str(tmp_path / "x.npz"), "--jobs", "1", "--no-progress"]) == 0
+    assert "run_poses.npz: non-finite rotations" in capsys.readouterr().out
+    assert [s.name for s in load_sequences(tmp_path / "x.npz")] == ["DS/sub1/walk", "DS/sub2/jump"]
