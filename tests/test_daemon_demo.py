@@ -1,0 +1,29 @@
+"""`make run`: the demo streams the bundled recording through the real pipeline."""
+
+from __future__ import annotations
+
+import socket
+
+from prosip.calibration.tpose import Calibration
+from prosip.recording import read_recording
+from prosip.tools.demo import demo_recording_path, main
+
+
+def test_bundled_recording_is_small_and_complete():
+    path = demo_recording_path()
+    assert path.is_file() and path.stat().st_size < 2_000_000
+    rec = read_recording(path)
+    assert rec.torn is None and len(rec.samples) >= 6 * 1170 and len(rec.calibrations) == 1
+    Calibration.from_dict(rec.calibration, str(path))
+    assert {s.sensor_id for s in rec.samples} == {f"mock:{i}" for i in range(6)}
+
+
+def test_demo_prints_streamed_poses(tiny_model_path, capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    assert main(["--model", str(tiny_model_path), "--duration", "2.5", "--endpoint", endpoint]) == 0
+    out = capsys.readouterr().out
+    assert f"subscribe to {endpoint}" in out and "pose seq=0 " in out and "poses received" in out
+    received = int(out.rsplit("prosip demo: ", 1)[1].split()[0])
+    assert received >= 60  # real time: ~2 s of 60 Hz poses after start-up

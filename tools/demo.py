@@ -1,0 +1,163 @@
+"""`make run`: the daemon streaming poses from the bundled recording, no hardware needed.
+
+    python -m prosip.tools.demo                      # default model, loops the recording until Ctrl-C
+    python -m prosip.tools.demo --model tiny.onnx --duration 10
+    python -m prosip.tools.demo --make-recording prosip/assets/demo_recording.prosiprec
+
+It starts the real pipeline (replay device -> assembler -> recorded calibration -> OnnxPoser ->
+ZeroMQ PUB) at real time, prints where to subscribe, and runs a tiny subscriber that prints a few
+poses and then one summary line per second. Any other subscriber (docs/PROTOCOL.md, prosip-view)
+can connect at the same time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from importlib import resources
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zmq
+
+from prosip.errors import InputFileError, cli_entry
+
+DEMO_RECORDING = "demo_recording.prosiprec"
+
+
+def demo_recording_path() -> Path:
+    return Path(str(resources.files("prosip") / "assets" / DEMO_RECORDING))
+
+
+def make_demo_recording(path: Path, seed: int = 0) -> dict:
+    """Record the mock device (still T-pose, then the bundled CMU walk) with the real recorder.
+
+    The calibration is captured from the first 2 s of T-pose through the assembler, exactly as
+    prosipd does at start, and stored in the recording at the point it was made.
+    """
+    from prosip.calibration.tpose import calibrate_tpose
+    from prosip.daemon.assembler import FrameAssembler
+    from prosip.daemon.pipeline import heading_hint
+    from prosip.drivers.base import EndOfStream
+    from prosip.drivers.mock import MockDevice
+    from prosip.recording import RecordingWriter
+
+    mock = MockDevice(seed=seed, fast=True, loop=False)
+    assembler = FrameAssembler()
+    capture, calibrated = [], False
+    meta = {"created_by": "prosip.tools.demo --make-recording", "device": mock.name, "motion": mock.truth.source,
+            "seed": seed, "fps": mock.fps, "note": "mock IMUs: 3 s still T-pose, 1 s blend, CMU 03_03 walk"}
+    with RecordingWriter(path, meta) as writer:
+        mock.open()
+        while True:
+            try:
+                samples = mock.read(0.1)
+            except EndOfStream:
+                break
+            for sample in samples:
+                writer.write_sample(sample)
+                for frame in assembler.add(sample):
+                    if calibrated:
+                        continue
+                    capture.append(frame)
+                    if len(capture) == 120:
+                        cal = calibrate_tpose(capture, heading_axis=heading_hint(mock),
+                                              sensor_ids=assembler.sensor_ids(), source=f"{mock.name} T-pose")
+                        writer.write_calibration(cal.to_dict())
+                        calibrated = True
+    return {"frames": mock.frame, "bytes": path.stat().st_size}
+
+
+def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float) -> int:
+    """The tiny subscriber: a few poses in full, then one line per second."""
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"pose")
+    sub.connect(endpoint)
+    received, last_seq, latency, shown = 0, None, 0.0, 0
+    started = time.monotonic()
+    next_line = started + 1.0
+    try:
+        while not stop.is_set() and (duration <= 0 or time.monotonic() - started < duration):
+            if not sub.poll(100):
+                continue
+            _, payload = sub.recv_multipart()
+            msg = msgpack.unpackb(payload)
+            received += 1
+            last_seq = msg["seq"]
+            latency = max(latency, msg["latency_ms"] or 0.0)
+            if shown < show:
+                shown += 1
+                root = np.round(msg["pose"][:3], 3).tolist()
+                head = np.round(msg["joints"][15 * 3 : 15 * 3 + 3], 3).tolist()
+                print(f"pose seq={msg['seq']} t={msg['t']:.3f}s root axis-angle={root} head={head} m "
+                      f"stale={sum(msg['stale'])} latency={msg['latency_ms']} ms", flush=True)
+            now = time.monotonic()
+            if now >= next_line:
+                print(f"  {received} poses received, last seq {last_seq}, max added latency {latency:.2f} ms",
+                      flush=True)
+                next_line = now + 1.0
+    finally:
+        sub.close(linger=0)
+    return received
+
+
+@cli_entry("prosip-demo")
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m prosip.tools.demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, help="ONNX model (default: packaged models/default.onnx)")
+    parser.add_argument("--recording", type=Path, help=f"recording to play (default: bundled {DEMO_RECORDING})")
+    parser.add_argument("--endpoint", default="tcp://127.0.0.1:5555", help="where to publish")
+    parser.add_argument("--duration", type=float, default=0.0, help="seconds to run (default: until Ctrl-C)")
+    parser.add_argument("--poses", type=int, default=5, help="poses to print in full")
+    parser.add_argument("--make-recording", type=Path, metavar="PATH",
+                        help="(maintainers) re-create the bundled recording from the mock device and exit")
+    args = parser.parse_args(argv)
+    if args.make_recording:
+        info = make_demo_recording(args.make_recording)
+        print(f"wrote {args.make_recording}: {info['frames']} frames, {info['bytes'] / 1e6:.2f} MB")
+        return 0
+
+    from prosip.daemon.config import DaemonConfig, DeviceConfig
+    from prosip.daemon.main import setup_logging
+    from prosip.daemon.pipeline import Pipeline
+
+    recording = args.recording or demo_recording_path()
+    if not recording.is_file():
+        raise InputFileError(recording, "demo recording not found")
+    setup_logging("warning")
+    cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{recording}", options={"speed": 1.0, "loop": True})],
+                       model=args.model, endpoint=args.endpoint)
+    pipeline = Pipeline(cfg)
+    endpoint = pipeline.open_sockets().bound_endpoint
+    print(f"prosip demo: streaming {recording.name} at real time with {pipeline.poser.path.name} "
+          f"({pipeline.poser.contract.graph})")
+    print(f"subscribe to {endpoint} (topics 'pose' and 'status', docs/PROTOCOL.md); Ctrl-C stops")
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            pipeline.run()
+        except BaseException as exc:  # reported by the main thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=run, name="prosipd", daemon=True)
+    thread.start()
+    try:
+        received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration)
+    except KeyboardInterrupt:
+        received = None
+    finally:
+        pipeline.stop()
+        thread.join(10)
+    if errors:
+        raise errors[0]
+    if received is not None:
+        print(f"prosip demo: {received} poses received; stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
