@@ -14,10 +14,13 @@ How (details and the reasoning in docs/MOTION_IMPORT.md):
    keeps its parent's roll, as rigs build their chains), and for near-opposite directions (CC's
    legs point up at zero) the 180° turn that keeps a body axis perpendicular to both in place
    (forward z, else left x, else up y). Joints without a child direction inherit their parent's S.
+   Rigs whose zero pose is a T-pose by construction (RigMap.zero_pose_is_tpose: Daz) take S_j = I.
 4. Motion. The SMPL joint's global rotation is R_j = F·G_s·Fᵀ·S_j with G_s the driving source
    joint's global rotation (forward kinematics of the file). So the SMPL zero pose is the rig's
-   T-pose, and every SMPL bone points exactly where the rig's bone points. Locals follow with
-   prosip.features.global_to_local.
+   T-pose, and every SMPL bone points exactly where the rig's bone points. Where one SMPL bone
+   spans two rotating rig bones (CMU's lowerneck + upperneck, CC's two neck-twist bones) R_j is
+   turned by the minimal rotation that makes it point at the rig's next joint again. Locals
+   follow with prosip.features.global_to_local.
 5. Translation: the pelvis position (the rig joint at the SMPL pelvis) × metres per unit, rotated by
    F; for motion already retargeted onto another character (iClone) also × built-in leg length /
    the rig's leg length, so the feet of the built-in body stay on the ground.
@@ -71,6 +74,30 @@ def minimal_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     k = axis / s
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
+
+
+def minimal_rotations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched smallest rotations (N, 3, 3) taking directions a (N, 3) onto b (N, 3)."""
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    v = np.cross(a, b)
+    c = np.sum(a * b, axis=-1)
+    vx = np.zeros((*v.shape[:-1], 3, 3))
+    vx[..., 0, 1], vx[..., 0, 2], vx[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    vx[..., 1, 0], vx[..., 2, 0], vx[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    scale = (1.0 / np.maximum(1.0 + c, 1e-9))[..., None, None]
+    return np.eye(3) + vx + vx @ vx * scale
+
+
+def _segment_bends(motion: SourceMotion, start: int, end: int, drive: int) -> bool:
+    """Does a joint strictly between `start` and its descendant `end` (other than the drive) rotate?"""
+    between, k = [], int(motion.skeleton.parents[end])
+    while k not in (start, -1):
+        between.append(k)
+        k = int(motion.skeleton.parents[k])
+    if k != start:
+        return False  # not a chain (cannot happen with the tables' `at` joints)
+    return any(k != drive and not np.allclose(motion.local_rot[:, k], np.eye(3), atol=1e-9) for k in between)
 
 
 def align_directions(d_ref: np.ndarray, d_src: np.ndarray) -> np.ndarray:
@@ -138,19 +165,26 @@ def retarget(motion: SourceMotion, rig: RigMap, reference_offsets: np.ndarray, u
         raise InputFileError(motion.path, f"rig {rig.name!r}: {exc}") from None
 
     src_dir: list[np.ndarray | None] = []  # zero-pose bone directions in the file's world
+    dir_end: list[int | None] = []  # the SMPL joint whose rig joint each direction points at
     for j in range(NUM_JOINTS):
-        c, d = MAIN_CHILD[j], None
+        c, d, end = MAIN_CHILD[j], None, None
         while c is not None:
             v = rest[at[c]] - rest[at[j]]
             if np.linalg.norm(v) > 1e-6 * max(1.0, np.abs(rest).max()):
-                d = v
+                d, end = v, c
                 break
             c = MAIN_CHILD[c]
         src_dir.append(d)
+        dir_end.append(end)
+    ref_pos = np.zeros((NUM_JOINTS, 3))
+    for j in range(1, NUM_JOINTS):
+        ref_pos[j] = ref_pos[PARENTS[j]] + reference_offsets[j]
     align = np.empty((NUM_JOINTS, 3, 3))
     for j in range(NUM_JOINTS):
         c = MAIN_CHILD[j]
-        if j == 0 or c is None or src_dir[j] is None:
+        if rig.zero_pose_is_tpose:
+            align[j] = np.eye(3)
+        elif j == 0 or c is None or src_dir[j] is None:
             align[j] = np.eye(3) if j == 0 else align[PARENTS[j]]
         else:
             # the parent's alignment first (rigs roll their bones along the chain), then the rest
@@ -160,11 +194,21 @@ def retarget(motion: SourceMotion, rig: RigMap, reference_offsets: np.ndarray, u
 
     glob_src = motion.global_rot()
     glob = np.empty((len(motion), NUM_JOINTS, 3, 3))
+    src_pos = None
     for j, row in enumerate(rig.joints):
         g = glob_src[:, drive[j]]
         if row.twist is not None and src_dir[j] is not None:
             g = g @ twist_about(motion.local_rot[:, idx(row.twist)], src_dir[j])
         glob[:, j] = facing @ g @ facing.T @ align[j]
+        end = dir_end[j]
+        if (j > 0 and end is not None and not rig.zero_pose_is_tpose
+                and _segment_bends(motion, at[j], at[end], drive[j])):
+            # the rig's segment bends at a joint of its own (CMU lowerneck + upperneck = SMPL neck):
+            # turn the drive's frame so the SMPL bone still points at the rig's next joint
+            if src_pos is None:
+                src_pos = motion.global_positions(glob_src) @ facing.T
+            target = src_pos[:, at[end]] - src_pos[:, at[j]]
+            glob[:, j] = minimal_rotations(glob[:, j] @ (ref_pos[end] - ref_pos[j]), target) @ glob[:, j]
     local = global_to_local(glob)
     trans = (_joint_positions(motion, glob_src, at[0]) * unit_metres) @ facing.T
     scale = 1.0

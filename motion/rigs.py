@@ -50,6 +50,10 @@ class RigMap:
     #: True for motion already retargeted onto a character of another size (iClone's ~2 m CC body):
     #: the root path is scaled by (built-in leg length / the rig's leg length) so feet stay grounded.
     translation_to_body: bool = False
+    #: True when the rig's zero pose *is* its T-pose by construction (motion retargeted onto it by
+    #: matching T-poses, as cgspeed's Daz-friendly files): SMPL zero pose = the rig's zero pose, no
+    #: per-bone direction alignment (Daz's slightly bent elbows and knees at rest are not copied).
+    zero_pose_is_tpose: bool = False
 
     def __post_init__(self) -> None:
         if len(self.joints) != len(JOINT_NAMES):
@@ -160,9 +164,9 @@ RIGS: dict[str, RigMap] = {
     "cmu_mb2_renamed": RigMap("cmu_mb2_renamed", "MotionBuilder-style CMU skeleton, renamed joints",
                               _table(_mb2_renamed_rows()), CMU_UNIT_METRES),
     "daz": RigMap("daz", "Daz-friendly CMU conversion (hip abdomen chest lShldr lForeArm ...), cm",
-                  _table(_daz_rows()), 0.01),
+                  _table(_daz_rows()), 0.01, zero_pose_is_tpose=True),
     "makehuman": RigMap("makehuman", "the Daz-friendly skeleton with MakeHuman names (lhip lknee toe3-1.l), cm",
-                        _table(_makehuman_rows()), 0.01),
+                        _table(_makehuman_rows()), 0.01, zero_pose_is_tpose=True),
     "iclone_cc": RigMap("iclone_cc", "Reallusion iClone CC_Base rig, cm", _table(_iclone_rows()), 0.01,
                         translation_to_body=True),
 }

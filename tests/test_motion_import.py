@@ -1,0 +1,208 @@
+"""BVH and ASF/AMC readers on tiny hand-written files with known answers; resampling; errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from prosip.errors import InputFileError
+from prosip.motion.asf import read_amc, read_asf
+from prosip.motion.bvh import read_bvh
+from prosip.motion.load import load_motion
+from prosip.motion.retarget import align_directions, resample, twist_about
+from prosip.rotations import euler_to_matrix, geodesic_angle, rot_x, rot_y, rot_z
+
+TINY_BVH = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Chest
+  {
+    OFFSET 0 10 0
+    CHANNELS 3 Xrotation Yrotation Zrotation
+    End Site
+    {
+      OFFSET 0 5 0
+    }
+  }
+}
+MOTION
+Frames: 3
+Frame Time: 0.5
+1 2 3 90 0 0 0 0 0
+0 0 0 0 90 0 0 0 90
+0 0 0 30 40 50 10 20 30
+"""
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_tiny_bvh_parses_to_known_values(tmp_path: Path) -> None:
+    motion = read_bvh(write(tmp_path, "tiny.bvh", TINY_BVH))
+    assert motion.skeleton.names == ["Hips", "Chest", "Chest_end"]
+    assert list(motion.skeleton.parents) == [-1, 0, 1]
+    assert motion.skeleton.is_end.tolist() == [False, False, True]
+    assert motion.fps == pytest.approx(2.0)
+    assert len(motion) == 3
+    pos = motion.global_positions()
+    # frame 0: root at (1, 2, 3) turned 90° about z; the chest points along -x
+    np.testing.assert_allclose(pos[0], [[1, 2, 3], [-9, 2, 3], [-14, 2, 3]], atol=1e-9)
+    # frame 1: root 90° about x (the second channel of Z X Y), chest 90° about z (third of X Y Z)
+    np.testing.assert_allclose(pos[1], [[0, 0, 0], [0, 0, 10], [-5, 0, 10]], atol=1e-9)
+    # frame 2: channel order composes first-listed outermost: Rz·Rx·Ry and Rx·Ry·Rz
+    d = np.radians
+    np.testing.assert_allclose(motion.local_rot[2, 0], rot_z(d(30)) @ rot_x(d(40)) @ rot_y(d(50)), atol=1e-12)
+    np.testing.assert_allclose(motion.local_rot[2, 1], rot_x(d(10)) @ rot_y(d(20)) @ rot_z(d(30)), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("broken", "line", "words"),
+    [
+        (TINY_BVH.replace("OFFSET 0 10 0", "OFFSET 0 ten 0"), 8, "non-number"),
+        (TINY_BVH.replace("CHANNELS 3 Xrotation", "CHANNELS 4 Xrotation"), 9, "says 4"),
+        (TINY_BVH.replace("Zrotation Xrotation Yrotation", "Zrotation Xrotation Wrotation"), 5, "unknown channel"),
+        (TINY_BVH.replace("0 0 0 0 90 0 0 0 90", "0 0 0 0 90 0 0 0"), 20, "8 values"),
+        (TINY_BVH.replace("Frame Time: 0.5", "Frame Time: 0"), 18, "positive"),
+        (TINY_BVH.replace("  JOINT Chest\n  {", "  JOINT Chest\n  ("), 7, "expected '{'"),
+    ],
+)
+def test_malformed_bvh_names_file_and_line(tmp_path: Path, broken: str, line: int, words: str) -> None:
+    path = write(tmp_path, "broken.bvh", broken)
+    with pytest.raises(InputFileError) as err:
+        read_bvh(path)
+    message = str(err.value)
+    assert "broken.bvh" in message and f"line {line}:" in message and words in message
+    assert "\n" not in message
+
+
+def test_truncated_bvh_is_reported(tmp_path: Path) -> None:
+    path = write(tmp_path, "cut.bvh", TINY_BVH.rsplit("\n", 2)[0] + "\n")
+    with pytest.raises(InputFileError, match=r"cut\.bvh: line \d+: header says 3 frames .*truncated"):
+        read_bvh(path)
+    assert len(read_bvh(path, max_frames=2)) == 2  # reading only the first frames still works
+
+
+def test_not_a_bvh_and_unknown_rig(tmp_path: Path) -> None:
+    with pytest.raises(InputFileError, match="not a BVH file"):
+        read_bvh(write(tmp_path, "x.bvh", "hello\n"))
+    with pytest.raises(InputFileError, match="unknown skeleton"):
+        load_motion(write(tmp_path, "tiny.bvh", TINY_BVH))
+    with pytest.raises(InputFileError, match="unsupported motion file type"):
+        load_motion(write(tmp_path, "x.txt", "x"))
+
+
+TINY_ASF = """# tiny
+:version 1.10
+:name TINY
+:units
+  mass 1.0
+  length 0.5
+  angle rad
+:root
+   order TX TY TZ RX RY RZ
+   axis XYZ
+   position 0 0 0
+   orientation 0 0 0
+:bonedata
+  begin
+     id 1
+     name a
+     direction 1 0 0
+     length 2
+     axis 0 0 1.5707963267948966 XYZ
+    dof rx
+  end
+  begin
+     id 2
+     name b
+     direction 2 0 0
+     length 1
+     axis 0 0 0 XYZ
+    dof rz ry
+  end
+:hierarchy
+  begin
+    root a
+    a b
+  end
+"""
+
+TINY_AMC = """:FULLY-SPECIFIED
+:RADIANS
+1
+root 1 2 3 0 0 0
+a 0.5
+b 0.3 0.2
+2
+root 0 0 0 0 0 1.5707963267948966
+a 0
+b 0 0
+"""
+
+
+def test_tiny_asf_amc_units_axis_and_dof_order(tmp_path: Path) -> None:
+    asf = read_asf(write(tmp_path, "tiny.asf", TINY_ASF))
+    assert asf.unit_metres == pytest.approx(0.0254 / 0.5)  # inches × length multiplier
+    np.testing.assert_allclose(asf.bones["b"].direction, [1, 0, 0])  # normalised
+    motion = read_amc(write(tmp_path, "tiny_01.amc", TINY_AMC), asf)
+    assert motion.skeleton.names == ["root", "a", "b", "b_end"]
+    assert motion.unit_metres == pytest.approx(0.0508)
+    pos = motion.global_positions()
+    # bone a's axis frame is turned 90° about z, so its rx dof turns it about world y
+    a_tip = rot_y(0.5) @ np.array([2.0, 0, 0])
+    # bone b's dofs "rz ry" apply rz first: M = Ry(0.2)·Rz(0.3)
+    b_tip = a_tip + rot_y(0.5) @ rot_y(0.2) @ rot_z(0.3) @ np.array([1.0, 0, 0])
+    np.testing.assert_allclose(pos[0], [[1, 2, 3], [1, 2, 3], [1, 2, 3] + a_tip, [1, 2, 3] + b_tip], atol=1e-9)
+    # frame 2: the root turned 90° about z carries the straight chain onto +y
+    np.testing.assert_allclose(pos[1, 3], [0, 3, 0], atol=1e-9)
+
+
+def test_amc_errors_name_file_and_line(tmp_path: Path) -> None:
+    asf = read_asf(write(tmp_path, "tiny.asf", TINY_ASF))
+    with pytest.raises(InputFileError, match=r"bad\.amc: line 6: b has 1 values, tiny\.asf gives it 2 dofs"):
+        read_amc(write(tmp_path, "bad.amc", TINY_AMC.replace("b 0.3 0.2", "b 0.3")), asf)
+    with pytest.raises(InputFileError, match=r"line 5: bone 'zz' is not in tiny\.asf"):
+        read_amc(write(tmp_path, "bad.amc", TINY_AMC.replace("a 0.5", "zz 0.5")), asf)
+    with pytest.raises(InputFileError, match="not in :bonedata"):
+        read_asf(write(tmp_path, "bad.asf", TINY_ASF.replace("a b\n", "a c\n")))
+
+
+def test_resample_halves_120_and_slerps_fractional_rates() -> None:
+    n = 9
+    angles = np.linspace(0.0, np.pi / 2, n)
+    rot = np.repeat(rot_z(angles)[:, None], 24, axis=1)
+    trans = np.stack([angles, np.zeros(n), np.zeros(n)], axis=1)
+    half_rot, half_trans = resample(rot, trans, 120.0, 60.0)
+    assert len(half_rot) == 5  # ceil(9 / 2)
+    np.testing.assert_allclose(half_rot, rot[::2])
+    # 90 Hz -> 60 Hz: frames at 1.5-step positions; slerp keeps the constant angular rate exact
+    r60, t60 = resample(rot, trans, 90.0, 60.0)
+    step = (np.pi / 2) / (n - 1)
+    expected = np.arange(len(r60)) * 1.5 * step
+    np.testing.assert_allclose(geodesic_angle(r60[:, 3], np.eye(3)), expected, atol=1e-9)
+    np.testing.assert_allclose(t60[:, 0], expected, atol=1e-12)
+
+
+def test_alignment_and_twist_helpers() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        s = align_directions(a, b)
+        np.testing.assert_allclose(s @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+        np.testing.assert_allclose(s @ s.T, np.eye(3), atol=1e-9)
+    # opposite directions (a rig whose legs point up at rest): turn about the forward axis z
+    flip = align_directions(np.array([0.0, -1.0, 0.0]), np.array([0.01, 1.0, 0.0]))
+    assert flip[2, 2] == pytest.approx(1.0, abs=1e-3)
+    # the twist of a rotation about x·y·z-composed axes is its x part when the axis is x
+    local = euler_to_matrix(np.radians([[25.0, 10.0, 5.0]]), "XYZ")
+    twist = twist_about(local, np.array([1.0, 0.0, 0.0]))
+    axis_angle = np.degrees(geodesic_angle(twist, np.eye(3)))
+    assert 20.0 < axis_angle[0] < 30.0
+    assert abs(twist[0, 0, 0] - 1.0) < 1e-12  # a pure rotation about x
