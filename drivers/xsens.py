@@ -134,7 +134,15 @@ class XbusFramer:
                     continue
             total = header + length + 1
             if n - i < total:
-                break
+                # Still incomplete. If a complete, checksummed message starts later in the buffer, this
+                # preamble was garbage claiming a long length: skip to it now instead of stalling the stream.
+                j = self._next_complete(buf, i + 1, n)
+                if j is None:
+                    break
+                self.stats.framing_errors += 1
+                self.stats.bytes_skipped += j - i
+                i = j
+                continue
             if sum(buf[i + 1 : i + total]) & 0xFF:
                 self.stats.checksum_errors += 1
                 self.stats.bytes_skipped += 1
@@ -144,6 +152,21 @@ class XbusFramer:
             i += total
         del buf[:i]
         return messages
+
+    def _next_complete(self, buf: bytearray, start: int, n: int) -> int | None:
+        """Offset of the first complete message with a valid checksum at or after start, if any."""
+        j = buf.find(PREAMBLE, start, n)
+        while j >= 0 and n - j >= 5:
+            if buf[j + 1] == self.bid:
+                length, header = buf[j + 3], 4
+                if length == 0xFF and n - j >= 6:
+                    length, header = (buf[j + 4] << 8) | buf[j + 5], 6
+                total = header + length + 1
+                if (buf[j + 3] != 0xFF or n - j >= 6) and length <= MAX_DATA_LENGTH and n - j >= total \
+                        and not sum(buf[j + 1 : j + total]) & 0xFF:
+                    return j
+            j = buf.find(PREAMBLE, j + 1, n)
+        return None
 
 
 def decode_values(data: bytes, precision: int, count: int) -> list[float] | None:
