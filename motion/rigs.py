@@ -156,6 +156,23 @@ def _iclone_rows() -> dict[str, tuple]:
     return rows
 
 
+def _mixamo_rows() -> dict[str, tuple]:
+    """Adobe Mixamo (``mixamorig:`` prefix dropped by the name matching). No sample in the CMU data:
+    tested with a synthetic file written with these names (tests/test_motion_import.py)."""
+    rows: dict[str, tuple] = {
+        "pelvis": ("Hips",), "spine1": ("Spine",), "spine2": ("Spine1",), "spine3": ("Spine2",),
+        "neck": ("Neck",), "head": ("Head",),
+    }  # fmt: skip
+    for side, s in (("left", "Left"), ("right", "Right")):
+        rows |= {
+            f"{side}_hip": (f"{s}UpLeg",), f"{side}_knee": (f"{s}Leg",), f"{side}_ankle": (f"{s}Foot",),
+            f"{side}_foot": (f"{s}ToeBase",), f"{side}_collar": (f"{s}Shoulder",),
+            f"{side}_shoulder": (f"{s}Arm",), f"{side}_elbow": (f"{s}ForeArm", None, f"{s}Hand"),
+            f"{side}_wrist": (f"{s}Hand",), f"{side}_hand": (f"{s}HandMiddle1",),
+        }  # fmt: skip
+    return rows
+
+
 RIGS: dict[str, RigMap] = {
     "cmu_asf": RigMap("cmu_asf", "CMU ASF/AMC (per-subject skeleton, CMU bone names)",
                       _table(_cmu_rows("root")), None, ("amc",)),
@@ -167,6 +184,8 @@ RIGS: dict[str, RigMap] = {
                   _table(_daz_rows()), 0.01, zero_pose_is_tpose=True),
     "makehuman": RigMap("makehuman", "the Daz-friendly skeleton with MakeHuman names (lhip lknee toe3-1.l), cm",
                         _table(_makehuman_rows()), 0.01, zero_pose_is_tpose=True),
+    "mixamo": RigMap("mixamo", "Adobe Mixamo (mixamorig:Hips ... LeftUpLeg LeftForeArm), cm",
+                     _table(_mixamo_rows()), 0.01),
     "iclone_cc": RigMap("iclone_cc", "Reallusion iClone CC_Base rig, cm", _table(_iclone_rows()), 0.01,
                         translation_to_body=True),
 }

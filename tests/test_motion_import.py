@@ -206,3 +206,82 @@ def test_alignment_and_twist_helpers() -> None:
     axis_angle = np.degrees(geodesic_angle(twist, np.eye(3)))
     assert 20.0 < axis_angle[0] < 30.0
     assert abs(twist[0, 0, 0] - 1.0) < 1e-12  # a pure rotation about x
+
+
+MIXAMO_NAMES = (
+    "Hips", "LeftUpLeg", "RightUpLeg", "Spine", "LeftLeg", "RightLeg", "Spine1", "LeftFoot", "RightFoot",
+    "Spine2", "LeftToeBase", "RightToeBase", "Neck", "LeftShoulder", "RightShoulder", "Head", "LeftArm",
+    "RightArm", "LeftForeArm", "RightForeArm", "LeftHand", "RightHand", "LeftHandMiddle1", "RightHandMiddle1",
+)  # fmt: skip
+
+
+def _zyx_degrees(r: np.ndarray) -> np.ndarray:
+    """Inverse of euler_to_matrix(·, "ZYX") (R = Rz·Ry·Rx), degrees."""
+    y = -np.arcsin(np.clip(r[..., 2, 0], -1.0, 1.0))
+    x = np.arctan2(r[..., 2, 1], r[..., 2, 2])
+    z = np.arctan2(r[..., 1, 0], r[..., 0, 0])
+    return np.degrees(np.stack([z, y, x], axis=-1))
+
+
+def _write_mixamo_bvh(path: Path, local_rot: np.ndarray, trans: np.ndarray, fps: float) -> None:
+    """A Mixamo-named BVH of an SMPL-24 motion on the built-in skeleton (cm, ZYX channels)."""
+    from prosip.motion.builtin_offsets import REST_OFFSETS
+    from prosip.skeleton import PARENTS
+
+    lines = ["HIERARCHY"]
+
+    def joint(j: int, depth: int) -> None:
+        pad = "  " * depth
+        head = "ROOT" if j == 0 else "JOINT"
+        offset = np.zeros(3) if j == 0 else REST_OFFSETS[j] * 100.0
+        channels = "6 Xposition Yposition Zposition" if j == 0 else "3"
+        lines.extend([f"{pad}{head} mixamorig:{MIXAMO_NAMES[j]}", f"{pad}{{",
+                      f"{pad}  OFFSET {offset[0]:.6f} {offset[1]:.6f} {offset[2]:.6f}",
+                      f"{pad}  CHANNELS {channels} Zrotation Yrotation Xrotation"])
+        children = [c for c in range(24) if PARENTS[c] == j]
+        for c in children:
+            joint(c, depth + 1)
+        if not children:
+            lines.extend([f"{pad}  End Site", f"{pad}  {{", f"{pad}    OFFSET 0 5 0", f"{pad}  }}"])
+        lines.append(f"{pad}}}")
+
+    joint(0, 0)
+    order: list[int] = []
+
+    def walk(j: int) -> None:
+        order.append(j)
+        for c in range(24):
+            if PARENTS[c] == j:
+                walk(c)
+
+    walk(0)
+    angles = _zyx_degrees(local_rot)
+    lines += ["MOTION", f"Frames: {len(local_rot)}", f"Frame Time: {1.0 / fps:.8f}"]
+    for f in range(len(local_rot)):
+        values = list(trans[f] * 100.0)
+        for j in order:
+            values.extend(angles[f, j])
+        lines.append(" ".join(f"{v:.8f}" for v in values))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_mixamo_named_bvh_round_trips_an_smpl_motion(tmp_path: Path) -> None:
+    """SMPL motion -> BVH with Mixamo names on the built-in skeleton -> load_motion: the same motion."""
+    rng = np.random.default_rng(7)
+    n = 40
+    t = np.arange(n)[:, None] / 60.0
+    freq, phase, amp = rng.uniform(0.5, 2.0, (24, 3)), rng.uniform(0, 6.3, (24, 3)), rng.uniform(0.1, 0.6, (24, 3))
+    axis_angle = amp[None] * np.sin(2 * np.pi * freq[None] * t[..., None] + phase[None])
+    axis_angle[:, [20, 21, 22, 23]] = 0.0  # wrists carry no forearm twist here (the elbow would take it)
+    from prosip.rotations import axis_angle_to_matrix
+
+    local = axis_angle_to_matrix(axis_angle)
+    trans = np.stack([np.linspace(0, 1, n), 0.95 + 0.02 * np.sin(t[:, 0] * 6), np.linspace(0, 0.5, n)], axis=1)
+    path = tmp_path / "mixamo.bvh"
+    _write_mixamo_bvh(path, local, trans, 60.0)
+    clip = load_motion(path, drop_rest_frame=False)
+    assert clip.meta["rig"] == "mixamo" and len(clip) == n
+    assert np.degrees(geodesic_angle(clip.local_rot, local)).max() < 1e-3
+    shift = trans - clip.trans
+    np.testing.assert_allclose(shift[:, [0, 2]], 0.0, atol=1e-6)
+    np.testing.assert_allclose(shift[:, 1], shift[0, 1], atol=1e-6)  # only grounded (a constant lift)
