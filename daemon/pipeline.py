@@ -315,7 +315,10 @@ class Pipeline:
         pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
                          latency_ms=0.0)
         payload = pose_payload(pose)
-        payload["latency_ms"] = round((time.monotonic() - arrival) * 1e3, 4) if math.isfinite(arrival) else None
+        # Added latency: newest sample's arrival -> this publish call. None when the arrival is not on
+        # this host's clock (a fast replay runs on a virtual clock ahead of real time).
+        latency = (time.monotonic() - arrival) * 1e3 if math.isfinite(arrival) else -1.0
+        payload["latency_ms"] = round(latency, 4) if latency >= 0 else None
         assert self.publisher is not None
         self.publisher.publish_payload(payload)
         self.seq += 1
@@ -331,7 +334,7 @@ class Pipeline:
         asm = self.assembler.status()
         cal: dict[str, Any]
         if self.calibration is not None:
-            cal = {"state": "calibrated", "source": self.calibration_source, **self.calibration.summary()}
+            cal = {"state": "calibrated", "from": self.calibration_source, **self.calibration.summary()}
         else:
             cal = {"state": "capturing", "frames": len(self._capture), "needed": self._capture_needed,
                    "last_error": self.calibration_error}
@@ -403,7 +406,7 @@ class Pipeline:
                     break
             elif samples:
                 self._on_samples(device, samples)
-                while True:  # drain whatever else is queued before looking at the clock
+                while time.monotonic() < next_status:  # drain what else is queued, keep status on time
                     try:
                         device, samples = self.queue.get_nowait()
                     except queue.Empty:

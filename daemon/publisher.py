@@ -173,7 +173,7 @@ class Publisher:
     def status(self) -> dict[str, Any]:
         self.poll_subscriptions()
         return {"endpoint": self.bound_endpoint, "sndhwm": self.sndhwm, "sent": dict(self.sent),
-                "dropped": self.dropped, "subscribers": max(0, self.subscriptions - self.unsubscriptions),
+                "dropped": self.dropped, "subscriptions": max(0, self.subscriptions - self.unsubscriptions),
                 "curve": self.curve}
 
     def close(self) -> None:

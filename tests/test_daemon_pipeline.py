@@ -132,3 +132,47 @@ def test_bad_calibration_for_other_sensors_is_refused(tiny_model_path, tmp_path)
     cfg.calibration = path
     with pytest.raises(ContractError, match="cal.json: slot 0 .*other:0"):
         run_pipeline(cfg)
+
+
+class FlakyMock(MockDevice):
+    """A mock that vanishes once (read raises DeviceError, the first reopen fails too), then comes back."""
+
+    def __init__(self) -> None:
+        super().__init__(fast=True, loop=False, analytic=True)
+        self.failures = 0
+        self.open_calls = 0
+
+    def open(self) -> None:
+        self.open_calls += 1
+        if self.open_calls == 2:  # the first attempt to reopen finds nothing
+            from prosip.errors import DeviceError
+
+            raise DeviceError("flaky: not there yet")
+        if self._t0 is None:
+            super().open()
+
+    def close(self) -> None:  # keep the stream position: the "device" comes back where it was
+        pass
+
+    def read(self, timeout: float):
+        if self.frame == 300 and self.failures == 0:
+            from prosip.errors import DeviceError
+
+            self.failures += 1
+            raise DeviceError("flaky: unplugged")
+        return super().read(timeout)
+
+
+def open_flaky(address: str = "", **options) -> FlakyMock:
+    return FlakyMock()
+
+
+def test_vanished_device_is_reopened_and_reported(tiny_model_path, monkeypatch):
+    from prosip.drivers import base
+
+    monkeypatch.setitem(base.DEVICE_FACTORIES, "flaky", f"{__name__}:open_flaky")
+    cfg = DaemonConfig(devices=[DeviceConfig("flaky")], model=tiny_model_path)
+    poses, statuses, pipeline = run_pipeline(cfg)
+    device = statuses[-1]["devices"][0]
+    assert device["reconnects"] == 1 and "not there yet" in device["last_error"]
+    assert len(poses) == 720 - 120  # nothing lost across the reconnect

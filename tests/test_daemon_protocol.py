@@ -1,0 +1,103 @@
+"""docs/PROTOCOL.md against the running pipeline: the documented subscriber works, the security rules hold."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zmq
+import zmq.auth
+
+from prosip.daemon.config import DaemonConfig, DeviceConfig
+from prosip.daemon.pipeline import Pipeline
+from prosip.daemon.publisher import EndpointError, Publisher, is_loopback_endpoint
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md"
+
+
+@contextlib.contextmanager
+def running(cfg: DaemonConfig):
+    cfg.endpoint = "tcp://127.0.0.1:*"
+    pipeline = Pipeline(cfg)
+    endpoint = pipeline.open_sockets().bound_endpoint
+    thread = threading.Thread(target=pipeline.run, daemon=True)
+    thread.start()
+    try:
+        yield endpoint
+    finally:
+        pipeline.stop()
+        thread.join(10)
+
+
+def mock_cfg(model) -> DaemonConfig:
+    return DaemonConfig(devices=[DeviceConfig("mock", options={"fast": False, "analytic": True})], model=model,
+                        capture_seconds=0.5)
+
+
+@pytest.mark.timeout(60)
+def test_documented_subscriber_runs(tiny_model_path):
+    code = re.search(r"```python\n(.*?)```", DOC.read_text(), re.S).group(1)
+    assert len(code.strip().splitlines()) <= 12
+    with running(mock_cfg(tiny_model_path)) as endpoint:
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            exec(code.replace("tcp://127.0.0.1:5555", endpoint), {})
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 10
+    seqs = [int(line.split()[0]) for line in lines]
+    assert seqs == list(range(seqs[0], seqs[0] + 10))
+
+
+def test_only_loopback_without_allow_remote():
+    assert is_loopback_endpoint("tcp://127.0.0.1:5555") and is_loopback_endpoint("tcp://localhost:1")
+    assert is_loopback_endpoint("ipc:///tmp/x") and is_loopback_endpoint("tcp://[::1]:5555")
+    assert not is_loopback_endpoint("tcp://0.0.0.0:5555") and not is_loopback_endpoint("tcp://*:5555")
+    assert not is_loopback_endpoint("tcp://eth0:5555") and not is_loopback_endpoint("tcp://192.168.1.4:5555")
+    with pytest.raises(EndpointError, match="allow-remote"):
+        Publisher("tcp://0.0.0.0:5555")
+
+
+@pytest.mark.timeout(60)
+def test_curve_allows_a_known_client_and_refuses_others(tiny_model_path, tmp_path):
+    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
+    keys.mkdir()
+    allowed.mkdir()
+    _, server_secret = zmq.auth.create_certificates(str(keys), "server")
+    good_public, good_secret = zmq.auth.create_certificates(str(keys), "good")
+    zmq.auth.create_certificates(str(keys), "bad")
+    (allowed / "good.key").write_text(Path(good_public).read_text())
+    server_public_key, _ = zmq.auth.load_certificate(str(keys / "server.key"))
+    cfg = mock_cfg(tiny_model_path)
+    cfg.curve_secret_key = Path(server_secret)
+    cfg.curve_clients = allowed
+    ctx = zmq.Context.instance()
+
+    def client(name: str) -> zmq.Socket:
+        public, secret = zmq.auth.load_certificate(str(keys / f"{name}.key_secret"))
+        sub = ctx.socket(zmq.SUB)
+        sub.curve_publickey, sub.curve_secretkey, sub.curve_serverkey = public, secret, server_public_key
+        sub.setsockopt(zmq.SUBSCRIBE, b"pose")
+        return sub
+
+    with running(cfg) as endpoint:
+        good, bad, plain = client("good"), client("bad"), ctx.socket(zmq.SUB)
+        plain.setsockopt(zmq.SUBSCRIBE, b"pose")
+        for sock in (good, bad, plain):
+            sock.connect(endpoint)
+        received = {"good": 0, "bad": 0, "plain": 0}
+        deadline = time.monotonic() + 8
+        while time.monotonic() < deadline and received["good"] < 30:
+            for name, sock in (("good", good), ("bad", bad), ("plain", plain)):
+                while sock.poll(0):
+                    msgpack.unpackb(sock.recv_multipart()[1])
+                    received[name] += 1
+            time.sleep(0.02)
+        for sock in (good, bad, plain):
+            sock.close(linger=0)
+    assert received["good"] >= 30 and received["bad"] == 0 and received["plain"] == 0
