@@ -177,6 +177,8 @@ class ClockAligner:
         self._bucket_seconds = bucket_seconds
         self._window = window_buckets
         self.estimators: dict[str, DriftEstimator] = {}
+        self._last: dict[str, float] = {}
+        self._last_device: dict[str, float] = {}
 
     def estimator(self, sensor_id: str) -> DriftEstimator:
         if sensor_id not in self.estimators:
@@ -184,9 +186,16 @@ class ClockAligner:
         return self.estimators[sensor_id]
 
     def capture_time(self, sample: Sample) -> float:
+        """Estimated capture instant on the host clock: never after arrival, strictly increasing per sensor."""
         est = self.estimator(sample.sensor_id)
         est.observe(sample.device_time, sample.host_time)
-        return min(est.to_host(sample.device_time), sample.host_time)
+        t = min(est.to_host(sample.device_time), sample.host_time)
+        last = self._last.get(sample.sensor_id)
+        if last is not None and t <= last and sample.device_time > self._last_device[sample.sensor_id]:
+            t = last + 1e-6  # a later device time must not collapse onto the previous capture time
+        self._last[sample.sensor_id] = t
+        self._last_device[sample.sensor_id] = sample.device_time
+        return t
 
     def align(self, sample: Sample) -> Sample:
         if sample.device_time == sample.host_time:

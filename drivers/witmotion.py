@@ -11,7 +11,7 @@ Frames and sign conventions (stated for the calibration stage):
 * Acceleration: specific force in the sensor frame, gravity included (a still, level sensor reads
   +1 g on z) -> AccFrame.SENSOR, acc_includes_gravity=True.
 * Device clock: only the optional 0x50 chip-time packet (RSW bit 0); without it samples are stamped
-  with their host arrival time.
+  with their host arrival time, samples that arrive in one read back-dated by the sample period.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import math
 import struct
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -129,6 +129,9 @@ class WitMotionProtocol(Protocol):
         self._seen_quaternion = orientation == "quaternion"
         self._chip_time: float | None = None
         self._last_device_time = -math.inf
+        self._last_arrival: float | None = None
+        #: seconds between samples, estimated from arrivals; back-dates samples that arrive in one read
+        self.sample_period = 0.01
         self.temperature: float | None = None
         self.register_replies: deque[tuple[int, ...]] = deque(maxlen=16)
 
@@ -159,7 +162,25 @@ class WitMotionProtocol(Protocol):
             i = n  # a lone trailing byte that is not 0x55 can never start a frame
             self.stats.bytes_skipped += 1
         del buf[:i]
+        if samples and self._chip_time is None:
+            samples = self._stamp_by_arrival(samples, host_time)
         return samples
+
+    def _stamp_by_arrival(self, samples: list[Sample], host_time: float) -> list[Sample]:
+        """No device clock: the newest sample of a read is stamped with its arrival, the earlier ones of
+        the same read are back-dated by the (estimated) sample period, as a batched USB read delivers
+        several cycles at once (protocol notes §8.3)."""
+        n = len(samples)
+        if self._last_arrival is not None and host_time > self._last_arrival:
+            interval = (host_time - self._last_arrival) / n
+            self.sample_period += 0.05 * (min(max(interval, 1 / 250), 5.0) - self.sample_period)
+        self._last_arrival = host_time
+        out = []
+        for k, sample in enumerate(samples):
+            t = max(host_time - (n - 1 - k) * self.sample_period, self._last_device_time + 1e-6)
+            self._last_device_time = t
+            out.append(replace(sample, device_time=t))
+        return out
 
     def _decode(self, frame: bytes, host_time: float) -> Sample | None:
         self.stats.frames += 1
@@ -206,10 +227,10 @@ class WitMotionProtocol(Protocol):
             self.stats.rejected_values += 1
             return None
         quat = quat / np.linalg.norm(quat)
-        device_time = self._chip_time if self._chip_time is not None else host_time
-        if device_time <= self._last_device_time:  # chip clock at ms resolution or set backwards
-            device_time = self._last_device_time + 1e-6
-        self._last_device_time = device_time
+        device_time = host_time  # replaced in feed() when there is no chip clock
+        if self._chip_time is not None:
+            device_time = max(self._chip_time, self._last_device_time + 1e-6)  # ms resolution, or set back
+            self._last_device_time = device_time
         return Sample(
             sensor_id=self.sensor_id,
             site=self.site,
@@ -379,6 +400,9 @@ def open_witmotion(address: str, **options: Any) -> WitMotionDevice:
             command_gap=float(options.pop("command_gap", 0.1)),
         )
     reject_unknown_options(what, options)
+    if configurator is not None and configurator.rate_code is not None:
+        rates = {code: hz for hz, code in RATE_CODES.items()}
+        protocol.sample_period = 1.0 / rates[configurator.rate_code]
     if baud == "auto":
         baud = detect_baud(path)
     return WitMotionDevice(
