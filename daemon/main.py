@@ -61,7 +61,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="device spec (repeatable): /dev/ttyUSB0 (hub), hub-usb:VID:PID, mock, replay:FILE, "
                              "witmotion:PORT, xsens:PORT, bno08x:PORT, slimevr-hid:VID:PID; SITE=SPEC maps a "
                              "one-sensor device to a body site")
+    parser.add_argument("--list-devices", action="store_true",
+                        help="list serial ports, HID and USB devices with the protocol each likely speaks, then exit")
+    parser.add_argument("--probe", action="store_true",
+                        help="with --list-devices: also listen on each serial port (nothing is written)")
     args = parser.parse_args(argv)
+    if args.list_devices:
+        from prosip.drivers.discovery import format_device_list, list_devices
+
+        print(format_device_list(list_devices(probe=args.probe)))
+        return 0
     devices = [parse_device_arg(d) for d in args.device]
     return run_daemon(build_config(args, devices))
 
