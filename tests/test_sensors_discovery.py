@@ -65,3 +65,18 @@ def test_list_devices_probes_ports_and_suggests_specs(monkeypatch: pytest.Monkey
     table = discovery.format_device_list(devices)
     assert wit.path in table and "1a86:7523" in table and "SlimeVR Receiver" in table
     assert discovery.format_device_list([]) == "no serial, HID or USB devices found"
+
+
+def test_prosipd_list_devices_prints_the_table(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    import hid
+    from serial.tools import list_ports, list_ports_common
+
+    from prosip.daemon.main import main
+
+    port = list_ports_common.ListPortInfo("/dev/ttyUSB7", skip_link_detection=True)
+    port.vid, port.pid, port.description, port.manufacturer = 0x2639, 0x0301, "MTi USB converter", "Xsens"
+    monkeypatch.setattr(list_ports, "comports", lambda: [port])
+    monkeypatch.setattr(hid, "enumerate", lambda *a, **k: [])
+    assert main(["--list-devices"]) == 0
+    out = capsys.readouterr().out
+    assert "/dev/ttyUSB7" in out and "2639:0301" in out and "xsens:/dev/ttyUSB7" in out
