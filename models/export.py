@@ -8,7 +8,8 @@ Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference 
 
 The exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
 LSTM nodes like the dynamo exporter does, but in about a second instead of fifteen. The dynamo
-exporter stays available with ``--exporter dynamo``.
+exporter stays available with ``--exporter dynamo`` for the deploy graph (fixed 26-frame window): for
+the full graph torch 2.13's torch.export specialises the LSTMs' time axis to the example's length.
 """
 
 from __future__ import annotations
@@ -90,6 +91,9 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         raise ProsipError(f"unknown graph {graph!r} (expected one of {', '.join(GRAPHS)})")
     if exporter not in ("torchscript", "dynamo"):
         raise ProsipError(f"unknown exporter {exporter!r} (expected torchscript or dynamo)")
+    if exporter == "dynamo" and graph == "full":
+        # Measured on torch 2.13: torch.export specialises the LSTMs' time axis to the example length.
+        raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     contract = make_contract(model.cfg, graph, training, exporter)
@@ -108,11 +112,9 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
             torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=False,
                               dynamic_axes=axes, **names)
         else:
-            dims: dict[int, Any] = {0: torch.export.Dim("batch")}
-            if graph == "full":
-                dims[1] = torch.export.Dim("time", min=2)
+            example = torch.zeros(2, window, model.cfg.input_features)  # torch.export specialises size-1 dims
             torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=True,
-                              dynamic_shapes={"imu": dims}, external_data=False, **names)
+                              dynamic_shapes={"imu": {0: torch.export.Dim("batch")}}, external_data=False, **names)
     proto = onnx.load(str(path))
     del proto.metadata_props[:]
     entry = proto.metadata_props.add()

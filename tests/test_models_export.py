@@ -86,3 +86,15 @@ def test_build_tiny_onnx_is_seeded_and_serves_both_layouts(tmp_path: Path) -> No
 def test_tiny_model_fixture_is_a_deploy_model(tiny_model_path: Path) -> None:
     contract = read_onnx_contract(tiny_model_path)
     assert contract.output_time_index == 20 and contract.input_name == "imu"
+
+
+@pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}, {"input_layout": "transpose72"}])
+def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, **switch)).eval()
+    x = np.random.default_rng(0).normal(size=(2, 26, model.cfg.input_features)).astype(np.float32)
+    contract = export_onnx(model, tmp_path / "m.onnx", graph="deploy")
+    got = run_onnx(tmp_path / "m.onnx", x)
+    expected = model(torch.from_numpy(x)).detach().numpy()[:, 20:21]
+    assert np.abs(got - expected).max() < 1e-4
+    assert {k: contract.model[k] for k in switch} == switch
