@@ -21,6 +21,7 @@ from prosip.calibration.tpose import Calibration
 from prosip.daemon.main import main as prosipd_main
 from prosip.drivers.hub import HubReading, encode_frame
 from prosip.drivers.mock import MockDevice
+from prosip.recording import read_recording
 
 POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
 
@@ -88,8 +89,9 @@ def test_prosipd_mock_streams_120_frames(tiny_model_path, tmp_path):
     config = tmp_path / "prosipd.toml"
     config.write_text('[calibration]\ncapture_seconds = 1.0\n[publisher]\nstatus_interval = 0.5\n')
     sub = subscriber(endpoint)
+    record = tmp_path / "session.prosiprec"
     proc = start_daemon("--device", "mock", "--model", str(tiny_model_path), "--endpoint", endpoint,
-                        "--config", str(config))
+                        "--config", str(config), "--record", str(record))
     try:
         t0 = time.monotonic()
         poses, statuses = receive(sub, 120, timeout=30, proc=proc)
@@ -102,6 +104,9 @@ def test_prosipd_mock_streams_120_frames(tiny_model_path, tmp_path):
     assert elapsed < 15  # real time: ~1 s T-pose capture + 2 s of poses, plus start-up
     assert statuses and statuses[-1]["calibration"]["state"] == "calibrated"
     assert code == 0 and "stopping" in err and "Traceback" not in err
+    rec = read_recording(record)  # SIGINT flushed and closed the recording cleanly
+    assert rec.torn is None and len(rec.samples) >= 6 * 180 and rec.calibration is not None
+    assert rec.calibration["sensors"][0]["sensor_id"] == "mock:0"
 
 
 def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):

@@ -21,8 +21,9 @@ from prosip.rotations import axis_angle_to_matrix, geodesic_angle
 POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
 
 
-def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0) -> tuple[list[dict], list[dict], Pipeline]:
-    """Run the pipeline until its finite source ends; return (pose payloads, status payloads)."""
+def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0,
+                 want: int | None = None) -> tuple[list[dict], list[dict], Pipeline]:
+    """Run the pipeline until its finite source ends (or `want` poses came); return the payloads."""
     cfg.endpoint = "tcp://127.0.0.1:*"
     cfg.sndhwm = 100_000
     cfg.wait_subscriber = 10.0
@@ -46,7 +47,7 @@ def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0) -> tuple[list[dict], 
     poses, statuses = [], []
     deadline = time.monotonic() + timeout
     try:
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and (want is None or len(poses) < want):
             if sub.poll(200):
                 topic, payload = sub.recv_multipart()
                 msg = msgpack.unpackb(payload)
@@ -176,3 +177,22 @@ def test_vanished_device_is_reopened_and_reported(tiny_model_path, monkeypatch):
     device = statuses[-1]["devices"][0]
     assert device["reconnects"] == 1 and "not there yet" in device["last_error"]
     assert len(poses) == 720 - 120  # nothing lost across the reconnect
+
+
+def test_hub_protocol_over_usb_bulk(tiny_model_path):
+    """The hub protocol through pyusb (custom backend) into the pipeline, out through ZeroMQ."""
+    from prosip.drivers.fake_usb import FakeUsbBackend, FakeUsbDevice
+    from prosip.drivers.hub import HubReading, encode_frame
+
+    mock = MockDevice(fast=True, analytic=True)
+    fake = FakeUsbDevice()
+    for k in range(300):
+        quat, acc, _ = mock.raw_frame(k)
+        fake.push(encode_frame(k, round(k * 1e6 / 60), [HubReading(quat[s], acc[s]) for s in range(6)]))
+    heading = ",".join(repr(float(v)) for v in mock.truth.R_SB[5][:, 2])
+    cfg = DaemonConfig(devices=[DeviceConfig("hub-usb:1209:0001", options={"backend": FakeUsbBackend(fake)})],
+                       model=tiny_model_path, heading_axis=heading)
+    poses, statuses, pipeline = run_pipeline(cfg, timeout=30, want=300 - 120 - 5)
+    assert [p["seq"] for p in poses] == list(range(300 - 120 - 5))
+    assert np.degrees(geodesic_angle(pipeline.calibration.r_sb, mock.truth.R_SB)).max() < 0.01
+    assert pipeline.assembler.sensor_ids() == [f"hub:{i}" for i in range(6)]
