@@ -2,7 +2,8 @@
 
 The guess comes from USB vendor/product ids and descriptions; with `probe=True` serial ports are also
 opened read-only-in-spirit (nothing is written) and listened to for a moment, and the bytes are
-matched against each protocol's framing (WitMotion 0x55 frames, Xbus FA FF, BNO08x AA AA, hub).
+matched against each protocol's framing (WitMotion 0x55 frames, Xbus FA FF, BNO08x AA AA, the hub's
+COBS frames with CRC-32).
 """
 
 from __future__ import annotations
@@ -53,16 +54,19 @@ def sniff_protocol(data: bytes) -> str:
     """Which protocol a burst of received bytes belongs to ("" when none matches), by valid frames."""
     from prosip.drivers.base import ProtocolStats
     from prosip.drivers.bno08x import Bno08xRvcProtocol
+    from prosip.drivers.hub import HubProtocol
     from prosip.drivers.witmotion import WitMotionProtocol
     from prosip.drivers.xsens import XbusFramer
 
-    witmotion, bno = WitMotionProtocol(), Bno08xRvcProtocol()
+    witmotion, bno, hub = WitMotionProtocol(), Bno08xRvcProtocol(), HubProtocol()
     witmotion.feed(data, 0.0)
     bno.feed(data, 0.0)
+    hub.feed(data, 0.0)
     scores = {
         "witmotion": witmotion.stats.frames,
         "bno08x": bno.stats.frames,
         "xsens": len(XbusFramer(ProtocolStats()).feed(data)),  # any valid Xbus message counts
+        "hub": hub.stats.frames,
     }
     best = max(scores, key=lambda name: scores[name])
     return best if scores[best] >= 2 else ""
@@ -161,7 +165,9 @@ def _usb_devices() -> list[dict[str, Any]]:
     return out
 
 
-def probe_serial(port: str, bauds: tuple[int, ...] = (115200, 9600), listen_seconds: float = 0.3) -> tuple[str, int]:
+def probe_serial(
+    port: str, bauds: tuple[int, ...] = (115200, 9600, 921600), listen_seconds: float = 0.3
+) -> tuple[str, int]:
     """Listen on a port (nothing is written) and name the protocol its bytes match: (protocol, baud)."""
     from prosip.drivers.sensor_common import serial_transport
     from prosip.errors import DeviceError
@@ -206,7 +212,7 @@ def _spec(d: dict[str, Any]) -> str:
         return ""
     if d["kind"] == "serial":
         if protocol == "hub":
-            return d["address"]
+            return d["address"] + (f"@{d['baud']}" if d.get("baud") else "")
         return f"{protocol}:{d['address']}" + (f"@{d['baud']}" if d.get("baud") else "")
     if protocol == "slimevr-hid":
         serial = d.get("serial_number")

@@ -34,6 +34,10 @@ def test_sniff_protocol_from_bytes() -> None:
     assert discovery.sniff_protocol(b"\x00\x13" + wit * 2) == "witmotion"
     assert discovery.sniff_protocol(b"%Hillcrest\r\n" + bno) == "bno08x"
     assert discovery.sniff_protocol(mti) == "xsens"
+    from prosip.drivers.hub import HubReading, encode_frame
+
+    readings = [HubReading(quat=[1.0, 0, 0, 0], acc=[0, 0, 9.8])] * 6
+    assert discovery.sniff_protocol(b"".join(encode_frame(k, 1000 * k, readings) for k in range(3))) == "hub"
     assert discovery.sniff_protocol(b"hello world\r\n" * 10) == ""
 
 
