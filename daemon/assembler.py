@@ -16,8 +16,9 @@ devices with their own crystals, the host clock estimated per sensor by
 never by the wall clock, so replays at any speed produce the same frames.
 
 Counters: `late` (a sample arrived for a tick already sent), `dropped` (out of order or duplicate
-timestamps, discarded), `unmapped` (a sensor no slot is configured for), `stale_frames`, and
-`resyncs` (the capture clock jumped by more than `resync_after`, the grid was re-anchored).
+timestamps, discarded), `rejected` (NaN/Inf or a quaternion far from unit norm, discarded),
+`unmapped` (a sensor no slot is configured for), `stale_frames`, and `resyncs` (the capture clock
+jumped by more than `resync_after`, the grid was re-anchored).
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ class SiteMapping:
         if sample.site is not None and 0 <= sample.site < NUM_SENSORS:
             return int(sample.site)
         return -1
+
+
+def _plausible(sample: Sample) -> bool:
+    """Finite values and a quaternion within 10 % of unit norm (drivers check more; this is the last line)."""
+    q, a = sample.quat, sample.acc
+    norm2 = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return 0.81 < norm2 < 1.21 and math.isfinite(float(a[0]) + float(a[1]) + float(a[2]))
 
 
 class _SlotHistory:
@@ -168,6 +176,7 @@ class FrameAssembler:
         self.late = np.zeros(NUM_SENSORS, dtype=np.int64)
         self.dropped = np.zeros(NUM_SENSORS, dtype=np.int64)
         self.stale_frames = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.rejected = np.zeros(NUM_SENSORS, dtype=np.int64)
         self.unmapped = 0
         self.resyncs = 0
         self._interval = np.full(NUM_SENSORS, np.nan)  # smoothed sample interval per slot (rate display)
@@ -191,6 +200,9 @@ class FrameAssembler:
         slot = self._slot_of(device, sample)
         if slot < 0:
             self.unmapped += 1
+            return []
+        if not _plausible(sample):
+            self.rejected[slot] += 1  # NaN/Inf, or a quaternion far from unit norm: never fed to the model
             return []
         t = self._capture_time(sample)
         hist = self._slots[slot]
@@ -293,6 +305,7 @@ class FrameAssembler:
                 "late": int(self.late[slot]),
                 "dropped": int(self.dropped[slot]),
                 "stale_frames": int(self.stale_frames[slot]),
+                "rejected": int(self.rejected[slot]),
             })
         return {"frames": self.frames, "unmapped": self.unmapped, "resyncs": self.resyncs,
                 "clock": self.clock, "sensors": sensors}

@@ -87,3 +87,13 @@ def test_clock_jump_resyncs_the_grid():
     frames += feed(asm, [(100 + k / 60, s) for k in range(30) for s in range(6)])  # device clock jumped 100 s
     assert asm.resyncs == 1 and len(frames) == 60  # no 6000 filler frames
     assert frames[30].time == 100.0 and not frames[30].stale.any()
+
+
+def test_absurd_values_are_rejected_not_assembled():
+    asm = FrameAssembler()
+    bad = [Sample("s:1", 1, 0.0, 0.0, np.array([np.nan, 0, 0, 0]), np.zeros(3)),
+           Sample("s:1", 1, 0.0, 0.0, np.array([3.0, 0, 0, 0]), np.zeros(3)),
+           Sample("s:1", 1, 0.0, 0.0, np.array([1.0, 0, 0, 0]), np.array([np.inf, 0, 0]))]
+    for s in bad:
+        assert asm.add(s) == []
+    assert asm.rejected[1] == 3 and asm.samples[1] == 0 and asm.status()["sensors"][1]["rejected"] == 3
