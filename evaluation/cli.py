@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="name of each model in tables and plots (repeat once per MODEL; default: file name)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads per model (default 1)")
     p.add_argument("--sequence", help="sequence for the error-over-time and skeleton figures (default: longest)")
+    p.add_argument("--only", action="store_true", help="evaluate only the --sequence (quick figures of one motion)")
+    p.add_argument("--histogram", metavar="LABEL,LABEL",
+                   help="models (by label) in the error histogram, e.g. learned vs fixed prior (default: all)")
     p.add_argument("--render-frames", type=int, default=5, help="frames in the skeleton figure (default 5)")
     p.add_argument("--prior-samples", type=int, default=0, metavar="S",
                    help="also draw S poses from the learned prior of the first model (checkpoint only; Fig. 7)")
@@ -91,10 +94,12 @@ def _render_frames(num_frames: int, count: int) -> list[int]:
 
 
 def write_figures(evaluations: list[ModelEvaluation], poses: dict[str, dict[str, np.ndarray]],
-                  focus: ImuSequence, body, out: Path, render_frames: int) -> list[Path]:
+                  focus: ImuSequence, body, out: Path, render_frames: int,
+                  histogram: list[str] | None = None) -> list[Path]:
     """Fig. 5 histogram, per-joint bars, error over time and Fig. 4 skeletons into out/."""
     written = []
-    per_frame = {ev.label: np.concatenate([s.frame_jae for s in ev.sequences]) for ev in evaluations}
+    per_frame = {ev.label: np.concatenate([s.frame_jae for s in ev.sequences]) for ev in evaluations
+                 if not histogram or ev.label in histogram}
     written.append(plots.error_histogram(per_frame, out / "error_histogram.png",
                                          title="Per-frame JAE, all test frames (cf. paper Fig. 5)"))
     per_joint = {ev.label: {"angle_deg": np.mean([s.joint_jae for s in ev.sequences], axis=0),
@@ -136,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         raise ProsipError(f"--threads must be at least 1 (got {args.threads})")
     labels = _labels(args)
+    histogram = [h.strip() for h in args.histogram.split(",")] if args.histogram else None
+    unknown = sorted(set(histogram or []) - set(labels))
+    if unknown:
+        raise ProsipError(f"--histogram names unknown label(s) {', '.join(unknown)} (labels: {', '.join(labels)})")
     models = [load_model(m, threads=args.threads) for m in args.models]
     sequences = load_split(args.cache, args.split, args.limit)
     body, body_name = load_body(args.smpl)
@@ -144,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
         if not matches:
             raise ProsipError(f"--sequence {args.sequence!r} is not in split {args.split!r} of {args.cache}")
         focus = matches[0]
+        if args.only:
+            sequences = [focus]
+    elif args.only:
+        raise ProsipError("--only needs --sequence NAME")
     else:
         focus = max(sequences, key=len)
     evaluations, poses = [], {}
@@ -160,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         written = list(write_outputs(evaluations, out).values())
         if not args.no_plots:
-            written += write_figures(evaluations, poses, focus, body, out, args.render_frames)
+            written += write_figures(evaluations, poses, focus, body, out, args.render_frames, histogram)
             if args.prior_samples > 0:
                 written.append(write_prior_samples(args.models[0], focus, body, out, args.prior_samples,
                                                    args.threads))

@@ -158,3 +158,20 @@ def prior_samples(true_joints: np.ndarray, mean_joints: np.ndarray, sample_joint
     axes[0, num + 1].set_title("overlay (+ prior mean)", fontsize=9)
     fig.suptitle(title or "Poses sampled from the learned prior", fontsize=10)
     return _save(fig, path)
+
+
+def metric_sweep(values: Sequence[float], metrics: dict[str, Sequence[float]], path: Path,
+                 xlabel: str = "λ_KL", title: str = "") -> Path:
+    """Paper Fig. 8 (lower part): each metric against a swept hyper-parameter (log x axis)."""
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.4 * len(metrics), 3.0), squeeze=False)
+    order = np.argsort(values)
+    x = np.asarray(values, dtype=float)[order]
+    for ax, (name, ys), colour in zip(axes[0], metrics.items(), _COLOURS, strict=False):
+        ax.plot(x, np.asarray(ys, dtype=float)[order], "o-", color=colour)
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_title(name, fontsize=10)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title or f"Effect of {xlabel}", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

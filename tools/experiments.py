@@ -1,6 +1,7 @@
 """Run the experiment arms of docs/RESULTS.md one after another: train -> export -> evaluate, resumable.
 
     python -m prosip.tools.experiments [--arms arm1_prosip,arm2_fixed_prior,...] [--threads 2]
+    python -m prosip.tools.experiments --summary     # all finished arms in one table + the figures
 
 Each arm is a config in models/configs/experiments/ and works in its [train] out_dir:
   train.log / export.log / eval.log   the output of each step (appended)
@@ -102,6 +103,56 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
     return result
 
 
+#: λ_KL of the arms that differ only in it (the Fig. 8 sweep).
+KL_SWEEP = {"arm5_kl1e-4": 1e-4, "arm1_prosip": 1e-3, "arm5_kl1e-2": 1e-2}
+SUMMARY_DIR = Path("runs/experiments/summary")
+FIGURES_DIR = Path("docs/figures")
+
+
+def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, nice: int,
+              sequence: str | None) -> None:
+    """One prosip-eval over every finished arm (the RESULTS table), the λ_KL sweep and Fig. 7."""
+    import shutil
+
+    from prosip.evaluation import plots
+
+    finished = [a for a in arms if (Path("runs/experiments") / a / "done.json").is_file()]
+    if not finished:
+        raise ProsipError("no finished arm to summarise (run the arms first)")
+    prefix = ["nice", "-n", str(nice)] if nice else []
+    SUMMARY_DIR.mkdir(parents=True, exist_ok=True)
+    cmd = [_bin("prosip-eval"), *[f"runs/experiments/{a}/model.onnx" for a in finished], "--cache", eval_cache,
+           "--out", str(SUMMARY_DIR), "--threads", str(threads), "--quiet"]
+    for a in finished:
+        cmd += ["--label", a]
+    if {"arm1_prosip", "arm2_fixed_prior"} <= set(finished):
+        cmd += ["--histogram", "arm1_prosip,arm2_fixed_prior"]
+    if sequence:
+        cmd += ["--sequence", sequence]
+    _run(prefix + cmd, SUMMARY_DIR / "eval.log", main_log)
+    results = json.loads((SUMMARY_DIR / "results.json").read_text())["models"]
+    by_label = {m["label"]: m for m in results}
+    sweep = [(lam, by_label[a]["pooled"]) for a, lam in KL_SWEEP.items() if a in by_label]
+    if len(sweep) >= 2:
+        plots.metric_sweep([lam for lam, _ in sweep],
+                           {f"{name} ({unit})": [p[key]["mean"] for _, p in sweep]
+                            for key, name, unit in (("sip", "SIP", "deg"), ("jae", "JAE", "deg"),
+                                                    ("jpe", "JPE", "cm"))},
+                           SUMMARY_DIR / "kl_sweep.png", title="λ_KL sweep, CMU test subjects, online (cf. Fig. 8)")
+    if "arm1_prosip" in finished:
+        fig7 = SUMMARY_DIR / "prior"
+        focus = sequence or max(by_label["arm1_prosip"]["per_sequence"], key=lambda s: s["frames"])["name"]
+        cmd7 = [_bin("prosip-eval"), "runs/experiments/arm1_prosip/best.pt", "--cache", eval_cache, "--out",
+                str(fig7), "--sequence", focus, "--only", "--prior-samples", "5", "--threads", str(threads),
+                "--quiet", "--label", "arm1_prosip"]
+        _run(prefix + cmd7, SUMMARY_DIR / "eval.log", main_log)
+        shutil.copy(fig7 / "prior_samples.png", SUMMARY_DIR / "prior_samples.png")
+    FIGURES_DIR.mkdir(parents=True, exist_ok=True)
+    for png in sorted(SUMMARY_DIR.glob("*.png")):
+        shutil.copy(png, FIGURES_DIR / png.name)
+    _log(f"summary: {SUMMARY_DIR}/results.md, figures copied to {FIGURES_DIR}", main_log)
+
+
 @cli_entry("prosip-experiments")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-experiments", description=__doc__.split("\n\n")[0])
@@ -110,14 +161,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--nice", type=int, default=10, help="niceness of the steps (0: none)")
     p.add_argument("--eval-cache", default=EVAL_CACHE, help="cache with the test split (no mirrors)")
     p.add_argument("--log", default="runs/experiments/experiments.log")
+    p.add_argument("--summary", action="store_true", help="evaluate all finished arms together, make the figures")
+    p.add_argument("--sequence", help="test sequence for the time/skeleton/prior figures (default: longest)")
     args = p.parse_args(argv)
     for cache, how in ((TRAIN_CACHE, "--mirror"), (args.eval_cache, "")):
         if not Path(cache).is_file():
             raise InputFileError(cache, f"missing; build it with: prosip-prepare {CMU_DIR} -o {cache} {how}".strip())
     main_log = Path(args.log)
     main_log.parent.mkdir(parents=True, exist_ok=True)
+    arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+    if args.summary:
+        summarize(arms, args.threads, main_log, args.eval_cache, args.nice, args.sequence)
+        return 0
     failures = 0
-    for arm in [a.strip() for a in args.arms.split(",") if a.strip()]:
+    for arm in arms:
         try:
             run_arm(arm, args.threads, main_log, args.eval_cache, args.nice)
         except ProsipError as exc:  # one failed arm must not stop the others
