@@ -153,6 +153,8 @@ class WitMotionSim(PtyDevice):
                 self.saved.update(self.pending)
                 rates = {code: hz for hz, code in witmotion.RATE_CODES.items()}
                 self.rate_hz = float(rates.get(self.saved[witmotion.REG_RRATE], self.rate_hz))
+                bauds = {code: baud for baud, code in witmotion.BAUD_CODES.items()}
+                self.device_baud = bauds.get(self.saved[witmotion.REG_BAUD], self.device_baud)
             else:
                 self.pending[register] = value
 

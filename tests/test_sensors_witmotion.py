@@ -177,6 +177,18 @@ def test_pty_startup_configuration_unlock_write_save_verified() -> None:
         _assert_matches_truth(samples)
 
 
+def test_pty_baud_change_is_saved_and_the_port_reopened() -> None:
+    with WitMotionSim(baud=9600, rate_hz=10, rsw=0x001E) as sim:  # a bare board at factory settings
+        device = witmotion.open_witmotion(f"{sim.path}@9600", configure=True, set_baud=115200, command_gap=0.01)
+        with device:
+            assert sim.device_baud == 115200 and sim.line_baud() == 115200
+            assert device.configurator.verified is True
+            samples = collect(device, 1.0, min_samples=20)
+        assert bytes.fromhex("FF AA 04 06 00") in sim.commands
+        assert len(samples) >= 20
+        _assert_matches_truth(samples)
+
+
 def test_pty_configuration_without_save_is_detected() -> None:
     with WitMotionSim(baud=115200, rate_hz=10, rsw=0x001E) as sim:
         device = witmotion.open_witmotion(f"{sim.path}@115200", configure=True, save=False, command_gap=0.01)
