@@ -148,6 +148,9 @@ class SensorStreamDevice(StreamDevice):
 
     def status(self) -> dict[str, Any]:
         info = super().status()
+        world_frame = getattr(self.protocol, "world_frame", None)
+        if world_frame:
+            info["world_frame"] = world_frame
         extra = getattr(self.protocol, "status_extra", None)
         if callable(extra):
             info.update(extra())
