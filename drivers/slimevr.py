@@ -106,7 +106,7 @@ def parse_tracker_map(trackers: Any, what: str) -> dict[str, int]:
             raise DeviceError(f"{what}: tracker key {key!r} is neither an id 0..255 nor a 12-hex-digit address")
         slot = resolve_site(site, what)
         assert slot is not None
-        out[str(int(key)) if key.isdigit() else key] = slot
+        out[key if len(key) == 12 else str(int(key))] = slot  # ids as "0".."255", addresses as 12 hex digits
     return out
 
 
@@ -121,6 +121,7 @@ class SlimeVrHidProtocol(Protocol):
     def __init__(self, trackers: Any = None, prefix: str = "slimevr") -> None:
         super().__init__()
         self.trackers = parse_tracker_map(trackers, self.name)
+        self._address_keys = any(len(key) == 12 for key in self.trackers)
         self.prefix = prefix
         self.addresses: dict[int, str] = {}  # tracker id -> 12-hex-digit address (from registrations)
         self.battery: dict[int, int] = {}
@@ -133,6 +134,11 @@ class SlimeVrHidProtocol(Protocol):
         if address is not None and address in self.trackers:
             return self.trackers[address]
         return self.trackers.get(str(tracker_id))
+
+    def _awaiting_registration(self, tracker_id: int) -> bool:
+        """With address-keyed sites, a tracker's data waits for its registration record (as the SlimeVR
+        server does): a sample sent before it would go to no site, and the assembler remembers that."""
+        return self._address_keys and tracker_id not in self.addresses and str(tracker_id) not in self.trackers
 
     def feed(self, data: bytes, host_time: float) -> list[Sample]:
         report = bytes(data)
@@ -173,6 +179,8 @@ class SlimeVrHidProtocol(Protocol):
                 self.battery[tracker] = rec[2] & 0x7F
             self.rssi[tracker] = -rec[15]
         if quat is None or acc is None:
+            return None
+        if self._awaiting_registration(tracker):
             return None
         if implausible(quat, acc) is not None:
             self.stats.rejected_values += 1

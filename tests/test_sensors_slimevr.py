@@ -54,7 +54,9 @@ def test_tracker_map_by_id_and_by_address() -> None:
     samples = {s.sensor_id: s for s in proto.feed(report, 0.0)}
     assert samples["slimevr:0"].site == 0
     assert samples["slimevr:1"].site == 4  # registered address 112233445566 -> head
-    assert samples["slimevr:2"].site is None  # unmapped: the daemon may map it by sensor id
+    assert "slimevr:2" not in samples  # not mapped by id and not registered: waits for its registration
+    (unmapped,) = slimevr.SlimeVrHidProtocol("0=head").feed(slimevr.full_record(2, [1, 0, 0, 0], [0, 0, 0]), 0.0)
+    assert unmapped.site is None  # id-only mappings: the daemon may still map it by sensor id
     assert np.allclose(quat_to_matrix(samples["slimevr:1"].quat), quat_to_matrix(truth_quat(3)), atol=1e-4)
     assert samples["slimevr:1"].acc == pytest.approx([1, 2, 3], abs=1 / 128)
     for bad in ("0:head", "300=head", "0=elbow", 5):
@@ -125,14 +127,16 @@ def test_hid_driver_end_to_end_with_fake_hidapi_device() -> None:
         for _ in range(10):
             samples += device.read(0.01)
     assert fake.opened_with == (0x1209, 0x7690, None)
-    assert len(samples) == 200  # every motion record of the 50 reports, drained in few reads
+    # Every motion record of the 50 reports, drained in few reads — except tracker 5's: it is mapped by
+    # address and never registered, so its data wait (as the SlimeVR server's do).
+    records_of_5 = sum(((k * 4 + j) % 6) == 5 for k in range(50) for j in range(4))
+    assert len(samples) == 200 - records_of_5
     by_tracker = collections.defaultdict(list)
     for s in samples:
         by_tracker[int(s.sensor_id.split(":")[1])].append(s)
-    assert sorted(by_tracker) == list(range(6))
+    assert sorted(by_tracker) == list(range(5))
     for tracker, items in by_tracker.items():
-        expected_site = tracker if tracker < 5 else None  # tracker 5 never registered: its address is unknown
-        assert all(s.site == expected_site for s in items)
+        assert all(s.site == tracker for s in items)
         assert all(s.acc[0] == pytest.approx(0.1 * tracker, abs=1 / 128) for s in items)
         assert np.all(np.diff([s.device_time for s in items]) > 0)
     status = device.status()
