@@ -90,14 +90,19 @@ def minimal_rotations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _segment_bends(motion: SourceMotion, start: int, end: int, drive: int) -> bool:
-    """Does a joint strictly between `start` and its descendant `end` (other than the drive) rotate?"""
-    between, k = [], int(motion.skeleton.parents[end])
+    """Does a joint from `start` up to (not including) its descendant `end`, other than the drive, rotate?
+
+    Those joints move the segment start -> end; if one besides the drive turns, the drive's frame
+    alone does not point the SMPL bone at `end`.
+    """
+    movers, k = [], int(motion.skeleton.parents[end])
     while k not in (start, -1):
-        between.append(k)
+        movers.append(k)
         k = int(motion.skeleton.parents[k])
     if k != start:
         return False  # not a chain (cannot happen with the tables' `at` joints)
-    return any(k != drive and not np.allclose(motion.local_rot[:, k], np.eye(3), atol=1e-9) for k in between)
+    movers.append(start)
+    return any(k != drive and not np.allclose(motion.local_rot[:, k], np.eye(3), atol=1e-9) for k in movers)
 
 
 def align_directions(d_ref: np.ndarray, d_src: np.ndarray) -> np.ndarray:

@@ -142,7 +142,10 @@ def _makehuman_rows() -> dict[str, tuple]:
 def _iclone_rows() -> dict[str, tuple]:
     p = "CC_Base_"
     rows: dict[str, tuple] = {
-        "pelvis": (p + "Pelvis",), "spine1": (p + "Waist",), "spine2": (p + "Spine01",),
+        # CC's Waist->Spine01 bone is 5 cm long and leans 40° forward in a standing body; SMPL spine1
+        # spans Waist->Spine02 instead (driven by Spine01, direction fixed by the retarget's bend
+        # correction) and spine2/spine3 both follow Spine02, so the spine locals stay small.
+        "pelvis": (p + "Pelvis",), "spine1": (p + "Spine01", p + "Waist"), "spine2": (p + "Spine02",),
         "spine3": (p + "Spine02",), "neck": (p + "NeckTwist01",), "head": (p + "Head",),
     }  # fmt: skip
     for side, s in (("left", "L"), ("right", "R")):
