@@ -162,8 +162,12 @@ class XbusFramer:
                 if length == 0xFF and n - j >= 6:
                     length, header = (buf[j + 4] << 8) | buf[j + 5], 6
                 total = header + length + 1
-                if (buf[j + 3] != 0xFF or n - j >= 6) and length <= MAX_DATA_LENGTH and n - j >= total \
-                        and not sum(buf[j + 1 : j + total]) & 0xFF:
+                if (
+                    (buf[j + 3] != 0xFF or n - j >= 6)
+                    and length <= MAX_DATA_LENGTH
+                    and n - j >= total
+                    and not sum(buf[j + 1 : j + total]) & 0xFF
+                ):
                     return j
             j = buf.find(PREAMBLE, j + 1, n)
         return None
