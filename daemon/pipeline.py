@@ -277,8 +277,9 @@ class Pipeline:
         if not self._ids_checked and not frame.stale.any():
             self.calibration.check_sensor_ids(self.assembler.sensor_ids(), self.calibration_source)
             self._ids_checked = True
-        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped: start a fresh window
-            self._resyncs_seen = self.assembler.resyncs
+        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped (device reset, replay loop):
+            self._resyncs_seen = self.assembler.resyncs  # finish the old stretch, start a fresh window
+            self._flush_window()
             self.window.reset()
         cal = self.calibration.apply(frame)
         out = self.window.push(cal.ori, cal.acc, cal)

@@ -196,3 +196,15 @@ def test_hub_protocol_over_usb_bulk(tiny_model_path):
     assert [p["seq"] for p in poses] == list(range(300 - 120 - 5))
     assert np.degrees(geodesic_angle(pipeline.calibration.r_sb, mock.truth.R_SB)).max() < 0.01
     assert pipeline.assembler.sensor_ids() == [f"hub:{i}" for i in range(6)]
+
+
+def test_looped_replay_loses_no_frame_at_the_seam(tiny_model_path):
+    """A looping replay's clock jumps back to 0: the old stretch is flushed, the window restarts."""
+    from prosip.tools.demo import demo_recording_path
+
+    cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{demo_recording_path()}", options={"speed": 0, "loop": True})],
+                       model=tiny_model_path)
+    poses, _, pipeline = run_pipeline(cfg, want=1170 + 60)
+    t = np.array([p["t"] for p in poses])
+    assert np.allclose(t[:1170], np.arange(1170) / 60) and np.allclose(t[1170:1230], np.arange(60) / 60)
+    assert pipeline.assembler.resyncs >= 1 and [p["seq"] for p in poses] == list(range(len(poses)))
