@@ -242,3 +242,11 @@ def test_bad_options_are_one_line_errors() -> None:
         xsens.open_xsens("/dev/ttyUSB0", precision="half")
     with pytest.raises(DeviceError, match="baud detection"):
         xsens.open_xsens("/dev/ttyUSB0@auto")
+
+
+def test_garbage_claiming_a_long_length_does_not_stall_the_stream() -> None:
+    proto = xsens.XsensProtocol()
+    fake_header = bytes.fromhex("FA FF 36 FF 07 D0")  # "2000 data bytes follow"
+    (sample,) = proto.feed(fake_header + MTDATA2_VECTOR, 0.0)  # the real message comes out at once
+    assert sample.acc[2] == pytest.approx(9.81, abs=1e-6)
+    assert proto.stats.framing_errors == 1 and proto.stats.bytes_skipped == len(fake_header)
