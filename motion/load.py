@@ -19,7 +19,7 @@ from prosip.features import local_to_global
 from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.bvh import SourceMotion, read_bvh
 from prosip.motion.retarget import resample, retarget
-from prosip.motion.rigs import detect_rig, get_rig
+from prosip.motion.rigs import detect_rig, resolve_rig
 from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS, PARENTS
 from prosip.types import MotionClip
@@ -120,7 +120,8 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
                 max_frames: int | None = None, ground: bool = True) -> MotionClip:
     """Read a BVH or AMC file and return it as an SMPL-24 MotionClip at 60 Hz.
 
-    rig: a name from prosip.motion.rigs.RIGS (default: detected from the joint names).
+    rig: a rig label, a name from prosip.motion.rigs.RIGS or a family such as the CMU index's "daz"
+        (default: detected from the joint names).
     skeleton: the ASF of an AMC (default: the index's, else the subject's .asf next to it).
     fps: the true capture rate (default: the CMU index's, else the file header's; AMC: 120).
     drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic).
@@ -139,7 +140,8 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     else:
         asf_path = Path(skeleton) if skeleton is not None else _find_asf(path, row)
         motion = read_amc(path, read_asf(asf_path), max_frames=max_frames)
-    rig_map = get_rig(rig) if rig else detect_rig(motion.skeleton.names, motion.fmt, path)
+    names = motion.skeleton.names
+    rig_map = resolve_rig(rig, names, motion.fmt, path) if rig else detect_rig(names, motion.fmt, path)
     unit = motion.unit_metres if motion.unit_metres is not None else rig_map.translation_metres
     if unit is None:
         raise InputFileError(path, f"rig {rig_map.name!r} does not say its units")

@@ -50,6 +50,8 @@ class RigMap:
     #: True for motion already retargeted onto a character of another size (iClone's ~2 m CC body):
     #: the root path is scaled by (built-in leg length / the rig's leg length) so feet stay grounded.
     translation_to_body: bool = False
+    #: the rig label a dataset index may use for this table ("daz" for the MakeHuman-named variant)
+    family: str = ""
     #: True when the rig's zero pose *is* its T-pose by construction (motion retargeted onto it by
     #: matching T-poses, as cgspeed's Daz-friendly files): SMPL zero pose = the rig's zero pose, no
     #: per-bone direction alignment (Daz's slightly bent elbows and knees at rest are not copied).
@@ -186,7 +188,8 @@ RIGS: dict[str, RigMap] = {
     "daz": RigMap("daz", "Daz-friendly CMU conversion (hip abdomen chest lShldr lForeArm ...), cm",
                   _table(_daz_rows()), 0.01, zero_pose_is_tpose=True),
     "makehuman": RigMap("makehuman", "the Daz-friendly skeleton with MakeHuman names (lhip lknee toe3-1.l), cm",
-                        _table(_makehuman_rows()), 0.01, zero_pose_is_tpose=True),
+                        _table(_makehuman_rows()), 0.01, zero_pose_is_tpose=True,
+                        family="daz"),
     "mixamo": RigMap("mixamo", "Adobe Mixamo (mixamorig:Hips ... LeftUpLeg LeftForeArm), cm",
                      _table(_mixamo_rows()), 0.01),
     "iclone_cc": RigMap("iclone_cc", "Reallusion iClone CC_Base rig, cm", _table(_iclone_rows()), 0.01,
@@ -222,3 +225,24 @@ def get_rig(name: str) -> RigMap:
         return RIGS[name]
     except KeyError:
         raise InputFileError(name, f"unknown rig (known: {', '.join(RIGS)})") from None
+
+
+def resolve_rig(name: str, names: list[str], fmt: str, path: object = "") -> RigMap:
+    """The table for a rig label (as an index gives it) that fits the file's joint names.
+
+    A label names a family: "daz" covers the Daz-friendly skeleton and its MakeHuman-named variant.
+    """
+    family = [r for r in RIGS.values() if name in (r.name, r.family)]
+    if not family:
+        get_rig(name)  # raises: unknown rig
+    have = {normalize_name(n) for n in names}
+    for rig in sorted(family, key=lambda r: r.name != name):
+        if {normalize_name(n) for n in rig.names()} <= have:
+            return rig
+    try:
+        detected = detect_rig(names, fmt, path).name
+        hint = f"; its joint names match rig {detected!r} (leave the rig unset to detect it)"
+    except InputFileError:
+        hint = ""
+    missing = sorted({normalize_name(n) for n in RIGS[name].names()} - have) if name in RIGS else []
+    raise InputFileError(path, f"rig {name!r} does not fit this skeleton (no {', '.join(missing[:4])}){hint}")

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from prosip.errors import InputFileError
 from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.builtin_offsets import REFERENCE_HEIGHT, REST_OFFSETS, derive_rest_offsets
 from prosip.motion.bvh import read_bvh
@@ -202,3 +203,13 @@ def test_render_cli_writes_png(cmu_dir: Path, tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert render_main([str(cmu_dir / "16/16_01.bvh"), "-o", str(out), "--frames", "9999"]) == 2
     assert render_main([str(tmp_path / "missing.bvh"), "-o", str(out)]) == 2
+
+
+def test_index_rig_label_is_a_family(cmu_dir: Path) -> None:
+    """49_04 is labelled daz in the index but uses MakeHuman names; the label still loads it."""
+    clip = load_motion(cmu_dir / "49/49_04.bvh", rig="daz", max_frames=21)
+    assert clip.meta["rig"] == "makehuman"
+    with pytest.raises(InputFileError, match=r"rig 'iclone_cc' does not fit .*match rig 'makehuman'"):
+        load_motion(cmu_dir / "49/49_04.bvh", rig="iclone_cc", max_frames=21)
+    with pytest.raises(InputFileError, match="unknown rig"):
+        load_motion(cmu_dir / "49/49_04.bvh", rig="nope", max_frames=21)
