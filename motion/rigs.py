@@ -14,9 +14,12 @@ CMU-derived rigs put the twist in a joint of its own: ``cmu_asf``/``cmu_amc2bvh`
 (dof ``ry`` only = twist about the forearm), so the elbow is *driven* by ``lwrist``;
 ``cmu_mb2_renamed``, ``daz`` and ``iclone_cc`` keep it in the hand, so the elbow takes the hand's twist.
 
-To add a rig (e.g. Mixamo, see docs/MOTION_IMPORT.md): add a RigMap with its 24 rows, the metres
-per translation unit, and register it in RIGS. Detection needs every ``drive``/``at``/``twist``
-name to be present in the file (names compare case-insensitively, with any ``prefix:`` dropped).
+Tables: cmu_asf, cmu_amc2bvh, cmu_mb2_renamed, daz, makehuman (49_04: Daz skeleton, MakeHuman names;
+family "daz"), iclone_cc — the rigs of ../shared/data/cmu — and mixamo (no sample; a synthetic test).
+To add a rig (see docs/MOTION_IMPORT.md, Mixamo is the worked example): add a RigMap with its 24
+rows and the metres per translation unit, and register it in RIGS. Detection needs every
+``drive``/``at``/``twist`` name to be present in the file (names compare case-insensitively, with
+any ``prefix:`` dropped).
 """
 
 from __future__ import annotations

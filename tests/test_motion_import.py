@@ -285,3 +285,22 @@ def test_mixamo_named_bvh_round_trips_an_smpl_motion(tmp_path: Path) -> None:
     shift = trans - clip.trans
     np.testing.assert_allclose(shift[:, [0, 2]], 0.0, atol=1e-6)
     np.testing.assert_allclose(shift[:, 1], shift[0, 1], atol=1e-6)  # only grounded (a constant lift)
+
+
+def test_rest_frame_heuristic_without_an_index(tmp_path: Path) -> None:
+    """No index.tsv: a converter's T-pose frame 0 (a jump to the zero pose) is detected and dropped."""
+    from prosip.rotations import axis_angle_to_matrix
+
+    n = 31
+    t = np.arange(n)[:, None, None] / 60.0
+    axis_angle = np.zeros((n, 24, 3))
+    axis_angle[:, 16, 2] = -1.2 + 0.1 * np.sin(2 * np.pi * t[:, 0, 0])  # left arm down, swinging a little
+    axis_angle[:, 4, 0] = 0.3
+    local = axis_angle_to_matrix(axis_angle)
+    local[0] = np.eye(3)  # the T-pose frame
+    trans = np.tile([0.0, 0.95, 0.0], (n, 1))
+    _write_mixamo_bvh(tmp_path / "rest.bvh", local, trans, 60.0)
+    clip = load_motion(tmp_path / "rest.bvh")
+    assert clip.meta["dropped_rest_frame"] and len(clip) == n - 1
+    _write_mixamo_bvh(tmp_path / "plain.bvh", local[1:], trans[1:], 60.0)
+    assert not load_motion(tmp_path / "plain.bvh").meta["dropped_rest_frame"]
