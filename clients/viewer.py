@@ -235,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
+    if not args.verbose:
+        logging.getLogger("websockets").setLevel(logging.WARNING)  # we print the address ourselves
     if not 0 <= args.port <= 65535:
         raise ProsipError(f"--port {args.port} is not a TCP port")
     if args.play is not None:

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -143,30 +144,40 @@ def free_tcp_endpoint() -> str:
 
 
 class RealDaemon:
-    """`prosipd --device mock` with the given model, publishing on a free loopback port."""
+    """`prosipd --device mock` (or `prosip-replay FILE --loop`) with the given model, on a free loopback port."""
 
-    def __init__(self, model: Path, *extra: str) -> None:
+    def __init__(self, model: Path, *extra: str, device: str = "mock", replay: Path | None = None) -> None:
         self.endpoint = free_tcp_endpoint()
-        self.command = [sys.executable, "-c", "from prosip.daemon.main import main; raise SystemExit(main())",
-                        "--device", "mock", "--model", str(model), "--endpoint", self.endpoint,
-                        "--log-level", "warning", *extra]
+        common = ["--model", str(model), "--endpoint", self.endpoint, "--log-level", "warning", *extra]
+        if replay is None:
+            entry, args = "main", ["--device", device]
+        else:  # prosip-replay FILE --loop: the recording plays again and again
+            entry, args = "replay_main", [str(replay), "--loop"]
+        self.command = [sys.executable, "-c", f"from prosip.daemon.main import {entry}; raise SystemExit({entry}())",
+                        *args, *common]
         self.proc: subprocess.Popen | None = None
+        self._log = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (lives as long as the daemon; not a pipe,
+        # which would stall the daemon once full)
 
     def __enter__(self) -> RealDaemon:
-        self.proc = subprocess.Popen(self.command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(self.command, stdout=subprocess.DEVNULL, stderr=self._log, text=True)
         return self
 
+    def log(self) -> str:
+        self._log.seek(0)
+        return self._log.read()
+
     def stop(self) -> str:
-        """SIGTERM (the daemon's clean stop: recording flushed) and return its stderr."""
+        """SIGTERM (the daemon's clean stop: recording flushed) and return its log."""
         assert self.proc is not None
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
         try:
-            _, err = self.proc.communicate(timeout=20)
+            self.proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            _, err = self.proc.communicate()
-        return err
+            self.proc.wait()
+        return self.log()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()

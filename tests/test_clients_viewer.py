@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clients_support import FakeDaemon, forward_kinematics, wave_pose
+from clients_support import FakeDaemon, RealDaemon, forward_kinematics, wave_pose
 from websockets.sync.client import connect
 
 from prosip.clients.posestream import capture
@@ -192,12 +192,12 @@ def wait_for(tools: DevTools, expression: str, timeout: float = 30.0):
     raise AssertionError(f"page never satisfied {expression}; state: {tools.evaluate('JSON.stringify(window.prosip)')}")
 
 
-def drive_page(url: str, profile: Path, stale_slot: int | None) -> dict:
+def drive_page(url: str, profile: Path, min_frames: int = 20) -> dict:
     """Load the viewer page, check frames arrive and the body moves, return what was seen."""
     proc, devtools_url = start_chromium(url, profile)
     try:
         with connect(devtools_url, max_size=None, open_timeout=20) as ws:
-            return _inspect_page(DevTools(ws))
+            return _inspect_page(DevTools(ws), min_frames)
     finally:
         proc.terminate()
         try:
@@ -206,21 +206,24 @@ def drive_page(url: str, profile: Path, stale_slot: int | None) -> dict:
             proc.kill()
 
 
-def _inspect_page(tools: DevTools) -> dict:
+def _inspect_page(tools: DevTools, min_frames: int) -> dict:
     """Frame counter, two screenshots, the stale rows and a side-view screenshot."""
-    assert wait_for(tools, "window.prosip && window.prosip.webgl && window.prosip.frames > 20") is True
+    ready = f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}"
+    assert wait_for(tools, ready, timeout=60) is True
     frames_a = tools.evaluate("window.prosip.frames")
     first, png = tools.screenshot()
     time.sleep(0.6)
     second, _ = tools.screenshot()
     frames_b = tools.evaluate("window.prosip.frames")
     stale_rows = tools.evaluate("[...document.querySelectorAll('#sensors tr.stale')].map(r => r.id)")
+    sensor_text = tools.evaluate("document.getElementById('sensors').innerText")
+    errors = tools.evaluate("window.prosip.errors")
     title = tools.evaluate("document.title")
     tools.evaluate("document.getElementById('side').click()")
     time.sleep(0.3)
     side, _ = tools.screenshot()
     return {"frames": (frames_a, frames_b), "first": first, "second": second, "side": side, "png": png,
-            "stale_rows": stale_rows, "title": title,
+            "stale_rows": stale_rows, "title": title, "sensor_text": sensor_text, "errors": errors,
             "drawn": tools.evaluate("window.prosip.drawn")}
 
 
@@ -235,11 +238,13 @@ def body_pixels(image: np.ndarray) -> np.ndarray:
 @pytest.mark.slow
 def test_viewer_in_headless_chromium(tmp_path):
     with FakeDaemon(stale_slot=1) as daemon, ViewerThread(lambda: zmq_messages(daemon.endpoint)) as viewer:
-        seen = drive_page(viewer.url, tmp_path / "profile", stale_slot=1)
+        seen = drive_page(viewer.url, tmp_path / "profile")
     frames_a, frames_b = seen["frames"]
     assert frames_b > frames_a > 20, "pose frames keep arriving in the page"
     assert seen["drawn"] > 10 and seen["title"].endswith("frames"), "frames are drawn and counted"
+    assert seen["errors"] == [], "no script error in the page"
     assert seen["stale_rows"] == ["sensor-1"], "the stale right-forearm sensor is highlighted"
+    assert seen["sensor_text"].count("60 Hz") == 5 and "0 Hz" in seen["sensor_text"], seen["sensor_text"]
     first = body_pixels(seen["first"])
     assert first.sum() > 2000, "the body is drawn in the front view"
     changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
@@ -264,9 +269,50 @@ def test_viewer_plays_a_capture_in_chromium(tmp_path):
     with FakeDaemon() as daemon:
         assert capture(daemon.endpoint, path, frames=90) == 90
     with ViewerThread(lambda: capture_messages(path), source="capture") as viewer:
-        seen = drive_page(viewer.url, tmp_path / "profile", stale_slot=None)
+        seen = drive_page(viewer.url, tmp_path / "profile")
     frames_a, frames_b = seen["frames"]
     assert frames_b > frames_a > 20
     assert seen["stale_rows"] == []
     changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
     assert changed[:, 300:].sum() > 500
+
+
+def demo_recording(repo_root: Path) -> Path | None:
+    path = repo_root / "prosip" / "assets" / "demo_recording.prosiprec"
+    return path if path.is_file() else None
+
+
+@pytest.mark.slow
+def test_real_daemon_and_viewer_cli_in_chromium(tmp_path, tiny_model_path, repo_root):
+    """prosip-replay of the bundled recording (else prosipd --device mock) -> prosip-view -> Chromium."""
+    with RealDaemon(tiny_model_path, replay=demo_recording(repo_root)) as daemon:
+        view_log = tmp_path / "view.log"
+        with view_log.open("w") as log:
+            view = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", "--endpoint", daemon.endpoint,
+                                     "--port", "0"], stdout=log, stderr=subprocess.STDOUT, text=True)
+        try:
+            deadline = time.monotonic() + 30
+            while not (match := re.search(r"open (http://\S+)", view_log.read_text())):
+                assert time.monotonic() < deadline and view.poll() is None, view_log.read_text()
+                time.sleep(0.1)
+            # the session starts with 3 s of T-pose (+1 s blend), then walks: wait until it does
+            try:
+                seen = drive_page(match.group(1), tmp_path / "profile", min_frames=300)
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}\ndaemon log:\n{daemon.log()[-3000:]}\nviewer log:\n"
+                                     f"{view_log.read_text()[-2000:]}") from None
+        finally:
+            view.terminate()
+            view.wait(timeout=10)
+    frames_a, frames_b = seen["frames"]
+    assert frames_b > frames_a > 300
+    assert seen["errors"] == [], "no script error in the page"
+    assert seen["stale_rows"] == []
+    assert seen["sensor_text"].count("60 Hz") == 6, seen["sensor_text"]
+    assert body_pixels(seen["first"]).sum() > 2000, "the body is drawn"
+    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
+    assert changed[:, 300:].sum() > 500, "the body moved between the two screenshots"
+    (tmp_path / "daemon.png").write_bytes(seen["png"])
+    keep = os.environ.get("PROSIP_VIEWER_DAEMON_SCREENSHOT")
+    if keep:
+        Path(keep).write_bytes(seen["png"])

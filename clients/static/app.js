@@ -8,6 +8,8 @@ const state = {
   frames: 0, drawn: 0, lastSeq: -1, connected: false, webgl: true, hello: null, pose: null, error: "",
 };
 window.prosip = state; // read by the headless-browser test and handy in the console
+state.errors = [];
+window.addEventListener("error", (event) => state.errors.push(String(event.message)));
 
 const el = (id) => document.getElementById(id);
 const LEFT_COLOR = 0x58a6ff, RIGHT_COLOR = 0xf0883e, CENTER_COLOR = 0xc9d1d9;
@@ -226,10 +228,22 @@ function showStatus(status) {
     });
   }
   const extra = [];
+  const baseName = (p) => String(p).split(/[\\/]/).pop();
   const model = pick(status, ["model", "model_name"]);
-  if (model !== undefined) extra.push("model: " + (typeof model === "object" ? (pick(model, ["name", "path"]) ?? JSON.stringify(model)) : model));
+  if (model !== undefined) {
+    const name = typeof model === "object" ? (pick(model, ["name", "path"]) ?? "?") : model;
+    const graph = typeof model === "object" ? pick(model, ["input_layout"]) : undefined;
+    extra.push("model: " + baseName(name) + (graph ? ` (${graph})` : ""));
+  }
   const calib = pick(status, ["calibration", "calibrated"]);
-  if (calib !== undefined) extra.push("calibration: " + (typeof calib === "object" ? (pick(calib, ["name", "path", "state"]) ?? JSON.stringify(calib)) : calib));
+  if (calib !== undefined) {
+    const text = typeof calib === "object"
+      ? [pick(calib, ["state"]), pick(calib, ["source"])].filter((x) => x !== undefined).join(", ")
+      : String(calib);
+    extra.push("calibration: " + text);
+  }
+  const daemonState = pick(status, ["state"]);
+  if (typeof daemonState === "string") extra.push("daemon: " + daemonState);
   el("status-extra").textContent = extra.join("\n");
 }
 
