@@ -194,7 +194,7 @@ def retarget(motion: SourceMotion, rig: RigMap, reference_offsets: np.ndarray, u
         else:
             # the parent's alignment first (rigs roll their bones along the chain), then the rest
             parent_align = align[PARENTS[j]]
-            ref = parent_align @ reference_offsets[c]
+            ref = parent_align @ (ref_pos[dir_end[j]] - ref_pos[j])
             align[j] = align_directions(ref, facing @ src_dir[j]) @ parent_align
 
     glob_src = motion.global_rot()
