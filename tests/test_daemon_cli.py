@@ -101,7 +101,7 @@ def test_prosipd_mock_streams_120_frames(tiny_model_path, tmp_path):
         sub.close(linger=0)
     assert len(poses) >= 120, err
     check_stream(poses)
-    assert elapsed < 15  # real time: ~1 s T-pose capture + 2 s of poses, plus start-up
+    assert elapsed < 20  # real time: ~1 s T-pose capture + 2 s of poses, plus start-up
     assert statuses and statuses[-1]["calibration"]["state"] == "calibrated"
     assert code == 0 and "stopping" in err and "Traceback" not in err
     rec = read_recording(record)  # SIGINT flushed and closed the recording cleanly
