@@ -164,10 +164,11 @@ def main(argv: list[str] | None = None) -> int:
             heading = hint if hint is not None else parse_axis("+z")
         held = None
         if args.method == "held":
-            what = "every sensor, all lying aligned" if held_slot is None else f"the {SENSOR_SITES[held_slot]} sensor"
+            what = ("every sensor still, all lying side by side and aligned," if held_slot is None
+                    else f"the {SENSOR_SITES[held_slot]} sensor still")
             axes = ", ".join(f"{a} → {d}" for a, d in zip("xyz", args.held_orientation.split(","), strict=True))
-            countdown(args.countdown, f"Step 1/2: hold {what} still with its axes {axes} (you face forward).",
-                      interactive)
+            countdown(args.countdown, f"Step 1/2: hold {what} with its axes pointing {axes} (directions as seen "
+                                      "by you, facing forward).", interactive)
             if interactive:
                 source.discard()
             held = HeldCapture(frames=source.capture(n, "held sensor", interactive), r_ms=r_ms, slot=held_slot)
