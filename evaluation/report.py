@@ -77,9 +77,32 @@ class ModelEvaluation:
             "pooled": {"sequences": self.count(), "frames": self.frames(), **pairs(self.pooled())},
             "per_subject": {subj: {"sequences": self.count(subj), "frames": self.frames(subj), **pairs(m)}
                             for subj, m in self.per_subject().items()},
-            "per_sequence": [{"name": s.name, "subject": s.subject, "frames": s.frames, **pairs(s.metrics)}
+            "per_sequence": [{"name": s.name, "subject": s.subject, "frames": s.frames, **pairs(s.metrics),
+                              "frame_jae": np.round(s.frame_jae, 3).tolist()}
                              for s in self.sequences],
         }
+
+
+def load_evaluations(path: Path) -> list[ModelEvaluation]:
+    """Read back a results.json written by write_outputs (metrics and per-frame JAE; no per-joint data)."""
+    try:
+        models = json.loads(Path(path).read_text())["models"]
+    except (OSError, ValueError, KeyError) as exc:
+        from prosip.errors import InputFileError
+
+        raise InputFileError(path, f"not a prosip-eval results.json ({type(exc).__name__})") from None
+    out = []
+    for m in models:
+        ev = ModelEvaluation(label=m["label"], model_path=m["model"], protocol=m["protocol"], split=m["split"],
+                             cache=m["cache"], body=m["body"], mesh=m["vpe"] == "computed", info=m.get("info", {}))
+        for s in m["per_sequence"]:
+            metrics = {k: (v["mean"], v["std"]) for k, v in s.items() if isinstance(v, dict)}
+            frame_jae = np.asarray(s.get("frame_jae", []), dtype=float)
+            ev.sequences.append(SequenceResult(name=s["name"], subject=s["subject"], frames=s["frames"],
+                                               metrics=metrics, frame_jae=frame_jae, frame_jpe=np.zeros(0),
+                                               joint_jae=np.zeros(0), joint_jpe=np.zeros(0)))
+        out.append(ev)
+    return out
 
 
 def _cell(values: dict[str, tuple[float, float]], key: str) -> str:

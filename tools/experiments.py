@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import tomllib
 
 from prosip.errors import InputFileError, ProsipError, cli_entry
@@ -109,39 +110,36 @@ SUMMARY_DIR = Path("runs/experiments/summary")
 FIGURES_DIR = Path("docs/figures")
 
 
-def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, nice: int,
-              sequence: str | None) -> None:
-    """One prosip-eval over every finished arm (the RESULTS table), the λ_KL sweep and Fig. 7."""
+def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, nice: int) -> None:
+    """The arms' own evaluations side by side (no re-run), Fig. 5 histogram, λ_KL sweep, Fig. 7 samples."""
     import shutil
 
     from prosip.evaluation import plots
+    from prosip.evaluation.report import load_evaluations, markdown_tables
 
-    finished = [a for a in arms if (Path("runs/experiments") / a / "done.json").is_file()]
+    finished = [a for a in arms if (Path("runs/experiments") / a / "eval" / "results.json").is_file()]
     if not finished:
-        raise ProsipError("no finished arm to summarise (run the arms first)")
-    prefix = ["nice", "-n", str(nice)] if nice else []
+        raise ProsipError("no evaluated arm to summarise (run the arms first)")
     SUMMARY_DIR.mkdir(parents=True, exist_ok=True)
-    cmd = [_bin("prosip-eval"), *[f"runs/experiments/{a}/model.onnx" for a in finished], "--cache", eval_cache,
-           "--out", str(SUMMARY_DIR), "--threads", str(threads), "--quiet"]
-    for a in finished:
-        cmd += ["--label", a]
-    if {"arm1_prosip", "arm2_fixed_prior"} <= set(finished):
-        cmd += ["--histogram", "arm1_prosip,arm2_fixed_prior"]
-    if sequence:
-        cmd += ["--sequence", sequence]
-    _run(prefix + cmd, SUMMARY_DIR / "eval.log", main_log)
-    results = json.loads((SUMMARY_DIR / "results.json").read_text())["models"]
-    by_label = {m["label"]: m for m in results}
-    sweep = [(lam, by_label[a]["pooled"]) for a, lam in KL_SWEEP.items() if a in by_label]
+    evaluations = [load_evaluations(Path("runs/experiments") / a / "eval" / "results.json")[0] for a in finished]
+    (SUMMARY_DIR / "results.md").write_text(markdown_tables(evaluations))
+    by_label = {ev.label: ev for ev in evaluations}
+    hist = [a for a in ("arm1_prosip", "arm2_fixed_prior") if a in by_label]
+    if hist:
+        plots.error_histogram({a: np.concatenate([s.frame_jae for s in by_label[a].sequences]) for a in hist},
+                              SUMMARY_DIR / "error_histogram.png",
+                              title="Per-frame JAE on the CMU test subjects, online: learned vs fixed prior (Fig. 5)")
+    sweep = [(lam, by_label[a].pooled()) for a, lam in KL_SWEEP.items() if a in by_label]
     if len(sweep) >= 2:
         plots.metric_sweep([lam for lam, _ in sweep],
-                           {f"{name} ({unit})": [p[key]["mean"] for _, p in sweep]
+                           {f"{name} ({unit})": [p[key][0] for _, p in sweep]
                             for key, name, unit in (("sip", "SIP", "deg"), ("jae", "JAE", "deg"),
                                                     ("jpe", "JPE", "cm"))},
                            SUMMARY_DIR / "kl_sweep.png", title="λ_KL sweep, CMU test subjects, online (cf. Fig. 8)")
-    if "arm1_prosip" in finished:
+    if "arm1_prosip" in by_label and not (SUMMARY_DIR / "prior_samples.png").is_file():
         fig7 = SUMMARY_DIR / "prior"
-        focus = sequence or max(by_label["arm1_prosip"]["per_sequence"], key=lambda s: s["frames"])["name"]
+        focus = max(by_label["arm1_prosip"].sequences, key=lambda s: s.frames).name
+        prefix = ["nice", "-n", str(nice)] if nice else []
         cmd7 = [_bin("prosip-eval"), "runs/experiments/arm1_prosip/best.pt", "--cache", eval_cache, "--out",
                 str(fig7), "--sequence", focus, "--only", "--prior-samples", "5", "--threads", str(threads),
                 "--quiet", "--label", "arm1_prosip"]
@@ -162,7 +160,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-cache", default=EVAL_CACHE, help="cache with the test split (no mirrors)")
     p.add_argument("--log", default="runs/experiments/experiments.log")
     p.add_argument("--summary", action="store_true", help="evaluate all finished arms together, make the figures")
-    p.add_argument("--sequence", help="test sequence for the time/skeleton/prior figures (default: longest)")
     args = p.parse_args(argv)
     for cache, how in ((TRAIN_CACHE, "--mirror"), (args.eval_cache, "")):
         if not Path(cache).is_file():
@@ -171,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     main_log.parent.mkdir(parents=True, exist_ok=True)
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     if args.summary:
-        summarize(arms, args.threads, main_log, args.eval_cache, args.nice, args.sequence)
+        summarize(arms, args.threads, main_log, args.eval_cache, args.nice)
         return 0
     failures = 0
     for arm in arms:
