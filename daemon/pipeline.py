@@ -78,11 +78,24 @@ def recorded_calibration(path: Path) -> dict[str, Any] | None:
 
 
 def heading_hint(device: Device) -> np.ndarray | None:
-    """A device that knows its pelvis mounting (the mock simulator) says which sensor axis is forward."""
+    """The pelvis sensor axis that points forward, when the source knows it.
+
+    The mock simulator knows its own (random) mounting; a recording made by prosipd stores the axis its
+    calibration used in the metadata (`heading_axis`). Real devices: None (configure `heading_axis`).
+    """
     truth = getattr(device, "truth", None)
     r_sb = getattr(truth, "R_SB", None)
     if r_sb is not None:
         return np.asarray(r_sb)[skeleton.ROOT_SENSOR][:, 2]
+    from prosip.drivers.replay import ReplayDevice
+
+    if isinstance(device, ReplayDevice):
+        from prosip.recording import iter_records
+
+        _, meta = next(iter_records(device.path))
+        axis = np.asarray(meta.get("heading_axis", []), dtype=np.float64)
+        if axis.shape == (3,) and np.all(np.isfinite(axis)) and np.linalg.norm(axis) > 0:
+            return axis / np.linalg.norm(axis)
     return None
 
 

@@ -49,7 +49,8 @@ def make_demo_recording(path: Path, seed: int = 0) -> dict:
     assembler = FrameAssembler()
     capture, calibrated = [], False
     meta = {"created_by": "prosip.tools.demo --make-recording", "device": mock.name, "motion": mock.truth.source,
-            "seed": seed, "fps": mock.fps, "note": "mock IMUs: 3 s still T-pose, 1 s blend, CMU 03_03 walk"}
+            "seed": seed, "fps": mock.fps, "note": "mock IMUs: 3 s still T-pose, 1 s blend, CMU 03_03 walk",
+            "heading_axis": [float(v) for v in heading_hint(mock)]}
     with RecordingWriter(path, meta) as writer:
         mock.open()
         while True:
