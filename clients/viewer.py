@@ -81,11 +81,39 @@ def pose_to_browser(payload: dict, sent_ms: float) -> dict:
     }
 
 
-def hello_message(source: str) -> dict:
+def mesh_payload(smpl_path: Path) -> bytes:
+    """An SMPL model file -> the JSON the page skins on the GPU (three.js SkinnedMesh).
+
+    Vertices of the mean shape, faces, rest joints, and the four largest skinning weights per vertex
+    (renormalised; SMPL's weights are concentrated on at most four joints in practice). Loaded with
+    prosip.motion.body.load_smpl (the restricted unpickler for the official .pkl, or an .npz).
+    """
+    from prosip.motion.body import load_smpl
+
+    body = load_smpl(smpl_path)
+    if body.faces is None:
+        raise ProsipError(f"{smpl_path}: the SMPL model has no faces ('f'); cannot draw a mesh")
+    weights = np.asarray(body.weights, dtype=np.float64)
+    top = np.argsort(-weights, axis=1)[:, :4]
+    top_w = np.take_along_axis(weights, top, axis=1)
+    top_w = top_w / np.maximum(top_w.sum(axis=1, keepdims=True), 1e-12)
+    payload = {
+        "name": smpl_path.name,
+        "vertices": np.round(body.v_shaped, 5).ravel().tolist(),
+        "faces": np.asarray(body.faces, dtype=np.int64).ravel().tolist(),
+        "rest_joints": np.round(body.rest_joints, 5).ravel().tolist(),
+        "skin_index": top.ravel().tolist(),
+        "skin_weight": np.round(top_w, 4).ravel().tolist(),
+    }
+    return json.dumps(payload).encode()
+
+
+def hello_message(source: str, mesh: bool = False) -> dict:
     """What the page needs to build the body: the skeleton and sensor layout, from prosip.skeleton."""
     return {
         "type": "hello",
         "source": source,
+        "mesh": mesh,
         "joint_names": list(JOINT_NAMES),
         "parents": list(PARENTS),
         "sensor_sites": list(SENSOR_SITES),
@@ -96,8 +124,9 @@ def hello_message(source: str) -> dict:
 class Bridge:
     """Fans messages from one pose source out to every connected page."""
 
-    def __init__(self, source: str) -> None:
+    def __init__(self, source: str, mesh: bytes | None = None) -> None:
         self.source = source
+        self.mesh = mesh
         self.clients: set[ServerConnection] = set()
         self.forwarded = 0
         self.rejected = 0
@@ -132,7 +161,7 @@ class Bridge:
     async def handle(self, connection: ServerConnection) -> None:
         self.clients.add(connection)
         try:
-            await connection.send(json.dumps(hello_message(self.source)))
+            await connection.send(json.dumps(hello_message(self.source, mesh=self.mesh is not None)))
             if self.last_status is not None:
                 await connection.send(json.dumps(self.last_status, default=str))
             async for _ in connection:  # the page sends nothing we need; wait for it to close
@@ -182,11 +211,13 @@ async def pump(bridge: Bridge, messages: AsyncIterator[tuple[str, dict]]) -> Non
         bridge.publish(topic, payload)
 
 
-def static_response(request: Request, root: Path) -> Response | None:
-    """Serve files of the static folder over plain HTTP; None lets the /ws upgrade go ahead."""
+def static_response(request: Request, root: Path, mesh: bytes | None = None) -> Response | None:
+    """Serve files of the static folder (and /mesh.json) over plain HTTP; None lets the /ws upgrade go ahead."""
     path = request.path.split("?", 1)[0]
     if path == "/ws":
         return None
+    if path == "/mesh.json" and mesh is not None:
+        return Response(200, "OK", Headers([("Content-Type", "application/json")]), mesh)
     name = "index.html" if path in ("/", "/index.html") else path.lstrip("/")
     file = (root / name).resolve()
     if root.resolve() not in file.parents or not file.is_file():
@@ -197,13 +228,16 @@ def static_response(request: Request, root: Path) -> Response | None:
 
 
 async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, dict]], source: str,
-                     on_ready: Callable[[str], None] | None = None) -> None:
-    """Serve the page and bridge `messages` to it until cancelled; `on_ready` gets the page's URL."""
-    bridge = Bridge(source)
+                     on_ready: Callable[[str], None] | None = None, mesh: bytes | None = None) -> None:
+    """Serve the page and bridge `messages` to it until cancelled; `on_ready` gets the page's URL.
+
+    `mesh` (from `mesh_payload`) makes the page draw the skinned SMPL mesh over the skeleton.
+    """
+    bridge = Bridge(source, mesh)
     root = static_dir()
 
     def process_request(connection: ServerConnection, request: Request) -> Response | None:
-        return static_response(request, root)
+        return static_response(request, root, mesh)
 
     try:
         server = await serve(bridge.handle, host, port, process_request=process_request,
@@ -225,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_stream_arguments(parser)
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")
+    parser.add_argument("--smpl", type=Path, metavar="MODEL",
+                        help="SMPL model file (.pkl or .npz): draw the skinned mesh instead of capsules")
     parser.add_argument("--play", type=Path, metavar="CAPTURE",
                         help="replay a captured pose stream (.posestream) in a loop instead of subscribing")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -244,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
         messages, source = capture_messages(args.play), f"capture {args.play}"
     else:
         messages, source = zmq_messages(args.endpoint, curve_from_args(args)), args.endpoint
-    asyncio.run(run_viewer(args.host, args.port, messages, source))
+    mesh = mesh_payload(args.smpl) if args.smpl is not None else None
+    asyncio.run(run_viewer(args.host, args.port, messages, source, mesh=mesh))
     return 0
 
 

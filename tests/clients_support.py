@@ -82,7 +82,7 @@ class FakeDaemon:
     """Publishes `wave_pose` at `fps` on a real PUB socket in a thread, plus a status once a second."""
 
     def __init__(self, endpoint: str = "tcp://127.0.0.1:*", fps: float = 60.0, stale_slot: int | None = None,
-                 amplitude: float = 1.0, frozen: bool = False, curve_secret_file=None) -> None:
+                 amplitude: float = 1.0, frozen_at: float | None = None, curve_secret_file=None) -> None:
         self._ctx = zmq.Context()
         self._sock = self._ctx.socket(zmq.PUB)
         self._sock.setsockopt(zmq.LINGER, 0)
@@ -98,7 +98,7 @@ class FakeDaemon:
         self.fps = fps
         self.stale_slot = stale_slot
         self.amplitude = amplitude
-        self.frozen = frozen
+        self.frozen_at = frozen_at  # publish the pose of this time in every frame (a still body)
         self.sent = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -120,7 +120,7 @@ class FakeDaemon:
         while not self._stop.is_set():
             t = seq / self.fps
             stale = [i == self.stale_slot for i in range(6)]
-            pose = wave_pose(0.0 if self.frozen else t, self.amplitude)
+            pose = wave_pose(t if self.frozen_at is None else self.frozen_at, self.amplitude)
             payload = pose_message(seq, t, pose, stale=stale)
             self._sock.send_multipart([b"pose", msgpack.packb(payload)])
             self.sent += 1
@@ -181,3 +181,26 @@ class RealDaemon:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def write_toy_smpl(path: Path) -> np.ndarray:
+    """A tiny SMPL-format .npz: a 4 cm box of 8 vertices around each rest joint, skinned to that joint.
+
+    Returns the rest joints (24, 3). The J_regressor averages each box, so SMPL's joint regression
+    gives back exactly the rest joints of REST_OFFSETS (the fake daemon's skeleton).
+    """
+    rest = np.zeros((NUM_JOINTS, 3))
+    for j in range(1, NUM_JOINTS):
+        rest[j] = rest[PARENTS[j]] + REST_OFFSETS[j]
+    rest += [0.0, 0.93, 0.0]
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float) * 0.02
+    vertices = (rest[:, None, :] + corners[None]).reshape(-1, 3)
+    box_faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                          [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    faces = np.concatenate([box_faces + 8 * j for j in range(NUM_JOINTS)])
+    weights = np.repeat(np.eye(NUM_JOINTS), 8, axis=0)
+    regressor = weights.T / 8.0
+    kintree = np.array([[2**32 - 1, *PARENTS[1:]], list(range(NUM_JOINTS))], dtype=np.int64)
+    np.savez(path, v_template=vertices, shapedirs=np.zeros((len(vertices), 3, 10)), J_regressor=regressor,
+             weights=weights, f=faces, kintree_table=kintree)
+    return rest

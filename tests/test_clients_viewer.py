@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clients_support import FakeDaemon, RealDaemon, forward_kinematics, wave_pose
+from clients_support import FakeDaemon, RealDaemon, forward_kinematics, wave_pose, write_toy_smpl
 from websockets.sync.client import connect
 
 from prosip.clients.posestream import capture
@@ -40,7 +40,8 @@ CHROMIUM_FLAGS = [
 class ViewerThread:
     """prosip-view's server and bridge in a background event loop, on a free port."""
 
-    def __init__(self, messages_factory, source: str = "test") -> None:
+    def __init__(self, messages_factory, source: str = "test", mesh: bytes | None = None) -> None:
+        self._mesh = mesh
         self.url: str | None = None
         self._ready = threading.Event()
         self._loop = asyncio.new_event_loop()
@@ -56,7 +57,8 @@ class ViewerThread:
             self.url = url
             self._ready.set()
 
-        self._task = self._loop.create_task(run_viewer("127.0.0.1", 0, self._factory(), self._source, ready))
+        self._task = self._loop.create_task(run_viewer("127.0.0.1", 0, self._factory(), self._source, ready,
+                                                       mesh=self._mesh))
         with contextlib.suppress(asyncio.CancelledError):
             self._loop.run_until_complete(self._task)
 
@@ -316,3 +318,37 @@ def test_real_daemon_and_viewer_cli_in_chromium(tmp_path, tiny_model_path, repo_
     keep = os.environ.get("PROSIP_VIEWER_DAEMON_SCREENSHOT")
     if keep:
         Path(keep).write_bytes(seen["png"])
+
+
+@pytest.mark.slow
+def test_viewer_skins_an_smpl_mesh(tmp_path):
+    """--smpl: the page skins the model's mesh with the streamed rotations (toy SMPL-format file)."""
+    from prosip.clients.viewer import mesh_payload
+
+    model = tmp_path / "toy_smpl.npz"
+    write_toy_smpl(model)
+    mesh = mesh_payload(model)
+    with FakeDaemon(frozen_at=0.4) as daemon, \
+            ViewerThread(lambda: zmq_messages(daemon.endpoint), mesh=mesh) as viewer:
+        with urllib.request.urlopen(viewer.url + "mesh.json") as resp:
+            assert len(json.load(resp)["vertices"]) == 24 * 8 * 3
+        proc, devtools_url = start_chromium(viewer.url, tmp_path / "profile")
+        try:
+            with connect(devtools_url, max_size=None, open_timeout=20) as ws:
+                tools = DevTools(ws)
+                wait_for(tools, "window.prosip.mesh && window.prosip.drawn > 5", timeout=60)
+                time.sleep(0.3)
+                boxes = np.array(tools.evaluate("[...Array(192).keys()].map(i => window.prosip.meshVertex(i))"))
+                with_mesh, _ = tools.screenshot()
+                tools.evaluate("document.getElementById('mesh').click()")
+                time.sleep(0.5)
+                skeleton, _ = tools.screenshot()
+                errors = tools.evaluate("window.prosip.errors")
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+    assert errors == []
+    # every box is centred on its joint as the stream poses it: skinning matches the forward kinematics
+    centres = boxes.reshape(24, 8, 3).mean(axis=1)
+    np.testing.assert_allclose(centres, forward_kinematics(wave_pose(0.4)), atol=1e-3)
+    assert not np.array_equal(with_mesh, skeleton), "the Mesh/Skeleton button switches the drawing"

@@ -5,7 +5,7 @@ import * as THREE from "three";
 import { OrbitControls } from "./OrbitControls.js";
 
 const state = {
-  frames: 0, drawn: 0, lastSeq: -1, connected: false, webgl: true, hello: null, pose: null, error: "",
+  frames: 0, drawn: 0, lastSeq: -1, connected: false, webgl: true, hello: null, pose: null, error: "", mesh: null,
 };
 window.prosip = state; // read by the headless-browser test and handy in the console
 state.errors = [];
@@ -104,6 +104,7 @@ function addCapsule(from, to, radius, color, joints, { clamp = true, torso = fal
 
 function buildBody(hello, joints) {
   body.clear();
+  if (skinned) body.add(skinned.mesh);
   bones = [];
   sensorMarkers = [];
   const { joint_names: names, parents } = hello;
@@ -133,6 +134,7 @@ function buildBody(hello, joints) {
     body.add(mesh);
     sensorMarkers.push({ joint, child, along, offset: new THREE.Vector3(...offset), mesh });
   });
+  applyMeshVisibility();
 }
 
 function needsRebuild(joints) {
@@ -162,6 +164,7 @@ function drawPose(pose) {
       b.mesh.quaternion.setFromUnitVectors(UP, dir.normalize());
     }
   }
+  if (skinned) poseMesh(pose);
   const head = state.hello.joint_names.indexOf("head");
   const headRot = new THREE.Quaternion().fromArray(quats, 4 * head);
   headMesh.position.copy(jointVec(joints, head)).add(new THREE.Vector3(0, 0.09, 0.02).applyQuaternion(headRot));
@@ -174,6 +177,67 @@ function drawPose(pose) {
     const isStale = stale[slot];
     m.mesh.material.color.setHex(isStale ? SENSOR_STALE : SENSOR_OK);
     m.mesh.material.emissive.setHex(isStale ? 0x661111 : 0x000000);
+  });
+}
+
+// --- optional SMPL mesh (prosip-view --smpl): a SkinnedMesh driven by the streamed rotations --------
+let skinned = null; // {mesh, bones}
+let showMesh = true;
+
+async function loadMesh(hello) {
+  const data = await (await fetch("./mesh.json")).json();
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.Float32BufferAttribute(data.vertices, 3));
+  geometry.setIndex(data.faces);
+  geometry.setAttribute("skinIndex", new THREE.Uint16BufferAttribute(data.skin_index, 4));
+  geometry.setAttribute("skinWeight", new THREE.Float32BufferAttribute(data.skin_weight, 4));
+  geometry.computeVertexNormals();
+  // Bones at SMPL's rest joints with identity rotations: SMPL's zero pose is the bind pose, and each
+  // bone's local rotation is then exactly the SMPL local rotation the daemon streams.
+  const rest = data.rest_joints;
+  const bones = hello.parents.map(() => new THREE.Bone());
+  hello.parents.forEach((p, j) => {
+    const at = new THREE.Vector3(rest[3 * j], rest[3 * j + 1], rest[3 * j + 2]);
+    if (p >= 0) {
+      bones[j].position.copy(at.sub(new THREE.Vector3(rest[3 * p], rest[3 * p + 1], rest[3 * p + 2])));
+      bones[p].add(bones[j]);
+    } else {
+      bones[j].position.copy(at);
+    }
+  });
+  const material = new THREE.MeshStandardMaterial({ color: 0xb8c4d6, roughness: 0.55, metalness: 0.0 });
+  const mesh = new THREE.SkinnedMesh(geometry, material);
+  mesh.add(bones[0]);
+  mesh.bind(new THREE.Skeleton(bones));
+  mesh.frustumCulled = false;
+  bones[0].position.set(0, 0, 0); // the stream is root-relative: pelvis at the body group's origin
+  body.add(mesh);
+  skinned = { mesh, bones, name: data.name, vertices: data.vertices.length / 3 };
+  state.mesh = { name: data.name, vertices: skinned.vertices };
+  // skinned vertex i in the body's frame (root-relative, like the stream's joints): for tests
+  state.meshVertex = (i) => { mesh.updateMatrixWorld(true); return mesh.getVertexPosition(i, new THREE.Vector3()).toArray(); };
+  const button = el("mesh");
+  button.hidden = false;
+  button.onclick = () => { showMesh = !showMesh; applyMeshVisibility(); };
+  applyMeshVisibility();
+}
+
+function applyMeshVisibility() {
+  if (!skinned) return;
+  skinned.mesh.visible = showMesh;
+  for (const b of bones) b.mesh.visible = !showMesh;
+  if (headMesh) headMesh.visible = !showMesh;
+  el("mesh").textContent = showMesh ? "Skeleton" : "Mesh";
+}
+
+function poseMesh(pose) {
+  const { quats } = pose;
+  const parents = state.hello.parents;
+  const inv = new THREE.Quaternion();
+  parents.forEach((p, j) => {
+    const q = new THREE.Quaternion().fromArray(quats, 4 * j);
+    if (p >= 0) q.premultiply(inv.fromArray(quats, 4 * p).invert());
+    skinned.bones[j].quaternion.copy(q);
   });
 }
 
@@ -262,6 +326,9 @@ function connect() {
     if (msg.type === "hello") {
       state.hello = msg;
       bones = [];
+      if (msg.mesh && !skinned) {
+        loadMesh(msg).catch((err) => { state.errors.push("mesh: " + err.message); el("error").textContent = "mesh: " + err.message; });
+      }
       buildSensorTable(msg);
       document.title = `prosip viewer · ${msg.source}`;
     } else if (msg.type === "pose" && state.hello) {
