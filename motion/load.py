@@ -101,6 +101,24 @@ def ground_offset(local_rot: np.ndarray, trans: np.ndarray) -> float:
     return float(np.percentile(lowest, 5))
 
 
+def leading_blend_frames(local_rot: np.ndarray, jump_deg: float = 10.0, limit: int = 6) -> int:
+    """Frames after a rest frame that still ease in from it (the Daz converter blends over four).
+
+    Measured on every flagged CMU file: after the rest frame the largest joint change per frame
+    runs about 25°, 22°, 15°, 6°, then 1-5° (at 120 and at 60 Hz alike). Frames are dropped while
+    the change exceeds `jump_deg` and keeps shrinking, plus the blend's last, smaller step.
+    """
+    if len(local_rot) < limit + 2:
+        return 0
+    jumps = np.degrees(geodesic_angle(local_rot[1 : limit + 2], local_rot[: limit + 1])).max(axis=-1)
+    k = 0
+    while k < limit and jumps[k] > jump_deg and (k == 0 or jumps[k] <= jumps[k - 1]):
+        k += 1
+    if 0 < k < limit and jumps[k] > jump_deg / 2:
+        k += 1
+    return k
+
+
 def looks_like_rest_frame(motion: SourceMotion) -> bool:
     """Heuristic for files without an index: frame 0 jumps to a pose far from frame 1.
 
@@ -124,7 +142,8 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
         (default: detected from the joint names).
     skeleton: the ASF of an AMC (default: the index's, else the subject's .asf next to it).
     fps: the true capture rate (default: the CMU index's, else the file header's; AMC: 120).
-    drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic).
+    drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic), and with it
+        the converter's blend-in frames that follow (leading_blend_frames).
     max_frames: read only the first frames of the file (previews, tests).
     ground: shift the clip vertically so the built-in body's feet touch y = 0 (see ground_offset).
     """
@@ -148,9 +167,11 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     src_fps = float(fps) if fps else (float(row["fps"]) if row else motion.fps)
     if drop_rest_frame is None:
         drop_rest_frame = bool(row["first_frame_is_rest_pose"]) if row else looks_like_rest_frame(motion)
+    blend = 0
     if drop_rest_frame:
-        motion.local_rot = motion.local_rot[1:]
-        motion.root_pos = motion.root_pos[1:]
+        blend = leading_blend_frames(motion.local_rot[1:])
+        motion.local_rot = motion.local_rot[1 + blend :]
+        motion.root_pos = motion.root_pos[1 + blend :]
     if len(motion) < 2:
         raise InputFileError(path, f"only {len(motion)} frame(s) of motion")
 
@@ -165,7 +186,7 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
         name=path.stem, local_rot=local_rot, trans=trans, fps=float(FPS), subject=subject,
         source=f"{motion.fmt}:{rig_map.name}",
         meta={"file": str(path), "rig": rig_map.name, "source_fps": src_fps, "header_fps": motion.fps,
-              "dropped_rest_frame": bool(drop_rest_frame), "unit_metres": unit,
+              "dropped_rest_frame": bool(drop_rest_frame), "dropped_blend_frames": blend, "unit_metres": unit,
               "translation_scale": result.translation_scale, "ground_shift": float(shift),
               "index_rig": row.get("rig", "") if row else "",
               "description": row.get("description", "") if row else ""},

@@ -66,7 +66,9 @@ def test_each_rig_loads_detected_at_60hz(rig: str, clips: dict, index: dict) -> 
     assert clip.meta["rig"] == rig  # detected from the joint names alone
     assert row["rig"] == rig or (rig == "makehuman" and row["rig"] == "daz")
     assert clip.fps == 60.0 and clip.meta["source_fps"] == row["fps"]
-    expected = int(np.floor((row["frames"] - 1) / row["fps"] * 60 + 1e-6)) + 1  # rest frame already dropped
+    real = row["frames"] - clip.meta["dropped_blend_frames"]  # the index does not count the rest frame
+    assert clip.meta["dropped_blend_frames"] == (4 if rig in ("daz", "makehuman") else 0)
+    expected = int(np.floor((real - 1) / row["fps"] * 60 + 1e-6)) + 1
     assert len(clip) == expected
     rot = clip.local_rot
     assert rot.shape == (len(clip), 24, 3, 3) and np.isfinite(rot).all()
@@ -145,8 +147,11 @@ def test_rest_frame_is_dropped_and_is_a_t_pose(rig: str, rel: str, cmu_dir: Path
     kept = load_motion(cmu_dir / rel, drop_rest_frame=False, max_frames=41)
     dropped = load_motion(cmu_dir / rel, max_frames=41)
     assert dropped.meta["dropped_rest_frame"] and not kept.meta["dropped_rest_frame"]
-    assert len(kept) == 21 and len(dropped) == 20  # 41 and 40 frames at 120 Hz
-    np.testing.assert_allclose(dropped.local_rot[0], load_motion(cmu_dir / rel, max_frames=3).local_rot[0])
+    blend = dropped.meta["dropped_blend_frames"]
+    assert blend == (4 if rig == "daz" else 0)  # Daz eases in from its rest frame over four frames
+    assert len(kept) == 21 and len(dropped) == int(np.floor((40 - blend - 1) / 2)) + 1  # 120 Hz -> 60 Hz
+    again = load_motion(cmu_dir / rel, max_frames=12)
+    np.testing.assert_allclose(dropped.local_rot[0], again.local_rot[0])
     # the converter's rest frame is a T-pose: forearms and lower legs within 12° of the SMPL zero pose
     # (root heading removed); the head within 25° (mb2's converter tilts the neck chain by 16°)
     rest = kept.local_rot[:1].copy()
