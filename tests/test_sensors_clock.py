@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -102,3 +104,36 @@ def test_host_clocked_samples_pass_through() -> None:
     aligner = ClockAligner()
     sample = Sample("witmotion", None, 5.0, 5.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
     assert aligner.align(sample) is sample
+
+
+def test_xsens_and_bno08x_device_clocks_feed_the_aligned_assembler() -> None:
+    """Two device-clocked sensors on real ptys (MTi SampleTimeFine near its 2**32 wrap, BNO08x index byte;
+    unrelated epochs) land on one 60 Hz grid through ClockAligner without drops or late samples."""
+    from sensors_support import BnoSim, XsensSim
+
+    from prosip.daemon.assembler import FrameAssembler, SiteMapping
+    from prosip.drivers.base import open_device
+
+    with XsensSim() as mti, BnoSim() as bno:
+        devices = [open_device(f"xsens:{mti.path}"), open_device(f"bno08x:{bno.path}")]
+        assembler = FrameAssembler(SiteMapping({0: 5, 1: 4}, {}), clock="aligned", late_tolerance=0.25)
+        frames = []
+        for d in devices:
+            d.open()
+        try:
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                for index, d in enumerate(devices):
+                    for sample in d.read(0.005):
+                        frames += assembler.add(sample, index)
+        finally:
+            for d in devices:
+                d.close()
+    status = {s["slot"]: s for s in assembler.status()["sensors"]}
+    assert len(frames) >= 60
+    for slot in (4, 5):
+        assert status[slot]["samples"] >= 100 and status[slot]["dropped"] == 0
+        assert status[slot]["rate_hz"] == pytest.approx(100, rel=0.25)  # from the aligned capture times
+    fresh = np.array([~f.stale[[4, 5]] for f in frames[10:]])
+    assert fresh.mean() > 0.8  # a busy test machine may hold the odd sample past its tick
+    assert np.all(np.diff([f.time for f in frames]) == pytest.approx(1 / 60))
