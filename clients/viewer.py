@@ -16,6 +16,9 @@ import contextlib
 import json
 import logging
 import mimetypes
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator, Callable
 from importlib import resources
@@ -30,6 +33,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from prosip.clients.posestream import (
+    DEFAULT_ENDPOINT,
     CurveKeys,
     add_stream_arguments,
     curve_from_args,
@@ -252,6 +256,30 @@ async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, di
         if on_ready is not None:
             on_ready(url)
         await pump(bridge, messages)
+
+
+def launch(endpoint: str = DEFAULT_ENDPOINT, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+           timeout_s: float = 30.0) -> tuple[subprocess.Popen, str]:
+    """Start `prosip-view` as a child process (e.g. next to the daemon in `make run`); returns it and its URL.
+
+    The child's output goes to a temporary file (a pipe nobody reads would stall it once full).
+    """
+    log_file = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (the child writes to it for its whole life)
+    proc = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", "--endpoint", endpoint, "--host", host,
+                             "--port", str(port)], stdout=log_file, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        log_file.seek(0)
+        text = log_file.read()
+        for line in text.splitlines():
+            if line.startswith("prosip-view: open "):
+                return proc, line.split()[2]
+        if proc.poll() is not None:
+            last = text.strip().splitlines()[-1] if text.strip() else f"exit {proc.returncode}"
+            raise ProsipError(f"prosip-view exited: {last}")
+        time.sleep(0.05)
+    proc.kill()
+    raise ProsipError(f"prosip-view did not start within {timeout_s:g} s")
 
 
 def build_parser() -> argparse.ArgumentParser:

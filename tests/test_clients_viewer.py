@@ -111,6 +111,20 @@ def test_bridge_serves_page_and_forwards_poses():
         assert np.allclose(np.linalg.norm(np.reshape(msg["quats"], (24, 4)), axis=1), 1, atol=1e-4)
 
 
+def test_launch_starts_the_cli_and_returns_its_address(tmp_path):
+    from prosip.clients.viewer import launch
+
+    with FakeDaemon() as daemon:
+        proc, url = launch(daemon.endpoint, port=0)
+        try:
+            assert url.startswith("http://127.0.0.1:")
+            with urllib.request.urlopen(url) as resp:
+                assert b"prosip" in resp.read()
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+
+
 def test_view_cli_rejects_bad_capture(tmp_path):
     bad = tmp_path / "nope.posestream"
     bad.write_text("hello")
