@@ -84,7 +84,7 @@ def _find_asf(path: Path, row: dict | None) -> Path:
     raise InputFileError(path, "no ASF skeleton found next to the AMC (pass skeleton=...)")
 
 
-def ground_offset(local_rot: np.ndarray, trans: np.ndarray) -> float:
+def ground_offset(local_rot: np.ndarray, trans: np.ndarray, rest_offsets: np.ndarray | None = None) -> float:
     """Height of the floor under the clip: the 5th percentile of the lowest foot joint per frame.
 
     Subjects' legs differ from the built-in body's, and a few files carry a vertical offset (09_10's
@@ -92,11 +92,12 @@ def ground_offset(local_rot: np.ndarray, trans: np.ndarray) -> float:
     """
     from prosip.motion.builtin_offsets import REST_OFFSETS
 
+    offsets = REST_OFFSETS if rest_offsets is None else np.asarray(rest_offsets, dtype=np.float64)
     glob = local_to_global(local_rot)
     pos = np.zeros((local_rot.shape[0], NUM_JOINTS, 3))
     pos[:, 0] = trans
     for j in range(1, NUM_JOINTS):
-        pos[:, j] = pos[:, PARENTS[j]] + glob[:, PARENTS[j]] @ REST_OFFSETS[j]
+        pos[:, j] = pos[:, PARENTS[j]] + glob[:, PARENTS[j]] @ offsets[j]
     lowest = pos[:, list(FOOT_JOINTS), 1].min(axis=1)
     return float(np.percentile(lowest, 5))
 
@@ -135,7 +136,8 @@ def looks_like_rest_frame(motion: SourceMotion) -> bool:
 
 def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Path | None = None,
                 fps: float | None = None, drop_rest_frame: bool | None = None,
-                max_frames: int | None = None, ground: bool = True) -> MotionClip:
+                max_frames: int | None = None, ground: bool = True,
+                rest_offsets: np.ndarray | None = None) -> MotionClip:
     """Read a BVH or AMC file and return it as an SMPL-24 MotionClip at 60 Hz.
 
     rig: a rig label, a name from prosip.motion.rigs.RIGS or a family such as the CMU index's "daz"
@@ -145,7 +147,9 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic), and with it
         the converter's blend-in frames that follow (leading_blend_frames).
     max_frames: read only the first frames of the file (previews, tests).
-    ground: shift the clip vertically so the built-in body's feet touch y = 0 (see ground_offset).
+    ground: shift the clip vertically so the body's feet touch y = 0 (see ground_offset).
+    rest_offsets: (24, 3) T-pose bone offsets the clip is retargeted onto (default: the built-in
+        skeleton's REST_OFFSETS; pass an SMPL body's offsets to match its rest directions exactly).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -177,9 +181,12 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
 
     from prosip.motion.builtin_offsets import REST_OFFSETS
 
-    result = retarget(motion, rig_map, np.asarray(REST_OFFSETS, dtype=np.float64), unit)
+    offsets = np.asarray(REST_OFFSETS if rest_offsets is None else rest_offsets, dtype=np.float64)
+    if offsets.shape != (NUM_JOINTS, 3):
+        raise ValueError(f"rest_offsets must be (24, 3), got {offsets.shape}")
+    result = retarget(motion, rig_map, offsets, unit)
     local_rot, trans = resample(result.local_rot, result.trans, src_fps, FPS)
-    shift = ground_offset(local_rot, trans) if ground else 0.0
+    shift = ground_offset(local_rot, trans, offsets) if ground else 0.0
     trans[:, 1] -= shift
     subject = str(row["subject"]) if row else path.parent.name
     return MotionClip(

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from prosip.errors import InputFileError
+from prosip.features import local_to_global
 from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.builtin_offsets import REFERENCE_HEIGHT, REST_OFFSETS, derive_rest_offsets
 from prosip.motion.bvh import read_bvh
@@ -218,3 +219,19 @@ def test_index_rig_label_is_a_family(cmu_dir: Path) -> None:
         load_motion(cmu_dir / "49/49_04.bvh", rig="iclone_cc", max_frames=21)
     with pytest.raises(InputFileError, match="unknown rig"):
         load_motion(cmu_dir / "49/49_04.bvh", rig="nope", max_frames=21)
+
+
+def test_retarget_onto_other_rest_offsets(cmu_dir: Path) -> None:
+    """Retargeting onto another T-pose (e.g. an SMPL body's) keeps every bone pointing the same way."""
+    other = REST_OFFSETS.copy()
+    other[4] = [0.03, -0.38, 0.01]  # knees 4.5° outward, as in SMPL's own T-pose
+    other[5] = [-0.03, -0.38, 0.01]
+    base = load_motion(cmu_dir / "02/02_01.amc", max_frames=61)
+    moved = load_motion(cmu_dir / "02/02_01.amc", max_frames=61, rest_offsets=other)
+    g0 = local_to_global(base.local_rot)
+    g1 = local_to_global(moved.local_rot)
+    for j, c in ((1, 4), (2, 5)):  # thigh directions agree although the rest directions differ
+        d0, d1 = g0[:, j] @ REST_OFFSETS[c], g1[:, j] @ other[c]
+        cos = np.sum(d0 * d1, -1) / np.linalg.norm(d0, axis=-1) / np.linalg.norm(d1, axis=-1)
+        assert cos.min() > 0.9999
+    assert np.degrees(geodesic_angle(g0[:, 1], g1[:, 1])).mean() > 2.0  # but the rotations differ
