@@ -10,14 +10,14 @@ sensor's own quaternion R_IS (sensor frame S -> the sensor's world frame I), w-f
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 from prosip.skeleton import FPS, NUM_SENSORS
 
 
-class AccFrame(str, Enum):
+class AccFrame(StrEnum):
     """Which frame a Sample's acceleration is expressed in."""
 
     SENSOR = "sensor"  # body frame S (raw accelerometer)
@@ -49,7 +49,7 @@ class Frame:
     """Six sensors aligned on the 60 Hz grid, still in raw sensor terms."""
 
     index: int  # grid tick number since start
-    time: float  # capture time of this tick (host monotonic seconds)
+    time: float  # capture time of this tick: device clock seconds (host clock when several devices are aligned)
     quat: np.ndarray  # (6, 4) R_IS per slot
     acc: np.ndarray  # (6, 3) as the sensors report it
     acc_world: np.ndarray  # (6,) bool: acc is in frame I (else sensor frame S)
