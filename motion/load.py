@@ -1,9 +1,10 @@
 """One entry point for motion files: load_motion(path) -> MotionClip (SMPL-24, metres, M, 60 Hz).
 
 Dispatches on the suffix (.bvh, .amc), auto-detects the rig from the joint names, retargets
-(prosip.motion.retarget), drops a converter's rest-pose first frame and resamples to 60 Hz. Inside
-a CMU-style folder (an ``index.tsv`` next to the subject folders) the index supplies the true
-frame rate, the rest-frame flag, the rig and the ASF skeleton of each trial; arguments override it.
+(prosip.motion.retarget), drops a converter's rest-pose first frame (and its blend-in), resamples
+to 60 Hz and grounds the clip. Inside a CMU-style folder (an ``index.tsv`` next to the subject
+folders) the index supplies the true frame rate, the rest-frame flag and the ASF skeleton of each
+trial (its rig label is recorded; the rig itself is detected); arguments override it.
 """
 
 from __future__ import annotations
