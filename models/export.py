@@ -4,7 +4,8 @@ Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference 
   * ``full``  : input [batch, time, F] of any length, output [batch, time, 15, 3, 3] (offline use).
   * ``deploy``: input one online window [batch, 26, F], output [batch, 1, 15, 3, 3] for window index
     20 only (conventions §8.3). It computes only what that frame needs: the μ half of F_φ (no
-    log-variance, no posterior) and the decoder MLP + 6D decoding at one time step.
+    log-variance, no posterior), the decoder's last BiLSTM layer only towards frame 20 from each side,
+    and the decoder MLP + 6D decoding at one time step.
 
 The exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
 LSTM nodes like the dynamo exporter does, but in about a second instead of fifteen. The dynamo
@@ -50,19 +51,57 @@ class FullGraph(nn.Module):
         return self.model(imu)
 
 
+def _unidirectional_copy(lstm: nn.LSTM, layer: int, reverse: bool) -> nn.LSTM:
+    """One direction of one layer of a (bidirectional) nn.LSTM as its own 1-layer LSTM, same weights."""
+    suffix = f"_l{layer}" + ("_reverse" if reverse else "")
+    in_features = lstm.input_size if layer == 0 else 2 * lstm.hidden_size
+    single = nn.LSTM(in_features, lstm.hidden_size, num_layers=1, batch_first=True)
+    with torch.no_grad():
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            getattr(single, f"{name}_l0").copy_(getattr(lstm, name + suffix))
+    return single
+
+
+def _lower_layers_copy(lstm: nn.LSTM) -> nn.LSTM | None:
+    """Layers 0 … L-2 of a bidirectional nn.LSTM as their own module (None for a 1-layer LSTM)."""
+    if lstm.num_layers == 1:
+        return None
+    lower = nn.LSTM(lstm.input_size, lstm.hidden_size, num_layers=lstm.num_layers - 1, bidirectional=True,
+                    batch_first=True)
+    with torch.no_grad():
+        for name, param in lower.named_parameters():
+            param.copy_(getattr(lstm, name))
+    return lower
+
+
 class DeployGraph(nn.Module):
-    """One online window -> the pose at window index `index` only."""
+    """One online window -> the pose at window index `index` only.
+
+    Everything a single output frame does not need is left out: the log-variance half of F_φ and the
+    posterior; the decoder's last BiLSTM layer runs forwards over frames 0…index and backwards over
+    frames T-1…index only (the two halves of its output at `index`), and the MLP and 6D decoding run at
+    that one frame. Same weights, same arithmetic as the full graph at `index`.
+    """
 
     def __init__(self, model: ProSIP, index: int = skeleton.WINDOW_PAST):
         super().__init__()
         self.model = model
         self.index = index
+        lstm = model.decoder.body.lstm
+        self.lower = _lower_layers_copy(lstm)
+        self.last_forward = _unidirectional_copy(lstm, lstm.num_layers - 1, reverse=False)
+        self.last_backward = _unidirectional_copy(lstm, lstm.num_layers - 1, reverse=True)
 
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         m = self.model
         z = m.prior_mean(imu) if m.has_latent else None
-        features = m.decoder.features(m.decoder_input(imu, z))
-        return m.decoder.head(features[:, self.index : self.index + 1])
+        h = m.decoder.body.embed(m.decoder_input(imu, z))
+        if self.lower is not None:
+            h = self.lower(h)[0]
+        k = self.index
+        forward = self.last_forward(h[:, : k + 1])[0][:, k : k + 1]
+        backward = self.last_backward(torch.flip(h[:, k:], dims=[1]))[0][:, -1:]
+        return m.decoder.head(torch.cat([forward, backward], dim=-1))
 
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,

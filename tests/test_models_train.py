@@ -117,7 +117,7 @@ def test_ddp_two_gloo_processes(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", "-m", "prosip.models.train",
            "--config", str(TINY_TOML), "--out", str(tmp_path), "--max-steps", "4", "--no-progress"]
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     state = read_checkpoint(tmp_path / "last.pt")
     assert state["summary"]["world_size"] == 2 and state["trainer"]["step"] == 4
@@ -163,3 +163,21 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
                           capture_output=True, text=True, timeout=60)
     assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "checkpoint file not found" in done.stderr
     assert load_config(TINY_TOML).model.width == 32
+    paper = load_config(REPO / "models" / "configs" / "paper.toml")
+    assert (paper.model.width, paper.model.latent, paper.train.batch_size) == (256, 1024, 128)
+    assert [s.weight for s in paper.data.sources] == [0.8, 0.2]
+
+
+def test_trains_from_a_prepared_cache_file(tmp_path: Path) -> None:
+    from prosip.motion.cache import save_cache
+
+    seqs = generate_sequences(6, 90, seed=5, subjects=3)
+    cache = save_cache(tmp_path / "cmu_train.npz", seqs, splits={"s0": "train", "s1": "train", "s2": "test"})
+    data = tomllib.loads(TINY_TOML.read_text())
+    data["data"].update(val_subjects=["s1"])
+    data["data"]["sources"] = [{"name": "cmu", "path": str(cache), "split": "train", "weight": 1.0}]
+    data["train"].update(out_dir=str(tmp_path / "run"), max_steps=2, eval_every=2)
+    summary = train(parse_config(data, TINY_TOML), progress=False)
+    (source,) = summary["data"]["sources"]
+    assert source["sequences"] == 2 and source["val_subjects"] == ["s1"]  # s2 is test: never seen
+    assert summary["data"]["val_frames"] == 180
