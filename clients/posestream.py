@@ -18,7 +18,7 @@ import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import msgpack
@@ -205,7 +205,7 @@ class CaptureWriter:
             "format": CAPTURE_FORMAT,
             "version": CAPTURE_VERSION,
             "endpoint": endpoint,
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
         self._file.write(msgpack.packb(header))
         self.poses = 0

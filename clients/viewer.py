@@ -112,6 +112,19 @@ def mesh_payload(smpl_path: Path) -> bytes:
     return json.dumps(payload).encode()
 
 
+def json_safe(value):
+    """A msgpack-decoded value with NaN/inf replaced by None and bytes by text (JSON has neither)."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    return value
+
+
 def hello_message(source: str, mesh: bool = False) -> dict:
     """What the page needs to build the body: the skeleton and sensor layout, from prosip.skeleton."""
     return {
@@ -148,7 +161,7 @@ class Bridge:
                 return
             self.forwarded += 1
         elif topic == "status":
-            message = {"type": "status", "status": payload, "sent_ms": now_ms}
+            message = {"type": "status", "status": json_safe(payload), "sent_ms": now_ms}
             self.last_status = message
         else:
             return

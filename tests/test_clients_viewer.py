@@ -84,6 +84,16 @@ def test_static_page_is_bundled_and_offline():
     assert total < 1_000_000, f"bundled static files are {total} bytes"
 
 
+def test_status_with_nan_and_bytes_reaches_the_page_as_json():
+    from prosip.clients.viewer import Bridge, json_safe
+
+    assert json_safe({"a": float("nan"), "b": [1.0, float("inf")], "c": b"x", 3: (2,)}) == {
+        "a": None, "b": [1.0, None], "c": "x", "3": [2]}
+    bridge = Bridge("test")
+    bridge.publish("status", {"rate": float("nan")})  # must not raise
+    assert bridge.last_status["status"] == {"rate": None}
+
+
 def test_bridge_serves_page_and_forwards_poses():
     with FakeDaemon(stale_slot=3) as daemon, ViewerThread(lambda: zmq_messages(daemon.endpoint)) as viewer:
         with urllib.request.urlopen(viewer.url) as resp:
@@ -208,12 +218,12 @@ def wait_for(tools: DevTools, expression: str, timeout: float = 30.0):
     raise AssertionError(f"page never satisfied {expression}; state: {tools.evaluate('JSON.stringify(window.prosip)')}")
 
 
-def drive_page(url: str, profile: Path, min_frames: int = 20) -> dict:
+def drive_page(url: str, profile: Path, min_frames: int = 20, status: bool = True) -> dict:
     """Load the viewer page, check frames arrive and the body moves, return what was seen."""
     proc, devtools_url = start_chromium(url, profile)
     try:
         with connect(devtools_url, max_size=None, open_timeout=20) as ws:
-            return _inspect_page(DevTools(ws), min_frames)
+            return _inspect_page(DevTools(ws), min_frames, status)
     finally:
         proc.terminate()
         try:
@@ -222,10 +232,12 @@ def drive_page(url: str, profile: Path, min_frames: int = 20) -> dict:
             proc.kill()
 
 
-def _inspect_page(tools: DevTools, min_frames: int) -> dict:
+def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     """Frame counter, two screenshots, the stale rows and a side-view screenshot."""
     ready = f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}"
     assert wait_for(tools, ready, timeout=60) is True
+    if status:  # the status topic comes once a second: wait until every sensor row shows it
+        wait_for(tools, "document.querySelectorAll('#sensors tr[data-rate]').length === 6", timeout=15)
     frames_a = tools.evaluate("window.prosip.frames")
     first, png = tools.screenshot()
     time.sleep(0.6)
@@ -285,7 +297,7 @@ def test_viewer_plays_a_capture_in_chromium(tmp_path):
     with FakeDaemon() as daemon:
         assert capture(daemon.endpoint, path, frames=90) == 90
     with ViewerThread(lambda: capture_messages(path), source="capture") as viewer:
-        seen = drive_page(viewer.url, tmp_path / "profile")
+        seen = drive_page(viewer.url, tmp_path / "profile", status=False)
     frames_a, frames_b = seen["frames"]
     assert frames_b > frames_a > 20
     assert seen["stale_rows"] == []
