@@ -224,8 +224,12 @@ async def capture_messages(path: Path, loop_forever: bool = True) -> AsyncIterat
 
 
 async def pump(bridge: Bridge, messages: AsyncIterator[tuple[str, dict]]) -> None:
+    """Forward every message; one that cannot be forwarded is logged and skipped, never fatal."""
     async for topic, payload in messages:
-        bridge.publish(topic, payload)
+        try:
+            bridge.publish(topic, payload)
+        except Exception:  # a viewer must outlive any single odd message
+            log.exception("could not forward a %s message", topic)
 
 
 def static_response(request: Request, root: Path, mesh: bytes | None = None) -> Response | None:
