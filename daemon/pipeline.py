@@ -34,6 +34,9 @@ log = logging.getLogger("prosip.daemon")
 
 DEFAULT_MODEL_NAME = "default.onnx"
 _END = object()  # queue marker: a finite device delivered its last sample
+#: Reads (sample lists) queued between the device threads and the main loop. Bounded so that a source faster
+#: than the pipeline (a replay --fast, or a pipeline that fell behind) waits instead of growing memory.
+QUEUE_LIMIT = 256
 
 
 def default_model_path() -> Path:
@@ -102,7 +105,7 @@ def heading_hint(device: Device) -> np.ndarray | None:
 class DeviceReader(threading.Thread):
     """Reads one device into the shared queue; a vanished device is reopened with backoff."""
 
-    def __init__(self, index: int, spec: DeviceConfig, device: Device, out: queue.SimpleQueue,
+    def __init__(self, index: int, spec: DeviceConfig, device: Device, out: queue.Queue,
                  stop: threading.Event, backoff_initial: float = 0.25, backoff_max: float = 5.0) -> None:
         super().__init__(name=f"device-{index}", daemon=True)
         self.index = index
@@ -118,6 +121,16 @@ class DeviceReader(threading.Thread):
         self.reconnects = 0
         self.last_error: str | None = None
         self.samples = 0
+        self.queue_full = 0  # times this reader waited because the main loop was behind
+
+    def _put(self, item: Any) -> None:
+        """Hand a read to the main loop; wait while the queue is full (never grow without bound)."""
+        while not self.stop_event.is_set():
+            try:
+                self.out.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                self.queue_full += 1
 
     def _open(self) -> bool:
         try:
@@ -149,7 +162,7 @@ class DeviceReader(threading.Thread):
                 log.info("%s", exc)
                 self.ended = True
                 self.connected = False
-                self.out.put((self.index, _END))
+                self._put((self.index, _END))
                 return
             except (DeviceError, OSError) as exc:
                 self.last_error = str(exc)
@@ -163,7 +176,7 @@ class DeviceReader(threading.Thread):
                 continue
             if samples:
                 self.samples += len(samples)
-                self.out.put((self.index, samples))
+                self._put((self.index, samples))
         self._close()
 
     def _close(self) -> None:
@@ -180,6 +193,7 @@ class DeviceReader(threading.Thread):
             dev = {"error": str(exc)}
         return {"spec": self.spec.spec, "connected": self.connected, "ended": self.ended,
                 "reconnects": self.reconnects, "last_error": self.last_error, "samples": self.samples,
+                "queue_full": self.queue_full,
                 "device": dev}
 
 
@@ -206,7 +220,7 @@ class Pipeline:
         sensor_sites = {k: v for d in cfg.devices for k, v in d.sensor_sites.items()}
         self.assembler = FrameAssembler(SiteMapping(device_sites, sensor_sites), fps=cfg.fps,
                                         late_tolerance=cfg.late_tolerance, clock=clock)
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_LIMIT)
         self.stop_event = threading.Event()
         self.readers = [DeviceReader(i, d, dev, self.queue, self.stop_event)
                         for i, (d, dev) in enumerate(zip(cfg.devices, self.devices, strict=True))]
@@ -406,9 +420,10 @@ class Pipeline:
     def _loop(self) -> None:
         finite_left = len(self.readers)
         next_status = time.monotonic()
+        held = None  # an end marker taken while draining, handled on the next pass (never re-queued: bounded)
         while not self.stop_event.is_set():
             try:
-                device, samples = self.queue.get(timeout=0.05)
+                (device, samples), held = held or self.queue.get(timeout=0.05), None
             except queue.Empty:
                 samples = None
             if samples is _END:
@@ -426,7 +441,7 @@ class Pipeline:
                     except queue.Empty:
                         break
                     if samples is _END:
-                        self.queue.put((device, samples))
+                        held = (device, samples)
                         break
                     self._on_samples(device, samples)
             now = time.monotonic()
