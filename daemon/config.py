@@ -153,6 +153,8 @@ def load_config_file(path: str | Path) -> DaemonConfig:
         raise InputFileError(path, f"cannot read config ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputFileError(path, f"not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise InputFileError(path, f"not valid TOML (not UTF-8 text: byte {exc.start})") from None
     try:
         cfg = config_from_dict(data, str(path))
         validate(cfg)
