@@ -22,8 +22,10 @@ def test_demo_prints_streamed_poses(tiny_model_path, capsys):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp://127.0.0.1:{s.getsockname()[1]}"
-    assert main(["--model", str(tiny_model_path), "--duration", "2.5", "--endpoint", endpoint]) == 0
+    assert main(["--model", str(tiny_model_path), "--duration", "2.5", "--endpoint", endpoint,
+                 "--viewer-port", "0"]) == 0
     out = capsys.readouterr().out
+    assert "live 3D view at http://127.0.0.1:" in out
     assert f"subscribe to {endpoint}" in out and "pose seq=0 " in out and "poses received" in out
     received = int(out.rsplit("prosip demo: ", 1)[1].split()[0])
     assert received >= 60  # real time: ~2 s of 60 Hz poses after start-up

@@ -1,11 +1,12 @@
 """`make run`: the daemon streaming poses from the bundled recording, no hardware needed.
 
     python -m prosip.tools.demo                      # default model, loops the recording until Ctrl-C
-    python -m prosip.tools.demo --model tiny.onnx --duration 10
+    python -m prosip.tools.demo --model tiny.onnx --duration 10 --no-viewer
     python -m prosip.tools.demo --make-recording prosip/assets/demo_recording.prosiprec
 
 It starts the real pipeline (replay device -> assembler -> recorded calibration -> OnnxPoser ->
-ZeroMQ PUB) at real time, prints where to subscribe, and runs a tiny subscriber that prints a few
+ZeroMQ PUB) at real time, starts the browser viewer next to it (prosip-view; its address is printed),
+prints where to subscribe, and runs a tiny subscriber that prints a few
 poses and then one summary line per second. Any other subscriber (docs/PROTOCOL.md, prosip-view)
 can connect at the same time.
 """
@@ -113,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--endpoint", default="tcp://127.0.0.1:5555", help="where to publish")
     parser.add_argument("--duration", type=float, default=0.0, help="seconds to run (default: until Ctrl-C)")
     parser.add_argument("--poses", type=int, default=5, help="poses to print in full")
+    parser.add_argument("--viewer-port", type=int, default=8765, help="port of the browser viewer (0: any free)")
+    parser.add_argument("--no-viewer", action="store_true", help="do not start the browser viewer next to it")
     parser.add_argument("--make-recording", type=Path, metavar="PATH",
                         help="(maintainers) re-create the bundled recording from the mock device and exit")
     args = parser.parse_args(argv)
@@ -144,6 +147,12 @@ def main(argv: list[str] | None = None) -> int:
         except BaseException as exc:  # reported by the main thread
             errors.append(exc)
 
+    viewer = None
+    if not args.no_viewer:
+        from prosip.clients.viewer import launch
+
+        viewer, url = launch(endpoint, port=args.viewer_port)
+        print(f"prosip demo: live 3D view at {url} (prosip-view)")
     thread = threading.Thread(target=run, name="prosipd", daemon=True)
     thread.start()
     try:
@@ -153,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         pipeline.stop()
         thread.join(10)
+        if viewer is not None:
+            viewer.terminate()
+            viewer.wait(10)
     if errors:
         raise errors[0]
     if received is not None:
