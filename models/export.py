@@ -7,7 +7,13 @@ Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference 
     log-variance, no posterior), the decoder's last BiLSTM layer only towards frame 20 from each side,
     and the decoder MLP + 6D decoding at one time step.
 
-The exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
+The deploy graph is written node by node (``--exporter nodes``, the default for it; see
+prosip.models.deploy_graph): the same function as `DeployGraph` with the prior's μ head folded into the
+decoder's first layer, and optionally int8 (``--precision int8``, ONNX Runtime dynamic quantisation;
+docs/PERFORMANCE.md measures speed and accuracy). The contract's ``graph`` says which:
+"deploy_window" (float32) or "deploy_window_int8".
+
+The full graph's exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
 LSTM nodes like the dynamo exporter does, but in about a second instead of fifteen. The dynamo
 exporter stays available with ``--exporter dynamo`` for the deploy graph (fixed 26-frame window): for
 the full graph torch 2.13's torch.export specialises the LSTMs' time axis to the example's length.
@@ -35,6 +41,10 @@ __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MO
 
 OPSET = 18
 GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder"}
+EXPORTERS = ("nodes", "torchscript", "dynamo")
+PRECISIONS = ("fp32", "int8")
+#: What `prosip-export --graph deploy` writes unless told otherwise (docs/PERFORMANCE.md: accuracy check).
+DEFAULT_DEPLOY_PRECISION = "int8"
 
 #: The tiny random-weight model the pipeline tests run (fast to build, fast to run).
 TINY_MODEL_CONFIG = {"width": 32, "lstm_hidden": 16, "latent": 16, "encoder_blocks": 1}
@@ -105,9 +115,9 @@ class DeployGraph(nn.Module):
 
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,
-                  exporter: str = "torchscript") -> ModelContract:
+                  exporter: str = "torchscript", precision: str = "fp32") -> ModelContract:
     model_info = {**cfg.to_dict(), "output_representation": "6d_gram_schmidt", "exporter": exporter,
-                  "opset": OPSET}
+                  "opset": OPSET, "precision": precision}
     return ModelContract(
         input_layout=cfg.input_layout,
         acc_scale=ACC_SCALE,
@@ -115,32 +125,16 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         window_past=skeleton.WINDOW_PAST,
         window_future=skeleton.WINDOW_FUTURE,
         output_time_index=skeleton.WINDOW_PAST if graph == "deploy" else None,
-        graph=GRAPHS[graph],
+        graph=GRAPHS[graph] + ("_int8" if precision == "int8" else ""),
         model=model_info,
         training=dict(training or {}),
     )
 
 
-def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training: dict[str, Any] | None = None,
-                exporter: str = "torchscript") -> ModelContract:
-    """Export `model` to `path` with its contract in the metadata; returns the contract written."""
-    import onnx
-
-    if graph not in GRAPHS:
-        raise ProsipError(f"unknown graph {graph!r} (expected one of {', '.join(GRAPHS)})")
-    if exporter not in ("torchscript", "dynamo"):
-        raise ProsipError(f"unknown exporter {exporter!r} (expected torchscript or dynamo)")
-    if exporter == "dynamo" and graph == "full":
-        # Measured on torch 2.13: torch.export specialises the LSTMs' time axis to the example length.
-        raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    contract = make_contract(model.cfg, graph, training, exporter)
-    contract.validate(str(path))
-    model = model.eval()
-    wrapper = DeployGraph(model) if graph == "deploy" else FullGraph(model)
+def _torch_export(wrapper: nn.Module, path: Path, contract: ModelContract, exporter: str, graph: str,
+                  features: int) -> None:
     window = contract.window_length
-    example = torch.zeros(1, window, model.cfg.input_features)
+    example = torch.zeros(1, window, features)
     names = {"input_names": [contract.input_name], "output_names": [contract.output_name]}
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per batch
@@ -151,10 +145,50 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
             torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=False,
                               dynamic_axes=axes, **names)
         else:
-            example = torch.zeros(2, window, model.cfg.input_features)  # torch.export specialises size-1 dims
+            example = torch.zeros(2, window, features)  # torch.export specialises size-1 dims
             torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=True,
                               dynamic_shapes={"imu": {0: torch.export.Dim("batch")}}, external_data=False, **names)
-    proto = onnx.load(str(path))
+
+
+def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training: dict[str, Any] | None = None,
+                exporter: str | None = None, precision: str = "fp32") -> ModelContract:
+    """Export `model` to `path` with its contract in the metadata; returns the contract written.
+
+    exporter None: "nodes" (prosip.models.deploy_graph) for the deploy graph, "torchscript" for the full one.
+    """
+    import onnx
+
+    if graph not in GRAPHS:
+        raise ProsipError(f"unknown graph {graph!r} (expected one of {', '.join(GRAPHS)})")
+    exporter = exporter or ("nodes" if graph == "deploy" else "torchscript")
+    if exporter not in EXPORTERS:
+        raise ProsipError(f"unknown exporter {exporter!r} (expected one of {', '.join(EXPORTERS)})")
+    if precision not in PRECISIONS:
+        raise ProsipError(f"unknown precision {precision!r} (expected one of {', '.join(PRECISIONS)})")
+    if exporter == "nodes" and graph == "full":
+        raise ProsipError("the nodes exporter writes only --graph deploy; use torchscript for --graph full")
+    if exporter == "dynamo" and graph == "full":
+        # Measured on torch 2.13: torch.export specialises the LSTMs' time axis to the example length.
+        raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    contract = make_contract(model.cfg, graph, training, exporter, precision)
+    contract.validate(str(path))
+    model = model.eval()
+    window = contract.window_length
+    if exporter == "nodes":
+        from prosip.models.deploy_graph import build_deploy_graph
+
+        proto = build_deploy_graph(model, contract.input_name, contract.output_name, contract.output_time_index,
+                                   window)
+    else:
+        _torch_export(DeployGraph(model) if graph == "deploy" else FullGraph(model), path, contract, exporter,
+                      graph, model.cfg.input_features)
+        proto = onnx.load(str(path))
+    if precision == "int8":
+        from prosip.models.deploy_graph import quantize_int8
+
+        proto = quantize_int8(proto)
     del proto.metadata_props[:]
     entry = proto.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, contract.to_json()
@@ -188,12 +222,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
     parser.add_argument("--graph", choices=sorted(GRAPHS), default="deploy",
                         help="deploy: 26-frame window -> pose at index 20 (default); full: pose at every step")
-    parser.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript")
+    parser.add_argument("--exporter", choices=EXPORTERS, default=None,
+                        help="default: nodes for --graph deploy (written node by node), torchscript for full")
+    parser.add_argument("--precision", choices=PRECISIONS, default=None,
+                        help=f"deploy default {DEFAULT_DEPLOY_PRECISION} (ONNX Runtime dynamic quantisation; "
+                             "docs/PERFORMANCE.md), full default fp32")
     args = parser.parse_args(argv)
     state = read_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(args.checkpoint)
     try:
-        contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter,
+        precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph == "deploy" else "fp32")
+        contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
                                training=checkpoint_training_summary(state, args.checkpoint))
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
