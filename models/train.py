@@ -108,6 +108,8 @@ def _build(cls: type, data: Any, where: str, path: Path) -> Any:
         expected = {int: int, float: (int, float), str: str}.get(type(f.default)) if not callable(f.default) else None
         if expected is not None and (not isinstance(value, expected) or isinstance(value, bool)):
             raise InputFileError(path, f"field {where}.{f.name}={value!r} must be {type(f.default).__name__}")
+        if f.default_factory is list and not isinstance(value, list):
+            raise InputFileError(path, f"field {where}.{f.name}={value!r} must be a list")
     return obj
 
 
@@ -130,7 +132,8 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
             raise InputFileError(path, f"data source {src.name!r} (#{i}) needs exactly one of path or generated")
     checks = [("data.window", data_cfg.window >= 2), ("train.batch_size", train.batch_size >= 1),
               ("train.eval_every", train.eval_every >= 1), ("train.patience", train.patience >= 1),
-              ("train.lr", train.lr > 0), ("train.betas", len(train.betas) == 2),
+              ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
+                             and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
               ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0)]
     for name, ok in checks:
         if not ok:

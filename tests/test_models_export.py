@@ -15,6 +15,15 @@ from prosip.models.export import TINY_MODEL_CONFIG, build_tiny_onnx, export_onnx
 from prosip.models.network import ModelConfig, ProSIP
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models run fastest on one thread, above all on a busy shared machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def run_onnx(path: Path, x: np.ndarray) -> np.ndarray:
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     return session.run(None, {"imu": x})[0]

@@ -25,6 +25,15 @@ TINY_TOML = REPO / "models" / "configs" / "tiny.toml"
 BIN = Path(sys.executable).parent
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models run fastest on one thread, above all on a busy shared machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def tiny_config(out: Path, **train_overrides):
     data = tomllib.loads(TINY_TOML.read_text())
     data["train"].update(out_dir=str(out), **train_overrides)
@@ -146,6 +155,7 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
         "train.batch_size": '[train]\nbatch_size = "big"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "cache file not found": '[[data.sources]]\nname="cmu"\npath="/nonexistent/cmu.npz"\n',
         "no [[data.sources]]": "[train]\nseed = 1\n",
+        "data.val_subjects='01' must be a list": '[data]\nval_subjects = "01"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "bad generated table": '[[data.sources]]\nname="g"\ngenerated={ frams = 3 }\n',
     }
     for expected, text in cases.items():
