@@ -103,9 +103,16 @@ def record_to_sample(rec: list) -> Sample:
 
 
 class RecordingWriter:
-    """Appends records to a new recording file; see the module docstring for the guarantees."""
+    """Appends records to a new recording file; see the module docstring for the guarantees.
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, fsync_interval: float = 1.0):
+    An existing regular file is never overwritten: the writer refuses (RecordingError) unless
+    `overwrite=True`. A recording whose file is deleted while it is written (the folder removed, the
+    disk unmounted) is noticed at the next fsync and raises RecordingError instead of writing on
+    into an unlinked file that would vanish at close.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, fsync_interval: float = 1.0,
+                 overwrite: bool = False):
         self.path = Path(path)
         self.fsync_interval = fsync_interval
         self.records_written = 0
@@ -116,12 +123,24 @@ class RecordingWriter:
         meta.setdefault("start_monotonic", time.monotonic())
         self.metadata = meta
         try:
-            # O_EXCL-free create + truncate; unbuffered so each record is one write() to the kernel.
-            self._file = open(self.path, "wb", buffering=0)  # noqa: SIM115 - closed in close()
+            # Exclusive create (never truncate someone's recording); unbuffered: each record is one write().
+            self._file = open(self.path, "wb" if overwrite else "xb", buffering=0)  # noqa: SIM115 - see close()
+        except FileExistsError:
+            if self.path.is_file():
+                raise RecordingError(f"recording {self.path} already exists; refusing to overwrite it "
+                                     "(choose another file name or remove it)") from None
+            self._file = self._open_existing_special()
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc.strerror or exc}") from None
         self._write_bytes(_PREAMBLE.pack(MAGIC, FORMAT_VERSION) + _frame(_pack([KIND_HEADER, meta])))
         self.flush()
+
+    def _open_existing_special(self):
+        """An existing path that is not a regular file (a FIFO, /dev/full): open it for writing as it is."""
+        try:
+            return open(self.path, "wb", buffering=0)  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise RecordingError(f"cannot create recording {self.path}: {exc.strerror or exc}") from None
 
     @property
     def closed(self) -> bool:
@@ -160,10 +179,14 @@ class RecordingWriter:
             return
         try:
             os.fsync(self._file.fileno())
+            deleted = os.fstat(self._file.fileno()).st_nlink == 0
         except OSError as exc:
             self._abandon()
             raise RecordingError(f"flushing recording {self.path} failed: {exc.strerror or exc}") from None
         self._last_fsync = time.monotonic()
+        if deleted:
+            self._abandon()
+            raise RecordingError(f"recording {self.path} vanished (deleted or its folder removed) while recording")
 
     def _abandon(self) -> None:
         try:
