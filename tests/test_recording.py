@@ -179,6 +179,7 @@ def test_write_failures_raise_recording_error(tmp_path: Path) -> None:
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_after_the_header_are_a_torn_tail_or_records(tmp_path: Path, tail: bytes) -> None:
     path = tmp_path / "fuzz.prec"
+    path.unlink(missing_ok=True)  # one tmp_path for all examples; the writer never overwrites a recording
     with RecordingWriter(path, {"k": 1}) as w:
         w.write_sample(make_samples(1)[0])
     with open(path, "ab") as f:
