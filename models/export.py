@@ -211,7 +211,7 @@ def build_tiny_onnx(path: str | Path, layout: str = "prosip60", seed: int = 0, g
 def checkpoint_training_summary(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
     summary = dict(state.get("summary") or {})
     summary["checkpoint"] = checkpoint.name
-    summary["exported"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    summary["exported"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     return summary
 
 

@@ -27,12 +27,12 @@ import datetime as _dt
 import math
 import os
 import time
+import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 import torch
 from torch import distributed as dist
 from torch import nn
@@ -287,7 +287,7 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
         return {"steps": int(trainer["step"]), "best_val_loss": float(trainer["best_val"]),
                 "best_step": int(trainer["best_step"]), "stop_reason": reason, "world_size": world,
                 "train_frames_seen": int(trainer["frames"]), "data": data.summary, "config": cfg.source_file,
-                "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                 "val_angle_deg": float(trainer.get("best_val_angle_deg", math.nan))}
 
     def save(name: str, reason: str) -> None:

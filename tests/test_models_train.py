@@ -6,11 +6,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomllib
 import torch
 
 from prosip.contract import read_onnx_contract
@@ -155,7 +155,8 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
         "train.batch_size": '[train]\nbatch_size = "big"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "cache file not found": '[[data.sources]]\nname="cmu"\npath="/nonexistent/cmu.npz"\n',
         "no [[data.sources]]": "[train]\nseed = 1\n",
-        "data.val_subjects='01' must be a list": '[data]\nval_subjects = "01"\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "data.val_subjects='01' must be a list":
+            '[data]\nval_subjects = "01"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "bad generated table": '[[data.sources]]\nname="g"\ngenerated={ frams = 3 }\n',
     }
     for expected, text in cases.items():
