@@ -39,25 +39,25 @@ def _dim_is(dim: Any, value: int) -> bool:
 class OnnxPoser:
     """An ONNX Runtime session of a prosip-exported model, with its validated contract.
 
-    `threads` sets ONNX Runtime's intra-op thread count (inter-op is 1: the graphs are sequential).
+    `threads` sets ONNX Runtime's intra-op thread count (inter-op is 1: the graphs are sequential) for
+    single windows (the daemon); whole sequences (`predict_reduced`, the evaluator) instead run `threads`
+    batches at a time, each on one thread, which docs/PERFORMANCE.md measured to be faster. Idle pool
+    threads sleep instead of spinning (allow_spinning 0): the daemon leaves the machine idle between frames.
     """
 
-    def __init__(self, model_path: str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
+    #: Windows per graph call for whole sequences: measured fastest per CPU second (docs/PERFORMANCE.md).
+    BATCH_WINDOWS = 16
 
+    def __init__(self, model_path: str | Path, threads: int = 1) -> None:
         self.path = Path(model_path)
         if not self.path.is_file():
             raise InputFileError(self.path, "model file not found")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = max(1, int(threads))
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+            self.session = self._new_session(max(1, int(threads)))
         except Exception as exc:  # onnxruntime raises several types for corrupt files
             problem = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
             raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None
+        self._batch_session = None  # one-thread session for parallel batches, made when first needed
         meta = self.session.get_modelmeta().custom_metadata_map
         if METADATA_KEY not in meta:
             raise InputFileError(self.path, f"ONNX metadata has no '{METADATA_KEY}' entry (not a prosip export?)")
@@ -65,6 +65,17 @@ class OnnxPoser:
         self.threads = max(1, int(threads))
         self.num_features = num_features(self.contract.input_layout)
         self._check_graph()
+
+    def _new_session(self, threads: int):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        return ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
 
     # --- contract ------------------------------------------------------------------------------
     def _check_graph(self) -> None:
@@ -140,17 +151,38 @@ class OnnxPoser:
         windows = np.ascontiguousarray(windows, dtype=np.float32)
         return self.session.run([self.contract.output_name], {self.contract.input_name: windows})[0]
 
-    def run_windows(self, windows: np.ndarray, batch_size: int = 256) -> np.ndarray:
-        """Windows [B, L, F] -> the reduced rotations at the read index [B, 15, 3, 3]."""
+    def run_windows(self, windows: np.ndarray, batch_size: int = BATCH_WINDOWS) -> np.ndarray:
+        """Windows [B, L, F] -> the reduced rotations at the read index [B, 15, 3, 3].
+
+        With threads > 1 the batches run `threads` at a time on a one-thread session (ONNX Runtime
+        releases the GIL and allows concurrent runs of one session).
+        """
+        windows = np.ascontiguousarray(windows, dtype=np.float32)
         out = np.empty((windows.shape[0], NUM_REDUCED, 3, 3), dtype=np.float32)
         pick = 0 if self.contract.output_time_index is not None else self.read_index
-        for start in range(0, windows.shape[0], batch_size):
-            result = self.run(windows[start : start + batch_size])
-            out[start : start + result.shape[0]] = result[:, pick]
+        names, feed = [self.contract.output_name], self.contract.input_name
+        starts = range(0, windows.shape[0], batch_size)
+        parallel = self.threads > 1 and len(starts) > 1
+        if parallel and self._batch_session is None:
+            self._batch_session = self._new_session(1)
+        session = self._batch_session if parallel else self.session
+
+        def run_batch(start: int) -> None:
+            batch = windows[start : start + batch_size]
+            out[start : start + batch_size] = session.run(names, {feed: batch})[0][:, pick]
+
+        if not parallel:
+            for start in starts:
+                run_batch(start)
+            return out
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(self.threads) as pool:
+            list(pool.map(run_batch, starts))
         return out
 
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True,
-                        batch_size: int = 256) -> np.ndarray:
+                        batch_size: int = BATCH_WINDOWS) -> np.ndarray:
         """Whole sequence (N, 6, 3, 3), (N, 6, 3) -> reduced rotations (N, 15, 3, 3), one per input frame."""
         ori = np.asarray(ori)
         n = ori.shape[0]
@@ -168,12 +200,13 @@ class OnnxPoser:
         offsets = np.arange(self.window_length) - self.read_index
         index = np.clip(np.arange(n)[:, None] + offsets[None, :], 0, n - 1)
         out = np.empty((n, NUM_REDUCED, 3, 3), dtype=np.float32)
-        for start in range(0, n, batch_size):
-            out[start : start + batch_size] = self.run_windows(feats[index[start : start + batch_size]], batch_size)
+        block = 64 * batch_size  # windows gathered at a time (bounded memory), run `threads` batches at once
+        for start in range(0, n, block):
+            out[start : start + block] = self.run_windows(feats[index[start : start + block]], batch_size)
         return out
 
     def predict_sequence(self, ori: np.ndarray, acc: np.ndarray, online: bool = True,
-                         batch_size: int = 256) -> np.ndarray:
+                         batch_size: int = BATCH_WINDOWS) -> np.ndarray:
         """Whole sequence -> 24 SMPL local rotations (N, 24, 3, 3); root = the pelvis sensor's R_5."""
         reduced = self.predict_reduced(ori, acc, online=online, batch_size=batch_size)
         return reduced_to_full_local(reduced, np.asarray(ori, dtype=np.float64)[:, ROOT_SENSOR])
