@@ -1,0 +1,68 @@
+"""prosip-bench in its tiny mode: every section runs (real daemon over a pty, real prosip-eval) and the
+JSON has every figure. No timing is asserted: the numbers belong to docs/PERFORMANCE.md, not to tests."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from prosip.motion.cache import save_cache
+from prosip.tools.bench import VARIANTS, main
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    from prosip.models.data import generate_sequences
+
+    sequences = generate_sequences(num_sequences=3, frames=60, seed=3, subjects=2)
+    path = tmp_path_factory.mktemp("cache") / "tiny.npz"
+    save_cache(path, sequences, {"s0": "test", "s1": "train"})
+    return path
+
+
+@pytest.mark.slow
+def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    code = main(["--tiny", "--cache", str(tiny_cache), "--out", str(out), "--iterations", "20", "--seconds", "2"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert data["machine"]["cpu_count"] >= 1 and data["machine"]["cpu_model"]
+    for name in VARIANTS:
+        for threads in ("threads_1", "threads_2"):
+            timing = data["inference"][name][threads]
+            assert timing["n"] == 20 and 0 < timing["p50"] <= timing["p99"]
+    assert set(data["inference"]["speedup_threads_1"]) == set(VARIANTS)
+    daemon = data["daemon"]
+    assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
+    assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0
+    assert data["throughput"]["threads_1"]["frames"] == data["throughput"]["threads_2"]["frames"] > 0
+    accuracy = data["accuracy"]
+    # the float32 graphs compute the torch model's function: the same errors to rounding
+    for name in ("full", "deploy_traced", "deploy_fp32"):
+        assert abs(accuracy[name]["jae_minus_fp32_deg"]) < 1e-3, name
+    assert np.isfinite(accuracy["deploy_int8"]["jae_deg"])
+    assert "1. inference per output frame" in printed and "5. accuracy" in printed
+
+
+def test_bad_arguments_are_one_line(tmp_path, capsys):
+    missing = tmp_path / "missing.npz"
+    assert main(["--tiny", "--cache", str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert str(missing) in err and len(err.splitlines()) == 1
+    assert main(["--tiny", "--skip", "everything"]) == 2
+    assert "unknown section" in capsys.readouterr().err
+
+
+def test_parallel_batches_give_the_same_poses(tiny_model_path):
+    """OnnxPoser with 2 threads runs batches concurrently: the result must not depend on it."""
+    from prosip.poser import OnnxPoser
+
+    rng = np.random.default_rng(0)
+    windows = rng.standard_normal((100, 26, 60)).astype(np.float32)
+    one = OnnxPoser(tiny_model_path, threads=1).run_windows(windows)
+    two = OnnxPoser(tiny_model_path, threads=2).run_windows(windows)
+    assert one.shape == (100, 15, 3, 3)
+    np.testing.assert_array_equal(one, two)

@@ -1,0 +1,549 @@
+"""`make bench` / prosip-bench: how fast the windowed ProSIP runs on this CPU, measured in one run.
+
+    prosip-bench                                    # paper-size model (random weights), CMU test split
+    prosip-bench --checkpoint best.pt --cache cache/cmu_eval.npz --out bench.json
+    prosip-bench --tiny --out /tmp/bench.json       # a tiny model and short runs (the smoke test)
+
+Sections (docs/PERFORMANCE.md explains each and records a run):
+  1. inference per output frame, batch 1, one 26-frame window, p50/p99 at 1 and 2 threads, for
+     (a) the straightforward export of the full paper graph (`prosip-export --graph full`, read at
+     index 20), the traced per-frame graph, and (b) the deploy graph the daemon runs (float32 and
+     int8); the headline is (a)/(b);
+  2. end-to-end added latency in the real daemon: hub frames at 60 Hz into a pty, `prosipd` reading
+     it; per pose the daemon's own `latency_ms` (host arrival of the frame's last sample -> the
+     publish call); the 5-frame look-ahead is reported separately;
+  3. offline throughput of `prosip-eval` (frames/s) at 1 and 2 threads;
+  4. the daemon's resident memory after `--rss-after` seconds and start -> first published pose;
+  5. accuracy of every graph: JAE/JPE of each ONNX graph and of the float32 torch model on the split.
+
+Every timing also records CPU time and the load average: on a shared machine the wall-clock
+percentiles include time other processes took from us.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import termios
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prosip import skeleton
+from prosip.errors import InputFileError, ProsipError, cli_entry
+
+#: Graph variants, in table order; "deploy_int8" is what prosip-export writes for the daemon by default.
+VARIANTS = {
+    "full": "(a) full paper graph, every step (prosip-export --graph full), read at index 20",
+    "deploy_traced": "per-frame graph traced through torch (--graph deploy --exporter torchscript)",
+    "deploy_fp32": "(b) deploy graph, float32 (prosip-export --graph deploy --precision fp32)",
+    "deploy_int8": "(b) deploy graph, int8 dynamic (prosip-export --graph deploy), the daemon's",
+}
+DAEMON_VARIANT = "deploy_int8"
+HEADLINE_BASE = "full"
+
+
+# --- machine ------------------------------------------------------------------------------------------
+def machine_info() -> dict[str, Any]:
+    import onnxruntime
+
+    model = platform.processor() or "unknown"
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    flags = ""
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("flags"):
+                flags = line
+                break
+    isa = [name for name in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f" {name}" in flags]
+    return {
+        "cpu_model": model,
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "isa": isa,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "onnxruntime": onnxruntime.__version__,
+        "numpy": np.__version__,
+        "load_average_start": list(os.getloadavg()),
+        "niceness": os.nice(0),
+    }
+
+
+def percentiles(values_ms: list[float] | np.ndarray) -> dict[str, float]:
+    v = np.asarray(values_ms, dtype=float)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "p50": round(float(np.percentile(v, 50)), 4),
+            "p99": round(float(np.percentile(v, 99)), 4), "mean": round(float(v.mean()), 4),
+            "min": round(float(v.min()), 4), "max": round(float(v.max()), 4)}
+
+
+# --- models -------------------------------------------------------------------------------------------
+def build_model(checkpoint: Path | None, tiny: bool, seed: int = 0):
+    """The torch model: a trained checkpoint, else paper-size (or tiny) random weights."""
+    import torch
+
+    from prosip.models.checkpoint import load_checkpoint
+    from prosip.models.export import TINY_MODEL_CONFIG
+    from prosip.models.network import ModelConfig, ProSIP
+
+    if checkpoint is not None:
+        model, _ = load_checkpoint(checkpoint)
+        return model, f"checkpoint {checkpoint}"
+    cfg = ModelConfig(**TINY_MODEL_CONFIG) if tiny else ModelConfig()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = ProSIP(cfg).eval()
+    return model, f"{'tiny' if tiny else 'paper-size'} ProSIP, random weights (seed {seed}), not trained"
+
+
+def export_variants(model, folder: Path, checkpoint: Path | None) -> dict[str, Path]:
+    """Every graph variant as an ONNX file with its contract, plus a checkpoint for the torch reference."""
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.export import export_onnx
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {name: folder / f"{name}.onnx" for name in VARIANTS}
+    training = {"note": "prosip-bench export"}
+    export_onnx(model, paths["full"], graph="full", training=training)
+    export_onnx(model, paths["deploy_traced"], graph="deploy", exporter="torchscript", training=training)
+    export_onnx(model, paths["deploy_fp32"], graph="deploy", precision="fp32", training=training)
+    export_onnx(model, paths["deploy_int8"], graph="deploy", precision="int8", training=training)
+    if checkpoint is None:
+        checkpoint = folder / "reference.pt"
+        save_checkpoint(checkpoint, model)
+    paths["torch_fp32"] = checkpoint
+    return paths
+
+
+# --- 1. inference per output frame --------------------------------------------------------------------
+def sample_windows(cache: Path | None, num_features: int, count: int, seed: int = 0) -> np.ndarray:
+    """Real input windows from the cache's test split when there is one, else seeded noise."""
+    rng = np.random.default_rng(seed)
+    window = skeleton.WINDOW_PAST + 1 + skeleton.WINDOW_FUTURE
+    if cache is not None:
+        from prosip.features import normalize_imu
+        from prosip.motion.cache import load_sequences
+
+        seqs = [s for s in load_sequences(cache, "test") if len(s) >= window]
+        if seqs:
+            out = np.empty((count, window, num_features), np.float32)
+            for k in range(count):
+                s = seqs[rng.integers(len(seqs))]
+                start = int(rng.integers(len(s) - window + 1))
+                out[k] = normalize_imu(s.ori[start : start + window], s.acc[start : start + window])
+            return out
+    return rng.standard_normal((count, window, num_features)).astype(np.float32)
+
+
+def bench_inference(paths: dict[str, Path], windows: np.ndarray, iterations: int, warmup: int,
+                    rounds: int = 4) -> dict[str, Any]:
+    """Batch-1 calls of the session the daemon builds (OnnxPoser), one window per call.
+
+    The graphs take turns in `rounds` blocks so that a change in the machine's load hits all of them.
+    """
+    from prosip.poser import OnnxPoser
+
+    sessions = {(name, threads): OnnxPoser(paths[name], threads=threads) for name in VARIANTS for threads in (1, 2)}
+    times = {key: [] for key in sessions}
+    cpu = dict.fromkeys(sessions, 0.0)
+    wall = dict.fromkeys(sessions, 0.0)
+    per_round = max(1, iterations // rounds)
+    for r in range(rounds):
+        for key, poser in sessions.items():
+            run, names, feed = poser.session.run, [poser.contract.output_name], poser.contract.input_name
+            if r == 0:
+                for k in range(warmup):
+                    run(names, {feed: windows[k % len(windows)][None]})
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            for k in range(per_round):
+                window = windows[(r * per_round + k) % len(windows)][None]
+                t0 = time.perf_counter()
+                run(names, {feed: window})
+                times[key].append(time.perf_counter() - t0)
+            cpu[key] += time.process_time() - cpu0
+            wall[key] += time.perf_counter() - wall0
+    result: dict[str, Any] = {}
+    for (name, threads), values in times.items():
+        entry = result.setdefault(name, {"what": VARIANTS[name], "file_bytes": paths[name].stat().st_size})
+        n = len(values)
+        entry[f"threads_{threads}"] = {**percentiles(np.asarray(values) * 1e3),
+                                       "cpu_ms_per_frame": round(cpu[(name, threads)] / n * 1e3, 4),
+                                       "cpu_per_wall": round(cpu[(name, threads)] / wall[(name, threads)], 3)}
+    for threads in (1, 2):
+        key = f"threads_{threads}"
+        base = result[HEADLINE_BASE][key]
+        result[f"speedup_{key}"] = {
+            name: {"p50": round(base["p50"] / result[name][key]["p50"], 2),
+                   "p99": round(base["p99"] / result[name][key]["p99"], 2),
+                   "cpu": round(base["cpu_ms_per_frame"] / result[name][key]["cpu_ms_per_frame"], 2)}
+            for name in VARIANTS}
+    return result
+
+
+def bench_session_options(path: Path, windows: np.ndarray, iterations: int) -> dict[str, Any]:
+    """The daemon graph under other ONNX Runtime settings (1 thread unless named), same inputs."""
+    import onnxruntime as ort
+
+    def session(level, threads=1, spinning=True, parallel=False):
+        o = ort.SessionOptions()
+        o.graph_optimization_level = level
+        o.intra_op_num_threads = threads
+        o.inter_op_num_threads = 1
+        o.execution_mode = ort.ExecutionMode.ORT_PARALLEL if parallel else ort.ExecutionMode.ORT_SEQUENTIAL
+        o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+        return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+    level = ort.GraphOptimizationLevel
+    cases = {
+        "opt_disabled": session(level.ORT_DISABLE_ALL),
+        "opt_basic": session(level.ORT_ENABLE_BASIC),
+        "opt_all": session(level.ORT_ENABLE_ALL),
+        "opt_all_2threads_spinning": session(level.ORT_ENABLE_ALL, 2, spinning=True),
+        "opt_all_2threads_no_spinning": session(level.ORT_ENABLE_ALL, 2, spinning=False),
+        "opt_all_parallel_mode_2threads": session(level.ORT_ENABLE_ALL, 2, spinning=False, parallel=True),
+    }
+    out = {}
+    for name, sess in cases.items():
+        feed = sess.get_inputs()[0].name
+        for k in range(20):
+            sess.run(None, {feed: windows[k % len(windows)][None]})
+        times = np.empty(iterations)
+        cpu0 = time.process_time()
+        for k in range(iterations):
+            t0 = time.perf_counter()
+            sess.run(None, {feed: windows[k % len(windows)][None]})
+            times[k] = time.perf_counter() - t0
+        out[name] = {**percentiles(times * 1e3),
+                     "cpu_ms_per_frame": round((time.process_time() - cpu0) / iterations * 1e3, 4)}
+    return out
+
+
+# --- 2 + 4. the daemon --------------------------------------------------------------------------------
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+def _proc_status(pid: int) -> dict[str, float]:
+    """VmRSS / VmHWM in MB and CPU seconds (utime + stime) of a process, from /proc."""
+    out: dict[str, float] = {}
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "VmHWM"):
+                out[key] = round(int(value.split()[0]) / 1024, 1)
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        out["cpu_s"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def _calibrate_over_pty(port: str, heading: str, out: Path) -> None:
+    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step)."""
+    cmd = [sys.executable, "-m", "prosip.calibration.cli", "--device", port, "--out", str(out), "--non-interactive",
+           "--seconds", "1", "--heading-axis", heading]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    if done.returncode != 0 or not out.is_file():
+        raise ProsipError(f"prosip-calibrate over {port} failed: {done.stderr.strip().splitlines()[-1:]}")
+
+
+class GatedWriter:
+    """Writes to the pty master only while open: a UART loses what arrives while no one has the port open.
+
+    (A pty instead buffers it, and the daemon would start on a backlog that no real hub produces.)
+    """
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.open = threading.Event()
+        self.dropped = 0
+
+    def __call__(self, data: bytes) -> int:
+        if not self.open.is_set():
+            self.dropped += 1
+            return len(data)
+        return os.write(self.fd, data)
+
+
+def _holds_file(pid: int, path: str) -> bool:
+    with contextlib.suppress(OSError):
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            with contextlib.suppress(OSError):
+                if os.readlink(f"/proc/{pid}/fd/{fd}") == path:
+                    return True
+    return False
+
+
+def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1) -> dict[str, Any]:
+    """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc."""
+    import msgpack
+    import zmq
+
+    from prosip.drivers.mock import MockDevice
+    from prosip.tools.hub_sim import mock_frames, open_pty, start_background
+
+    heading = ",".join(f"{v:.9f}" for v in MockDevice(seed=0, fast=True).truth.R_SB[skeleton.ROOT_SENSOR][:, 2])
+    master, slave, port = open_pty()
+    ctx = zmq.Context.instance()
+    sub = ctx.socket(zmq.SUB)
+    proc = None
+    sim = None
+    with tempfile.TemporaryDirectory(prefix="prosip-bench-") as tmp:
+        try:
+            calibration = Path(tmp) / "calibration.json"
+            writer = GatedWriter(master)
+            writer.open.set()
+            sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
+            _calibrate_over_pty(port, heading, calibration)
+            writer.open.clear()
+            endpoint = _free_endpoint()
+            config = Path(tmp) / "prosipd.toml"
+            config.write_text("[publisher]\nstatus_interval = 1.0\n")
+            sub.setsockopt(zmq.SUBSCRIBE, b"pose")
+            sub.setsockopt(zmq.RCVHWM, 1_000_000)
+            sub.connect(endpoint)
+            termios.tcflush(slave, termios.TCIFLUSH)
+            cmd = [sys.executable, "-m", "prosip.daemon.main", "--device", port, "--model", str(model),
+                   "--calibration", str(calibration), "--endpoint", endpoint, "--config", str(config),
+                   "--threads", str(threads), "--log-level", "warning"]
+            started = time.monotonic()
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            latencies, received, first_pose, rss, cpu_marks, port_open = [], [], None, None, [], None
+            deadline = started + max(seconds, rss_after) + 0.5
+            while time.monotonic() < deadline:
+                if port_open is None and _holds_file(proc.pid, port):
+                    port_open = time.monotonic() - started
+                    termios.tcflush(slave, termios.TCIFLUSH)
+                    writer.open.set()
+                if proc.poll() is not None:
+                    raise ProsipError(f"prosipd exited with {proc.returncode}: {proc.stderr.read().strip()[-300:]}")
+                if sub.poll(5 if port_open is None else 50):
+                    _, payload = sub.recv_multipart()
+                    now = time.monotonic()
+                    msg = msgpack.unpackb(payload)
+                    if first_pose is None:
+                        first_pose = now - started
+                        cpu_marks.append((now, _proc_status(proc.pid).get("cpu_s", 0.0)))
+                    if msg.get("latency_ms") is not None:
+                        latencies.append(float(msg["latency_ms"]))
+                        received.append(now - started)
+                if rss is None and time.monotonic() - started >= rss_after:
+                    rss = _proc_status(proc.pid)
+                    cpu_marks.append((time.monotonic(), rss.get("cpu_s", 0.0)))
+            end_status = _proc_status(proc.pid)
+            cpu_marks.append((time.monotonic(), end_status.get("cpu_s", 0.0)))
+        finally:
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            if sim is not None:
+                sim.stop.set()
+                sim.thread.join(timeout=2)  # type: ignore[attr-defined]
+            sub.close(linger=0)
+            os.close(master)
+            os.close(slave)
+    if first_pose is None:
+        raise ProsipError("prosipd published no pose during the benchmark")
+    streaming_s = cpu_marks[-1][0] - cpu_marks[0][0]
+    daemon_cpu = (cpu_marks[-1][1] - cpu_marks[0][1]) / streaming_s if streaming_s > 0 else None
+    return {
+        "what": "hub protocol at 60 Hz (mock motion) -> pty -> prosipd (calibration file from prosip-calibrate "
+                "over the same pty); latency_ms = daemon's host arrival of a frame's last sample -> publish call",
+        "model": str(model),
+        "threads": threads,
+        "seconds": seconds,
+        "poses": len(latencies),
+        "added_latency_ms": percentiles(latencies),
+        "lookahead_ms": round(skeleton.WINDOW_FUTURE / skeleton.FPS * 1e3, 1),
+        "start_to_first_pose_s": round(first_pose, 3),
+        "start_to_port_open_s": round(port_open, 3) if port_open is not None else None,
+        "rss_after_s": rss_after,
+        "rss_mb": rss.get("VmRSS") if rss else None,
+        "rss_peak_mb": end_status.get("VmHWM"),
+        "slowest_poses": [{"at_s": round(received[i], 3), "latency_ms": latencies[i]}
+                          for i in sorted(np.argsort(latencies)[-10:])] if latencies else [],
+        "daemon_cpu_fraction_of_a_core": round(daemon_cpu, 4) if daemon_cpu is not None else None,
+    }
+
+
+# --- 3 + 5. prosip-eval ---------------------------------------------------------------------------------
+def run_eval(model: Path, cache: Path, threads: int, limit: int, folder: Path) -> dict[str, Any]:
+    """prosip-eval's own main, as a user runs it; frames/s is its timing of the evaluation loop."""
+    import io
+
+    from prosip.evaluation.cli import main as eval_main
+
+    out = folder / f"{model.stem}_t{threads}"
+    argv = [str(model), "--cache", str(cache), "--split", "test", "--threads", str(threads), "--no-plots",
+            "--quiet", "--out", str(out)]
+    if limit:
+        argv += ["--limit", str(limit)]
+    started = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+        code = eval_main(argv)
+    wall = time.perf_counter() - started
+    if code != 0:
+        raise ProsipError(f"prosip-eval {model.name} failed: {err.getvalue().strip()[-300:]}")
+    data = json.loads((out / "results.json").read_text())["models"][0]
+    pooled = data["pooled"]
+    return {"threads": threads, "frames": pooled["frames"], "sequences": pooled["sequences"],
+            "frames_per_second": data["info"]["frames_per_second"], "eval_seconds": data["info"]["seconds"],
+            "call_wall_s": round(wall, 2), "jae_deg": pooled["jae"]["mean"], "jpe_cm": pooled["jpe"]["mean"],
+            "frame_jae": np.concatenate([np.asarray(s["frame_jae"]) for s in data["per_sequence"]])}
+
+
+def bench_eval(paths: dict[str, Path], cache: Path, limit: int, folder: Path) -> tuple[dict, dict]:
+    throughput: dict[str, Any] = {"model": str(paths[DAEMON_VARIANT])}
+    runs = {}
+    for threads in (1, 2):
+        runs[threads] = run_eval(paths[DAEMON_VARIANT], cache, threads, limit, folder)
+        throughput[f"threads_{threads}"] = {k: v for k, v in runs[threads].items() if k != "frame_jae"}
+    reference = run_eval(paths["torch_fp32"], cache, 1, limit, folder)
+    accuracy: dict[str, Any] = {"reference": "float32 torch model (prosip-eval on the checkpoint)",
+                                "torch_fp32": {"jae_deg": reference["jae_deg"], "jpe_cm": reference["jpe_cm"],
+                                               "frames_per_second": reference["frames_per_second"]}}
+    for name in VARIANTS:
+        result = runs[1] if name == DAEMON_VARIANT else run_eval(paths[name], cache, 1, limit, folder)
+        accuracy[name] = {
+            "jae_deg": result["jae_deg"], "jpe_cm": result["jpe_cm"],
+            "jae_minus_fp32_deg": round(result["jae_deg"] - reference["jae_deg"], 4),
+            "jpe_minus_fp32_cm": round(result["jpe_cm"] - reference["jpe_cm"], 4),
+            "mean_abs_frame_jae_change_deg": round(float(np.abs(result["frame_jae"] - reference["frame_jae"]).mean()),
+                                                   4),
+            "frames_per_second": result["frames_per_second"],
+        }
+    return throughput, accuracy
+
+
+# --- report -------------------------------------------------------------------------------------------
+def table(results: dict[str, Any]) -> str:
+    lines = [f"prosip-bench — {results['machine']['cpu_model']}, {results['machine']['cpu_count']} CPUs, "
+             f"load {results['machine']['load_average_start'][0]:.1f} at start; model: {results['model']}", ""]
+    inf = results.get("inference")
+    if inf:
+        lines += ["1. inference per output frame, batch 1, 26-frame window (ms)",
+                  f"   {'graph':15s} {'1 thr p50':>9s} {'p99':>7s} {'cpu':>7s}   {'2 thr p50':>9s} {'p99':>7s} "
+                  f"{'cpu':>7s}   {'(a)/x p50':>9s}"]
+        for name in VARIANTS:
+            one, two = inf[name]["threads_1"], inf[name]["threads_2"]
+            lines.append(f"   {name:15s} {one['p50']:9.3f} {one['p99']:7.3f} {one['cpu_ms_per_frame']:7.3f}   "
+                         f"{two['p50']:9.3f} {two['p99']:7.3f} {two['cpu_ms_per_frame']:7.3f}   "
+                         f"{inf['speedup_threads_1'][name]['p50']:9.2f}")
+    d = results.get("daemon")
+    if d:
+        lat = d["added_latency_ms"]
+        lines += ["", f"2. end-to-end added latency at 60 Hz over a pty ({d['poses']} poses): p50 {lat['p50']:.3f} ms, "
+                  f"p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms; look-ahead {d['lookahead_ms']} ms (inherent)",
+                  f"4. daemon RSS after {d['rss_after_s']:g} s: {d['rss_mb']} MB (peak {d['rss_peak_mb']} MB); "
+                  f"start -> first pose {d['start_to_first_pose_s']:.3f} s; daemon CPU "
+                  f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core"]
+    t = results.get("throughput")
+    if t:
+        lines += ["", f"3. prosip-eval throughput ({t['threads_1']['frames']} frames): "
+                  f"{t['threads_1']['frames_per_second']:.0f} frames/s at 1 thread, "
+                  f"{t['threads_2']['frames_per_second']:.0f} frames/s at 2 threads"]
+    a = results.get("accuracy")
+    if a:
+        lines += ["", "5. accuracy on the test split (JAE deg / JPE cm; change vs the float32 torch model)",
+                  f"   {'torch_fp32':15s} {a['torch_fp32']['jae_deg']:8.3f} {a['torch_fp32']['jpe_cm']:8.3f}"]
+        for name in VARIANTS:
+            r = a[name]
+            lines.append(f"   {name:15s} {r['jae_deg']:8.3f} {r['jpe_cm']:8.3f}   ΔJAE {r['jae_minus_fp32_deg']:+.4f}"
+                         f"  ΔJPE {r['jpe_minus_fp32_cm']:+.4f}  mean |Δ frame JAE| "
+                         f"{r['mean_abs_frame_jae_change_deg']:.4f}")
+    return "\n".join(lines) + "\n"
+
+
+def default_cache() -> Path | None:
+    for candidate in (Path("cache/cmu_eval.npz"), Path("cache/cmu.npz")):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+@cli_entry("prosip-bench")
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="prosip-bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: paper-size random weights)")
+    p.add_argument("--cache", type=Path, help="prepared cache with a test split (default: cache/cmu_eval.npz; "
+                                              "build with prosip-prepare /work/shared/data/cmu -o FILE)")
+    p.add_argument("--out", type=Path, default=Path("runs/bench/bench.json"), help="JSON file to write")
+    p.add_argument("--tiny", action="store_true", help="tiny model and short runs (smoke test)")
+    p.add_argument("--iterations", type=int, help="timed calls per graph and thread count (default 2000)")
+    p.add_argument("--seconds", type=float, help="daemon streaming time (default 60)")
+    p.add_argument("--rss-after", type=float, help="seconds after start to read the daemon's RSS (default 60)")
+    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N test sequences")
+    p.add_argument("--skip", default="", help="comma list of sections to skip: inference,options,daemon,eval")
+    args = p.parse_args(argv)
+    skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    unknown = skip - {"inference", "options", "daemon", "eval"}
+    if unknown:
+        raise ProsipError(f"--skip: unknown section(s) {', '.join(sorted(unknown))}")
+    iterations = args.iterations or (50 if args.tiny else 2000)
+    seconds = args.seconds if args.seconds is not None else (3.0 if args.tiny else 60.0)
+    rss_after = args.rss_after if args.rss_after is not None else min(seconds, 60.0)
+    cache = args.cache or default_cache()
+    if cache is not None and not cache.is_file():
+        raise InputFileError(cache, "cache file not found (build one with prosip-prepare)")
+    if "eval" not in skip and cache is None:
+        raise ProsipError("no cache for the evaluation sections: pass --cache FILE (prosip-prepare) or --skip eval")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        raise InputFileError(args.checkpoint, "checkpoint file not found")
+
+    results: dict[str, Any] = {"created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+                               "command": " ".join(["prosip-bench", *(argv if argv is not None else sys.argv[1:])]),
+                               "machine": machine_info()}
+    model, description = build_model(args.checkpoint, args.tiny)
+    results["model"] = description
+    results["model_config"] = model.cfg.to_dict()
+    with tempfile.TemporaryDirectory(prefix="prosip-bench-") as tmp:
+        folder = Path(tmp)
+        paths = export_variants(model, folder / "models", args.checkpoint)
+        results["daemon_graph"] = DAEMON_VARIANT
+        windows = sample_windows(cache, model.cfg.input_features, 256)
+        if "inference" not in skip:
+            print("1. inference ...", file=sys.stderr, flush=True)
+            results["inference"] = bench_inference(paths, windows, iterations, warmup=min(100, iterations),
+                                                   rounds=2 if args.tiny else 4)
+        if "options" not in skip:
+            print("   session options ...", file=sys.stderr, flush=True)
+            results["session_options"] = bench_session_options(paths[DAEMON_VARIANT], windows, iterations // 2)
+        if "daemon" not in skip:
+            print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
+            results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
+        if "eval" not in skip:
+            print("3/5. prosip-eval ...", file=sys.stderr, flush=True)
+            results["cache"] = str(cache)
+            results["throughput"], results["accuracy"] = bench_eval(paths, cache, args.limit, folder / "eval")
+    results["machine"]["load_average_end"] = list(os.getloadavg())
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    print(table(results), end="")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
