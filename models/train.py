@@ -16,7 +16,8 @@ Config (TOML; relative paths are relative to the current directory):
     [[data.sources]]  name, path (a prosip-prepare cache) + split, or generated = {sequences, frames, seed}
                       weight (share of every batch)
     [[data.validation]]           # optional explicit validation sources (else split the sources by subject)
-    [train]  seed, batch_size, lr, betas, weight_decay, max_steps, max_minutes, eval_every, patience, out_dir
+    [train]  seed, batch_size, lr, betas, weight_decay, max_steps, max_minutes, eval_every, patience, out_dir,
+             device ("cpu" default; "cuda"/"auto" train on the GPU, one per torchrun process)
 """
 
 from __future__ import annotations
@@ -77,6 +78,7 @@ class OptimConfig:
     eval_every: int = 500
     patience: int = 20  # validations without improvement before stopping
     out_dir: str = "runs/prosip"
+    device: str = "cpu"  # "cpu" (bit-for-bit deterministic), "cuda" or "auto" (cuda when available)
 
 
 @dataclass
@@ -134,7 +136,8 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
               ("train.eval_every", train.eval_every >= 1), ("train.patience", train.patience >= 1),
               ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
                              and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
-              ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0)]
+              ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0),
+              ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto"))]
     for name, ok in checks:
         if not ok:
             raise InputFileError(path, f"field {name} is out of range")
@@ -216,7 +219,8 @@ class Objective(nn.Module):
 
 
 @torch.no_grad()
-def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: int = 256) -> dict[str, float]:
+def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: int = 256,
+             device: torch.device | str = "cpu") -> dict[str, float]:
     """Inference-path loss (decoded from the prior mean) and mean joint angle error over the reduced joints."""
     model.eval()
     total_rec, total_angle, count = 0.0, 0.0, 0
@@ -224,7 +228,8 @@ def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: in
     for source in val:
         xs, ys = source.tiled_windows(per_source)
         for start in range(0, len(xs), chunk):
-            x, y = torch.from_numpy(xs[start : start + chunk]), torch.from_numpy(ys[start : start + chunk])
+            x = torch.from_numpy(xs[start : start + chunk]).to(device)
+            y = torch.from_numpy(ys[start : start + chunk]).to(device)
             pred = model(x)
             n = len(x)
             total_rec += float(reconstruction_error(pred, y)) * n
@@ -234,10 +239,25 @@ def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: in
     return {"val_loss": total_rec / count, "val_angle_deg": math.degrees(total_angle / count)}
 
 
-def _distributed() -> tuple[int, int]:
+def _device(name: str) -> torch.device:
+    if name not in ("cpu", "cuda", "auto"):
+        raise ProsipError(f"train.device={name!r} must be cpu, cuda or auto")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ProsipError("train.device='cuda' but torch sees no CUDA device")
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+def _distributed(device: torch.device) -> tuple[int, int]:
+    """(rank, world size); joins the torchrun process group when there is one (nccl on GPUs, else gloo)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
@@ -247,15 +267,17 @@ def _seed_for(seed: int, rank: int, step: int) -> int:
 
 def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run (or continue) a training; returns the summary also stored in the checkpoints."""
-    rank, world = _distributed()
+    device = _device(cfg.train.device)
+    rank, world = _distributed(device)
     t = cfg.train
     if t.batch_size % world:
         raise ProsipError(f"train.batch_size={t.batch_size} is not divisible by the {world} processes")
-    torch.use_deterministic_algorithms(True)
+    # CPU kernels are deterministic; on CUDA some (LSTM backward) are not, so only warn there.
+    torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
     out_dir = Path(t.out_dir)
     data = prepare_datasets(cfg)
     torch.manual_seed(t.seed)
-    model = ProSIP(cfg.model)
+    model = ProSIP(cfg.model).to(device)
     optimizer = torch.optim.Adamax(model.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
     trainer = {"step": 0, "best_val": math.inf, "best_step": 0, "evals_since_best": 0, "elapsed_s": 0.0,
                "frames": 0}
@@ -268,7 +290,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
         trainer.update(state["trainer"])
     objective: nn.Module = Objective(model)
     if world > 1:
-        objective = nn.parallel.DistributedDataParallel(objective)
+        device_ids = [device] if device.type == "cuda" else None
+        objective = nn.parallel.DistributedDataParallel(objective, device_ids=device_ids)
     batches = MixedBatches(data.train, data.weights, t.batch_size // world, seed=t.seed, rank=rank)
     is_main = rank == 0
     log_path = out_dir / "log.csv"
@@ -303,12 +326,13 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
         elif t.max_minutes and elapsed >= 60 * t.max_minutes:
             stop_reason = "max_minutes"
         if world > 1:  # every process must stop at the same step
-            flag = torch.tensor([1.0 if stop_reason else 0.0])
+            flag = torch.tensor([1.0 if stop_reason else 0.0], device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             stop_reason = stop_reason or ("max_minutes" if flag.item() > 0 else "")
         if stop_reason:
             break
         x, y = batches.batch(step)
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
         torch.manual_seed(_seed_for(t.seed, rank, step))
         terms = objective(x, y)
         optimizer.zero_grad(set_to_none=True)
@@ -322,9 +346,9 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
         bar.update(1)
         bar.set_postfix({k: f"{v.detach().item():.4g}" for k, v in terms.items()}, refresh=False)
         if trainer["step"] % t.eval_every == 0:
-            stop = torch.tensor([0.0])
+            stop = torch.tensor([0.0], device=device)
             if is_main:
-                result = validate(model, data.val, cfg.data.val_max_windows)
+                result = validate(model, data.val, cfg.data.val_max_windows, device=device)
                 improved = result["val_loss"] < trainer["best_val"]
                 if improved:
                     trainer.update(best_val=result["val_loss"], best_step=trainer["step"], evals_since_best=0,

@@ -157,6 +157,7 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
         "no [[data.sources]]": "[train]\nseed = 1\n",
         "data.val_subjects='01' must be a list":
             '[data]\nval_subjects = "01"\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "train.device (cpu, cuda or auto)": '[train]\ndevice = "tpu"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "bad generated table": '[[data.sources]]\nname="g"\ngenerated={ frams = 3 }\n',
     }
     for expected, text in cases.items():
