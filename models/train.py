@@ -74,7 +74,7 @@ class OptimConfig:
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     weight_decay: float = 1e-4
     max_steps: int = 0  # 0: until early stopping
-    max_minutes: float = 0.0  # 0: no wall-time limit; stop cleanly (checkpoint) when reached
+    max_minutes: float = 0.0  # wall time of one invocation (0: none); stops cleanly, --resume continues
     eval_every: int = 500
     patience: int = 20  # validations without improvement before stopping
     out_dir: str = "runs/prosip"
@@ -304,7 +304,6 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
     stop_reason = ""
     bar = tqdm(total=t.max_steps or None, initial=int(trainer["step"]), disable=not (progress and is_main),
                desc="prosip-train", unit="step", dynamic_ncols=True)
-    summary: dict[str, Any] = {}
 
     def make_summary(reason: str) -> dict[str, Any]:
         return {"steps": int(trainer["step"]), "best_val_loss": float(trainer["best_val"]),
@@ -320,10 +319,9 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
     model.train()
     while True:
         step = int(trainer["step"])
-        elapsed = elapsed_before + time.monotonic() - started
         if t.max_steps and step >= t.max_steps:
             stop_reason = "max_steps"
-        elif t.max_minutes and elapsed >= 60 * t.max_minutes:
+        elif t.max_minutes and time.monotonic() - started >= 60 * t.max_minutes:  # this invocation's budget
             stop_reason = "max_minutes"
         if world > 1:  # every process must stop at the same step
             flag = torch.tensor([1.0 if stop_reason else 0.0], device=device)
@@ -361,7 +359,7 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
                        "best_val_loss": trainer["best_val"]}
                 _append_csv(log_path, row)
                 if improved:
-                    save("best.pt", "running")
+                    save("best.pt", "best_so_far")
                 save("last.pt", "running")
                 bar.write(f"step {trainer['step']}: val_loss {result['val_loss']:.4f}, "
                           f"val angle {result['val_angle_deg']:.2f} deg" + (" (best)" if improved else ""))
