@@ -287,7 +287,7 @@ def report(result: SoakResult, minutes: float) -> str:
         f"  RSS at the end     {_mb(result.rss_end_mb)}  (max {_mb(result.rss_max_mb)})",
         f"  RSS growth         {_mb(result.rss_growth_mb)}  (limit {RSS_LIMIT_MB:g} MB)",
         f"  inference ms       {st.get('inference_ms')}",
-        f"  latency ms max     {st.get('latency_ms_max')}",
+        "  latency            not measured: --fast replays run on a virtual arrival clock",
         f"  exit code          {result.exit_code}",
         f"  result             {'OK' if result.ok else 'FAILED'}",
     ]
