@@ -170,6 +170,7 @@ class PluggableHub:
         self.frames = mock_frames(loop=True)
         self.master = self.slave = -1
         self.plugged = threading.Event()
+        self.sent = 0
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self.plug()
@@ -197,6 +198,9 @@ class PluggableHub:
         while not self._stop.is_set():
             next_t += 1 / FPS
             frame = next(self.frames)
+            self.sent += 1
+            if self.sent % 50 == 0:  # a glitching cable: garbage and a corrupted frame now and then
+                frame = b"\x13\x37\xff" + frame[:20] + bytes([frame[20] ^ 0x40]) + frame[21:]
             with self._lock:
                 if self.plugged.is_set():
                     with contextlib.suppress(BlockingIOError, OSError):  # nobody reading: bytes lost, as on a line
@@ -237,9 +241,10 @@ def test_unplugged_device_is_reopened_with_backoff_and_reported(tmp_path: Path, 
         assert collector.wait_for(lambda c: len(c.seqs) > poses_unplugged + 60, 20), "no poses after the replug"
         assert collector.wait_for(lambda c: c.statuses[-1]["devices"][0]["reconnects"] >= 1
                                   and c.statuses[-1]["devices"][0]["connected"], 5)
+        counters = collector.statuses[-1]["devices"][0]["device"]  # the parser's error counters, in status
+        assert counters["checksum_errors"] + counters["framing_errors"] >= 1 and counters["bytes_skipped"] > 0
         seen_down = [s["devices"][0] for s in collector.statuses if not s["devices"][0]["connected"]]
-        assert seen_down and "disconnected" in (seen_down[-1]["last_error"] or "") or \
-            "No such file" in (seen_down[-1]["last_error"] or "")
+        assert seen_down and re.search("disconnected|No such file", seen_down[-1]["last_error"] or "")
     finally:
         proc.send_signal(signal.SIGTERM)
         _, stderr = proc.communicate(timeout=20)
