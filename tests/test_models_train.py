@@ -137,6 +137,9 @@ def test_ddp_two_gloo_processes(tmp_path: Path) -> None:
 def test_train_and_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "run"), "--max-steps", "10",
                        "--no-progress"]) == 0
+    assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "run"), "--max-steps", "12",
+                       "--no-progress", "--resume"]) == 0
+    assert read_checkpoint(tmp_path / "run" / "last.pt")["trainer"]["step"] == 12
     for graph in ("deploy", "full"):
         onnx_path = tmp_path / f"{graph}.onnx"
         assert export_main([str(tmp_path / "run" / "best.pt"), "-o", str(onnx_path), "--graph", graph]) == 0
