@@ -41,6 +41,9 @@ def exported(model: ProSIP, tmp_path_factory: pytest.TempPathFactory) -> dict[st
     paths = {graph: folder / f"{graph}.onnx" for graph in ("deploy", "full")}
     for graph, path in paths.items():
         export_onnx(model, path, graph=graph, training={"steps": 0})
+    # the traced DeployGraph (torchscript) as well as the default node-by-node deploy graph
+    paths["deploy_traced"] = folder / "deploy_traced.onnx"
+    export_onnx(model, paths["deploy_traced"], graph="deploy", exporter="torchscript")
     return paths
 
 
@@ -57,11 +60,13 @@ def test_full_graph_matches_torch_at_any_length(model: ProSIP, exported: dict[st
 def test_deploy_graph_is_the_full_graph_at_index_20(model: ProSIP, exported: dict[str, Path]) -> None:
     x = np.random.default_rng(1).normal(size=(3, 26, 60)).astype(np.float32)
     deploy = run_onnx(exported["deploy"], x)
+    traced = run_onnx(exported["deploy_traced"], x)
     full = run_onnx(exported["full"], x)
     torch_out = model(torch.from_numpy(x)).detach().numpy()
-    assert deploy.shape == (3, 1, 15, 3, 3)
-    assert np.abs(deploy[:, 0] - full[:, 20]).max() < 1e-5
-    assert np.abs(deploy[:, 0] - torch_out[:, 20]).max() < 1e-4
+    assert deploy.shape == traced.shape == (3, 1, 15, 3, 3)
+    for out in (deploy, traced):
+        assert np.abs(out[:, 0] - full[:, 20]).max() < 1e-5
+        assert np.abs(out[:, 0] - torch_out[:, 20]).max() < 1e-4
     # outputs are rotations
     r = deploy.reshape(-1, 3, 3).astype(np.float64)
     assert np.allclose(r @ np.swapaxes(r, -1, -2), np.eye(3), atol=1e-5)
