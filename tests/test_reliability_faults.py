@@ -161,6 +161,46 @@ def test_host_time_hiccups_keep_the_aligned_grid() -> None:
     assert np.allclose(np.diff(times), 1 / FPS, atol=1e-6)
 
 
+def test_clock_jump_in_a_replay_keeps_every_pose(tmp_path: Path, tiny_model_path: Path) -> None:
+    """Through the real pipeline: the device clock jumps 10 s forward, then repeats a timestamp."""
+    frames = 480
+
+    def clock(k: int) -> float:
+        k = k - 1 if k == 400 else k  # frame 400 repeats frame 399's timestamp (its samples are dropped)
+        return k / FPS + (10.0 if k >= 240 else 0.0)
+
+    rec = tmp_path / "jump.prosiprec"
+    write_mock_recording(rec, frames, device_time=clock)
+    got, pipeline = run_replay(rec, tiny_model_path)
+    assert pipeline.ended and got.seqs == list(range(len(got.seqs)))  # pose stream without a hole
+    assert len(got.seqs) == frames  # every tick gets its pose; the repeated sample is dropped, its tick interpolated
+    status = got.statuses[-1]
+    assert status["assembler"]["resyncs"] == 1
+    assert sum(s["dropped"] for s in status["sensors"]) == NUM_SENSORS
+
+
+def test_host_hiccup_without_a_device_clock_keeps_streaming() -> None:
+    """SlimeVR has no device clock (arrival time is its clock): a 300 ms USB stall, then a burst, then normal."""
+    from prosip.drivers import slimevr
+
+    proto, asm = slimevr.SlimeVrHidProtocol(trackers={str(i): i for i in range(NUM_SENSORS)}), FrameAssembler()
+    device = MockDevice(fast=True, loop=True, analytic=True)
+    out = []
+    for k in range(300):
+        host = 1000 + k / FPS if not 120 <= k < 138 else 1000 + 138 / FPS  # stalled, then all at once
+        quat, _, _ = device.raw_frame(k)
+        for first in (0, 4):
+            report = b"".join(slimevr.full_record(i, quat[i], np.array([0.0, 0.0, 0.1])) if i < NUM_SENSORS
+                              else slimevr.registration_record(i, 0) for i in range(first, first + 4))
+            for s in proto.feed(report, host):
+                out += asm.add(s)
+    times = np.array([f.time for f in out])
+    assert len(out) >= 280 and np.all(np.diff(times) > 0) and asm.resyncs == 0
+    assert [f.index for f in out] == list(range(len(out)))
+    stale = np.array([f.stale.any() for f in out])
+    assert stale.sum() <= 20  # only the ticks inside the stall are held
+
+
 # --- device unplugged and plugged back --------------------------------------------------------------
 class PluggableHub:
     """A hub on a pty behind a symlink; `unplug` closes the pty and removes the link, `plug` makes a new one."""

@@ -24,7 +24,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -157,10 +157,11 @@ def mock_calibration_dict(device) -> dict[str, Any]:
     return cal.to_dict()
 
 
-def write_mock_recording(path: Path, frames: int, seed: int = 0, drop: Any = None) -> int:
+def write_mock_recording(path: Path, frames: int, seed: int = 0, drop: Any = None, device_time: Any = None) -> int:
     """A recording of `frames` mock frames (six samples each, 60 Hz) with the mock's calibration.
 
-    `drop(frame, slot) -> bool` leaves samples out (a silent sensor). Returns the samples written.
+    `drop(frame, slot) -> bool` leaves samples out (a silent sensor); `device_time(frame) -> float`
+    replaces the device clock (jumps, repeats). Returns the samples written.
     """
     from prosip.drivers.mock import MockDevice
     from prosip.recording import RecordingWriter
@@ -171,6 +172,8 @@ def write_mock_recording(path: Path, frames: int, seed: int = 0, drop: Any = Non
         rec.write_calibration(mock_calibration_dict(device))
         for k in range(frames):
             for sample in device.frame_samples(k, 1000.0 + k / FPS):
+                if device_time is not None:
+                    sample = replace(sample, device_time=float(device_time(k)))
                 if drop is None or not drop(k, sample.site):
                     rec.write_sample(sample)
                     written += 1
