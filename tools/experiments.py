@@ -6,7 +6,7 @@
 Each arm is a config in models/configs/experiments/ and works in its [train] out_dir:
   train.log / export.log / eval.log   the output of each step (appended)
   best.pt, last.pt, log.csv           from prosip-train (a killed run resumes from last.pt)
-  model.onnx                          prosip-export of best.pt (the deploy graph the daemon runs)
+  model.onnx                          prosip-export of best.pt (the deploy graph the daemon runs, fp32)
   eval/                               prosip-eval of model.onnx on the test split (online protocol)
   done.json                           the exact commands and how long each took; an arm with it is skipped
 Kill it at any time and start it again: finished arms are skipped, a half-trained one resumes.
@@ -20,10 +20,10 @@ import shlex
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
 from prosip.errors import InputFileError, ProsipError, cli_entry
 
@@ -90,7 +90,8 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
     if state in ("none", "running"):
         steps["train"] = _run(prefix + train_cmd, out_dir / "train.log", main_log)
     onnx = out_dir / "model.onnx"
-    export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx)]
+    # fp32: the arms are compared unquantised (prosip-export's deploy default is int8)
+    export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx), "--precision", "fp32"]
     steps["export"] = _run(prefix + export_cmd, out_dir / "export.log", main_log)
     eval_cmd = [_bin("prosip-eval"), str(onnx), "--cache", eval_cache, "--out", str(out_dir / "eval"),
                 "--threads", str(threads), "--label", arm, "--quiet"]
