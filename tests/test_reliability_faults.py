@@ -81,6 +81,30 @@ def test_silent_sensor_is_held_and_flagged_stale_then_recovers(tmp_path: Path, t
     assert 118 <= sensor["stale_frames"] <= 120 and sensor["samples"] == frames - len(SILENT_FRAMES)
 
 
+def test_absurd_samples_in_a_replayed_recording_never_reach_the_model(tmp_path: Path, tiny_model_path: Path) -> None:
+    """Sources without a parser (replay) are checked again by the assembler: NaN/Inf/non-unit samples are
+    rejected and counted, the slot is held for those ticks, every pose stays finite."""
+    from dataclasses import replace
+
+    from prosip.recording import RecordingWriter
+    from prosip.tools.soak import mock_calibration_dict
+
+    device = MockDevice(fast=True, loop=True)
+    rec = tmp_path / "absurd.prosiprec"
+    bad = {100: {"quat": np.array([np.nan, 0, 0, 0])}, 101: {"acc": np.array([np.inf, 0, 0])},
+           102: {"quat": np.array([3.0, 0, 0, 0])}}
+    with RecordingWriter(rec, {}) as w:
+        w.write_calibration(mock_calibration_dict(device))
+        for k in range(300):
+            for sample in device.frame_samples(k, 1000 + k / FPS):
+                w.write_sample(replace(sample, **bad[k]) if k in bad and sample.site == 1 else sample)
+    got, _ = run_replay(rec, tiny_model_path)
+    assert len(got.seqs) == 300
+    assert all(np.all(np.isfinite(p["pose"])) and np.all(np.isfinite(p["joints"])) for p in got.payloads)
+    assert got.statuses[-1]["sensors"][1]["rejected"] == 3
+    assert not any(p["stale"][1] for p in got.payloads[:100]) and not any(p["stale"][1] for p in got.payloads[104:])
+
+
 def test_a_silent_slot_is_held_not_extrapolated() -> None:
     """The value of a stale slot is exactly its last sample (held), never a guess beyond it."""
     device = MockDevice(fast=True, loop=True, analytic=True)
