@@ -318,6 +318,8 @@ def test_unplugged_device_is_reopened_with_backoff_and_reported(tmp_path: Path, 
     assert "Traceback" not in stderr
     assert re.search(r"device .* lost", stderr) and re.search(r"unavailable .* retrying in", stderr)
     assert "reopened (reconnect 1)" in stderr
+    delays = [float(d) for d in re.findall(r"retrying in ([0-9.]+) s", stderr)]
+    assert len(delays) >= 2 and delays == sorted(delays) and delays[1] > delays[0]  # exponential backoff
     assert collector.gaps() == 0  # the stream's seq has no holes: poses simply paused while unplugged
 
 
