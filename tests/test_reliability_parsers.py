@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from prosip.drivers import bno08x, hub, slimevr, witmotion, xsens
-from prosip.drivers.base import StreamDevice, Transport
+from prosip.drivers.base import Transport
+from prosip.drivers.sensor_common import SensorStreamDevice
 from prosip.tools.fuzz import (
     MUTATIONS,
     TARGETS,
@@ -183,9 +184,10 @@ def test_absurd_values_with_a_valid_checksum_are_rejected_and_counted(name: str,
 class _BytesTransport(Transport):
     """A transport that replays fixed byte chunks (the counters' path to `status`, no hardware needed)."""
 
-    def __init__(self, chunks: list[bytes]) -> None:
+    def __init__(self, chunks: list[bytes], message_oriented: bool = False) -> None:
         super().__init__("test")
         self.chunks = list(chunks)
+        self.message_oriented = message_oriented
 
     def open(self) -> None: ...
 
@@ -197,16 +199,16 @@ class _BytesTransport(Transport):
     def close(self) -> None: ...
 
 
-@pytest.mark.parametrize("name", ["hub", "xsens", "witmotion", "bno08x"])
+@pytest.mark.parametrize("name", NAMES)
 def test_errors_are_counted_in_the_device_status(name: str) -> None:
     target = TARGETS[name]
     units = units_for(name, 11)
     bad = bytearray(target.wire(units[1]))
     bad[len(bad) // 2] ^= 0x10
     chunks = [b"\x13\x37garbage", target.wire(units[0]), bytes(bad), ABSURD[name][0][1], target.wire(units[2])]
-    device = StreamDevice(_BytesTransport(chunks), target.make_parser(), name=name)
+    device = SensorStreamDevice(_BytesTransport(chunks, target.message_oriented), target.make_parser(), name=name)
     device.open()
-    for _ in chunks:
+    while device.transport.chunks:
         device.read(0.0)
     status = device.status()
     assert status["bytes_skipped"] > 0 and status["rejected_values"] >= 1
