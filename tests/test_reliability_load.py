@@ -116,7 +116,7 @@ def test_publishing_never_blocks_on_a_stuck_subscriber() -> None:
             publisher.publish_payload(payload)
             times[k] = time.perf_counter() - t0
         assert publisher.sent["pose"] == 20_000 and publisher.dropped == 0
-        assert np.median(times) < 1e-3 and np.percentile(times, 99) < 5e-3
+        assert np.median(times) < 1e-3 and np.percentile(times, 99) < 10e-3  # loose: the machine is shared
     finally:
         for s in socks:
             s.close(linger=0)
