@@ -111,6 +111,22 @@ SUMMARY_DIR = Path("runs/experiments/summary")
 FIGURES_DIR = Path("docs/figures")
 
 
+def training_table(arms: list[str]) -> str:
+    """The budget each arm actually used, read from its checkpoints (steps, frames, wall time, stop)."""
+    import torch
+
+    rows = ["| Arm | Steps run | Best step (exported) | Training frames seen | Wall time (min) | Stop | "
+            "Best val. angle (deg) |", "|---|---|---|---|---|---|---|"]
+    for arm in arms:
+        out_dir = Path("runs/experiments") / arm
+        last = torch.load(out_dir / "last.pt", map_location="cpu", weights_only=True)
+        best = torch.load(out_dir / "best.pt", map_location="cpu", weights_only=True)
+        t, b = last["trainer"], best["trainer"]
+        rows.append(f"| {arm} | {t['step']} | {b['step']} | {t['frames']:,} | {t['elapsed_s'] / 60:.1f} | "
+                    f"{last['summary']['stop_reason']} | {b.get('best_val_angle_deg', float('nan')):.2f} |")
+    return "\n".join(rows) + "\n"
+
+
 def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, nice: int) -> None:
     """The arms' own evaluations side by side (no re-run), Fig. 5 histogram, λ_KL sweep, Fig. 7 samples."""
     import shutil
@@ -124,6 +140,7 @@ def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, ni
     SUMMARY_DIR.mkdir(parents=True, exist_ok=True)
     evaluations = [load_evaluations(Path("runs/experiments") / a / "eval" / "results.json")[0] for a in finished]
     (SUMMARY_DIR / "results.md").write_text(markdown_tables(evaluations))
+    (SUMMARY_DIR / "training.md").write_text(training_table(finished))
     by_label = {ev.label: ev for ev in evaluations}
     hist = [a for a in ("arm1_prosip", "arm2_fixed_prior") if a in by_label]
     if hist:
