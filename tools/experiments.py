@@ -71,6 +71,19 @@ def _training_state(out_dir: Path) -> str:
     return str((state.get("summary") or {}).get("stop_reason") or "running")
 
 
+RESUME_MAX_MINUTES = 45.0
+
+
+def _steps_done(out_dir: Path) -> int:
+    import torch
+
+    return int(torch.load(out_dir / "last.pt", map_location="cpu", weights_only=True)["trainer"]["step"])
+
+
+def _max_steps(config: Path) -> int:
+    return int(tomllib.loads(config.read_text())["train"]["max_steps"])
+
+
 def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) -> dict:
     config = CONFIG_DIR / f"{arm}.toml"
     if not config.is_file():
@@ -89,6 +102,13 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
         train_cmd.append("--resume")
     if state in ("none", "running"):
         steps["train"] = _run(prefix + train_cmd, out_dir / "train.log", main_log)
+    # Every arm runs the same number of steps: a run the wall-time safety cap stopped early (a busy
+    # moment on the shared machine) is resumed until max_steps.
+    if _training_state(out_dir) == "max_minutes" and _steps_done(out_dir) < _max_steps(config):
+        finish_cmd = [_bin("prosip-train"), "--config", str(config), "--threads", str(threads), "--no-progress",
+                      "--resume", "--max-minutes", str(RESUME_MAX_MINUTES)]
+        steps["train_finish"] = _run(prefix + finish_cmd, out_dir / "train.log", main_log)
+        train_cmd = train_cmd + ["&&"] + finish_cmd
     onnx = out_dir / "model.onnx"
     # fp32: the arms are compared unquantised (prosip-export's deploy default is int8)
     export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx), "--precision", "fp32"]
