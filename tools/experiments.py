@@ -100,6 +100,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
     train_cmd = [_bin("prosip-train"), "--config", str(config), "--threads", str(threads), "--no-progress"]
     if state == "running":
         train_cmd.append("--resume")
+    train_cmds = [train_cmd]
     if state in ("none", "running"):
         steps["train"] = _run(prefix + train_cmd, out_dir / "train.log", main_log)
     # Every arm runs the same number of steps: a run the wall-time safety cap stopped early (a busy
@@ -108,7 +109,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
         finish_cmd = [_bin("prosip-train"), "--config", str(config), "--threads", str(threads), "--no-progress",
                       "--resume", "--max-minutes", str(RESUME_MAX_MINUTES)]
         steps["train_finish"] = _run(prefix + finish_cmd, out_dir / "train.log", main_log)
-        train_cmd = train_cmd + ["&&"] + finish_cmd
+        train_cmds.append(finish_cmd)
     onnx = out_dir / "model.onnx"
     # fp32: the arms are compared unquantised (prosip-export's deploy default is int8)
     export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx), "--precision", "fp32"]
@@ -117,7 +118,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
                 "--threads", str(threads), "--label", arm, "--quiet"]
     steps["eval"] = _run(prefix + eval_cmd, out_dir / "eval.log", main_log)
     result = {"arm": arm, "config": str(config), "seconds": {k: round(v, 1) for k, v in steps.items()},
-              "commands": {"train": shlex.join(train_cmd), "export": shlex.join(export_cmd),
+              "commands": {"train": " && ".join(shlex.join(c) for c in train_cmds), "export": shlex.join(export_cmd),
                            "eval": shlex.join(eval_cmd)},
               "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
     done.write_text(json.dumps(result, indent=1))
