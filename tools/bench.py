@@ -26,6 +26,7 @@ import argparse
 import contextlib
 import datetime as _dt
 import json
+import math
 import os
 import platform
 import signal
@@ -157,12 +158,16 @@ def bench_inference(paths: dict[str, Path], windows: np.ndarray, iterations: int
                     rounds: int = 4) -> dict[str, Any]:
     """Batch-1 calls of the session the daemon builds (OnnxPoser), one window per call.
 
+    Per call: wall time (what the daemon waits) and process CPU time (the work, without the time other
+    processes held the core; on a shared machine the wall p99 mostly measures them).
+
     The graphs take turns in `rounds` blocks so that a change in the machine's load hits all of them.
     """
     from prosip.poser import OnnxPoser
 
     sessions = {(name, threads): OnnxPoser(paths[name], threads=threads) for name in VARIANTS for threads in (1, 2)}
     times = {key: [] for key in sessions}
+    cpu_times = {key: [] for key in sessions}
     cpu = dict.fromkeys(sessions, 0.0)
     wall = dict.fromkeys(sessions, 0.0)
     per_round = max(1, iterations // rounds)
@@ -175,16 +180,19 @@ def bench_inference(paths: dict[str, Path], windows: np.ndarray, iterations: int
             cpu0, wall0 = time.process_time(), time.perf_counter()
             for k in range(per_round):
                 window = windows[(r * per_round + k) % len(windows)][None]
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 run(names, {feed: window})
                 times[key].append(time.perf_counter() - t0)
+                cpu_times[key].append(time.process_time() - c0)
             cpu[key] += time.process_time() - cpu0
             wall[key] += time.perf_counter() - wall0
     result: dict[str, Any] = {}
     for (name, threads), values in times.items():
         entry = result.setdefault(name, {"what": VARIANTS[name], "file_bytes": paths[name].stat().st_size})
         n = len(values)
+        call_cpu = percentiles(np.asarray(cpu_times[(name, threads)]) * 1e3)
         entry[f"threads_{threads}"] = {**percentiles(np.asarray(values) * 1e3),
+                                       "cpu_p50": call_cpu["p50"], "cpu_p99": call_cpu["p99"],
                                        "cpu_ms_per_frame": round(cpu[(name, threads)] / n * 1e3, 4),
                                        "cpu_per_wall": round(cpu[(name, threads)] / wall[(name, threads)], 3)}
     for threads in (1, 2):
@@ -275,11 +283,17 @@ class GatedWriter:
         self.fd = fd
         self.open = threading.Event()
         self.dropped = 0
+        self.last_write = math.nan
+        self.late_writes = 0  # writes more than 50 ms after the previous one: the simulator itself stalled
 
     def __call__(self, data: bytes) -> int:
         if not self.open.is_set():
             self.dropped += 1
             return len(data)
+        now = time.monotonic()
+        if now - self.last_write > 0.05:
+            self.late_writes += 1
+        self.last_write = now
         return os.write(self.fd, data)
 
 
@@ -367,6 +381,14 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
     if first_pose is None:
         raise ProsipError("prosipd published no pose during the benchmark")
     streaming_s = cpu_marks[-1][0] - cpu_marks[0][0]
+    # A frame read in the same chunk as the one before it (host arrival within 1 ms, instead of 16.7 ms
+    # later) comes from a backlog: the daemon or the simulator was not running for a while (a busy
+    # machine) and the poses of the backlog are computed one after the other.
+    lat = np.asarray(latencies)
+    arrival = np.asarray(received) - lat / 1e3
+    backlog = np.zeros(len(lat), bool)
+    backlog[1:] = np.diff(arrival) < 1e-3
+    bursts = int(np.count_nonzero(backlog[1:] & ~backlog[:-1])) if len(lat) > 1 else 0
     daemon_cpu = (cpu_marks[-1][1] - cpu_marks[0][1]) / streaming_s if streaming_s > 0 else None
     return {
         "what": "hub protocol at 60 Hz (mock motion) -> pty -> prosipd (calibration file from prosip-calibrate "
@@ -376,6 +398,10 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
         "seconds": seconds,
         "poses": len(latencies),
         "added_latency_ms": percentiles(latencies),
+        "added_latency_ms_frames_not_in_a_backlog": percentiles(lat[~backlog]),
+        "backlog_poses": int(backlog.sum()),
+        "backlog_bursts": bursts,
+        "simulator_stalls_over_50ms": max(0, writer.late_writes - 1),
         "lookahead_ms": round(skeleton.WINDOW_FUTURE / skeleton.FPS * 1e3, 1),
         "start_to_first_pose_s": round(first_pose, 3),
         "start_to_port_open_s": round(port_open, 3) if port_open is not None else None,
@@ -400,17 +426,20 @@ def run_eval(model: Path, cache: Path, threads: int, limit: int, folder: Path) -
             "--quiet", "--out", str(out)]
     if limit:
         argv += ["--limit", str(limit)]
-    started = time.perf_counter()
+    started, cpu0 = time.perf_counter(), time.process_time()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
         code = eval_main(argv)
-    wall = time.perf_counter() - started
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu0
     if code != 0:
         raise ProsipError(f"prosip-eval {model.name} failed: {err.getvalue().strip()[-300:]}")
     data = json.loads((out / "results.json").read_text())["models"][0]
     pooled = data["pooled"]
     return {"threads": threads, "frames": pooled["frames"], "sequences": pooled["sequences"],
             "frames_per_second": data["info"]["frames_per_second"], "eval_seconds": data["info"]["seconds"],
-            "call_wall_s": round(wall, 2), "jae_deg": pooled["jae"]["mean"], "jpe_cm": pooled["jpe"]["mean"],
+            "call_wall_s": round(wall, 2), "call_cpu_s": round(cpu, 2),
+            "frames_per_cpu_second": round(pooled["frames"] / cpu, 1) if cpu > 0 else None,
+            "cpu_per_wall": round(cpu / wall, 3) if wall > 0 else None,
+            "jae_deg": pooled["jae"]["mean"], "jpe_cm": pooled["jpe"]["mean"],
             "frame_jae": np.concatenate([np.asarray(s["frame_jae"]) for s in data["per_sequence"]])}
 
 
@@ -443,19 +472,23 @@ def table(results: dict[str, Any]) -> str:
              f"load {results['machine']['load_average_start'][0]:.1f} at start; model: {results['model']}", ""]
     inf = results.get("inference")
     if inf:
-        lines += ["1. inference per output frame, batch 1, 26-frame window (ms)",
-                  f"   {'graph':15s} {'1 thr p50':>9s} {'p99':>7s} {'cpu':>7s}   {'2 thr p50':>9s} {'p99':>7s} "
-                  f"{'cpu':>7s}   {'(a)/x p50':>9s}"]
+        lines += ["1. inference per output frame, batch 1, 26-frame window (ms; wall p50/p99, CPU p50/p99 per call)",
+                  f"   {'graph':15s} {'1 thread: p50':>13s} {'p99':>7s} {'cpu50':>7s} {'cpu99':>7s}   "
+                  f"{'2 threads: p50':>14s} {'p99':>7s} {'cpu50':>7s} {'cpu99':>7s}   {'(a)/x p50':>9s}"]
         for name in VARIANTS:
-            one, two = inf[name]["threads_1"], inf[name]["threads_2"]
-            lines.append(f"   {name:15s} {one['p50']:9.3f} {one['p99']:7.3f} {one['cpu_ms_per_frame']:7.3f}   "
-                         f"{two['p50']:9.3f} {two['p99']:7.3f} {two['cpu_ms_per_frame']:7.3f}   "
+            cells = [f"{t[k]:{w}.3f}" for t in (inf[name]["threads_1"], inf[name]["threads_2"])
+                     for k, w in (("p50", 13), ("p99", 7), ("cpu_p50", 7), ("cpu_p99", 7))]
+            lines.append(f"   {name:15s} {' '.join(cells[:4])}   {' '.join(cells[4:])}   "
                          f"{inf['speedup_threads_1'][name]['p50']:9.2f}")
     d = results.get("daemon")
     if d:
         lat = d["added_latency_ms"]
         lines += ["", f"2. end-to-end added latency at 60 Hz over a pty ({d['poses']} poses): p50 {lat['p50']:.3f} ms, "
                   f"p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms; look-ahead {d['lookahead_ms']} ms (inherent)",
+                  f"   frames not read in a backlog ({d['added_latency_ms_frames_not_in_a_backlog']['n']}): p50 "
+                  f"{d['added_latency_ms_frames_not_in_a_backlog']['p50']:.3f} ms, p99 "
+                  f"{d['added_latency_ms_frames_not_in_a_backlog']['p99']:.3f} ms; {d['backlog_poses']} poses in "
+                  f"{d['backlog_bursts']} backlog bursts, simulator stalls > 50 ms: {d['simulator_stalls_over_50ms']}",
                   f"4. daemon RSS after {d['rss_after_s']:g} s: {d['rss_mb']} MB (peak {d['rss_peak_mb']} MB); "
                   f"start -> first pose {d['start_to_first_pose_s']:.3f} s; daemon CPU "
                   f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core"]
@@ -463,7 +496,10 @@ def table(results: dict[str, Any]) -> str:
     if t:
         lines += ["", f"3. prosip-eval throughput ({t['threads_1']['frames']} frames): "
                   f"{t['threads_1']['frames_per_second']:.0f} frames/s at 1 thread, "
-                  f"{t['threads_2']['frames_per_second']:.0f} frames/s at 2 threads"]
+                  f"{t['threads_2']['frames_per_second']:.0f} frames/s at 2 threads "
+                  f"(per CPU second of the whole call: {t['threads_1']['frames_per_cpu_second']:.0f} and "
+                  f"{t['threads_2']['frames_per_cpu_second']:.0f}; CPU/wall {t['threads_1']['cpu_per_wall']:.2f} and "
+                  f"{t['threads_2']['cpu_per_wall']:.2f})"]
     a = results.get("accuracy")
     if a:
         lines += ["", "5. accuracy on the test split (JAE deg / JPE cm; change vs the float32 torch model)",
@@ -474,6 +510,65 @@ def table(results: dict[str, Any]) -> str:
                          f"  ΔJPE {r['jpe_minus_fp32_cm']:+.4f}  mean |Δ frame JAE| "
                          f"{r['mean_abs_frame_jae_change_deg']:.4f}")
     return "\n".join(lines) + "\n"
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The same figures as markdown tables (docs/PERFORMANCE.md embeds them)."""
+    m = results["machine"]
+    out = [f"Run {results['created']}: `{results['command']}`  ",
+           f"Machine: {m['cpu_model']}, {m['cpu_count']} CPUs ({', '.join(m['isa'])}), onnxruntime {m['onnxruntime']}, "
+           f"load average {m['load_average_start'][0]:.1f} at start, {m['load_average_end'][0]:.1f} at end, "
+           f"niceness {m['niceness']}  ",
+           f"Model: {results['model']}", ""]
+    inf = results.get("inference")
+    if inf:
+        out += ["| graph | 1 thread p50 | p99 | CPU p50 | CPU p99 | 2 threads p50 | p99 | CPU p50 | CPU p99 | "
+                "(a)/x p50, 1 thread | file |", "|---|" + "---:|" * 10]
+        for name in VARIANTS:
+            cells = [f"{t[k]:.3f}" for t in (inf[name]["threads_1"], inf[name]["threads_2"])
+                     for k in ("p50", "p99", "cpu_p50", "cpu_p99")]
+            out.append(f"| `{name}` | {' | '.join(cells)} | {inf['speedup_threads_1'][name]['p50']:.2f}× | "
+                       f"{inf[name]['file_bytes'] / 1e6:.1f} MB |")
+        out.append("")
+    opts = results.get("session_options")
+    if opts:
+        out += ["| daemon graph, session options | p50 | p99 | CPU ms/frame |", "|---|---:|---:|---:|"]
+        out += [f"| {k} | {v['p50']:.3f} | {v['p99']:.3f} | {v['cpu_ms_per_frame']:.3f} |" for k, v in opts.items()]
+        out.append("")
+    d = results.get("daemon")
+    if d:
+        a, b = d["added_latency_ms"], d["added_latency_ms_frames_not_in_a_backlog"]
+        out += ["| daemon (hub at 60 Hz over a pty) | value |", "|---|---:|",
+                f"| poses | {d['poses']} |",
+                f"| added latency p50 / p99 / max, all poses | {a['p50']:.3f} / {a['p99']:.3f} / {a['max']:.3f} ms |",
+                f"| added latency p50 / p99, frames not in a backlog ({b['n']}) | {b['p50']:.3f} / {b['p99']:.3f} ms |",
+                f"| backlog bursts (poses) ; simulator stalls > 50 ms | {d['backlog_bursts']} "
+                f"({d['backlog_poses']}) ; {d['simulator_stalls_over_50ms']} |",
+                f"| look-ahead (inherent) | {d['lookahead_ms']} ms |",
+                f"| RSS after {d['rss_after_s']:g} s (peak) | {d['rss_mb']} MB ({d['rss_peak_mb']} MB) |",
+                f"| start -> port open / first pose | {d['start_to_port_open_s']} s / {d['start_to_first_pose_s']} s |",
+                f"| daemon CPU while streaming | {100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core |",
+                ""]
+    t = results.get("throughput")
+    if t:
+        out += ["| prosip-eval, test split | frames | frames/s | frames per CPU s | CPU/wall |",
+                "|---|---:|---:|---:|---:|"]
+        for k in ("threads_1", "threads_2"):
+            r = t[k]
+            out.append(f"| {r['threads']} thread(s) | {r['frames']} | {r['frames_per_second']:.0f} | "
+                       f"{r['frames_per_cpu_second']:.0f} | {r['cpu_per_wall']:.2f} |")
+        out.append("")
+    acc = results.get("accuracy")
+    if acc:
+        out += ["| graph | JAE (deg) | JPE (cm) | ΔJAE vs fp32 torch | ΔJPE | mean abs Δ frame JAE |",
+                "|---|---:|---:|---:|---:|---:|",
+                f"| torch fp32 | {acc['torch_fp32']['jae_deg']:.3f} | {acc['torch_fp32']['jpe_cm']:.3f} | | | |"]
+        for name in VARIANTS:
+            r = acc[name]
+            out.append(f"| `{name}` | {r['jae_deg']:.3f} | {r['jpe_cm']:.3f} | {r['jae_minus_fp32_deg']:+.4f} | "
+                       f"{r['jpe_minus_fp32_cm']:+.4f} | {r['mean_abs_frame_jae_change_deg']:.4f} |")
+        out.append("")
+    return "\n".join(out)
 
 
 def default_cache() -> Path | None:
@@ -540,8 +635,9 @@ def main(argv: list[str] | None = None) -> int:
     results["machine"]["load_average_end"] = list(os.getloadavg())
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
+    args.out.with_suffix(".md").write_text(markdown(results))
     print(table(results), end="")
-    print(f"wrote {args.out}", file=sys.stderr)
+    print(f"wrote {args.out} and {args.out.with_suffix('.md')}", file=sys.stderr)
     return 0
 
 
