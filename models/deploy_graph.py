@@ -19,6 +19,7 @@ accuracy against the float32 torch model.
 
 from __future__ import annotations
 
+import logging
 import tempfile
 from pathlib import Path
 
@@ -193,8 +194,15 @@ def quantize_int8(proto: onnx.ModelProto) -> onnx.ModelProto:
     """ONNX Runtime dynamic int8 quantisation of every MatMul and LSTM (weights per tensor, signed)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    root = logging.getLogger()
+    level = root.level
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
         onnx.save(proto, str(src))
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "LSTM"])
+        root.setLevel(logging.ERROR)  # its "consider pre-processing" advice is for image models' shape inference
+        try:
+            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8,
+                             op_types_to_quantize=["MatMul", "LSTM"])
+        finally:
+            root.setLevel(level)
         return onnx.load(str(dst))
