@@ -26,7 +26,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/python -m prosip.tools.bench
+	$(BIN)/python -m prosip.tools.bench --out runs/bench/default.json
+	$(BIN)/python -m prosip.tools.bench --paper-size --skip daemon,options --out runs/bench/paper.json
 
 soak: $(STAMP)
 	$(BIN)/python -m prosip.tools.soak

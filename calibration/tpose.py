@@ -121,7 +121,7 @@ class Calibration:
         self.r_sb = np.asarray(self.r_sb, dtype=np.float64).reshape(NUM_SENSORS, 3, 3)
         self.acc_offset = np.asarray(self.acc_offset, dtype=np.float64).reshape(NUM_SENSORS, 3)
         if not self.created:
-            self.created = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+            self.created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         self._offset = self.acc_offset if self.apply_acc_offset else np.zeros_like(self.acc_offset)
 
     # --- applying -----------------------------------------------------------------------------

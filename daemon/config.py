@@ -46,11 +46,10 @@ Example (every key optional; `prosipd --help` lists the command-line equivalents
 from __future__ import annotations
 
 import argparse
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from prosip.errors import InputFileError, ProsipError
 from prosip.skeleton import FPS, SENSOR_SITES, WINDOW_FUTURE, WINDOW_PAST, site_index

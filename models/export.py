@@ -9,8 +9,8 @@ Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference 
 
 The deploy graph is written node by node (``--exporter nodes``, the default for it; see
 prosip.models.deploy_graph): the same function as `DeployGraph` with the prior's μ head folded into the
-decoder's first layer, and optionally int8 (``--precision int8``, ONNX Runtime dynamic quantisation;
-docs/PERFORMANCE.md measures speed and accuracy). The contract's ``graph`` says which:
+decoder's first layer, float32 by default, optionally int8 (``--precision int8``, ONNX Runtime dynamic
+quantisation; docs/PERFORMANCE.md measures speed and accuracy of both). The contract's ``graph`` says which:
 "deploy_window" (float32) or "deploy_window_int8".
 
 The full graph's exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
@@ -34,7 +34,7 @@ from prosip import skeleton
 from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import ACC_SCALE
-from prosip.models.checkpoint import load_checkpoint, read_checkpoint
+from prosip.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from prosip.models.network import ModelConfig, ProSIP
 
 __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MODEL_CONFIG"]
@@ -43,8 +43,9 @@ OPSET = 18
 GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder"}
 EXPORTERS = ("nodes", "torchscript", "dynamo")
 PRECISIONS = ("fp32", "int8")
-#: What `prosip-export --graph deploy` writes unless told otherwise (docs/PERFORMANCE.md: accuracy check).
-DEFAULT_DEPLOY_PRECISION = "int8"
+#: What `prosip-export --graph deploy` writes unless told otherwise: float32, because int8 dynamic quantisation
+#: costs accuracy and is no faster on the CPUs measured (docs/PERFORMANCE.md, section 5).
+DEFAULT_DEPLOY_PRECISION = "fp32"
 
 #: The tiny random-weight model the pipeline tests run (fast to build, fast to run).
 TINY_MODEL_CONFIG = {"width": 32, "lstm_hidden": 16, "latent": 16, "encoder_blocks": 1}
@@ -225,8 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--exporter", choices=EXPORTERS, default=None,
                         help="default: nodes for --graph deploy (written node by node), torchscript for full")
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
-                        help=f"deploy default {DEFAULT_DEPLOY_PRECISION} (ONNX Runtime dynamic quantisation; "
-                             "docs/PERFORMANCE.md), full default fp32")
+                        help=f"deploy default {DEFAULT_DEPLOY_PRECISION}; int8 is ONNX Runtime dynamic quantisation "
+                             "(docs/PERFORMANCE.md)")
+    parser.add_argument("--weights", type=Path, metavar="PT",
+                        help="also write the model's weights alone (no optimiser state) as a checkpoint, e.g. "
+                             "models/default.pt beside models/default.onnx, for prosip-eval, prosip-bench and "
+                             "fine-tuning")
     args = parser.parse_args(argv)
     state = read_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(args.checkpoint)
@@ -236,6 +241,15 @@ def main(argv: list[str] | None = None) -> int:
                                training=checkpoint_training_summary(state, args.checkpoint))
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    if args.weights is not None:
+        try:
+            kept = ("step", "frames", "elapsed_s", "best_val", "best_step", "best_val_angle_deg")
+            save_checkpoint(args.weights, model, config=state.get("config", {}),
+                            summary=checkpoint_training_summary(state, args.checkpoint),
+                            trainer={k: v for k, v in (state.get("trainer") or {}).items() if k in kept})
+        except OSError as exc:
+            raise InputFileError(args.weights, f"cannot write ({exc.strerror})") from None
+        print(f"wrote {args.weights}: model weights of {args.checkpoint} (no optimiser state)")
     index = contract.output_time_index
     out_time = "time" if index is None else f"1 (window index {index})"
     print(f"wrote {args.output}: graph={contract.graph}, layout={contract.input_layout}, "

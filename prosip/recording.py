@@ -119,7 +119,7 @@ class RecordingWriter:
         self._last_fsync = time.monotonic()
         meta = dict(metadata or {})
         meta.setdefault("format_version", FORMAT_VERSION)
-        meta.setdefault("start_time", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds"))
+        meta.setdefault("start_time", _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"))
         meta.setdefault("start_monotonic", time.monotonic())
         self.metadata = meta
         try:

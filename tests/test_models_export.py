@@ -112,3 +112,22 @@ def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
     expected = model(torch.from_numpy(x)).detach().numpy()[:, 20:21]
     assert np.abs(got - expected).max() < 1e-4
     assert {k: contract.model[k] for k in switch} == switch
+
+
+def test_export_cli_writes_fp32_deploy_and_weights_only_checkpoint(model: ProSIP, tmp_path: Path) -> None:
+    from prosip.models.checkpoint import load_checkpoint, save_checkpoint
+    from prosip.models.export import main
+
+    trained = tmp_path / "last.pt"
+    optimizer = torch.optim.Adamax(model.parameters())
+    save_checkpoint(trained, model, optimizer_state=optimizer.state_dict(), trainer={"step": 7, "frames": 70},
+                    summary={"stop_reason": "max_steps"})
+    onnx_path, weights = tmp_path / "m.onnx", tmp_path / "weights.pt"
+    assert main([str(trained), "-o", str(onnx_path), "--weights", str(weights)]) == 0
+    assert read_onnx_contract(onnx_path).graph == "deploy_window"  # float32 unless --precision int8
+    state = torch.load(weights, map_location="cpu", weights_only=True)
+    assert "optimizer_state" not in state and state["trainer"]["step"] == 7
+    reloaded, _ = load_checkpoint(weights)
+    x = torch.randn(1, 26, model.cfg.input_features, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        assert torch.equal(reloaded(x), model(x))

@@ -1,6 +1,7 @@
 """`make bench` / prosip-bench: how fast the windowed ProSIP runs on this CPU, measured in one run.
 
-    prosip-bench                                    # paper-size model (random weights), CMU test split
+    prosip-bench                                    # the shipped default model (models/default.pt), CMU test split
+    prosip-bench --paper-size --skip daemon         # the paper-size network (random weights): timings only
     prosip-bench --checkpoint best.pt --cache cache/cmu_eval.npz --out bench.json
     prosip-bench --tiny --out /tmp/bench.json       # a tiny model and short runs (the smoke test)
 
@@ -45,14 +46,14 @@ import numpy as np
 from prosip import skeleton
 from prosip.errors import InputFileError, ProsipError, cli_entry
 
-#: Graph variants, in table order; "deploy_int8" is what prosip-export writes for the daemon by default.
+#: Graph variants, in table order; "deploy_fp32" is what prosip-export writes for the daemon by default.
 VARIANTS = {
     "full": "(a) full paper graph, every step (prosip-export --graph full), read at index 20",
     "deploy_traced": "per-frame graph traced through torch (--graph deploy --exporter torchscript)",
-    "deploy_fp32": "(b) deploy graph, float32 (prosip-export --graph deploy --precision fp32)",
-    "deploy_int8": "(b) deploy graph, int8 dynamic (prosip-export --graph deploy), the daemon's",
+    "deploy_fp32": "(b) deploy graph, float32 (prosip-export --graph deploy), the daemon's",
+    "deploy_int8": "deploy graph, int8 dynamic quantisation (prosip-export --graph deploy --precision int8)",
 }
-DAEMON_VARIANT = "deploy_int8"
+DAEMON_VARIANT = "deploy_fp32"
 HEADLINE_BASE = "full"
 
 
@@ -571,6 +572,14 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def default_checkpoint() -> Path | None:
+    """The weights of the packaged default model (models/default.pt beside models/default.onnx)."""
+    from importlib import resources
+
+    path = Path(str(resources.files("prosip.models") / "default.pt"))
+    return path if path.is_file() else None
+
+
 def default_cache() -> Path | None:
     for candidate in (Path("cache/cmu_eval.npz"), Path("cache/cmu.npz")):
         if candidate.is_file():
@@ -581,7 +590,8 @@ def default_cache() -> Path | None:
 @cli_entry("prosip-bench")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: paper-size random weights)")
+    p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: the packaged models/default.pt)")
+    p.add_argument("--paper-size", action="store_true", help="the paper-size network with random weights instead")
     p.add_argument("--cache", type=Path, help="prepared cache with a test split (default: cache/cmu_eval.npz; "
                                               "build with prosip-prepare /work/shared/data/cmu -o FILE)")
     p.add_argument("--out", type=Path, default=Path("runs/bench/bench.json"), help="JSON file to write")
@@ -604,6 +614,8 @@ def main(argv: list[str] | None = None) -> int:
         raise InputFileError(cache, "cache file not found (build one with prosip-prepare)")
     if "eval" not in skip and cache is None:
         raise ProsipError("no cache for the evaluation sections: pass --cache FILE (prosip-prepare) or --skip eval")
+    if args.checkpoint is None and not (args.paper_size or args.tiny):
+        args.checkpoint = default_checkpoint()
     if args.checkpoint is not None and not args.checkpoint.is_file():
         raise InputFileError(args.checkpoint, "checkpoint file not found")
 
