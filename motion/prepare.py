@@ -1,7 +1,7 @@
 """prosip-prepare: a folder of motion or IMU data -> one cache file for training and evaluation.
 
     prosip-prepare SRC -o cache.npz [--format auto|cmu|amass|dip|totalcapture] [--smpl PATH]
-                   [--noise/--no-noise] [--mirror] [--jobs N] [--seed S] [--test-subjects A,B]
+                   [--noise/--no-noise] [--mirror] [--speeds F,F] [--jobs N] [--seed S] [--test-subjects A,B]
 
 * cmu: a folder with ``index.tsv`` (../shared/data/cmu); motions via prosip.motion.load, virtual IMUs
   synthesised. Default split: test = subjects 02, 05, 08, 13 (the CMU README's suggestion).
@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prosip.errors import ProsipError, cli_entry
-from prosip.motion.augment import mirror, resample
+from prosip.motion.augment import change_speed, mirror, resample
 from prosip.motion.body import BodyModel, load_body
 from prosip.motion.cache import cache_summary, save_cache
 from prosip.motion.imu import synthesize
@@ -61,6 +61,7 @@ class Options:
     height: float | None = None
     noise: bool = True
     mirror: bool = False
+    speeds: tuple[float, ...] = ()
     seed: int = 0
     test_subjects: tuple[str, ...] | None = None
     tc_positions: str | None = None
@@ -205,7 +206,11 @@ def process_item(item: WorkItem) -> ItemResult:
             default = "test" if options.fmt == "cmu" and item.subject in CMU_TEST_SUBJECTS else "train"
             clip.meta["split"] = _split(item.subject, options, default)
             noise = SensorNoise() if options.noise else None
-            clips = [clip, mirror(clip)] if options.mirror else [clip]
+            clips = [clip]
+            if clip.meta["split"] == "train":  # test motions stay as recorded
+                clips += [_at_speed(clip, factor) for factor in options.speeds]
+            if options.mirror:
+                clips += [mirror(c) for c in clips]
             sequences = [synthesize(c, body, noise, np.random.default_rng([options.seed, item.index, k]))
                          for k, c in enumerate(clips)]
         else:
@@ -223,6 +228,11 @@ def process_item(item: WorkItem) -> ItemResult:
         return ItemResult(item.index, [], [(label, reason)])
     except Exception as exc:  # noqa: BLE001 - one bad file must not kill a long run
         return ItemResult(item.index, [], [(label, f"unexpected {type(exc).__name__}: {exc}")])
+
+
+def _at_speed(clip: MotionClip, factor: float) -> MotionClip:
+    faster = change_speed(clip, factor)
+    return dataclasses.replace(faster, name=f"{clip.name}@{factor:g}x")
 
 
 def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool = True) -> Iterator[ItemResult]:
@@ -265,7 +275,8 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
     info = {
         "format": options.fmt, "src": str(src), "body": sequences[0].meta.get("body", "real"),
         "noise": bool(options.noise and options.fmt in ("cmu", "amass")), "mirror": options.mirror,
-        "seed": options.seed, "files": len(items), "skipped": [{"file": f, "reason": r} for f, r in skipped],
+        "speeds": list(options.speeds), "seed": options.seed, "files": len(items),
+        "skipped": [{"file": f, "reason": r} for f, r in skipped],
     }
     save_cache(output, sequences, {}, info=info)
     summary = cache_summary(output)
@@ -296,6 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="apply the sensor error model to synthetic IMUs (default: on)")
     p.add_argument("--mirror", action="store_true", help="also add the left/right mirror of every sequence")
+    p.add_argument("--speeds", default="", metavar="F,F",
+                   help="motion capture only: also add each training clip played F times as fast (e.g. 0.8,1.25)")
     p.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-subjects", help="comma-separated subjects for the test split (overrides the default)")
@@ -316,8 +329,14 @@ def main(argv: list[str] | None = None) -> int:
     test_subjects = None
     if args.test_subjects is not None:
         test_subjects = tuple(s.strip() for s in args.test_subjects.split(",") if s.strip())
+    try:
+        speeds = tuple(float(f) for f in args.speeds.split(",") if f.strip())
+    except ValueError:
+        raise ProsipError(f"--speeds: expected comma-separated numbers, got {args.speeds!r}") from None
+    if any(not (0.25 <= f <= 4.0) for f in speeds):
+        raise ProsipError(f"--speeds: each factor must lie in 0.25..4, got {args.speeds!r}")
     options = Options(fmt=fmt, smpl=args.smpl, height=args.height, noise=args.noise, mirror=args.mirror,
-                      seed=args.seed, test_subjects=test_subjects, tc_positions=args.tc_positions)
+                      speeds=speeds, seed=args.seed, test_subjects=test_subjects, tc_positions=args.tc_positions)
     if args.smpl:
         load_body(args.smpl)  # fail early, with one line, on a bad model file
     summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)

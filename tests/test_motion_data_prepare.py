@@ -63,6 +63,24 @@ def test_prepare_mirror_and_no_noise(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_prepare_speed_augmentation_only_on_the_training_split(tmp_path, capsys):
+    _amass_tree(tmp_path / "amass")
+    out = tmp_path / "s.npz"
+    assert main([str(tmp_path / "amass"), "-o", str(out), "--speeds", "0.5,2", "--mirror", "--no-noise",
+                 "--test-subjects", "DS/sub2", "--jobs", "1", "--no-progress"]) == 0
+    seqs = {s.name: s for s in load_sequences(out)}
+    walk = seqs["DS/sub1/walk"]  # train: 41 frames at 60 Hz, 1 + 2 speeds, each mirrored
+    assert {n for n in seqs if n.startswith("DS/sub1/walk")} == {
+        "DS/sub1/walk", "DS/sub1/walk@0.5x", "DS/sub1/walk@2x",
+        "DS/sub1/walk~mirror", "DS/sub1/walk@0.5x~mirror", "DS/sub1/walk@2x~mirror"}
+    assert len(seqs["DS/sub1/walk@0.5x"]) == 81 and len(seqs["DS/sub1/walk@2x"]) == 21
+    np.testing.assert_allclose(seqs["DS/sub1/walk@2x"].pose, walk.pose[::2], atol=1e-6)
+    assert {n for n in seqs if n.startswith("DS/sub2/run")} == {"DS/sub2/run", "DS/sub2/run~mirror"}  # test
+    capsys.readouterr()
+    assert main([str(tmp_path / "amass"), "-o", str(out), "--speeds", "fast"]) == 2
+    assert "--speeds" in capsys.readouterr().err
+
+
 def test_prepare_cmu_subset_with_a_corrupt_trial(tmp_path, cmu_dir, capsys):
     """Real CMU trials of three rigs plus one truncated BVH, with the default CMU split."""
     src = tmp_path / "cmu"
