@@ -265,7 +265,8 @@ def _seed_for(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step, 7]).generate_state(1)[0])
 
 
-def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -> dict[str, Any]:
+def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
+          init: Path | None = None) -> dict[str, Any]:
     """Run (or continue) a training; returns the summary also stored in the checkpoints."""
     device = _device(cfg.train.device)
     rank, world = _distributed(device)
@@ -281,6 +282,12 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True) -
     optimizer = torch.optim.Adamax(model.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
     trainer = {"step": 0, "best_val": math.inf, "best_step": 0, "evals_since_best": 0, "elapsed_s": 0.0,
                "frames": 0}
+    if init is not None:  # fine-tuning: the weights only; optimiser, step count and best-so-far start afresh
+        state = read_checkpoint(init)
+        if state.get("model_config") != cfg.model.to_dict():
+            raise InputFileError(init, "checkpoint model does not match [model] of the config")
+        model.load_state_dict(state["model_state"])
+        trainer["init"] = str(init)
     if resume is not None:
         state = read_checkpoint(resume)
         if state.get("model_config") != cfg.model.to_dict():
@@ -399,6 +406,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="output folder (overrides train.out_dir)")
     parser.add_argument("--resume", nargs="?", const="last", metavar="CHECKPOINT",
                         help="continue from CHECKPOINT (default: OUT/last.pt)")
+    parser.add_argument("--init", type=Path, metavar="CHECKPOINT",
+                        help="start from CHECKPOINT's weights (fine-tuning, e.g. on other data): new optimiser, "
+                             "step 0, fresh early stopping")
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (overrides config)")
     parser.add_argument("--max-minutes", type=float, help="stop cleanly after this wall time (overrides config)")
     parser.add_argument("--threads", type=int, help="torch CPU threads per process")
@@ -414,9 +424,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     resume = None
+    if args.resume is not None and args.init is not None:
+        raise ProsipError("--resume continues a run and --init starts a new one from weights: give one of them")
     if args.resume is not None:
         resume = Path(cfg.train.out_dir) / "last.pt" if args.resume == "last" else Path(args.resume)
-    summary = train(cfg, resume=resume, progress=not args.no_progress)
+    summary = train(cfg, resume=resume, progress=not args.no_progress, init=args.init)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"prosip-train: {summary['stop_reason']} after {summary['steps']} steps; best val_loss "
               f"{summary['best_val_loss']:.4f} at step {summary['best_step']}; checkpoints in {cfg.train.out_dir}")

@@ -103,6 +103,18 @@ def test_training_is_deterministic_and_resumes_exactly(tmp_path: Path) -> None:
     assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 3  # header + 2 validations
 
 
+def test_init_fine_tunes_from_weights_with_a_fresh_schedule(tmp_path: Path) -> None:
+    train(tiny_config(tmp_path / "pre", max_steps=6, eval_every=3), progress=False)
+    pretrained = read_checkpoint(tmp_path / "pre" / "last.pt")
+    summary = train(tiny_config(tmp_path / "fine", max_steps=0, eval_every=1, patience=1, lr=1e-12),
+                    init=tmp_path / "pre" / "last.pt", progress=False)
+    fine = read_checkpoint(tmp_path / "fine" / "best.pt")
+    assert fine["trainer"]["step"] == 1 and fine["trainer"]["init"].endswith("last.pt")
+    assert summary["stop_reason"] == "early_stopping"  # best-so-far restarted: step 1 is the first best
+    for key, value in pretrained["model_state"].items():  # lr ~ 0: the weights are the pre-trained ones
+        assert torch.allclose(value, fine["model_state"][key], atol=1e-6), key
+
+
 def test_early_stopping_and_wall_time(tmp_path: Path) -> None:
     summary = train(tiny_config(tmp_path / "es", max_steps=0, eval_every=1, patience=1, lr=1e-9), progress=False)
     assert summary["stop_reason"] == "early_stopping" and summary["steps"] < 20
@@ -171,6 +183,11 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert train_main(["--config", str(tmp_path / "absent.toml")]) != 0
     assert "config file not found" in capsys.readouterr().err
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert train_main(["--config", str(TINY_TOML), "--init", str(tmp_path / "junk.pt"), "--resume"]) != 0
+    assert "give one of them" in capsys.readouterr().err
+    assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "o"), "--init",
+                       str(tmp_path / "junk.pt")]) != 0
+    assert "junk.pt" in capsys.readouterr().err
     assert export_main([str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")]) != 0
     assert "not a readable checkpoint" in capsys.readouterr().err
     # the installed console script really exits non-zero with one line on stderr
