@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED_DIR = REPO_ROOT.parent / "shared"
+#: ../shared beside the checkout (developers and CI); PROSIP_SHARED_DIR points elsewhere (a clone in /tmp).
+SHARED_DIR = Path(os.environ.get("PROSIP_SHARED_DIR") or REPO_ROOT.parent / "shared")
 CMU_DIR = SHARED_DIR / "data" / "cmu"
 
 
@@ -19,7 +21,7 @@ def repo_root() -> Path:
 @pytest.fixture(scope="session")
 def cmu_dir() -> Path:
     """The real CMU subset (../shared/data/cmu), present for developers and in CI."""
-    assert (CMU_DIR / "index.tsv").is_file(), f"shared CMU data not found at {CMU_DIR}"
+    assert (CMU_DIR / "index.tsv").is_file(), f"shared CMU data not found at {CMU_DIR} (set PROSIP_SHARED_DIR)"
     return CMU_DIR
 
 
