@@ -53,38 +53,28 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method).
+
+    Each of the four rows below is the quaternion times 4·q_k (k = w, x, y, z); the row with the largest
+    diagonal entry (1 + trace, 1 + 2·m_kk − trace) divides by the largest |q_k|, hence is the stable one.
+    All four are computed for every matrix and one is picked: no masks, few numpy calls (the daemon
+    converts every published pose).
+    """
     r = np.asarray(r, dtype=np.float64)
     batch = r.shape[:-2]
-    m = r.reshape(-1, 3, 3)
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    # Four candidate formulas; pick the numerically largest denominator per matrix.
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
-    choice = np.argmax(cand, axis=-1)
-    q = np.empty((m.shape[0], 4))
-    for k in range(4):
-        sel = choice == k
-        if not np.any(sel):
-            continue
-        s = m[sel]
-        if k == 0:
-            t = np.sqrt(np.maximum(1.0 + tr[sel], _EPS)) * 2
-            q[sel] = np.stack([0.25 * t, (s[:, 2, 1] - s[:, 1, 2]) / t,
-                               (s[:, 0, 2] - s[:, 2, 0]) / t, (s[:, 1, 0] - s[:, 0, 1]) / t], -1)
-        elif k == 1:
-            t = np.sqrt(np.maximum(1.0 + s[:, 0, 0] - s[:, 1, 1] - s[:, 2, 2], _EPS)) * 2
-            q[sel] = np.stack([(s[:, 2, 1] - s[:, 1, 2]) / t, 0.25 * t,
-                               (s[:, 0, 1] + s[:, 1, 0]) / t, (s[:, 0, 2] + s[:, 2, 0]) / t], -1)
-        elif k == 2:
-            t = np.sqrt(np.maximum(1.0 + s[:, 1, 1] - s[:, 0, 0] - s[:, 2, 2], _EPS)) * 2
-            q[sel] = np.stack([(s[:, 0, 2] - s[:, 2, 0]) / t, (s[:, 0, 1] + s[:, 1, 0]) / t,
-                               0.25 * t, (s[:, 1, 2] + s[:, 2, 1]) / t], -1)
-        else:
-            t = np.sqrt(np.maximum(1.0 + s[:, 2, 2] - s[:, 0, 0] - s[:, 1, 1], _EPS)) * 2
-            q[sel] = np.stack([(s[:, 1, 0] - s[:, 0, 1]) / t, (s[:, 0, 2] + s[:, 2, 0]) / t,
-                               (s[:, 1, 2] + s[:, 2, 1]) / t, 0.25 * t], -1)
-    q = np.where(q[:, :1] < 0, -q, q)
-    return quat_normalize(q).reshape(*batch, 4)
+    m = r.reshape(-1, 9).T
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    tr = m00 + m11 + m22
+    rows = np.array([
+        [1.0 + tr, m21 - m12, m02 - m20, m10 - m01],
+        [m21 - m12, 1.0 + m00 - m11 - m22, m01 + m10, m02 + m20],
+        [m02 - m20, m01 + m10, 1.0 + m11 - m00 - m22, m12 + m21],
+        [m10 - m01, m02 + m20, m12 + m21, 1.0 + m22 - m00 - m11],
+    ])  # (candidate, component, matrix)  # fmt: skip
+    choice = np.argmax(rows[[0, 1, 2, 3], [0, 1, 2, 3]], axis=0)
+    q = rows[choice, :, np.arange(choice.size)]
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    return q.reshape(*batch, 4)
 
 
 def axis_angle_to_matrix(v: np.ndarray) -> np.ndarray:
