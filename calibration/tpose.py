@@ -131,8 +131,8 @@ class Calibration:
         r_is = quat_to_matrix(quat)
         ori = self.r_mi @ r_is @ self.r_sb
         acc = np.asarray(acc, dtype=np.float64)
-        acc_i = np.where(np.asarray(acc_world)[..., None], acc, np.einsum("...ij,...j->...i", r_is, acc))
-        acc_m = np.einsum("...ij,...j->...i", self.r_mi, acc_i)
+        acc_i = np.where(np.asarray(acc_world)[..., None], acc, (r_is @ acc[..., None])[..., 0])
+        acc_m = (self.r_mi @ acc_i[..., None])[..., 0]
         acc_m = acc_m + np.where(np.asarray(acc_gravity)[..., None], GRAVITY_M, 0.0) - self._offset
         return ori, acc_m
 
