@@ -134,6 +134,21 @@ def _init_worker(options: Options) -> None:
     _BODY = load_body(options.smpl, height=options.height) if options.fmt in ("cmu", "amass") else None
 
 
+_SHAPED: dict[bytes, BodyModel] = {}  # per worker: the SMPL model shaped by each subject's betas
+
+
+def _body_for(clip: MotionClip, options: Options, body: BodyModel) -> BodyModel:
+    """The clip's own shape (AMASS betas) when an SMPL file is given; the built-in skeleton has no shape space."""
+    if not options.smpl or clip.betas is None or not np.any(clip.betas):
+        return body
+    key = np.asarray(clip.betas, dtype=np.float64).tobytes()
+    if key not in _SHAPED:
+        if len(_SHAPED) >= 64:  # AMASS has one shape per subject; bound the memory anyway
+            _SHAPED.clear()
+        _SHAPED[key] = load_body(options.smpl, betas=clip.betas)
+    return _SHAPED[key]
+
+
 def _split(subject: str, options: Options, default: str) -> str:
     if options.test_subjects is not None:
         return "test" if subject in options.test_subjects else "train"
@@ -211,7 +226,8 @@ def process_item(item: WorkItem) -> ItemResult:
                 clips += [_at_speed(clip, factor) for factor in options.speeds]
             if options.mirror:
                 clips += [mirror(c) for c in clips]
-            sequences = [synthesize(c, body, noise, np.random.default_rng([options.seed, item.index, k]))
+            shaped = _body_for(clip, options, body)
+            sequences = [synthesize(c, shaped, noise, np.random.default_rng([options.seed, item.index, k]))
                          for k, c in enumerate(clips)]
         else:
             seq = _load_real(item, options)

@@ -81,6 +81,27 @@ def test_prepare_speed_augmentation_only_on_the_training_split(tmp_path, capsys)
     assert "--speeds" in capsys.readouterr().err
 
 
+def test_prepare_amass_with_an_smpl_file_uses_each_subjects_betas(tmp_path, capsys):
+    from test_motion_data_smpl import _fake_smpl_arrays
+
+    smpl = tmp_path / "SMPL_NEUTRAL.npz"
+    np.savez(smpl, **_fake_smpl_arrays())
+    caches = {}
+    for label, betas in (("mean", np.zeros(16)), ("shaped", np.linspace(-2, 2, 16))):
+        _amass_tree(tmp_path / label)
+        walk = tmp_path / label / "DS" / "sub1" / "walk_poses.npz"
+        data = dict(np.load(walk))
+        np.savez(walk, **{**data, "betas": betas})
+        caches[label] = tmp_path / f"{label}.npz"
+        assert main([str(tmp_path / label), "-o", str(caches[label]), "--smpl", str(smpl), "--no-noise",
+                     "--jobs", "1", "--no-progress"]) == 0
+    mean, shaped = ({s.name: s for s in load_sequences(c)} for c in caches.values())
+    np.testing.assert_allclose(shaped["DS/sub1/walk"].ori, mean["DS/sub1/walk"].ori, atol=1e-9)  # shape-free
+    assert np.abs(shaped["DS/sub1/walk"].acc - mean["DS/sub1/walk"].acc).max() > 1e-3  # other sensor points
+    np.testing.assert_array_equal(shaped["DS/sub2/run"].acc, mean["DS/sub2/run"].acc)  # its betas are zero
+    capsys.readouterr()
+
+
 def test_prepare_cmu_subset_with_a_corrupt_trial(tmp_path, cmu_dir, capsys):
     """Real CMU trials of three rigs plus one truncated BVH, with the default CMU split."""
     src = tmp_path / "cmu"
