@@ -43,8 +43,8 @@ OPSET = 18
 GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder"}
 EXPORTERS = ("nodes", "torchscript", "dynamo")
 PRECISIONS = ("fp32", "int8")
-#: What `prosip-export --graph deploy` writes unless told otherwise: float32, because int8 dynamic quantisation
-#: costs accuracy and is no faster on the CPUs measured (docs/PERFORMANCE.md, section 5).
+#: What `prosip-export --graph deploy` writes unless told otherwise: float32. int8 dynamic quantisation is a
+#: third faster and keeps the mean errors, but nearly doubles the jitter of the pose stream (docs/RESULTS.md).
 DEFAULT_DEPLOY_PRECISION = "fp32"
 
 #: The tiny random-weight model the pipeline tests run (fast to build, fast to run).
