@@ -240,8 +240,18 @@ def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
         wait_for(tools, "document.querySelectorAll('#sensors tr[data-rate]').length === 6", timeout=15)
     frames_a = tools.evaluate("window.prosip.frames")
     first, png = tools.screenshot()
-    time.sleep(0.6)
-    second, _ = tools.screenshot()
+    # The second screenshot: the one most different from the first of up to five, 0.6 s apart (a busy
+    # 2-core machine renders headless Chromium at a few frames per second, and a looping capture can
+    # come back to nearly the same pose).
+    second, best = first, -1
+    for _ in range(5):
+        time.sleep(0.6)
+        shot, _ = tools.screenshot()
+        moved = int(moved_pixels(first, shot))
+        if moved > best:
+            second, best = shot, moved
+        if best > 2 * MOVED_PIXELS:
+            break
     frames_b = tools.evaluate("window.prosip.frames")
     stale_rows = tools.evaluate("[...document.querySelectorAll('#sensors tr.stale')].map(r => r.id)")
     sensor_text = tools.evaluate("document.getElementById('sensors').innerText")
@@ -253,6 +263,14 @@ def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     return {"frames": (frames_a, frames_b), "first": first, "second": second, "side": side, "png": png,
             "stale_rows": stale_rows, "title": title, "sensor_text": sensor_text, "errors": errors,
             "drawn": tools.evaluate("window.prosip.drawn")}
+
+
+MOVED_PIXELS = 500  # pixels right of the status panel that must change when the body moves
+
+
+def moved_pixels(a: np.ndarray, b: np.ndarray) -> int:
+    changed = np.any(np.abs(a.astype(int) - b.astype(int)) > 30, axis=-1)
+    return int(changed[:, 300:].sum())
 
 
 def body_pixels(image: np.ndarray) -> np.ndarray:
@@ -275,8 +293,7 @@ def test_viewer_in_headless_chromium(tmp_path):
     assert seen["sensor_text"].count("60 Hz") == 5 and "0 Hz" in seen["sensor_text"], seen["sensor_text"]
     first = body_pixels(seen["first"])
     assert first.sum() > 2000, "the body is drawn in the front view"
-    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
-    assert changed[:, 300:].sum() > 500, "the body moved between the two screenshots"
+    assert moved_pixels(seen["first"], seen["second"]) > MOVED_PIXELS, "the body moved between the two screenshots"
     # front view: the body's left (blue) is on the screen's right, its right (orange) on the left
     blue = seen["first"][..., 2].astype(int) > 180
     cols = np.nonzero(first & blue)[1]
@@ -301,8 +318,7 @@ def test_viewer_plays_a_capture_in_chromium(tmp_path):
     frames_a, frames_b = seen["frames"]
     assert frames_b > frames_a > 20
     assert seen["stale_rows"] == []
-    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
-    assert changed[:, 300:].sum() > 500
+    assert moved_pixels(seen["first"], seen["second"]) > MOVED_PIXELS
 
 
 def demo_recording(repo_root: Path) -> Path | None:
@@ -338,8 +354,7 @@ def test_real_daemon_and_viewer_cli_in_chromium(tmp_path, tiny_model_path, repo_
     assert seen["stale_rows"] == []
     assert seen["sensor_text"].count("60 Hz") == 6, seen["sensor_text"]
     assert body_pixels(seen["first"]).sum() > 2000, "the body is drawn"
-    changed = np.any(np.abs(seen["first"].astype(int) - seen["second"].astype(int)) > 30, axis=-1)
-    assert changed[:, 300:].sum() > 500, "the body moved between the two screenshots"
+    assert moved_pixels(seen["first"], seen["second"]) > MOVED_PIXELS, "the body moved between the two screenshots"
     (tmp_path / "daemon.png").write_bytes(seen["png"])
     keep = os.environ.get("PROSIP_VIEWER_DAEMON_SCREENSHOT")
     if keep:
