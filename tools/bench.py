@@ -574,9 +574,9 @@ def markdown(results: dict[str, Any]) -> str:
 
 def default_checkpoint() -> Path | None:
     """The weights of the packaged default model (models/default.pt beside models/default.onnx)."""
-    from importlib import resources
+    from prosip.daemon.pipeline import default_model_path
 
-    path = Path(str(resources.files("prosip.models") / "default.pt"))
+    path = default_model_path().with_suffix(".pt")
     return path if path.is_file() else None
 
 
