@@ -19,7 +19,7 @@ from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
-from prosip.evaluation.report import ModelEvaluation, markdown_tables, write_outputs
+from prosip.evaluation.report import ModelEvaluation, full_report, write_outputs
 from prosip.types import ImuSequence
 
 
@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior-samples", type=int, default=0, metavar="S",
                    help="also draw S poses from the learned prior of the first model (checkpoint only; Fig. 7)")
     p.add_argument("--no-plots", action="store_true", help="write only the table and the JSON")
+    p.add_argument("--no-references", action="store_true",
+                   help="leave out the reference rows (sensor copy, mean pose of the cache's train split)")
+    p.add_argument("--no-static", action="store_true", help="leave out the static-pose check")
+    p.add_argument("--no-per-trial", action="store_true", help="leave the per-trial table out of stdout")
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N sequences (quick checks)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -135,6 +139,38 @@ def write_prior_samples(model_path: str, focus: ImuSequence, body, out: Path, nu
                                      "(whole-sequence context)")
 
 
+def static_pose_errors(model, body) -> dict[str, np.ndarray]:
+    """Per static pose: (24,) global angular error of each joint, averaged over the held frames."""
+    from prosip.evaluation.metrics import frame_errors
+    from prosip.evaluation.protocol import predict_pose
+    from prosip.evaluation.static_poses import static_pose_sequences
+
+    out = {}
+    for seq in static_pose_sequences():
+        errors = frame_errors(predict_pose(model, seq, "online"), seq.pose, body, fps=seq.fps, with_mesh=False)
+        out[seq.name.removeprefix("static/")] = errors.angle_deg.mean(axis=0)
+    return out
+
+
+def reference_evaluations(args: argparse.Namespace, sequences: list[ImuSequence], body,
+                          body_name: str) -> list[ModelEvaluation]:
+    """The sensor-copy and mean-pose rows, on the same sequences (mean pose of the cache's train split)."""
+    from prosip.evaluation.references import MeanPoseModel, SensorCopyModel, mean_pose
+    from prosip.motion.cache import cache_summary, load_sequences
+
+    splits = cache_summary(args.cache)["splits"]
+    source = "train" if "train" in splits else args.split
+    pose = mean_pose(load_sequences(args.cache, source) if source != args.split else sequences)
+    out = []
+    for label, model in (("sensor copy", SensorCopyModel(pose)), ("mean pose", MeanPoseModel(pose))):
+        ev, _ = evaluate_sequences(model, sequences, body, protocol=args.protocol, label=label,
+                                   model_path=f"{model.contract.graph} (mean pose of split {source!r})",
+                                   split=args.split, cache=str(args.cache), body_name=body_name)
+        ev.reference = True
+        out.append(ev)
+    return out
+
+
 @cli_entry("prosip-eval")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
@@ -167,8 +203,13 @@ def main(argv: list[str] | None = None) -> int:
                                       progress=not args.quiet and sys.stderr.isatty())
         evaluations.append(ev)
         poses[label] = kept
-    table = markdown_tables(evaluations)
-    print(table, end="")
+    if not args.no_static:
+        for model, ev in zip(models, evaluations, strict=True):
+            ev.static = static_pose_errors(model, body)
+    if not args.no_references:
+        for ref in reference_evaluations(args, sequences, body, body_name):
+            evaluations.append(ref)
+    print(full_report(evaluations, per_trial=not args.no_per_trial), end="")
     if args.out:
         out = Path(args.out)
         written = list(write_outputs(evaluations, out).values())

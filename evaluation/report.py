@@ -13,6 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from prosip.evaluation.metrics import JITTER_UNIT, METRICS, aggregate
+from prosip.skeleton import JOINT_NAMES, REDUCED_JOINTS, SENSOR_JOINTS, SIP_JOINTS
+
+#: Joint groups of the per-group table: the bones that carry a sensor, the other reduced joints the
+#: network must infer, and the SIP joints (hips and shoulders).
+SENSORED_JOINTS: tuple[int, ...] = tuple(SENSOR_JOINTS[:5])
+JOINT_GROUPS: dict[str, tuple[int, ...]] = {
+    "sensored bones": SENSORED_JOINTS,
+    "other reduced joints": tuple(j for j in REDUCED_JOINTS if j not in SENSORED_JOINTS),
+    "SIP joints": SIP_JOINTS,
+}
 
 
 @dataclass
@@ -42,6 +52,17 @@ class ModelEvaluation:
     mesh: bool
     sequences: list[SequenceResult] = field(default_factory=list)
     info: dict = field(default_factory=dict)  # model contract summary, timing, …
+    reference: bool = False  # a reference row (sensor copy, mean pose), not a model
+    static: dict[str, np.ndarray] = field(default_factory=dict)  # static pose -> (24,) joint error, deg
+
+    def joint_errors(self) -> np.ndarray:
+        """(24,) global angular error per joint: each sequence's mean, then the mean over sequences."""
+        rows = [s.joint_jae for s in self.sequences if len(s.joint_jae)]
+        return np.mean(rows, axis=0) if rows else np.full(len(JOINT_NAMES), np.nan)
+
+    def group_errors(self) -> dict[str, float]:
+        per_joint = self.joint_errors()
+        return {name: float(per_joint[list(joints)].mean()) for name, joints in JOINT_GROUPS.items()}
 
     def subjects(self) -> list[str]:
         return sorted({s.subject for s in self.sequences})
@@ -80,6 +101,12 @@ class ModelEvaluation:
             "per_sequence": [{"name": s.name, "subject": s.subject, "frames": s.frames, **pairs(s.metrics),
                               "frame_jae": np.round(s.frame_jae, 3).tolist()}
                              for s in self.sequences],
+            "reference": self.reference,
+            "joint_groups_deg": self.group_errors() if self.sequences and len(self.sequences[0].joint_jae) else {},
+            "per_joint_deg": ({n: float(v) for n, v in zip(JOINT_NAMES, self.joint_errors(), strict=True)}
+                              if self.sequences and len(self.sequences[0].joint_jae) else {}),
+            "static_poses_deg": {pose: {n: float(v) for n, v in zip(JOINT_NAMES, err, strict=True)}
+                                 for pose, err in self.static.items()},
         }
 
 
@@ -144,11 +171,76 @@ def markdown_tables(evaluations: list[ModelEvaluation]) -> str:
     return "\n".join(out) + "\n"
 
 
+def group_table(evaluations: list[ModelEvaluation]) -> str:
+    """Global angular error per joint group (deg): where a model stands against what its sensors say."""
+    cols = ["Method", *(f"{g} (deg)" for g in JOINT_GROUPS), "all 24 joints, JAE (deg)"]
+    refs = [ev.model_path for ev in evaluations if ev.reference]
+    lines = ["**Per joint group** (global angular error, mean over sequences; sensored bones = "
+             + ", ".join(JOINT_NAMES[j] for j in SENSORED_JOINTS) + ")"
+             + (f". Reference rows in italics: {'; '.join(refs)}" if refs else ""), "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for ev in evaluations:
+        if not ev.sequences or not len(ev.sequences[0].joint_jae):
+            continue
+        groups = ev.group_errors()
+        label = f"*{ev.label}*" if ev.reference else ev.label
+        lines.append("| " + " | ".join([label, *(f"{groups[g]:.2f}" for g in JOINT_GROUPS),
+                                        f"{ev.pooled()['jae'][0]:.2f}"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def static_table(evaluations: list[ModelEvaluation]) -> str:
+    """Per static pose: the worst joint, its error, and the errors of the joints a crouch shows in."""
+    rows = [ev for ev in evaluations if ev.static]
+    if not rows:
+        return ""
+    cols = ["Method", "Pose", "max joint error (deg)", "worst joint", "hips", "knees", "shoulders", "elbows",
+            "mean JAE (deg)"]
+    lines = ["**Static poses** (held 3 s, exact virtual IMUs, online protocol; per-joint global angular error)", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+
+    def worst(err: np.ndarray, *names: str) -> str:
+        return f"{max(err[JOINT_NAMES.index(n)] for n in names):.1f}"
+
+    for ev in rows:
+        for pose, err in ev.static.items():
+            k = int(np.argmax(err))
+            lines.append("| " + " | ".join([
+                ev.label, pose, f"{err[k]:.1f}", JOINT_NAMES[k], worst(err, "left_hip", "right_hip"),
+                worst(err, "left_knee", "right_knee"), worst(err, "left_shoulder", "right_shoulder"),
+                worst(err, "left_elbow", "right_elbow"), f"{err.mean():.1f}"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def per_trial_table(evaluations: list[ModelEvaluation]) -> str:
+    """JAE / JPE of every sequence, one column pair per model (the JSON has every metric)."""
+    if not evaluations:
+        return ""
+    cols = ["Sequence", "Subject", "Frames"] + [f"{ev.label} JAE (deg) / JPE (cm)" for ev in evaluations]
+    lines = ["**Per trial**", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    by_name = [{s.name: s for s in ev.sequences} for ev in evaluations]
+    for seq in evaluations[0].sequences:
+        cells = []
+        for table in by_name:
+            other = table.get(seq.name)
+            cells.append(f"{other.metrics['jae'][0]:.2f} / {other.metrics['jpe'][0]:.2f}" if other else "-")
+        lines.append("| " + " | ".join([seq.name, seq.subject, str(seq.frames), *cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def full_report(evaluations: list[ModelEvaluation], per_trial: bool = True) -> str:
+    """Everything prosip-eval prints: Table 1 style, joint groups, static poses, per trial."""
+    parts = [markdown_tables(evaluations), group_table(evaluations), static_table(evaluations)]
+    if per_trial:
+        parts.append(per_trial_table(evaluations))
+    return "\n".join(p for p in parts if p)
+
+
 def write_outputs(evaluations: list[ModelEvaluation], out_dir: Path) -> dict[str, Path]:
     """results.md and results.json into out_dir; returns the paths written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / "results.md"
-    md.write_text(markdown_tables(evaluations))
+    md.write_text(full_report(evaluations))
     js = out_dir / "results.json"
     js.write_text(json.dumps({"models": [ev.to_json() for ev in evaluations]}, indent=1))
     return {"table": md, "json": js}

@@ -35,7 +35,7 @@ from torch.nn import functional
 
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
 from prosip.models.rotations import sixd_to_matrix
-from prosip.skeleton import REDUCED_JOINTS
+from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
 POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
@@ -54,6 +54,9 @@ class ModelConfig:
     mlp_layers: int = 3  # layers of F_θ, the last one linear to 15 × 6
     lambda_kl: float = 1e-3
     lambda_exp: float = 1.0
+    #: Sensored bones (forearms, lower legs, head) are output as their measured root-relative
+    #: orientation times a predicted correction instead of from scratch (docs/RESULTS.md, "Sensor anchoring").
+    anchor_sensors: bool = False
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -137,24 +140,57 @@ class GaussianEncoder(nn.Module):
         return functional.linear(self.body(x), weight, bias)
 
 
+#: Where each sensored bone sits among the 15 outputs, in sensor-slot order 0..4.
+ANCHORED_OUTPUTS: tuple[int, ...] = tuple(REDUCED_JOINTS.index(SENSOR_JOINTS[i]) for i in range(ROOT_SENSOR))
+_IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+def sensor_orientations(x: torch.Tensor, layout: str) -> torch.Tensor:
+    """The five root-relative sensor orientations R̃_i (…, 5, 3, 3) inside a normalised input (…, F)."""
+    if layout == "prosip60":
+        return x[..., :60].reshape(*x.shape[:-1], 5, 12)[..., :9].reshape(*x.shape[:-1], 5, 3, 3)
+    return x[..., 18 : 18 + 45].reshape(*x.shape[:-1], 5, 3, 3)  # transpose72: 18 accelerations first
+
+
 class PoseDecoder(nn.Module):
-    """E_θ -> BiLSTM M_θ -> residual MLP F_θ -> 15 rotation matrices."""
+    """E_θ -> BiLSTM M_θ -> residual MLP F_θ -> 15 rotation matrices.
+
+    With ``anchor_sensors`` the five sensored bones come out as R̃_i · ΔR_i: the network predicts only
+    the correction ΔR_i (6D around the identity) to what their sensors already say, so a network that
+    has learned nothing yet copies the sensors instead of doing worse than them.
+    """
 
     def __init__(self, in_features: int, cfg: ModelConfig):
         super().__init__()
         self.body = SequenceEncoder(in_features, cfg)
         self.mlp = ResidualStack(2 * cfg.lstm_hidden, cfg.width, cfg.mlp_layers - 2, NUM_OUTPUT_JOINTS * 6)
+        self.anchor = cfg.anchor_sensors
+        self.layout = cfg.input_layout
+        if self.anchor:
+            bias = torch.zeros(NUM_OUTPUT_JOINTS, 6)
+            bias[list(ANCHORED_OUTPUTS)] = torch.tensor(_IDENTITY_6D)
+            self.register_buffer("anchor_bias", bias, persistent=False)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x)
 
-    def head(self, features: torch.Tensor) -> torch.Tensor:
-        """Temporal features (…, 2H) -> rotations (…, 15, 3, 3)."""
+    def head(self, features: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+        """Temporal features (…, 2H) -> rotations (…, 15, 3, 3); `x` (the input) for sensor anchoring."""
         d6 = self.mlp(features)
-        return sixd_to_matrix(d6.reshape(*d6.shape[:-1], NUM_OUTPUT_JOINTS, 6))
+        d6 = d6.reshape(*d6.shape[:-1], NUM_OUTPUT_JOINTS, 6)
+        if not self.anchor:
+            return sixd_to_matrix(d6)
+        if x is None:
+            raise ValueError("a sensor-anchored decoder needs the IMU input")
+        rot = sixd_to_matrix(d6 + self.anchor_bias)
+        anchored = sensor_orientations(x, self.layout) @ rot[..., list(ANCHORED_OUTPUTS), :, :]
+        parts = list(rot.unbind(-3))
+        for slot, out in enumerate(ANCHORED_OUTPUTS):
+            parts[out] = anchored[..., slot, :, :]
+        return torch.stack(parts, dim=-3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(x))
+        return self.head(self.features(x), x)
 
 
 def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, logvar_p: torch.Tensor) -> torch.Tensor:

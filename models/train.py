@@ -73,6 +73,8 @@ class OptimConfig:
     lr: float = 1e-3
     betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
     weight_decay: float = 1e-4
+    lr_schedule: str = "constant"  # "constant", or "cosine": from lr down to lr_final_fraction · lr at max_steps
+    lr_final_fraction: float = 0.05
     max_steps: int = 0  # 0: until early stopping
     max_minutes: float = 0.0  # wall time of one invocation (0: none); stops cleanly, --resume continues
     eval_every: int = 500
@@ -137,7 +139,11 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
               ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
                              and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
               ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0),
-              ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto"))]
+              ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto")),
+              ("train.lr_schedule (constant or cosine)", train.lr_schedule in ("constant", "cosine")),
+              ("train.lr_schedule = cosine needs train.max_steps",
+               train.lr_schedule == "constant" or train.max_steps > 0),
+              ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1)]
     for name, ok in checks:
         if not ok:
             raise InputFileError(path, f"field {name} is out of range")
@@ -261,6 +267,19 @@ def _distributed(device: torch.device) -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
+def learning_rate(t: OptimConfig, step: int) -> float:
+    """The learning rate of training step `step` (a pure function of the step, so --resume keeps it)."""
+    if t.lr_schedule == "constant" or not t.max_steps:
+        return t.lr
+    progress = min(1.0, step / t.max_steps)
+    final = t.lr * t.lr_final_fraction
+    return final + 0.5 * (t.lr - final) * (1.0 + math.cos(math.pi * progress))
+
+
+SHAPE_FIELDS = ("arch", "prior", "input_layout", "width", "lstm_hidden", "lstm_layers", "latent", "encoder_blocks",
+                "mlp_layers")
+
+
 def _seed_for(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step, 7]).generate_state(1)[0])
 
@@ -284,10 +303,17 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
                "frames": 0}
     if init is not None:  # fine-tuning: the weights only; optimiser, step count and best-so-far start afresh
         state = read_checkpoint(init)
-        if state.get("model_config") != cfg.model.to_dict():
-            raise InputFileError(init, "checkpoint model does not match [model] of the config")
+        theirs, ours = dict(state.get("model_config") or {}), cfg.model.to_dict()
+        if any(theirs.get(k) != ours[k] for k in SHAPE_FIELDS):
+            raise InputFileError(init, "checkpoint network does not have the shape of [model] in the config "
+                                       f"({', '.join(k for k in SHAPE_FIELDS if theirs.get(k) != ours[k])} differ)")
         model.load_state_dict(state["model_state"])
         trainer["init"] = str(init)
+        if cfg.model.anchor_sensors and not theirs.get("anchor_sensors", False):
+            start_anchored_at_the_sensors(model)
+        changed = sorted(k for k in ours if k not in SHAPE_FIELDS and theirs.get(k, ours[k]) != ours[k])
+        if changed and is_main_process():
+            print(f"prosip-train: --init {init}: same network, new {', '.join(changed)} from the config")
     if resume is not None:
         state = read_checkpoint(resume)
         if state.get("model_config") != cfg.model.to_dict():
@@ -339,6 +365,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         x, y = batches.batch(step)
         x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
         torch.manual_seed(_seed_for(t.seed, rank, step))
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(t, step)
         terms = objective(x, y)
         optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
@@ -362,6 +390,7 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
                     trainer["evals_since_best"] = int(trainer["evals_since_best"]) + 1
                 trainer["elapsed_s"] = elapsed_before + time.monotonic() - started
                 row = {"step": trainer["step"], "elapsed_s": round(trainer["elapsed_s"], 2),
+                       "lr": learning_rate(t, int(trainer["step"]) - 1),
                        **{f"train_{k}": v / window_steps for k, v in window_terms.items()}, **result,
                        "best_val_loss": trainer["best_val"]}
                 _append_csv(log_path, row)
@@ -388,6 +417,22 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
     if world > 1:
         dist.barrier()
     return summary
+
+
+@torch.no_grad()
+def start_anchored_at_the_sensors(model: ProSIP) -> None:
+    """Zero the output rows of the sensored bones: a network trained without anchoring then starts
+    out copying those bones' sensors (its old absolute outputs would be read as corrections)."""
+    from prosip.models.network import ANCHORED_OUTPUTS
+
+    out = model.decoder.mlp.output
+    for joint in ANCHORED_OUTPUTS:
+        out.weight[6 * joint : 6 * joint + 6] = 0.0
+        out.bias[6 * joint : 6 * joint + 6] = 0.0
+
+
+def is_main_process() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def _append_csv(path: Path, row: dict[str, Any]) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 
 from prosip.errors import InputFileError
 from prosip.motion.bvh import SourceMotion, SourceSkeleton
+from prosip.motion.textfile import read_text
 from prosip.rotations import euler_to_matrix
 
 INCH_METRES = 0.0254
@@ -61,10 +62,7 @@ def _fixed_axes_matrix(angles: np.ndarray, order: str) -> np.ndarray:
 
 def read_asf(path: str | Path) -> AsfSkeleton:
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError as exc:
-        raise InputFileError(path, f"cannot read: {exc.strerror or exc}") from None
+    lines = read_text(path).splitlines()
 
     def fail(lineno: int, problem: str) -> InputFileError:
         return InputFileError(path, f"line {lineno}: {problem}")
@@ -167,10 +165,7 @@ def read_asf(path: str | Path) -> AsfSkeleton:
 def read_amc(path: str | Path, skeleton: AsfSkeleton, max_frames: int | None = None) -> SourceMotion:
     """Parse an AMC motion against its ASF skeleton (fps: CMU's 120, the index may say otherwise)."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
-    except OSError as exc:
-        raise InputFileError(path, f"cannot read: {exc.strerror or exc}") from None
+    lines = read_text(path).splitlines()
     widths = {n: len(b.dofs) for n, b in skeleton.bones.items()}
     widths["root"] = len(skeleton.root_order)
     frames: list[dict[str, np.ndarray]] = []

@@ -92,3 +92,62 @@ def change_speed(clip: MotionClip, factor: float) -> MotionClip:
     out = resample_frames(clip, np.arange(count) * factor, clip.fps)
     out.meta["speed"] = float(clip.meta.get("speed", 1.0)) * float(factor)
     return out
+
+
+def _yaw_only(rot: np.ndarray) -> np.ndarray:
+    """The heading part of a root rotation: the yaw about +y that turns +z where R turns it."""
+    forward = np.asarray(rot) @ np.array([0.0, 0.0, 1.0])
+    angle = np.arctan2(forward[0], forward[2])
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _blend(a_rot: np.ndarray, b_rot: np.ndarray, a_trans: np.ndarray, b_trans: np.ndarray,
+           frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """`frames` poses easing from pose a to pose b (smoothstep slerp), both ends excluded."""
+    t = np.arange(1, frames + 1) / (frames + 1)
+    w = t * t * (3.0 - 2.0 * t)
+    qa, qb = matrix_to_quat(a_rot), matrix_to_quat(b_rot)
+    q = slerp(np.broadcast_to(qa, (frames, *qa.shape)), np.broadcast_to(qb, (frames, *qb.shape)),
+              np.broadcast_to(w[:, None], (frames, qa.shape[0])))
+    return quat_to_matrix(q), a_trans + w[:, None] * (b_trans - a_trans)
+
+
+def tpose_height() -> float:
+    """Pelvis height of the built-in body standing in the T-pose (feet on the floor at y = 0)."""
+    from prosip.motion.builtin_offsets import REST_OFFSETS
+    from prosip.skeleton import PARENTS
+
+    pos = np.zeros((len(PARENTS), 3))
+    for j in range(1, len(PARENTS)):
+        pos[j] = pos[PARENTS[j]] + REST_OFFSETS[j]
+    return float(-pos[:, 1].min())
+
+
+def with_still_segments(clip: MotionClip, rng: np.random.Generator) -> MotionClip:
+    """The clip as a user would record it: a still calibration T-pose first, easing into the motion,
+    and one pause mid-clip where a pose of the clip is held.
+
+    Still poses are where an IMU says least (no acceleration, only orientations), and the first pose a
+    user sees is the calibration T-pose: without such segments the network never sees either
+    (docs/RESULTS.md, "Still poses"). The T-pose keeps the clip's initial heading and position; it is
+    held 1-2.5 s and eases into the first frame over 0.3-0.8 s; the pause holds a random frame 0.5-2 s.
+    """
+    fps = clip.fps
+    local = np.asarray(clip.local_rot, dtype=np.float64)
+    trans = np.asarray(clip.trans, dtype=np.float64)
+    tpose = np.broadcast_to(np.eye(3), local.shape[1:]).copy()
+    tpose[0] = _yaw_only(local[0, 0])
+    t_trans = np.array([trans[0, 0], tpose_height(), trans[0, 2]])
+    hold = int(rng.uniform(1.0, 2.5) * fps)
+    ease = int(rng.uniform(0.3, 0.8) * fps)
+    ease_rot, ease_trans = _blend(tpose, local[0], t_trans, trans[0], ease)
+    pause_at = int(rng.integers(0, len(clip)))
+    pause = int(rng.uniform(0.5, 2.0) * fps)
+    rot = np.concatenate([np.broadcast_to(tpose, (hold, *tpose.shape)), ease_rot, local[: pause_at + 1],
+                          np.broadcast_to(local[pause_at], (pause, *tpose.shape)), local[pause_at + 1:]])
+    pos = np.concatenate([np.broadcast_to(t_trans, (hold, 3)), ease_trans, trans[: pause_at + 1],
+                          np.broadcast_to(trans[pause_at], (pause, 3)), trans[pause_at + 1:]])
+    meta = dict(clip.meta, still_segments={"tpose_frames": hold, "ease_frames": ease,
+                                           "pause_at": hold + ease + pause_at, "pause_frames": pause})
+    return dataclasses.replace(clip, name=f"{clip.name}+still", local_rot=rot, trans=pos, meta=meta)

@@ -9,8 +9,9 @@ Conventions (the Biovision format as written by MotionBuilder, Daz, iClone, cgsp
 conversions): with every rotation channel at zero all joint frames are aligned with the file's
 world frame, OFFSETs are in the parent's frame, rotation channels compose in the listed order with
 the first listed outermost (``Zrotation Xrotation Yrotation`` -> Rz·Rx·Ry, column vectors), angles
-in degrees. Position channels are added to the joint's OFFSET (files with a non-zero root OFFSET,
-such as iClone's, then stand at the right height; files with a zero root OFFSET are unaffected).
+in degrees. The root's position channels are added to its OFFSET (files with a non-zero root OFFSET,
+such as iClone's and ReActIdle's, then stand at the right height; files with a zero root OFFSET are
+unaffected); any other joint's position channels replace its OFFSET (bandai, ReActIdle).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import InputFileError
+from prosip.motion.textfile import read_text
 from prosip.rotations import euler_to_matrix
 
 _ROT_CHANNELS = {"xrotation": "x", "yrotation": "y", "zrotation": "z"}
@@ -175,11 +177,7 @@ def read_bvh(path: str | Path, max_frames: int | None = None) -> SourceMotion:
     is still checked against the file when reading everything.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise InputFileError(path, f"cannot read: {exc.strerror or exc}") from None
-    lines = text.splitlines()
+    lines = read_text(path).splitlines()
     reader = _Lines(path, lines)
     tokens = reader.next()
     if tokens[0].upper() != "HIERARCHY":
@@ -252,7 +250,7 @@ def _to_source_motion(path: Path, joints: list[_Joint], data: np.ndarray, fps: f
     offsets = np.stack([j.offset for j in joints])
     local_rot = np.broadcast_to(np.eye(3), (n_frames, n_joints, 3, 3)).copy()
     root_pos = np.broadcast_to(offsets[0], (n_frames, 3)).copy()
-    extra_trans: dict[int, np.ndarray] = {}
+    extra_trans: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # joint -> (values (F, 3), axes present)
     col = 0
     for k, joint in enumerate(joints):
         rot_cols, rot_axes = [], ""
@@ -263,10 +261,24 @@ def _to_source_motion(path: Path, joints: list[_Joint], data: np.ndarray, fps: f
             elif k == 0:
                 root_pos[:, _POS_CHANNELS[ch]] += data[:, col]
             else:
-                extra_trans.setdefault(k, np.zeros((n_frames, 3)))[:, _POS_CHANNELS[ch]] += data[:, col]
+                values, present = extra_trans.setdefault(k, (np.zeros((n_frames, 3)), np.zeros(3, dtype=bool)))
+                values[:, _POS_CHANNELS[ch]] = data[:, col]
+                present[_POS_CHANNELS[ch]] = True
             col += 1
         if rot_cols:
             local_rot[:, k] = euler_to_matrix(np.deg2rad(data[:, rot_cols]), rot_axes.upper())
+    offsets = offsets.copy()
+    for k, (values, present) in extra_trans.items():
+        # A non-root joint's position channels *are* its translation in the parent (they replace the
+        # OFFSET, as Unity/MotionBuilder exports and bandai/ReActIdle write them). Where they move over
+        # time under the root (bandai's Hips carry the whole trajectory below a static joint_Root),
+        # the movement is folded into the root path so the joint still follows it.
+        offsets[k, present] = values[0, present]
+        moving = values[:, present] - values[:1, present]
+        if joints[k].parent == 0 and np.abs(moving).max(initial=0.0) > 1e-9 * max(1.0, np.abs(values).max()):
+            delta = np.zeros((n_frames, 3))
+            delta[:, present] = moving
+            root_pos += np.einsum("fij,fj->fi", local_rot[:, 0], delta)
     skeleton = SourceSkeleton(
         names=[j.name for j in joints],
         parents=np.array([j.parent for j in joints]),
@@ -275,5 +287,5 @@ def _to_source_motion(path: Path, joints: list[_Joint], data: np.ndarray, fps: f
     )
     meta = {"channels": {j.name: list(j.channels) for j in joints if j.channels}}
     if extra_trans:
-        meta["joint_translation"] = {joints[k].name: v for k, v in extra_trans.items()}
+        meta["joint_translation"] = {joints[k].name: v for k, (v, _) in extra_trans.items()}
     return SourceMotion(skeleton, local_rot, root_pos, fps, path, "bvh", None, meta)

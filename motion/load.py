@@ -21,6 +21,7 @@ from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.bvh import SourceMotion, read_bvh
 from prosip.motion.retarget import resample, retarget
 from prosip.motion.rigs import detect_rig, resolve_rig
+from prosip.motion.textfile import motion_stem, motion_suffix
 from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS, PARENTS
 from prosip.types import MotionClip
@@ -153,9 +154,10 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
         skeleton's REST_OFFSETS; pass an SMPL body's offsets to match its rest directions exactly).
     """
     path = Path(path)
-    suffix = path.suffix.lower()
+    suffix = motion_suffix(path)
     if suffix not in SUFFIXES:
-        raise InputFileError(path, f"unsupported motion file type {suffix or '(none)'!r} (expected .bvh or .amc)")
+        raise InputFileError(path, f"unsupported motion file type {suffix or '(none)'!r} "
+                                   "(expected .bvh or .amc, optionally compressed .xz/.gz/.bz2)")
     if not path.is_file():
         raise InputFileError(path, "no such file")
     row = _index_row(path)
@@ -191,7 +193,7 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     trans[:, 1] -= shift
     subject = str(row["subject"]) if row else path.parent.name
     return MotionClip(
-        name=path.stem, local_rot=local_rot, trans=trans, fps=float(FPS), subject=subject,
+        name=motion_stem(path), local_rot=local_rot, trans=trans, fps=float(FPS), subject=subject,
         source=f"{motion.fmt}:{rig_map.name}",
         meta={"file": str(path), "rig": rig_map.name, "source_fps": src_fps, "header_fps": motion.fps,
               "dropped_rest_frame": bool(drop_rest_frame), "dropped_blend_frames": blend, "unit_metres": unit,

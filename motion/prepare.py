@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prosip.errors import ProsipError, cli_entry
-from prosip.motion.augment import change_speed, mirror, resample
+from prosip.motion.augment import change_speed, mirror, resample, with_still_segments
 from prosip.motion.body import BodyModel, load_body
 from prosip.motion.cache import cache_summary, save_cache
 from prosip.motion.imu import synthesize
@@ -55,6 +55,48 @@ FORMATS = ("cmu", "amass", "dip", "totalcapture")
 
 
 @dataclass(frozen=True)
+class DatasetSplit:
+    """How one motion-capture dataset of ../shared/data is split (its README says who/what is in it).
+
+    ``test`` and ``val`` hold subjects (people); ``val_styles`` holds words of the trial name for
+    datasets whose source names no people (bandai: a style, e.g. "elderly", held out whole).
+    """
+
+    rigs: tuple[str, ...]  # index rig labels that identify the dataset
+    test: tuple[str, ...] = ()
+    val: tuple[str, ...] = ()
+    val_styles: tuple[str, ...] = ()
+
+    def split_of(self, subject: str, trial: str) -> str:
+        if subject in self.test:
+            return "test"
+        if subject in self.val or any(f"_{style}_" in f"_{trial}_" for style in self.val_styles):
+            return "val"
+        return "train"
+
+
+#: The datasets of ../shared/data (index.tsv folders) and their held-out parts: CMU's test subjects
+#: (its README's suggestion) and validation subjects (the ones earlier models validated on); one
+#: HDM05 actor; two ReActIdle people; bandai's "elderly" (dataset-2) and "old" (dataset-1) styles.
+DATASET_SPLITS: dict[str, DatasetSplit] = {
+    "cmu": DatasetSplit(("cmu_asf", "cmu_amc2bvh", "cmu_mb2_renamed", "daz", "iclone_cc", "cmu_max"),
+                        test=CMU_TEST_SUBJECTS, val=("01", "06", "10")),
+    "hdm05": DatasetSplit(("hdm05_asf",), val=("mm",)),
+    "reactidle": DatasetSplit(("reactidle",), val=("012", "013")),
+    "bandai": DatasetSplit(("bandai",), val_styles=("elderly", "old")),
+}
+
+
+def dataset_of(rows: list[dict], folder: Path) -> str:
+    """The dataset an index describes (by the rig labels most of its rows carry), else the folder name."""
+    labels = [str(r.get("rig", "")) for r in rows]
+    for name, split in DATASET_SPLITS.items():
+        if labels and sum(label in split.rigs for label in labels) * 2 > len(labels):
+            return name
+    return folder.resolve().name
+
+
+@dataclass(frozen=True)
 class Options:
     fmt: str
     smpl: str | None = None
@@ -64,6 +106,8 @@ class Options:
     speeds: tuple[float, ...] = ()
     seed: int = 0
     test_subjects: tuple[str, ...] | None = None
+    val_subjects: tuple[str, ...] | None = None
+    still: bool = False
     tc_positions: str | None = None
 
 
@@ -107,10 +151,14 @@ def discover(src: Path, options: Options) -> list[WorkItem]:
     """The files to process, in a fixed (sorted) order."""
     if options.fmt == "cmu":
         from prosip.motion.load import load_cmu_index
+        from prosip.motion.textfile import motion_stem
 
         rows = load_cmu_index(src)
-        return [WorkItem(i, str(src / row["file"]), f"cmu/{Path(row['file']).with_suffix('')}",
-                         str(row.get("subject", "")), {"row": dict(row)}) for i, row in enumerate(rows)]
+        dataset = dataset_of(rows, src)
+        return [WorkItem(i, str(src / row["file"]),
+                         f"{dataset}/{(Path(row['file']).parent / motion_stem(row['file'])).as_posix()}",
+                         str(row.get("subject", "")), {"row": dict(row), "dataset": dataset})
+                for i, row in enumerate(rows)]
     if options.fmt == "amass":
         files = [p for p in _files(src, "*.npz") if p.name != "shape.npz"]
         base = src if src.is_dir() else src.parent
@@ -150,9 +198,16 @@ def _body_for(clip: MotionClip, options: Options, body: BodyModel) -> BodyModel:
 
 
 def _split(subject: str, options: Options, default: str) -> str:
-    if options.test_subjects is not None:
-        return "test" if subject in options.test_subjects else "train"
-    return default
+    """--test-subjects / --val-subjects replace the dataset's own test / validation subjects."""
+    test = subject in options.test_subjects if options.test_subjects is not None else default == "test"
+    val = subject in options.val_subjects if options.val_subjects is not None else default == "val"
+    return "test" if test else "val" if val else "train"
+
+
+def _default_split(item: WorkItem) -> str:
+    rule = DATASET_SPLITS.get(item.extra.get("dataset", ""))
+    trial = str(item.extra.get("row", {}).get("trial", "")) or Path(item.path).name
+    return rule.split_of(item.subject, trial) if rule else "train"
 
 
 def _load_clip(item: WorkItem, options: Options) -> MotionClip:
@@ -161,10 +216,14 @@ def _load_clip(item: WorkItem, options: Options) -> MotionClip:
 
         return load_amass(item.path, name=item.name, subject=item.subject)
     from prosip.motion.load import load_motion
+    from prosip.motion.rigs import RIGS
 
     row = item.extra["row"]
-    clip = load_motion(item.path, rig=row.get("rig") or None, skeleton=row.get("skeleton_path"),
+    label = str(row.get("rig") or "")
+    known = any(label in (r.name, r.family) for r in RIGS.values())
+    clip = load_motion(item.path, rig=label if known else None, skeleton=row.get("skeleton_path"),
                        fps=row.get("fps") or None, drop_rest_frame=bool(row.get("first_frame_is_rest_pose")))
+    clip.meta["rig_detected"] = not known
     clip.name, clip.subject = item.name, item.subject
     clip.source = clip.source or f"cmu:{row.get('rig', '')}"
     return clip
@@ -218,12 +277,15 @@ def process_item(item: WorkItem) -> ItemResult:
                                                            f"between frames {k} and {k + 1}")])
             if len(clip) < MIN_FRAMES:
                 return ItemResult(item.index, [], [(label, f"too short ({len(clip)} frames <= {MIN_FRAMES - 1})")])
-            default = "test" if options.fmt == "cmu" and item.subject in CMU_TEST_SUBJECTS else "train"
+            default = _default_split(item) if options.fmt == "cmu" else "train"
             clip.meta["split"] = _split(item.subject, options, default)
             noise = SensorNoise() if options.noise else None
             clips = [clip]
             if clip.meta["split"] == "train":  # test motions stay as recorded
                 clips += [_at_speed(clip, factor) for factor in options.speeds]
+                if options.still:
+                    rng = np.random.default_rng([options.seed, item.index, 99])
+                    clips += [with_still_segments(clip, rng)]
             if options.mirror:
                 clips += [mirror(c) for c in clips]
             shaped = _body_for(clip, options, body)
@@ -282,9 +344,14 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
         raise ProsipError(f"{src}: no {options.fmt} files found")
     sequences: list[ImuSequence] = []
     skipped: list[tuple[str, str]] = []
+    rigs: dict[str, int] = {}
     for result in run_items(items, options, jobs, progress):
         sequences.extend(result.sequences)
         skipped.extend(result.skipped)
+        if result.sequences and "rig" in result.sequences[0].meta:
+            first = result.sequences[0].meta
+            key = f"{first['rig']} ({'detected from the joint names' if first.get('rig_detected') else 'index'})"
+            rigs[key] = rigs.get(key, 0) + 1
     if not sequences:
         detail = f"; first problem: {skipped[0][0]}: {skipped[0][1]}" if skipped else ""
         raise ProsipError(f"{src}: no usable sequences ({len(skipped)} files skipped){detail}")
@@ -292,12 +359,13 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
         "format": options.fmt, "src": str(src), "body": sequences[0].meta.get("body", "real"),
         "noise": bool(options.noise and options.fmt in ("cmu", "amass")), "mirror": options.mirror,
         "speeds": list(options.speeds), "seed": options.seed, "files": len(items),
-        "skipped": [{"file": f, "reason": r} for f, r in skipped],
+        "skipped": [{"file": f, "reason": r} for f, r in skipped], "rigs": rigs, "still": options.still,
     }
     save_cache(output, sequences, {}, info=info)
     summary = cache_summary(output)
     summary["seconds"] = round(time.perf_counter() - started, 2)
     summary["skipped"] = skipped
+    summary["rigs"] = rigs
     return summary
 
 
@@ -307,6 +375,8 @@ def format_summary(summary: dict) -> str:
     for name, part in summary["splits"].items():
         lines.append(f"  {name}: {part['sequences']} sequences, {part['minutes']:.1f} min, "
                      f"subjects {', '.join(part['subjects'])}")
+    if summary.get("rigs"):
+        lines.append("  rigs: " + ", ".join(f"{name}: {n} file(s)" for name, n in sorted(summary["rigs"].items())))
     skipped = summary["skipped"]
     lines.append(f"  skipped: {len(skipped)} file(s)")
     lines += [f"    {path}: {reason}" for path, reason in skipped]
@@ -328,6 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-subjects", help="comma-separated subjects for the test split (overrides the default)")
+    p.add_argument("--val-subjects", help="comma-separated subjects for the validation split (overrides the default)")
+    p.add_argument("--still", action="store_true",
+                   help="motion capture only: also add each training clip with a still calibration T-pose "
+                        "before it and a held pose inside it")
     p.add_argument("--tc-positions", help="TotalCapture root with S1..S5/<motion>/gt_skel_gbl_pos.txt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -342,9 +416,11 @@ def main(argv: list[str] | None = None) -> int:
     fmt = detect_format(src) if args.format == "auto" else args.format
     if args.jobs < 1:
         raise ProsipError(f"--jobs must be at least 1, got {args.jobs}")
-    test_subjects = None
+    test_subjects = val_subjects = None
     if args.test_subjects is not None:
         test_subjects = tuple(s.strip() for s in args.test_subjects.split(",") if s.strip())
+    if args.val_subjects is not None:
+        val_subjects = tuple(s.strip() for s in args.val_subjects.split(",") if s.strip())
     try:
         speeds = tuple(float(f) for f in args.speeds.split(",") if f.strip())
     except ValueError:
@@ -352,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     if any(not (0.25 <= f <= 4.0) for f in speeds):
         raise ProsipError(f"--speeds: each factor must lie in 0.25..4, got {args.speeds!r}")
     options = Options(fmt=fmt, smpl=args.smpl, height=args.height, noise=args.noise, mirror=args.mirror,
-                      speeds=speeds, seed=args.seed, test_subjects=test_subjects, tc_positions=args.tc_positions)
+                      speeds=speeds, seed=args.seed, test_subjects=test_subjects, val_subjects=val_subjects,
+                      still=args.still, tc_positions=args.tc_positions)
     if args.smpl:
         load_body(args.smpl)  # fail early, with one line, on a bad model file
     summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)

@@ -4,7 +4,9 @@ How (details and the reasoning in docs/MOTION_IMPORT.md):
 
 1. Rest pose. With every rotation at zero a BVH/ASF rig stands in its own zero pose: all joint
    frames equal the file's world frame, bones point wherever the OFFSETs say (a T-pose for Daz,
-   legs 20° apart for CMU, every bone pointing up for iClone's CC rig).
+   legs 20° apart for CMU, every bone pointing up for iClone's CC rig). A rig whose zero pose is no
+   human pose at all (bandai: every bone along X) names a reference T-pose (RigMap.reference_pose)
+   and the motion is first rebased onto it (rebase), which makes that pose its zero pose.
 2. Facing. The yaw F that puts the rig's left hip on +x (y stays up) turns the file's world into M,
    so the rig faces +z in its zero pose.
 3. Rest alignment. For each SMPL joint j with child c, the source bone direction d_s (between the
@@ -34,9 +36,9 @@ import numpy as np
 
 from prosip.errors import InputFileError
 from prosip.features import global_to_local
-from prosip.motion.bvh import SourceMotion
+from prosip.motion.bvh import SourceMotion, SourceSkeleton
 from prosip.motion.rigs import RigMap, normalize_name
-from prosip.rotations import matrix_to_quat, quat_normalize, quat_to_matrix, rot_y, slerp
+from prosip.rotations import euler_to_matrix, matrix_to_quat, quat_normalize, quat_to_matrix, rot_y, slerp
 from prosip.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 #: SMPL child that defines each joint's bone direction (None: no bone of its own to align).
@@ -149,8 +151,43 @@ def _joint_positions(motion: SourceMotion, glob: np.ndarray, joint: int) -> np.n
     return pos
 
 
+def rebase(motion: SourceMotion, reference_pose: tuple[tuple[str, str, tuple[float, float, float]], ...]
+           ) -> SourceMotion:
+    """The same motion re-expressed so that its zero pose is the rig's reference (T-)pose.
+
+    With Q_k the global frame of joint k in the reference pose, the new global frames are G_k·Q_kᵀ
+    and each OFFSET turns into its parent's reference frame (Q_parent·o_k): every joint position of
+    every frame is unchanged, only what "zero rotation" means moves to the reference pose.
+    """
+    sk = motion.skeleton
+    lookup = {normalize_name(n): i for i, n in enumerate(sk.names)}
+    pose = np.broadcast_to(np.eye(3), (len(sk.names), 3, 3)).copy()
+    for name, order, degrees in reference_pose:
+        k = lookup.get(normalize_name(name))
+        if k is None:
+            raise InputFileError(motion.path, f"the rig's reference pose names joint {name!r}, not in the file")
+        pose[k] = euler_to_matrix(np.radians(np.asarray(degrees, dtype=np.float64)), order)
+    ref = np.empty_like(pose)
+    for k, p in enumerate(sk.parents):
+        ref[k] = pose[k] if p < 0 else ref[p] @ pose[k]
+    glob = motion.global_rot() @ np.swapaxes(ref, -1, -2)
+    local = np.empty_like(glob)
+    offsets = sk.offsets.copy()
+    for k, p in enumerate(sk.parents):
+        if p < 0:
+            local[:, k] = glob[:, k]
+        else:
+            local[:, k] = np.swapaxes(glob[:, p], -1, -2) @ glob[:, k]
+            offsets[k] = ref[p] @ sk.offsets[k]
+    skeleton = SourceSkeleton(list(sk.names), sk.parents.copy(), offsets, sk.is_end.copy())
+    return SourceMotion(skeleton, local, motion.root_pos.copy(), motion.fps, motion.path, motion.fmt,
+                        motion.unit_metres, dict(motion.meta, rebased=True))
+
+
 def retarget(motion: SourceMotion, rig: RigMap, reference_offsets: np.ndarray, unit_metres: float) -> RetargetResult:
     """SourceMotion -> SMPL-24 local rotations and pelvis translation (metres, M), same frame rate."""
+    if rig.reference_pose:
+        motion = rebase(motion, rig.reference_pose)
     sk = motion.skeleton
     lookup = {normalize_name(n): i for i, n in enumerate(sk.names)}
 

@@ -15,7 +15,8 @@ CMU-derived rigs put the twist in a joint of its own: ``cmu_asf``/``cmu_amc2bvh`
 ``cmu_mb2_renamed``, ``daz`` and ``iclone_cc`` keep it in the hand, so the elbow takes the hand's twist.
 
 Tables: cmu_asf, cmu_amc2bvh, cmu_mb2_renamed, daz, makehuman (49_04: Daz skeleton, MakeHuman names;
-family "daz"), iclone_cc — the rigs of ../shared/data/cmu — and mixamo (no sample; a synthetic test).
+family "daz"), iclone_cc — the rigs of ../shared/data/cmu —, hdm05_asf, bandai and reactidle — the
+other datasets of ../shared/data —, and mixamo and cmu_max (no sample; synthetic tests).
 To add a rig (see docs/MOTION_IMPORT.md, Mixamo is the worked example): add a RigMap with its 24
 rows and the metres per translation unit, and register it in RIGS. Detection needs every
 ``drive``/``at``/``twist`` name to be present in the file (names compare case-insensitively, with
@@ -59,6 +60,11 @@ class RigMap:
     #: matching T-poses, as cgspeed's Daz-friendly files): SMPL zero pose = the rig's zero pose, no
     #: per-bone direction alignment (Daz's slightly bent elbows and knees at rest are not copied).
     zero_pose_is_tpose: bool = False
+    #: The rig's T-pose as local rotations, for rigs whose zero pose is not a human pose (bandai: every
+    #: bone along X): rows of (joint, Euler order, degrees). The retarget rebases the motion onto this
+    #: pose first (prosip.motion.retarget.rebase), so what the rig's joint frames mean about the bone's
+    #: roll comes from a real body pose, not from the zero rotations.
+    reference_pose: tuple[tuple[str, str, tuple[float, float, float]], ...] = ()
 
     def __post_init__(self) -> None:
         if len(self.joints) != len(JOINT_NAMES):
@@ -181,6 +187,78 @@ def _mixamo_rows() -> dict[str, tuple]:
     return rows
 
 
+def _cmu_max_rows() -> dict[str, tuple]:
+    """cgspeed's "3ds Max-friendly" CMU conversion: CMU's bones under Biped-like names.
+
+    The joint named after a body part sits where the CMU bone of that part starts (LeftHip = lfemur,
+    LeftKnee = ltibia, LeftShoulder = lhumerus, LeftElbow = lradius, LeftWrist = lwrist = the forearm's
+    twist dof), so the table is cmu_asf's with the names changed.
+    """
+    rows: dict[str, tuple] = {
+        "pelvis": ("Hips",), "spine1": ("lowerback",), "spine2": ("Chest",), "spine3": ("Chest2",),
+        "neck": ("lowerneck",), "head": ("Head",),
+    }  # fmt: skip
+    for side, s, c in (("left", "Left", "L"), ("right", "Right", "R")):
+        rows |= {
+            f"{side}_hip": (f"{s}Hip",), f"{side}_knee": (f"{s}Knee",), f"{side}_ankle": (f"{s}Ankle",),
+            f"{side}_foot": (f"{s}Toe",), f"{side}_collar": (f"{s}Collar",),
+            f"{side}_shoulder": (f"{s}Shoulder",), f"{side}_elbow": (f"{s}Wrist", f"{s}Elbow"),
+            f"{side}_wrist": (f"{c.lower()}hand",), f"{side}_hand": (f"{c}Fingers",),
+        }  # fmt: skip
+    return rows
+
+
+def _bandai_rows() -> dict[str, tuple]:
+    """Bandai Namco Research's rig: one spine bone and a chest, no fingers (hand = the hand's end)."""
+    rows: dict[str, tuple] = {
+        "pelvis": ("Hips",), "spine1": ("Spine",), "spine2": ("Chest",), "spine3": ("Chest",),
+        "neck": ("Neck",), "head": ("Head",),
+    }  # fmt: skip
+    for side, s in (("left", "L"), ("right", "R")):
+        rows |= {
+            f"{side}_hip": (f"UpperLeg_{s}",), f"{side}_knee": (f"LowerLeg_{s}",), f"{side}_ankle": (f"Foot_{s}",),
+            f"{side}_foot": (f"Toes_{s}",), f"{side}_collar": (f"Shoulder_{s}",),
+            f"{side}_shoulder": (f"UpperArm_{s}",), f"{side}_elbow": (f"LowerArm_{s}", None, f"Hand_{s}"),
+            f"{side}_wrist": (f"Hand_{s}",), f"{side}_hand": (f"Hand_{s}", f"Hand_{s}_end"),
+        }  # fmt: skip
+    return rows
+
+
+#: bandai's T-pose in its own channels (Z, X, Y order, degrees). Every bandai bone lies along its
+#: parent's local ±X, and the joint frames' roll is baked into the motion: a standing frame has
+#: Hips at Zrot ≈ +90°. Rotating Hips by Z 90 stands the spine up, Spine by X 90 turns the chest's
+#: frame to face forward (the spine bones' Y axis points forward, the hips' Z axis does), the shoulders
+#: by (∓90, 0, -90) turn the arms out along ±X and the thighs by Z 180 (left) / Z 180 Y 180 (right)
+#: point the legs down; everything else keeps its parent's frame (feet and toes then continue the
+#: shin: the retarget's direction alignment bends them forward without changing their roll). Derived
+#: from the standing first frames of the dataset-1 "normal" clips: each of these angles is within 5°
+#: of what minimal bone swings from those frames to a T-pose give (docs/MOTION_IMPORT.md).
+BANDAI_TPOSE: tuple[tuple[str, str, tuple[float, float, float]], ...] = (
+    ("Hips", "ZXY", (90.0, 0.0, 0.0)),
+    ("Spine", "ZXY", (0.0, 90.0, 0.0)),
+    ("Shoulder_L", "ZXY", (-90.0, 0.0, -90.0)),
+    ("Shoulder_R", "ZXY", (90.0, 0.0, -90.0)),
+    ("UpperLeg_L", "ZXY", (180.0, 0.0, 0.0)),
+    ("UpperLeg_R", "ZXY", (180.0, 0.0, 180.0)),
+)
+
+
+def _reactidle_rows() -> dict[str, tuple]:
+    """ReActIdle's Rigify-metarig names: no hands or toes; the forearm's end site is the wrist."""
+    rows: dict[str, tuple] = {
+        "pelvis": ("pelvis",), "spine1": ("spine",), "spine2": ("spine.001",), "spine3": ("spine.001",),
+        "neck": ("neck",), "head": ("face",),
+    }  # fmt: skip
+    for side, s in (("left", "L"), ("right", "R")):
+        rows |= {
+            f"{side}_hip": (f"thigh.{s}",), f"{side}_knee": (f"shin.{s}",), f"{side}_ankle": (f"foot.{s}",),
+            f"{side}_foot": (f"foot.{s}", f"foot.{s}_end"), f"{side}_collar": (f"shoulder.{s}",),
+            f"{side}_shoulder": (f"upper_arm.{s}",), f"{side}_elbow": (f"forearm.{s}",),
+            f"{side}_wrist": (f"forearm.{s}", f"forearm.{s}_end"), f"{side}_hand": (f"forearm.{s}", f"forearm.{s}_end"),
+        }  # fmt: skip
+    return rows
+
+
 RIGS: dict[str, RigMap] = {
     "cmu_asf": RigMap("cmu_asf", "CMU ASF/AMC (per-subject skeleton, CMU bone names)",
                       _table(_cmu_rows("root")), None, ("amc",)),
@@ -197,6 +275,14 @@ RIGS: dict[str, RigMap] = {
                      _table(_mixamo_rows()), 0.01),
     "iclone_cc": RigMap("iclone_cc", "Reallusion iClone CC_Base rig, cm", _table(_iclone_rows()), 0.01,
                         translation_to_body=True),
+    "cmu_max": RigMap("cmu_max", "CMU's 3ds Max-friendly BVH conversion (Hips LHipJoint LeftHip ... Chest2), CMU units",
+                      _table(_cmu_max_rows()), CMU_UNIT_METRES),
+    "hdm05_asf": RigMap("hdm05_asf", "HDM05 ASF/AMC (Vicon BodyBuilder: CMU's bone names and units)",
+                        _table(_cmu_rows("root")), None, ("amc",)),
+    "bandai": RigMap("bandai", "Bandai Namco Research rig (Hips Spine Chest UpperArm_L ... Toes_R), cm, bones along X",
+                     _table(_bandai_rows()), 0.01, reference_pose=BANDAI_TPOSE),
+    "reactidle": RigMap("reactidle", "ReActIdle (Rigify metarig names: pelvis spine.001 upper_arm.L ... foot.R), m",
+                        _table(_reactidle_rows()), 1.0),
 }
 
 

@@ -130,7 +130,8 @@ def test_prepare_cmu_subset_with_a_corrupt_trial(tmp_path, cmu_dir, capsys):
     seqs = load_sequences(out)
     assert sorted(s.name for s in seqs) == ["cmu/02/02_03", "cmu/06/06_09", "cmu/09/09_03", "cmu/09/09_06"]
     assert {s.meta["split"] for s in seqs if s.subject == "02"} == {"test"}
-    assert {s.meta["split"] for s in seqs if s.subject != "02"} == {"train"}
+    assert {s.meta["split"] for s in seqs if s.subject == "06"} == {"val"}  # CMU's validation subjects 01, 06, 10
+    assert {s.meta["split"] for s in seqs if s.subject not in ("02", "06")} == {"train"}
     assert {s.source for s in seqs} == {"synthetic:bvh:daz", "synthetic:amc:cmu_asf", "synthetic:bvh:iclone_cc"}
     for s in seqs:
         assert s.fps == 60 and np.isfinite(s.acc).all() and np.abs(s.acc).max() < 200

@@ -1,0 +1,83 @@
+"""The static-pose check: still poses held for 3 s, through the same online protocol as any test motion.
+
+A still body is where six IMUs say least (no acceleration, only orientations), and the calibration
+T-pose is the first pose a user sees. Each pose here is built from the SMPL rest pose by a few joint
+rotations (axes in the frame M: +x body-left, +y up, +z forward), held still, and turned into exact
+virtual IMUs (no sensor noise: the check is of the model, not of the sensors). The report gives the
+per-joint global angular error of each pose; "a still T-pose must come out as a T-pose".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from prosip.rotations import axis_angle_to_matrix
+from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS
+from prosip.types import ImuSequence, MotionClip
+
+HOLD_SECONDS = 3.0
+
+_X, _Z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+
+
+def _pose(**joints: tuple[np.ndarray, float]) -> np.ndarray:
+    """Local rotations (24, 3, 3): identity except the named joints (axis, degrees)."""
+    local = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3)).copy()
+    for name, (axis, degrees) in joints.items():
+        local[JOINT_NAMES.index(name)] = axis_angle_to_matrix(axis * np.radians(degrees))
+    return local
+
+
+def _arms(down_degrees: float) -> dict[str, tuple[np.ndarray, float]]:
+    """Both arms lowered from the T-pose by the same angle (about the forward axis)."""
+    return {"left_shoulder": (_Z, -down_degrees), "right_shoulder": (_Z, down_degrees)}
+
+
+#: name -> local pose. Hip flexion is -x, knee flexion +x, a forward lean of the spine +x.
+STATIC_POSES: dict[str, np.ndarray] = {
+    "T-pose": _pose(),
+    "A-pose": _pose(**_arms(45.0)),
+    "arms down": _pose(**_arms(80.0)),
+    "sitting": _pose(left_hip=(_X, -90.0), right_hip=(_X, -90.0), left_knee=(_X, 90.0), right_knee=(_X, 90.0),
+                     **_arms(75.0)),
+    "squat": _pose(left_hip=(_X, -100.0), right_hip=(_X, -100.0), left_knee=(_X, 120.0), right_knee=(_X, 120.0),
+                   left_ankle=(_X, -20.0), right_ankle=(_X, -20.0), spine1=(_X, 30.0), **_arms(60.0)),
+}
+
+
+def static_pose_sequences(seconds: float = HOLD_SECONDS, names: Sequence[str] | None = None) -> list[ImuSequence]:
+    """Each static pose held `seconds`, with its exact virtual IMUs on the built-in body."""
+    from prosip.motion.body import builtin_body
+    from prosip.motion.imu import synthesize
+
+    body = builtin_body()
+    frames = max(2, int(round(seconds * FPS)))
+    out = []
+    for name in names or STATIC_POSES:
+        local = np.broadcast_to(STATIC_POSES[name], (frames, NUM_JOINTS, 3, 3)).copy()
+        clip = MotionClip(name=f"static/{name}", local_rot=local, trans=np.tile([0.0, 0.95, 0.0], (frames, 1)),
+                          subject="static", source="static")
+        seq = synthesize(clip, body, None)
+        seq.meta["split"] = "static"
+        out.append(seq)
+    return out
+
+
+@dataclass
+class StaticPoseResult:
+    pose: str
+    joint_error_deg: np.ndarray  # (24,) mean over the held frames of each joint's global angular error
+
+    @property
+    def worst_joint(self) -> str:
+        return JOINT_NAMES[int(np.argmax(self.joint_error_deg))]
+
+    @property
+    def max_error(self) -> float:
+        return float(self.joint_error_deg.max())
+
+    def error_of(self, *joints: str) -> float:
+        return float(max(self.joint_error_deg[JOINT_NAMES.index(j)] for j in joints))
