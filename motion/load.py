@@ -20,7 +20,7 @@ from prosip.features import local_to_global
 from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.bvh import SourceMotion, read_bvh
 from prosip.motion.retarget import resample, retarget
-from prosip.motion.rigs import detect_rig, resolve_rig
+from prosip.motion.rigs import RigMap, detect_rig, resolve_rig
 from prosip.motion.textfile import motion_stem, motion_suffix
 from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS, PARENTS
@@ -136,23 +136,9 @@ def looks_like_rest_frame(motion: SourceMotion) -> bool:
     return bool(first_jump > 15.0 and first_jump > 5.0 * np.percentile(later, 99))
 
 
-def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Path | None = None,
-                fps: float | None = None, drop_rest_frame: bool | None = None,
-                max_frames: int | None = None, ground: bool = True,
-                rest_offsets: np.ndarray | None = None) -> MotionClip:
-    """Read a BVH or AMC file and return it as an SMPL-24 MotionClip at 60 Hz.
-
-    rig: a rig label, a name from prosip.motion.rigs.RIGS or a family such as the CMU index's "daz"
-        (default: detected from the joint names).
-    skeleton: the ASF of an AMC (default: the index's, else the subject's .asf next to it).
-    fps: the true capture rate (default: the CMU index's, else the file header's; AMC: 120).
-    drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic), and with it
-        the converter's blend-in frames that follow (leading_blend_frames).
-    max_frames: read only the first frames of the file (previews, tests).
-    ground: shift the clip vertically so the body's feet touch y = 0 (see ground_offset).
-    rest_offsets: (24, 3) T-pose bone offsets the clip is retargeted onto (default: the built-in
-        skeleton's REST_OFFSETS; pass an SMPL body's offsets to match its rest directions exactly).
-    """
+def read_source(path: str | Path, *, rig: str | None = None, skeleton: str | Path | None = None,
+                max_frames: int | None = None) -> tuple[SourceMotion, RigMap, float, dict | None]:
+    """The file as its rig has it (before retargeting): motion, rig table, metres per unit, index row."""
     path = Path(path)
     suffix = motion_suffix(path)
     if suffix not in SUFFIXES:
@@ -171,6 +157,28 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     unit = motion.unit_metres if motion.unit_metres is not None else rig_map.translation_metres
     if unit is None:
         raise InputFileError(path, f"rig {rig_map.name!r} does not say its units")
+    return motion, rig_map, float(unit), row
+
+
+def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Path | None = None,
+                fps: float | None = None, drop_rest_frame: bool | None = None,
+                max_frames: int | None = None, ground: bool = True,
+                rest_offsets: np.ndarray | None = None) -> MotionClip:
+    """Read a BVH or AMC file and return it as an SMPL-24 MotionClip at 60 Hz.
+
+    rig: a rig label, a name from prosip.motion.rigs.RIGS or a family such as the CMU index's "daz"
+        (default: detected from the joint names).
+    skeleton: the ASF of an AMC (default: the index's, else the subject's .asf next to it).
+    fps: the true capture rate (default: the CMU index's, else the file header's; AMC: 120).
+    drop_rest_frame: drop frame 0 (default: the index's flag, else a jump heuristic), and with it
+        the converter's blend-in frames that follow (leading_blend_frames).
+    max_frames: read only the first frames of the file (previews, tests).
+    ground: shift the clip vertically so the body's feet touch y = 0 (see ground_offset).
+    rest_offsets: (24, 3) T-pose bone offsets the clip is retargeted onto (default: the built-in
+        skeleton's REST_OFFSETS; pass an SMPL body's offsets to match its rest directions exactly).
+    """
+    path = Path(path)
+    motion, rig_map, unit, row = read_source(path, rig=rig, skeleton=skeleton, max_frames=max_frames)
     src_fps = float(fps) if fps else (float(row["fps"]) if row else motion.fps)
     if drop_rest_frame is None:
         drop_rest_frame = bool(row["first_frame_is_rest_pose"]) if row else looks_like_rest_frame(motion)

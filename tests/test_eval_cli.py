@@ -83,3 +83,49 @@ def test_bad_inputs_give_one_line_errors(case, tiny_model_path, tiny_cache, tmp_
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("prosip-eval: error:"), err
     assert "Traceback" not in err
+
+
+def test_reference_rows_joint_groups_and_static_poses(tiny_model_path, tiny_cache, tmp_path, capsys):
+    out = tmp_path / "eval"
+    code, stdout, _ = _run(capsys, tiny_model_path, "--label", "tiny", "--cache", tiny_cache, "--out", out,
+                           "--quiet", "--no-plots")
+    assert code == 0
+    assert "**Per joint group**" in stdout and "**Static poses**" in stdout and "**Per trial**" in stdout
+    assert "| *sensor copy* |" in stdout and "| *mean pose* |" in stdout
+    for pose in ("T-pose", "A-pose", "arms down", "sitting", "squat"):
+        assert f"| tiny | {pose} |" in stdout
+    models = {m["label"]: m for m in json.loads((out / "results.json").read_text())["models"]}
+    assert models["sensor copy"]["reference"] and not models["tiny"]["reference"]
+    # the generated sequences' sensors are exact: copying them leaves no error on the sensored bones
+    assert models["sensor copy"]["joint_groups_deg"]["sensored bones"] < 0.1
+    assert models["mean pose"]["joint_groups_deg"]["sensored bones"] > 1.0
+    # away from the sensored bones both references are the same mean pose
+    assert models["sensor copy"]["joint_groups_deg"]["other reduced joints"] == pytest.approx(
+        models["mean pose"]["joint_groups_deg"]["other reduced joints"], abs=1e-6)
+    assert set(models["tiny"]["static_poses_deg"]) == {"T-pose", "A-pose", "arms down", "sitting", "squat"}
+    # per trial: every test sequence on stdout
+    assert stdout.count("| generated_") >= 4
+    code, stdout, _ = _run(capsys, tiny_model_path, "--cache", tiny_cache, "--quiet", "--no-references",
+                           "--no-static", "--no-per-trial")
+    assert code == 0 and "sensor copy" not in stdout and "Static poses" not in stdout and "Per trial" not in stdout
+
+
+def test_static_poses_are_the_poses_they_are_named_after():
+    import numpy as np
+
+    from prosip.evaluation.static_poses import static_pose_sequences
+    from prosip.features import local_to_global
+    from prosip.rotations import geodesic_angle
+    from prosip.skeleton import JOINT_NAMES
+
+    seqs = {s.name.removeprefix("static/"): s for s in static_pose_sequences(seconds=0.5)}
+    tpose = seqs["T-pose"]
+    assert len(tpose) == 30 and np.abs(tpose.acc).max() < 1e-9  # still: no acceleration
+    np.testing.assert_allclose(tpose.ori, np.broadcast_to(np.eye(3), tpose.ori.shape), atol=1e-9)
+    sitting = local_to_global(seqs["sitting"].pose[:1])[0]
+    thigh = sitting[JOINT_NAMES.index("left_hip")] @ np.array([0.0, -1.0, 0.0])
+    shin = sitting[JOINT_NAMES.index("left_knee")] @ np.array([0.0, -1.0, 0.0])
+    np.testing.assert_allclose(thigh, [0.0, 0.0, 1.0], atol=1e-9)  # thigh forward
+    np.testing.assert_allclose(shin, [0.0, -1.0, 0.0], atol=1e-9)  # shin down
+    arms = local_to_global(seqs["A-pose"].pose[:1])[0][JOINT_NAMES.index("left_shoulder")]
+    assert np.degrees(geodesic_angle(arms, np.eye(3))) == pytest.approx(45.0, abs=1e-6)

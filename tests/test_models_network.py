@@ -109,3 +109,34 @@ def test_paper_sizes() -> None:
     assert model.prior_encoder.body.lstm.hidden_size * 2 == 256
     assert model.decoder.body.embed.input.in_features == 60 + 1024
     assert model.posterior_encoder.body.embed.input.in_features == 60 + 135
+
+
+def test_sensor_anchored_decoder_starts_from_the_sensors() -> None:
+    """With a zero correction, the sensored bones are exactly their root-relative sensor orientations."""
+    import numpy as np
+
+    from prosip.models.network import ANCHORED_OUTPUTS, sensor_orientations
+    from prosip.rotations import random_rotations
+    from prosip.skeleton import REDUCED_JOINTS, SENSOR_JOINTS
+
+    assert [REDUCED_JOINTS[k] for k in ANCHORED_OUTPUTS] == list(SENSOR_JOINTS[:5])
+    torch.manual_seed(0)
+    for layout in ("prosip60", "transpose72"):
+        cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, anchor_sensors=True,
+                          input_layout=layout)
+        model = ProSIP(cfg).eval()
+        with torch.no_grad():
+            model.decoder.mlp.output.weight.zero_()
+            model.decoder.mlp.output.bias.zero_()
+        rots = torch.from_numpy(random_rotations(2 * 7 * 5, np.random.default_rng(1))).float().reshape(2, 7, 5, 3, 3)
+        x = torch.randn(2, 7, cfg.input_features)
+        if layout == "prosip60":
+            x = x.reshape(2, 7, 5, 12)
+            x[..., :9] = rots.reshape(2, 7, 5, 9)
+            x = x.reshape(2, 7, 60)
+        else:
+            x[..., 18:63] = rots.reshape(2, 7, 45)
+        assert torch.allclose(sensor_orientations(x, layout), rots, atol=1e-6)
+        with torch.no_grad():
+            out = model(x)
+        assert torch.allclose(out[..., list(ANCHORED_OUTPUTS), :, :], rots, atol=1e-5)

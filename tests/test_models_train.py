@@ -213,3 +213,14 @@ def test_trains_from_a_prepared_cache_file(tmp_path: Path) -> None:
     (source,) = summary["data"]["sources"]
     assert source["sequences"] == 2 and source["val_subjects"] == ["s1"]  # s2 is test: never seen
     assert summary["data"]["val_frames"] == 180
+
+
+def test_cosine_learning_rate_schedule_is_a_function_of_the_step() -> None:
+    from prosip.models.train import OptimConfig, learning_rate
+
+    t = OptimConfig(lr=1e-3, lr_schedule="cosine", lr_final_fraction=0.1, max_steps=1000)
+    assert learning_rate(t, 0) == pytest.approx(1e-3)
+    assert learning_rate(t, 500) == pytest.approx(0.55e-3)
+    assert learning_rate(t, 1000) == pytest.approx(1e-4) and learning_rate(t, 5000) == pytest.approx(1e-4)
+    assert all(learning_rate(t, k) >= learning_rate(t, k + 1) for k in range(0, 1000, 50))
+    assert learning_rate(OptimConfig(lr=2e-3), 700) == 2e-3  # constant by default

@@ -282,3 +282,12 @@ def test_still_segments_hold_a_tpose_then_ease_into_the_motion() -> None:
     # still segments are still: no acceleration inside them (away from their edges' finite differences)
     assert np.abs(seq.acc[5 : hold - 5]).max() < 1e-9
     assert np.abs(seq.acc[pause_at + 5 : pause_at + pause - 5]).max() < 1e-9
+
+
+def test_render_draws_the_source_rig_above_its_retarget(tmp_path: Path, capsys) -> None:
+    from prosip.tools.render_clip import main as render_main
+
+    out = tmp_path / "bow.png"
+    path = DATA / "bandai" / "dataset-1" / "dataset-1_bow_normal_001.bvh.xz"
+    assert render_main([str(path), "--source", "-o", str(out), "--frames", "0", "90"]) == 0
+    assert out.stat().st_size > 10_000 and "wrote" in capsys.readouterr().out

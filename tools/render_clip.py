@@ -12,6 +12,7 @@ the line at y = 0 is the floor.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,38 @@ def _colour(joint: int) -> str:
     return _LEFT if name.startswith("left_") else _RIGHT if name.startswith("right_") else _MID
 
 
-def render(clip: MotionClip, out: Path, frames: list[int] | None = None, title: str | None = None) -> Path:
-    """Write the front/side PNG for the given frame indices (default: four spread over the clip)."""
+@dataclass
+class SourceSkeletonView:
+    """The file's own skeleton, as its rig draws it (metres, turned to face +z like the retarget)."""
+
+    positions: np.ndarray  # (F, J, 3) joint positions at the source frame rate
+    parents: np.ndarray  # (J,)
+    fps: float
+    rig: str
+
+
+def source_view(path: Path, rig: str | None = None, skeleton: Path | None = None) -> SourceSkeletonView:
+    from prosip.motion.load import read_source
+    from prosip.motion.retarget import facing_rotation, rebase
+
+    motion, rig_map, unit, row = read_source(path, rig=rig, skeleton=skeleton)
+    names = [n.lower() for n in motion.skeleton.names]
+    rest = (rebase(motion, rig_map.reference_pose) if rig_map.reference_pose else motion).skeleton.rest_positions()
+    hips = [names.index(rig_map.joints[JOINT_NAMES.index(f"{s}_hip")].location.lower()) for s in ("left", "right")]
+    facing = facing_rotation(rest[hips[0]] - rest[hips[1]])
+    positions = motion.global_positions() * unit @ facing.T
+    positions[..., 1] -= np.percentile(positions[..., 1].min(axis=1), 5)  # feet on the floor
+    fps = float(row["fps"]) if row else motion.fps
+    return SourceSkeletonView(positions, motion.skeleton.parents, fps, rig_map.name)
+
+
+def render(clip: MotionClip, out: Path, frames: list[int] | None = None, title: str | None = None,
+           source: SourceSkeletonView | None = None) -> Path:
+    """Write the front/side PNG for the given frame indices (default: four spread over the clip).
+
+    With `source`, a first row draws the file's own skeleton at the same instants (front view), so a
+    reader can compare the rig with its SMPL-24 retarget below it.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,10 +95,29 @@ def render(clip: MotionClip, out: Path, frames: list[int] | None = None, title: 
         raise ProsipError(f"frame {bad[0]} is outside the clip ({n} frames)")
     glob, pos = joint_positions(clip)
     face = pos[:, 15] + glob[:, 15] @ np.array([0.0, 0.0, 0.12])
-    fig, axes = plt.subplots(2, len(frames), figsize=(2.3 * len(frames), 5.4), squeeze=False)
+    top = 1 if source is not None else 0
+    fig, axes = plt.subplots(2 + top, len(frames), figsize=(2.3 * len(frames), 2.7 * (2 + top)), squeeze=False)
     for col, f in enumerate(frames):
+        if source is not None:
+            ax = axes[0, col]
+            k = min(len(source.positions) - 1, int(round(f * source.fps / clip.fps)))
+            p = source.positions[k]
+            centre_src = p[0]
+            for j, parent in enumerate(source.parents):
+                if parent >= 0:
+                    ax.plot([p[parent, 0] - centre_src[0], p[j, 0] - centre_src[0]], [p[parent, 1], p[j, 1]],
+                            color="#2a9d8f", lw=2.0, solid_capstyle="round")
+            ax.plot(p[:, 0] - centre_src[0], p[:, 1], "o", color="#555555", ms=2.0)
+            ax.axhline(0.0, color="#999999", lw=1)
+            ax.set_xlim(-1.0, 1.0)
+            ax.set_ylim(-0.1, 2.0)
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=6)
+            ax.set_xlabel(f"the file's {source.rig} rig, front", fontsize=7)
+            ax.set_title(f"frame {f}  t={f / clip.fps:.2f}s", fontsize=8)
         centre = pos[f, 0]
-        for row, (h_axis, label) in enumerate(((0, "front: x (body left) →"), (2, "side: z (forward) →"))):
+        for row, (h_axis, label) in enumerate(((0, "SMPL-24 front: x (body left) →"), (2, "side: z (forward) →"))):
+            row += top
             ax = axes[row, col]
             for j in range(1, len(PARENTS)):
                 p = PARENTS[j]
@@ -100,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rig", help="rig table name (default: detected from the joint names)")
     parser.add_argument("--skeleton", type=Path, help="ASF skeleton of an AMC file")
     parser.add_argument("--fps", type=float, help="true capture rate if the header is wrong")
+    parser.add_argument("--source", action="store_true",
+                        help="also draw the file's own skeleton above its SMPL-24 retarget")
     parser.add_argument("--keep-rest-frame", action="store_true",
                         help="keep a converter's rest-pose first frame (to see the rig's T-pose)")
     return parser
@@ -112,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     clip = load_motion(args.clip, rig=args.rig, skeleton=args.skeleton, fps=args.fps,
                        drop_rest_frame=False if args.keep_rest_frame else None)
-    out = render(clip, args.output, args.frames)
+    source = source_view(args.clip, args.rig, args.skeleton) if args.source else None
+    out = render(clip, args.output, args.frames, source=source)
     print(f"wrote {out}")
     return 0
 
