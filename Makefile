@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH_PIN := torch==2.13.0
 
-.PHONY: run test lint bench soak fuzz venv clean
+.PHONY: run test lint bench soak fuzz venv clean caches model commercial-model results
 
 venv: $(STAMP)
 
@@ -34,6 +34,43 @@ soak: $(STAMP)
 
 fuzz: $(STAMP)
 	$(BIN)/python -m prosip.tools.fuzz
+
+# --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
+V1 := e86e9d1
+DATASETS := cmu hdm05 reactidle bandai
+CACHES := $(DATASETS:%=cache/%.npz)
+
+cache/%.npz: | $(STAMP)
+	$(BIN)/prosip-prepare ../shared/data/$* -o $@ --mirror --still $(if $(filter cmu,$*),--speeds 0.8$(comma)1.25) --jobs 2
+
+comma := ,
+
+caches: $(CACHES)
+
+runs/v1/default_v1.pt runs/v1/default_v1.onnx:
+	mkdir -p runs/v1
+	git show $(V1):models/default.pt > runs/v1/default_v1.pt
+	git show $(V1):models/default.onnx > runs/v1/default_v1.onnx
+
+# Fine-tunes the previous default (v1) on all four datasets; resumable (run it again after a stop).
+model: $(CACHES) runs/v1/default_v1.pt
+	if [ -f runs/default/last.pt ]; then \
+	  $(BIN)/prosip-train --config models/configs/default.toml --resume --threads 1; \
+	else \
+	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/v1/default_v1.pt --threads 1; fi
+	$(BIN)/prosip-export runs/default/best.pt -o models/default.onnx --weights models/default.pt
+
+# The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
+commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
+	if [ -f runs/commercial/last.pt ]; then \
+	  $(BIN)/prosip-train --config models/configs/commercial.toml --resume --threads 1; \
+	else $(BIN)/prosip-train --config models/configs/commercial.toml --threads 1; fi
+	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx
+
+# Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
+results: $(STAMP) runs/v1/default_v1.onnx
+	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model v1=runs/v1/default_v1.onnx \
+	  --out docs/results
 
 clean:
 	rm -rf $(VENV) build *.egg-info

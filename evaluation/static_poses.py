@@ -20,7 +20,7 @@ from prosip.types import ImuSequence, MotionClip
 
 HOLD_SECONDS = 3.0
 
-_X, _Z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+_X, _Y, _Z = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
 
 
 def _pose(**joints: tuple[np.ndarray, float]) -> np.ndarray:
@@ -36,15 +36,22 @@ def _arms(down_degrees: float) -> dict[str, tuple[np.ndarray, float]]:
     return {"left_shoulder": (_Z, -down_degrees), "right_shoulder": (_Z, down_degrees)}
 
 
-#: name -> local pose. Hip flexion is -x, knee flexion +x, a forward lean of the spine +x.
+def _legs(hip: float, knee: float, ankle: float = 0.0) -> dict[str, tuple[np.ndarray, float]]:
+    return {f"{side}_{joint}": (_X, angle) for side in ("left", "right")
+            for joint, angle in (("hip", hip), ("knee", knee), ("ankle", ankle))}
+
+
+#: name -> local pose. About +x: a positive angle tilts the pelvis or the spine forward and bends a knee,
+#: a negative one flexes a hip (the thigh swings forward). Sitting: pelvis tilted back 10°, thighs level,
+#: shins upright, arms resting. Squat: pelvis tilted forward 30°, thighs level, shins 30° forward of the
+#: vertical, feet flat, the trunk leaning 45° and the arms reaching forward for balance.
 STATIC_POSES: dict[str, np.ndarray] = {
     "T-pose": _pose(),
     "A-pose": _pose(**_arms(45.0)),
     "arms down": _pose(**_arms(80.0)),
-    "sitting": _pose(left_hip=(_X, -90.0), right_hip=(_X, -90.0), left_knee=(_X, 90.0), right_knee=(_X, 90.0),
-                     **_arms(75.0)),
-    "squat": _pose(left_hip=(_X, -100.0), right_hip=(_X, -100.0), left_knee=(_X, 120.0), right_knee=(_X, 120.0),
-                   left_ankle=(_X, -20.0), right_ankle=(_X, -20.0), spine1=(_X, 30.0), **_arms(60.0)),
+    "sitting": _pose(pelvis=(_X, -10.0), **_legs(-80.0, 90.0), **_arms(75.0)),
+    "squat": _pose(pelvis=(_X, 30.0), **_legs(-120.0, 120.0, -30.0), spine1=(_X, 15.0),
+                   left_shoulder=(_Y, -90.0), right_shoulder=(_Y, 90.0)),
 }
 
 
@@ -81,3 +88,18 @@ class StaticPoseResult:
 
     def error_of(self, *joints: str) -> float:
         return float(max(self.joint_error_deg[JOINT_NAMES.index(j)] for j in joints))
+
+
+def render_static_poses(out: str = "docs/figures/static_poses.png") -> None:
+    """Draw the five poses (front and side), the figure in docs/RESULTS.md."""
+    from pathlib import Path
+
+    from prosip.tools.render_clip import render
+
+    local = np.stack(list(STATIC_POSES.values()))
+    clip = MotionClip(name="static poses", local_rot=local, trans=np.tile([0.0, 0.95, 0.0], (len(local), 1)))
+    render(clip, Path(out), frames=list(range(len(local))), title="the static-pose check: " + ", ".join(STATIC_POSES))
+
+
+if __name__ == "__main__":  # python -m prosip.evaluation.static_poses
+    render_static_poses()

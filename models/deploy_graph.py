@@ -29,7 +29,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from prosip import skeleton
-from prosip.models.network import NUM_OUTPUT_JOINTS, ProSIP, ResidualStack
+from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack
 
 OPSET = 18
 
@@ -134,6 +134,35 @@ def _sixd_to_matrix(g: _GraphBuilder, d6: str, output: str) -> None:
     g.nodes.append(helper.make_node("Transpose", [columns], [output], perm=[0, 1, 2, 4, 3], name="sixd.rows"))
 
 
+def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout: str, index: int) -> None:
+    """Sensored bones = R̃_i · ΔR_i, as prosip.models.network.PoseDecoder.head with anchor_sensors.
+
+    x: the time-major input [T, B, F]; delta: [B, 1, 15, 3, 3]. The five R̃_i are read from the input
+    at the output's window index, multiplied onto their corrections, and a Gather over the
+    concatenation [delta (15) | anchored (5)] puts each back in its output slot.
+    """
+    step = g.time_slice(x, index, index + 1, "anchor.step")  # [1, B, F]
+    if layout == "prosip60":
+        per_sensor = g.op("Reshape", [step, g.const("anchor.per_sensor", np.array([1, -1, 5, 12], np.int64))])
+        starts, ends = np.array([0], np.int64), np.array([9], np.int64)
+        flat = g.op("Slice", [per_sensor, g.const("anchor.s0", starts), g.const("anchor.s1", ends),
+                              g.const("anchor.s2", np.array([3], np.int64))], name="anchor.orientations")
+    else:  # transpose72: the five orientations follow the 18 acceleration values
+        flat = g.op("Slice", [step, g.const("anchor.s0", np.array([18], np.int64)),
+                              g.const("anchor.s1", np.array([63], np.int64)),
+                              g.const("anchor.s2", np.array([2], np.int64))], name="anchor.orientations")
+    sensors = g.op("Reshape", [flat, g.const("anchor.shape", np.array([1, -1, 5, 3, 3], np.int64))])
+    sensors = g.op("Transpose", [sensors], perm=[1, 0, 2, 3, 4], name="anchor.batch_major")  # [B, 1, 5, 3, 3]
+    picked = g.op("Gather", [delta, g.const("anchor.slots", np.array(ANCHORED_OUTPUTS, np.int64))], axis=2)
+    anchored = g.op("MatMul", [sensors, picked], name="anchor.matmul")
+    both = g.op("Concat", [delta, anchored], axis=2, name="anchor.concat")  # [B, 1, 20, 3, 3]
+    order = np.arange(NUM_OUTPUT_JOINTS)
+    for slot, out in enumerate(ANCHORED_OUTPUTS):
+        order[out] = NUM_OUTPUT_JOINTS + slot
+    g.nodes.append(helper.make_node("Gather", [both, g.const("anchor.order", order.astype(np.int64))], [output],
+                                    axis=2, name="anchor.place"))
+
+
 def build_deploy_graph(model: ProSIP, input_name: str = "imu", output_name: str = "reduced_rot",
                        index: int = skeleton.WINDOW_PAST,
                        window: int = skeleton.WINDOW_PAST + 1 + skeleton.WINDOW_FUTURE) -> onnx.ModelProto:
@@ -177,7 +206,12 @@ def build_deploy_graph(model: ProSIP, input_name: str = "imu", output_name: str 
         _, backward_h = g.lstm(future, lstm, last, f"decoder.lstm{last}.reverse", direction="reverse")
         features = g.op("Concat", [forward_h, backward_h], axis=2, name="decoder.step_features")  # [1, B, 2H]
         d6 = g.residual_stack(features, decoder.mlp, "decoder.mlp")
-    _sixd_to_matrix(g, d6, output_name)
+    if cfg.anchor_sensors:
+        bias = _np(decoder.anchor_bias).reshape(-1)
+        _sixd_to_matrix(g, g.op("Add", [d6, g.const("anchor.bias", bias)], name="anchor.identity"), "anchor.delta")
+        _anchor_on_sensors(g, x, "anchor.delta", output_name, cfg.input_layout, index)
+    else:
+        _sixd_to_matrix(g, d6, output_name)
     graph = helper.make_graph(
         g.nodes, "prosip_deploy_window",
         [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["batch", window, feats])],

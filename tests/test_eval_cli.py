@@ -122,10 +122,14 @@ def test_static_poses_are_the_poses_they_are_named_after():
     tpose = seqs["T-pose"]
     assert len(tpose) == 30 and np.abs(tpose.acc).max() < 1e-9  # still: no acceleration
     np.testing.assert_allclose(tpose.ori, np.broadcast_to(np.eye(3), tpose.ori.shape), atol=1e-9)
-    sitting = local_to_global(seqs["sitting"].pose[:1])[0]
-    thigh = sitting[JOINT_NAMES.index("left_hip")] @ np.array([0.0, -1.0, 0.0])
-    shin = sitting[JOINT_NAMES.index("left_knee")] @ np.array([0.0, -1.0, 0.0])
-    np.testing.assert_allclose(thigh, [0.0, 0.0, 1.0], atol=1e-9)  # thigh forward
-    np.testing.assert_allclose(shin, [0.0, -1.0, 0.0], atol=1e-9)  # shin down
+    down = np.array([0.0, -1.0, 0.0])
+    for name in ("sitting", "squat"):
+        glob = local_to_global(seqs[name].pose[:1])[0]
+        thigh = glob[JOINT_NAMES.index("left_hip")] @ down
+        foot = glob[JOINT_NAMES.index("left_ankle")]
+        np.testing.assert_allclose(thigh, [0.0, 0.0, 1.0], atol=1e-9)  # thighs level, pointing forward
+        np.testing.assert_allclose(foot, np.eye(3), atol=1e-9)  # feet flat
+    shin = local_to_global(seqs["sitting"].pose[:1])[0][JOINT_NAMES.index("left_knee")] @ down
+    np.testing.assert_allclose(shin, down, atol=1e-9)  # sitting: shins upright
     arms = local_to_global(seqs["A-pose"].pose[:1])[0][JOINT_NAMES.index("left_shoulder")]
     assert np.degrees(geodesic_angle(arms, np.eye(3))) == pytest.approx(45.0, abs=1e-6)

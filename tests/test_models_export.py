@@ -102,7 +102,9 @@ def test_tiny_model_fixture_is_a_deploy_model(tiny_model_path: Path) -> None:
     assert contract.output_time_index == 20 and contract.input_name == "imu"
 
 
-@pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}, {"input_layout": "transpose72"}])
+@pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}, {"input_layout": "transpose72"},
+                                    {"anchor_sensors": True},
+                                    {"anchor_sensors": True, "input_layout": "transpose72"}])
 def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, **switch)).eval()
