@@ -29,3 +29,25 @@ def test_demo_prints_streamed_poses(tiny_model_path, capsys):
     assert f"subscribe to {endpoint}" in out and "pose seq=0 " in out and "poses received" in out
     received = int(out.rsplit("prosip demo: ", 1)[1].split()[0])
     assert received >= 60  # real time: ~2 s of 60 Hz poses after start-up
+
+
+def test_shipped_model_draws_the_demo_opening_tpose_as_a_tpose():
+    """The demo recording opens with a still T-pose: the shipped model must draw it as one."""
+    import numpy as np
+
+    from prosip.daemon.config import DaemonConfig, DeviceConfig
+    from prosip.rotations import axis_angle_to_matrix, geodesic_angle
+    from prosip.skeleton import JOINT_NAMES
+    from prosip.tools.demo import demo_recording_path
+
+    from test_daemon_pipeline import run_pipeline
+
+    cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{demo_recording_path()}", options={"speed": 0})])
+    poses, _, _ = run_pipeline(cfg, want=150)
+    still = [p for p in poses if p["t"] < 2.5]  # the recording holds the T-pose for 3 s
+    assert len(still) >= 100
+    local = axis_angle_to_matrix(np.array([p["pose"] for p in still]).reshape(len(still), 24, 3))
+    bend = np.degrees(geodesic_angle(local, np.eye(3))).mean(axis=0)  # each joint's mean angle from the T-pose
+    for name in ("left_hip", "right_hip", "left_knee", "right_knee", "left_shoulder", "right_shoulder",
+                 "left_elbow", "right_elbow", "spine1", "neck"):
+        assert bend[JOINT_NAMES.index(name)] < 8.0, (name, bend[JOINT_NAMES.index(name)])
