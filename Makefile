@@ -52,12 +52,17 @@ runs/v1/default_v1.pt runs/v1/default_v1.onnx:
 	git show $(V1):models/default.pt > runs/v1/default_v1.pt
 	git show $(V1):models/default.onnx > runs/v1/default_v1.onnx
 
-# Fine-tunes the previous default (v1) on all four datasets; resumable (run it again after a stop).
+# Fine-tunes the previous default (v1) on all four datasets in two stages (models/configs/default_stage1.toml,
+# then default.toml); resumable: run it again after a stop.
 model: $(CACHES) runs/v1/default_v1.pt
+	if [ -f runs/default_stage1/last.pt ]; then \
+	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --resume --threads 1;\
+	else \
+	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --init runs/v1/default_v1.pt --threads 1; fi
 	if [ -f runs/default/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/default.toml --resume --threads 1; \
 	else \
-	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/v1/default_v1.pt --threads 1; fi
+	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/default_stage1/best.pt --threads 1; fi
 	$(BIN)/prosip-export runs/default/best.pt -o models/default.onnx --weights models/default.pt
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.

@@ -57,6 +57,10 @@ class ModelConfig:
     #: Sensored bones (forearms, lower legs, head) are output as their measured root-relative
     #: orientation times a predicted correction instead of from scratch (docs/RESULTS.md, "Sensor anchoring").
     anchor_sensors: bool = False
+    #: Weight of a reconstruction term through the inference path, decode(X, μ_φ(X)) vs Y (0: the paper's
+    #: objective). The paper trains the decoder only on posterior samples and aligns the prior by KL;
+    #: the added term trains exactly what inference runs (Sohn et al. 2015's hybrid CVAE/GSNN objective).
+    lambda_prior_rec: float = 0.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -271,7 +275,7 @@ class ProSIP(nn.Module):
 
     # --- training objective (Eq. 4-7) -------------------------------------------------------------
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp. Noise comes from torch's global RNG."""
+        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec). Noise: torch's global RNG."""
         if not self.has_latent:
             rec = reconstruction_error(self.decode(x, None), y)
             return {"total": rec, "rec": rec}
@@ -282,4 +286,8 @@ class ProSIP(nn.Module):
         kl = gaussian_kl(mu_q, logvar_q, mu_p, logvar_p).mean()
         exp = reconstruction_error(self.decode(x, mu_q), y)
         total = rec + self.cfg.lambda_kl * kl + self.cfg.lambda_exp * exp
-        return {"total": total, "rec": rec, "kl": kl, "exp": exp}
+        terms = {"rec": rec, "kl": kl, "exp": exp}
+        if self.cfg.lambda_prior_rec > 0:
+            terms["prior_rec"] = reconstruction_error(self.decode(x, mu_p), y)
+            total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
+        return {"total": total, **terms}

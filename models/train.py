@@ -76,6 +76,7 @@ class OptimConfig:
     lr_schedule: str = "constant"  # "constant", or "cosine": from lr down to lr_final_fraction · lr at max_steps
     lr_final_fraction: float = 0.05
     max_steps: int = 0  # 0: until early stopping
+    stop_at_step: int = 0  # stop here without changing the schedule (a cosine over max_steps cut short); 0: none
     max_minutes: float = 0.0  # wall time of one invocation (0: none); stops cleanly, --resume continues
     eval_every: int = 500
     patience: int = 20  # validations without improvement before stopping
@@ -354,6 +355,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         step = int(trainer["step"])
         if t.max_steps and step >= t.max_steps:
             stop_reason = "max_steps"
+        elif t.stop_at_step and step >= t.stop_at_step:
+            stop_reason = "stop_at_step"
         elif t.max_minutes and time.monotonic() - started >= 60 * t.max_minutes:  # this invocation's budget
             stop_reason = "max_minutes"
         if world > 1:  # every process must stop at the same step

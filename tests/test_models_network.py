@@ -140,3 +140,18 @@ def test_sensor_anchored_decoder_starts_from_the_sensors() -> None:
         with torch.no_grad():
             out = model(x)
         assert torch.allclose(out[..., list(ANCHORED_OUTPUTS), :, :], rots, atol=1e-5)
+
+
+def test_inference_path_reconstruction_term() -> None:
+    """lambda_prior_rec adds ||decode(X, mu_prior) - Y||² to the paper's objective (0 keeps the paper's)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_prior_rec=0.5)
+    model = ProSIP(cfg)
+    x, y = torch.randn(2, 6, cfg.input_features), torch.randn(2, 6, 15, 3, 3)
+    torch.manual_seed(1)
+    terms = model.loss(x, y)
+    expected = reconstruction_error(model.decode(x, model.prior_mean(x)), y)
+    assert torch.allclose(terms["prior_rec"], expected, atol=1e-5)
+    paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
+    assert torch.allclose(terms["total"], paper + 0.5 * expected, atol=1e-4)
+    assert "prior_rec" not in ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8)).loss(x, y)

@@ -121,6 +121,8 @@ def test_early_stopping_and_wall_time(tmp_path: Path) -> None:
     summary = train(tiny_config(tmp_path / "wt", max_steps=0, max_minutes=1e-9), progress=False)
     assert summary["stop_reason"] == "max_minutes"
     assert (tmp_path / "wt" / "last.pt").is_file() and (tmp_path / "wt" / "best.pt").is_file()
+    summary = train(tiny_config(tmp_path / "cut", max_steps=50, stop_at_step=3, lr_schedule="cosine"), progress=False)
+    assert summary["stop_reason"] == "stop_at_step" and summary["steps"] == 3
 
 
 @pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}])
