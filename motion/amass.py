@@ -21,6 +21,7 @@ import numpy as np
 
 from prosip.errors import InputFileError
 from prosip.motion.augment import resample
+from prosip.npz_limits import check_npz
 from prosip.rotations import axis_angle_to_matrix
 from prosip.skeleton import FPS
 from prosip.types import MotionClip
@@ -45,6 +46,7 @@ def load_amass(path: str | Path, name: str | None = None, subject: str | None = 
                target_fps: float = FPS) -> MotionClip:
     """One AMASS motion file as a MotionClip at `target_fps` (default 60 Hz)."""
     path = Path(path)
+    check_npz(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("poses", "trans") if k not in data.files]
@@ -59,7 +61,7 @@ def load_amass(path: str | Path, name: str | None = None, subject: str | None = 
         raise
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError, TypeError, MemoryError) as exc:
         raise InputFileError(path, f"unreadable or truncated AMASS .npz ({type(exc).__name__}: {exc})") from None
     if poses.ndim != 2 or poses.shape[1] not in _JOINT_SELECTION:
         raise InputFileError(path, f"poses has shape {poses.shape}; expected (T, 72|156|165)")

@@ -190,12 +190,15 @@ def load_smpl(path: str | Path, betas: np.ndarray | None = None) -> BodyModel:
 
     path = Path(path)
     if path.suffix.lower() == ".npz":
+        from prosip.npz_limits import check_npz
+
+        check_npz(path)
         try:
             with np.load(path, allow_pickle=False) as data:
                 model = {k: data[k] for k in data.files}
         except FileNotFoundError:
             raise InputFileError(path, "file not found") from None
-        except (ValueError, OSError, EOFError) as exc:
+        except (ValueError, OSError, EOFError, MemoryError) as exc:
             raise InputFileError(path, f"not a readable SMPL .npz ({exc})") from None
     else:
         model = safe_load_pickle(path)
@@ -209,8 +212,20 @@ def load_smpl(path: str | Path, betas: np.ndarray | None = None) -> BodyModel:
         shapedirs = np.asarray(model["shapedirs"], dtype=np.float64)
         regressor = np.asarray(model["J_regressor"], dtype=np.float64)
         weights = np.asarray(model["weights"], dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InputFileError(path, f"SMPL arrays unreadable ({exc})") from None
+    try:
+        return _smpl_from_arrays(path, model, v_template, shapedirs, regressor, weights, betas)
+    except (TypeError, ValueError, IndexError, OverflowError) as exc:
+        raise InputFileError(path, f"SMPL arrays inconsistent ({' '.join(str(exc).split())[:160]})") from None
+
+
+def _smpl_from_arrays(path: Path, model: dict, v_template: np.ndarray, shapedirs: np.ndarray,
+                      regressor: np.ndarray, weights: np.ndarray, betas: np.ndarray | None) -> BodyModel:
+    if v_template.ndim != 2 or shapedirs.ndim != 3 or not all(np.isfinite(a).all() for a in
+                                                            (v_template, shapedirs, regressor, weights)):
+        raise InputFileError(path, f"SMPL arrays have wrong ranks or non-finite values (v_template "
+                                   f"{v_template.shape}, shapedirs {shapedirs.shape})")
     nv = v_template.shape[0]
     if v_template.shape != (nv, 3) or regressor.shape != (NUM_JOINTS, nv) or weights.shape != (nv, NUM_JOINTS):
         raise InputFileError(path, f"SMPL arrays have inconsistent shapes (v_template {v_template.shape}, "

@@ -98,6 +98,9 @@ def _read(path: Path, with_arrays: bool) -> tuple[dict, dict[str, np.ndarray]]:
     """Open and validate a cache; every failure is a one-line InputFileError naming the file."""
     if not path.is_file():
         raise InputFileError(path, "cache file not found" if not path.exists() else "not a file")
+    from prosip.npz_limits import check_npz
+
+    check_npz(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             if "index" not in data.files:

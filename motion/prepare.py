@@ -23,8 +23,9 @@ import os
 import re
 import sys
 import time
-from collections.abc import Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -251,23 +252,76 @@ def _at_speed(clip: MotionClip, factor: float) -> MotionClip:
     return dataclasses.replace(faster, name=f"{clip.name}@{factor:g}x")
 
 
-def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool = True) -> Iterator[ItemResult]:
-    """Results in item order (deterministic), computed by `jobs` worker processes."""
+def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool = True,
+              worker: Callable[[WorkItem], ItemResult] | None = None) -> Iterator[ItemResult]:
+    """Results in item order (deterministic), computed by `jobs` worker processes (`worker`: process_item)."""
+    worker = worker or process_item
     bar = tqdm(total=len(items), desc="prosip-prepare", unit="file", disable=not progress or None)
     try:
         if jobs <= 1 or len(items) <= 1:
             _init_worker(options)
-            results: Iterable[ItemResult] = map(process_item, items)
+            results: Iterable[ItemResult] = map(worker, items)
             for result in results:
                 bar.update(1)
                 yield result
             return
-        with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(options,)) as pool:
-            for result in pool.map(process_item, items, chunksize=1):
-                bar.update(1)
-                yield result
+        for result in _isolated_pool_results(items, options, jobs, worker):
+            bar.update(1)
+            yield result
     finally:
         bar.close()
+
+
+def _crash_result(item: WorkItem) -> ItemResult:
+    return ItemResult(item.index, [], [(item.path, "the worker process died reading this file (a crash or out of "
+                                                   "memory); skipped")])
+
+
+def _isolated_pool_results(items: list[WorkItem], options: Options, jobs: int,
+                           worker: Callable[[WorkItem], ItemResult]) -> Iterator[ItemResult]:
+    """Results in item order from `jobs` processes; a file that kills its worker is skipped, not the run.
+
+    At most `jobs` files are in flight. When a worker dies (BrokenProcessPool), the files that were in
+    flight are re-run one at a time in a fresh single-process pool: the one that kills it again is
+    reported as skipped, the others give their results, and a new pool takes the rest.
+    """
+    done: dict[int, ItemResult] = {}
+    order = [item.index for item in items]
+    queue = list(reversed(items))  # pop() takes the next item in order
+    emitted = 0
+
+    def ready() -> Iterator[ItemResult]:
+        nonlocal emitted
+        while emitted < len(order) and order[emitted] in done:
+            yield done.pop(order[emitted])
+            emitted += 1
+
+    while queue:
+        in_flight: dict[Future, WorkItem] = {}
+        try:
+            with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(options,)) as pool:
+                while queue or in_flight:
+                    while queue and len(in_flight) < jobs:
+                        item = queue.pop()
+                        in_flight[pool.submit(worker, item)] = item
+                    finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                    for future in finished:
+                        result = future.result()  # BrokenProcessPool when a worker died
+                        done[in_flight.pop(future).index] = result
+                    yield from ready()
+        except BrokenProcessPool:
+            for item in sorted(in_flight.values(), key=lambda it: it.index):
+                done[item.index] = _run_alone(item, options, worker)
+            yield from ready()
+    yield from ready()
+
+
+def _run_alone(item: WorkItem, options: Options, worker: Callable[[WorkItem], ItemResult]) -> ItemResult:
+    try:
+        with ProcessPoolExecutor(max_workers=1, initializer=_init_worker, initargs=(options,)) as pool:
+            return pool.submit(worker, item).result()
+    except BrokenProcessPool:
+        return _crash_result(item)
 
 
 def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import InputFileError
-from prosip.motion.smpl_file import safe_load_pickle
+from prosip.motion.smpl_file import float_array, safe_load_pickle
 from prosip.rotations import axis_angle_to_matrix
 from prosip.skeleton import FPS
 from prosip.types import ImuSequence
@@ -76,9 +76,13 @@ def load_totalcapture(path: str | Path, positions_path: str | Path | None = None
     missing = [k for k in ("ori", "acc", "gt") if k not in data]
     if missing:
         raise InputFileError(path, f"not a TotalCapture (DIP-format) file: missing {', '.join(missing)}")
-    ori = np.asarray(data["ori"], dtype=np.float64)
-    acc = np.asarray(data["acc"], dtype=np.float64)
-    gt = np.asarray(data["gt"], dtype=np.float64).reshape(len(data["gt"]), -1)
+    ori = float_array(data["ori"], path, "ori")
+    acc = float_array(data["acc"], path, "acc")
+    gt = float_array(data["gt"], path, "gt")
+    if gt.ndim < 1 or gt.size == 0 or gt.size % 72 or ori.ndim != 4 or acc.ndim != 3:
+        raise InputFileError(path, f"unexpected shapes ori {ori.shape}, acc {acc.shape}, gt {gt.shape} "
+                                   "(expected [N,6,3,3], [N,6,3], [N,72])")
+    gt = gt.reshape(len(gt), -1)
     if ori.shape[1:] != (6, 3, 3) or acc.shape[1:] != (6, 3) or gt.shape[1] != 72 or len(ori) != len(acc):
         raise InputFileError(path, f"unexpected shapes ori {ori.shape}, acc {acc.shape}, gt {gt.shape}")
     n = min(len(ori), len(gt))  # truncate the longer at the end
