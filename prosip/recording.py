@@ -1,10 +1,18 @@
-"""Session recordings: raw Samples, calibration and events, append-only and crash-safe.
+"""Session recordings: raw Samples, calibration and events, append-only, crash-safe and resynchronisable.
 
 File layout (all integers little-endian)::
 
     magic    8 bytes   b"PROSIPR\\x00"
     version  u16       FORMAT_VERSION (readers refuse newer versions)
-    records  repeated: length u32 | crc32 u32 (zlib CRC-32 of the payload) | payload (msgpack array)
+    records  repeated: sync b"\\xc1PRS" | length u32 | crc32 u32 | payload (msgpack array)
+
+The CRC-32 (zlib) covers the four length bytes and the payload. The sync marker starts with 0xC1, a
+byte msgpack never uses as a type, so a reader that meets damage (a flipped bit, a run of zeros, a
+cut-out or inserted block) searches for the next marker whose record checks out and goes on from
+there. Version 1 files (written before 2026-12; the bundled demo recording is one) have no marker —
+``length u32 | crc32 u32 (of the payload) | payload`` — and are read the same way: after damage the
+reader tries every later offset whose bytes look like the start of a record and takes the first
+whose checksum holds.
 
 The first record is the header ``["h", metadata]``; then, in any order and any number:
 ``["s", sensor_id, site, device_time, host_time, quat[4], acc[3], acc_frame, acc_includes_gravity, gyro[3]|nil]``
@@ -12,14 +20,22 @@ The first record is the header ``["h", metadata]``; then, in any order and any n
 
 Why it survives a crash: every record goes to the kernel in one `write()` as soon as it is produced (no
 user-space buffer), so `kill -9` can at most tear the record being written; `fsync` runs every
-`fsync_interval` seconds against power loss. Readers stop at the first incomplete or corrupt record and
-report a torn tail instead of failing.
+`fsync_interval` seconds against power loss. Why it survives damage after the fact: readers skip the
+damaged bytes (reported as ``("skipped", SkippedRegion)``, with offset, length and reason), keep every
+intact record after them, and report a torn tail only for what follows the last intact record. A
+header that is damaged while later records are intact gives empty metadata and a skipped region; a
+file with neither a readable header nor any intact record is an InputFileError. Resynchronisation
+checks at most ``RESYNC_BUDGET_FACTOR`` x the file size of candidate bytes (a crafted file cannot
+make it quadratic); past that the rest is reported as a torn tail.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import mmap
 import os
+import re
+import stat
 import struct
 import time
 import zlib
@@ -35,11 +51,19 @@ from prosip.errors import InputFileError, ProsipError
 from prosip.types import AccFrame, Sample
 
 MAGIC = b"PROSIPR\x00"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+SYNC = b"\xc1PRS"
 _PREAMBLE = struct.Struct("<8sH")
-_RECORD_HEAD = struct.Struct("<II")
+_RECORD_HEAD = struct.Struct("<II")  # version 1: length, crc32(payload)
+_RECORD_HEAD_V2 = struct.Struct("<4sII")  # sync, length, crc32(length bytes + payload)
 #: Records larger than this are treated as corruption (a sample is ~120 bytes, calibrations a few kB).
 MAX_RECORD_BYTES = 16 * 1024 * 1024
+#: Resynchronising checks candidate records worth at most this many times the file size (plus 64 MiB).
+RESYNC_BUDGET_FACTOR = 4
+#: A file that is not a regular one (a pipe) is read into memory up to this size.
+MAX_STREAM_BYTES = 1 << 30
+#: Where a version-1 record may start: a msgpack array header then the one-letter kind string.
+_V1_START = re.compile(rb"[\x91-\x9f]\xa1[hsce]", re.DOTALL)
 
 KIND_HEADER, KIND_SAMPLE, KIND_CALIBRATION, KIND_EVENT = "h", "s", "c", "e"
 _KINDS = (KIND_HEADER, KIND_SAMPLE, KIND_CALIBRATION, KIND_EVENT)
@@ -67,7 +91,8 @@ def _pack(payload: list) -> bytes:
 
 
 def _frame(payload: bytes) -> bytes:
-    return _RECORD_HEAD.pack(len(payload), zlib.crc32(payload)) + payload
+    length = struct.pack("<I", len(payload))
+    return SYNC + length + struct.pack("<I", zlib.crc32(payload, zlib.crc32(length))) + payload
 
 
 def sample_to_record(s: Sample) -> list:
@@ -221,6 +246,15 @@ class TornTail:
 
 
 @dataclass
+class SkippedRegion:
+    """Damaged bytes the reader skipped before it found intact records again."""
+
+    offset: int
+    length: int
+    problem: str
+
+
+@dataclass
 class Recording:
     """A whole recording in memory."""
 
@@ -231,10 +265,17 @@ class Recording:
     calibrations: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)  # each with "host_time" added
     torn: TornTail | None = None
+    skipped: list[SkippedRegion] = field(default_factory=list)  # damage in the middle, records after it kept
+    size: int = 0  # file size in bytes
 
     @property
     def torn_tail(self) -> bool:
         return self.torn is not None
+
+    @property
+    def skipped_bytes(self) -> int:
+        """Bytes lost to damage: skipped regions plus the torn tail."""
+        return sum(r.length for r in self.skipped) + (self.torn.dropped_bytes if self.torn else 0)
 
 
 def _open_for_reading(path: Path):
@@ -242,6 +283,8 @@ def _open_for_reading(path: Path):
         f = open(path, "rb")  # noqa: SIM115 - returned to the caller, closed there
     except FileNotFoundError:
         raise InputFileError(path, "recording not found") from None
+    except IsADirectoryError:
+        raise InputFileError(path, "is a directory, not a recording") from None
     except OSError as exc:
         raise InputFileError(path, f"cannot read recording ({exc.strerror or exc})") from None
     if path.is_dir():
@@ -250,15 +293,91 @@ def _open_for_reading(path: Path):
     return f
 
 
+class _Reader:
+    """Parses records out of the whole file's bytes (an mmap), resynchronising after damage."""
+
+    def __init__(self, buf: Any, version: int) -> None:
+        self.buf = buf
+        self.size = len(buf)
+        self.version = version
+        self.budget = RESYNC_BUDGET_FACTOR * self.size + (64 << 20)
+
+    def parse_at(self, pos: int) -> tuple[list | None, int, str | None]:
+        """(record, end offset, problem) for a record starting at pos."""
+        buf, size = self.buf, self.size
+        if self.version >= 2:
+            head_size = _RECORD_HEAD_V2.size
+            if pos + head_size > size:
+                return None, size, "incomplete record header"
+            sync, length, crc = _RECORD_HEAD_V2.unpack_from(buf, pos)
+            if sync != SYNC:
+                return None, pos, "no sync marker where a record should start"
+        else:
+            head_size = _RECORD_HEAD.size
+            if pos + head_size > size:
+                return None, size, "incomplete record header"
+            length, crc = _RECORD_HEAD.unpack_from(buf, pos)
+        if length > MAX_RECORD_BYTES:
+            return None, pos, f"record length {length} is implausible"
+        end = pos + head_size + length
+        if end > size:
+            return None, size, f"incomplete record ({size - pos - head_size} of {length} bytes)"
+        payload = buf[pos + head_size:end]
+        self.budget -= length
+        check = zlib.crc32(payload, zlib.crc32(buf[pos + 4:pos + 8])) if self.version >= 2 else zlib.crc32(payload)
+        if check != crc:
+            return None, end, "record checksum mismatch"
+        try:
+            rec = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        except (ValueError, msgpack.UnpackException) as exc:
+            return None, end, f"undecodable record ({' '.join(str(exc).split())[:80]})"
+        if not isinstance(rec, list) or not rec or not isinstance(rec[0], str) or rec[0] not in _KINDS:
+            return None, end, "unknown record kind"
+        return rec, end, None
+
+    def resync(self, start: int) -> tuple[int, list, int] | None:
+        """The next offset >= start where an intact record begins: (offset, record, end); None if none."""
+        pos = start
+        while self.budget > 0:
+            if self.version >= 2:
+                k = self.buf.find(SYNC, pos)
+            else:
+                m = _V1_START.search(self.buf, pos + _RECORD_HEAD.size)
+                k = -1 if m is None else m.start() - _RECORD_HEAD.size
+            if k < 0:
+                return None
+            rec, end, problem = self.parse_at(k)
+            if problem is None:
+                return k, rec, end
+            pos = k + 1
+        return None
+
+
+def _map(f, path: Path, preamble: int):
+    """The file's bytes: an mmap of a regular file, else (a pipe) read into memory up to a limit."""
+    st = os.fstat(f.fileno())
+    if not stat.S_ISREG(st.st_mode):
+        data = f.read(MAX_STREAM_BYTES + 1)
+        if len(data) > MAX_STREAM_BYTES:
+            raise InputFileError(path, f"not a regular file and larger than {MAX_STREAM_BYTES} bytes")
+        return b"\0" * preamble + data
+    if st.st_size <= preamble:
+        return b"\0" * preamble
+    return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+
+
 def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
     """Stream a recording: yields ("metadata", dict) first, then ("sample", Sample),
-    ("calibration", dict) and ("event", dict) in file order, and finally ("torn_tail", TornTail)
-    if the file ends in an incomplete or corrupt record. Bad files raise InputFileError."""
+    ("calibration", dict) and ("event", dict) in file order, ("skipped", SkippedRegion) where damaged
+    bytes were skipped, and finally ("torn_tail", TornTail) if the file ends in an incomplete or corrupt
+    record. A file that is not a recording raises InputFileError."""
     path = Path(path)
     f = _open_for_reading(path)
     with f:
-        size = os.fstat(f.fileno()).st_size
-        head = f.read(_PREAMBLE.size)
+        try:
+            head = f.read(_PREAMBLE.size)
+        except OSError as exc:
+            raise InputFileError(path, f"cannot read recording ({exc.strerror or exc})") from None
         if len(head) < _PREAMBLE.size:
             raise InputFileError(path, f"not a prosip recording (only {len(head)} bytes)")
         magic, version = _PREAMBLE.unpack(head)
@@ -266,59 +385,67 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
             raise InputFileError(path, "not a prosip recording (bad magic bytes)")
         if version > FORMAT_VERSION:
             raise InputFileError(path, f"recording format version {version} is newer than supported {FORMAT_VERSION}")
-        offset = _PREAMBLE.size
-        first = True
-        while True:
-            head = f.read(_RECORD_HEAD.size)
-            if not head:
-                return
-            problem = None
-            payload = b""
-            if len(head) < _RECORD_HEAD.size:
-                problem = "incomplete record header"
-            else:
-                length, crc = _RECORD_HEAD.unpack(head)
-                if length > MAX_RECORD_BYTES:
-                    problem = f"record length {length} is implausible"
-                else:
-                    payload = f.read(length)
-                    if len(payload) < length:
-                        problem = f"incomplete record ({len(payload)} of {length} bytes)"
-                    elif zlib.crc32(payload) != crc:
-                        problem = "record checksum mismatch"
-            rec = None
-            if problem is None:
-                try:
-                    rec = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-                    if not isinstance(rec, list) or not rec or rec[0] not in _KINDS:
-                        problem = "unknown record kind"
-                except (ValueError, msgpack.UnpackException) as exc:
-                    problem = f"undecodable record ({exc})"
-            if first:
-                if problem is not None or rec[0] != KIND_HEADER or not isinstance(rec[1], dict):
-                    raise InputFileError(path, f"recording header is missing or damaged ({problem or 'no header'})")
-                first = False
-                offset += _RECORD_HEAD.size + len(payload)
-                yield "metadata", rec[1]
+        if version < 1:
+            raise InputFileError(path, f"recording format version {version} is not a prosip version")
+        buf = _map(f, path, _PREAMBLE.size)
+        try:
+            yield from _records(_Reader(buf, version), path)
+        finally:
+            if isinstance(buf, mmap.mmap):
+                buf.close()
+
+
+def _records(reader: _Reader, path: Path) -> Iterator[tuple[str, Any]]:
+    pos = _PREAMBLE.size
+    rec, end, problem = reader.parse_at(pos)
+    if problem is None and (rec[0] != KIND_HEADER or len(rec) < 2 or not isinstance(rec[1], dict)):
+        problem = "first record is not a header"
+    if problem is None:
+        yield "metadata", rec[1]
+        pos = end
+    else:
+        found = reader.resync(pos + 1)
+        if found is None:
+            raise InputFileError(path, f"recording header is missing or damaged ({problem}) and no intact record "
+                                       "follows")
+        yield "metadata", {"damaged_header": problem}
+        yield "skipped", SkippedRegion(offset=pos, length=found[0] - pos, problem=f"header: {problem}")
+        pos = found[0]
+    while pos < reader.size:
+        rec, end, problem = reader.parse_at(pos)
+        item = None
+        if problem is None:
+            try:
+                item = _decode(rec)
+            except (ValueError, TypeError, IndexError, OverflowError) as exc:
+                problem = f"malformed {rec[0]!r} record ({' '.join(str(exc).split())[:80]})"
+                # the framing is intact: skip exactly this record
+                yield "skipped", SkippedRegion(offset=pos, length=end - pos, problem=problem)
+                pos = end
                 continue
-            if problem is None:
-                try:
-                    item = _decode(rec)
-                except (ValueError, TypeError) as exc:
-                    problem = f"malformed {rec[0]!r} record ({exc})"
-            if problem is not None:
-                yield "torn_tail", TornTail(offset=offset, dropped_bytes=size - offset, problem=problem)
-                return
-            offset += _RECORD_HEAD.size + len(payload)
             yield item
+            pos = end
+            continue
+        found = reader.resync(pos + 1)
+        if found is None:
+            if reader.budget <= 0:
+                problem = f"{problem}; damage too extensive to resynchronise"
+            yield "torn_tail", TornTail(offset=pos, dropped_bytes=reader.size - pos, problem=problem)
+            return
+        yield "skipped", SkippedRegion(offset=pos, length=found[0] - pos, problem=problem)
+        pos = found[0]
 
 
 def _decode(rec: list) -> tuple[str, Any]:
     kind = rec[0]
     if kind == KIND_SAMPLE:
+        if len(rec) != 10:
+            raise ValueError(f"{len(rec)} fields, expected 10")
         return "sample", record_to_sample(rec)
     if kind == KIND_HEADER:
         raise ValueError("second header")
+    if len(rec) != 3:
+        raise ValueError(f"{len(rec)} fields, expected 3")
     host_time, body = rec[1], rec[2]
     if not isinstance(body, dict):
         raise TypeError("body is not a map")
@@ -332,7 +459,7 @@ def read_recording(path: str | Path) -> Recording:
     rec: Recording | None = None
     for kind, item in iter_records(path):
         if kind == "metadata":
-            rec = Recording(path=Path(path), metadata=item)
+            rec = Recording(path=Path(path), metadata=item, size=_file_size(path))
         elif kind == "sample":
             rec.samples.append(item)
         elif kind == "calibration":
@@ -340,8 +467,32 @@ def read_recording(path: str | Path) -> Recording:
             rec.calibration = item
         elif kind == "event":
             rec.events.append(item)
+        elif kind == "skipped":
+            rec.skipped.append(item)
         else:
             rec.torn = item
     if rec is None:  # pragma: no cover - iter_records raises before yielding nothing
         raise InputFileError(path, "empty recording")
     return rec
+
+
+def _file_size(path: str | Path) -> int:
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return 0
+
+
+def damage_summary(skipped: list[SkippedRegion], torn: TornTail | None, size: int) -> str | None:
+    """One line on what a reader had to skip (None when nothing was): regions, bytes, share of the file."""
+    if not skipped and torn is None:
+        return None
+    lost = sum(r.length for r in skipped) + (torn.dropped_bytes if torn else 0)
+    parts = []
+    if skipped:
+        parts.append(f"{len(skipped)} damaged region(s) skipped (first at byte {skipped[0].offset}: "
+                     f"{skipped[0].problem})")
+    if torn is not None:
+        parts.append(f"torn tail at byte {torn.offset} ({torn.problem})")
+    share = f" = {100.0 * lost / size:.2f} % of the file" if size else ""
+    return f"{'; '.join(parts)}; {lost} bytes lost{share}"

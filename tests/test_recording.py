@@ -65,7 +65,7 @@ def test_round_trip_all_fields(tmp_path: Path) -> None:
     rec = read_recording(path)
     assert not rec.torn_tail
     assert rec.metadata["devices"] == ["hub:/dev/ttyUSB0"] and rec.metadata["config"] == {"fps": 60}
-    assert rec.metadata["format_version"] == 1 and "start_time" in rec.metadata
+    assert rec.metadata["format_version"] == 2 and "start_time" in rec.metadata
     assert len(rec.samples) == 50
     for a, b in zip(samples, rec.samples, strict=True):
         assert_same_sample(a, b)
