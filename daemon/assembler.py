@@ -16,7 +16,8 @@ devices with their own crystals, the host clock estimated per sensor by
 never by the wall clock, so replays at any speed produce the same frames.
 
 Counters: `late` (a sample arrived for a tick already sent), `dropped` (out of order or duplicate
-timestamps, discarded), `rejected` (NaN/Inf or a quaternion far from unit norm, discarded),
+timestamps, discarded), `rejected` (NaN/Inf or a quaternion far from unit norm, or a device/host time
+that is non-finite or beyond ±1e10 s — `prosip.drivers.base.MAX_ABS_TIME` — discarded),
 `unmapped` (a sensor no slot is configured for), `stale_frames`, and `resyncs` (the capture clock
 jumped by more than `resync_after`, the grid was re-anchored).
 """
@@ -30,12 +31,16 @@ from typing import Any
 
 import numpy as np
 
+from prosip.drivers.base import time_problem
 from prosip.rotations import slerp
 from prosip.skeleton import FPS, NUM_SENSORS, SENSOR_SITES
 from prosip.types import AccFrame, Frame, Sample
 
 _SNAP = 1e-3  # s: a sample this close to a tick is taken as on it (µs clock rounding, small jitter)
 _HISTORY = 16  # samples kept per slot: enough to bracket a tick for sensors up to ~16x the grid rate
+#: Ticks one sample may complete at most, beyond what the resync window allows (a guard: emission is
+#: bounded by the time the sample covers, and never loops when the grid cannot advance).
+_EMIT_SLACK = 4
 
 
 @dataclass
@@ -201,8 +206,8 @@ class FrameAssembler:
         if slot < 0:
             self.unmapped += 1
             return []
-        if not _plausible(sample):
-            self.rejected[slot] += 1  # NaN/Inf, or a quaternion far from unit norm: never fed to the model
+        if not _plausible(sample) or time_problem(sample) is not None:
+            self.rejected[slot] += 1  # NaN/Inf, a quaternion far from unit norm, an absurd time: never used
             return []
         t = self._capture_time(sample)
         hist = self._slots[slot]
@@ -251,10 +256,19 @@ class FrameAssembler:
     def _next_time(self) -> float:
         return self._time_of(self._tick)
 
+    def _emit_limit(self) -> int:
+        """Most ticks one call may emit: the span up to the newest sample plus tolerance, at most one resync
+        window; so a loop over ticks always ends, whatever the sample times."""
+        span = min(self._newest + self.late_tolerance - self._next_time(), self.resync_after + self.late_tolerance)
+        return int(max(span, 0.0) * self.fps) + _EMIT_SLACK
+
     def _emit_ready(self) -> list[Frame]:
         frames: list[Frame] = []
-        while True:
+        limit = self._emit_limit()
+        while len(frames) < limit:
             t = self._next_time()
+            if self._tick and t <= self._time_of(self._tick - 1):
+                break  # the grid cannot advance at this magnitude of time (guarded by time_problem too)
             seen = [h for h in self._slots if h.count]
             if not seen:
                 break

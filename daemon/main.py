@@ -7,19 +7,29 @@
     prosip-replay session.prosiprec [--speed 2 | --fast]
 
 Subscribe to tcp://127.0.0.1:5555 (docs/PROTOCOL.md). SIGINT/SIGTERM stop cleanly: the recording is
-flushed and closed, the sockets are closed.
+flushed and closed, the sockets are closed. Whatever the pipeline is doing, a signal always ends the
+process: if the main loop has not stopped `STOP_GRACE_S` after the first signal (or at a second
+signal) the main thread is interrupted (KeyboardInterrupt: shutdown still closes the recording), and
+`STOP_GRACE_S` after that the process exits at once (`os._exit`, exit code 128 + signal). Records
+reach the kernel as they are written, so even then nothing recorded is lost.
 """
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import logging
+import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from prosip.daemon.config import DaemonConfig, DeviceConfig, add_arguments, build_config, parse_device_arg
-from prosip.errors import cli_entry
+from prosip.errors import InputFileError, cli_entry
+
+#: Seconds a stop request waits for the main loop before escalating (interrupt, then exit).
+STOP_GRACE_S = 5.0
 
 
 def setup_logging(level: str) -> None:
@@ -35,17 +45,55 @@ def run_daemon(cfg: DaemonConfig) -> int:
     pipeline = Pipeline(cfg)
     pipeline.open_sockets()  # bind errors surface here, before any device is touched
 
+    log = logging.getLogger("prosip.daemon")
+    finished = threading.Event()
+    signals: list[int] = []
+
+    def watchdog(signum: int) -> None:
+        """Escalate when the main loop does not notice the stop request (a bug, a wedged stage)."""
+        if finished.wait(STOP_GRACE_S):
+            return
+        log.error("still running %.1f s after %s: interrupting the main loop", STOP_GRACE_S,
+                  signal.Signals(signum).name)
+        _thread.interrupt_main()
+        if finished.wait(STOP_GRACE_S):
+            return
+        log.error("still running: exiting now")
+        logging.shutdown()
+        os._exit(128 + signum)
+
     def on_signal(signum, _frame) -> None:
-        logging.getLogger("prosip.daemon").info("signal %s: stopping", signal.Signals(signum).name)
+        signals.append(signum)
+        if len(signals) > 1:
+            log.warning("signal %s again: interrupting", signal.Signals(signum).name)
+            raise KeyboardInterrupt
+        log.info("signal %s: stopping", signal.Signals(signum).name)
         pipeline.stop()
+        threading.Thread(target=watchdog, args=(signum,), name="stop-watchdog", daemon=True).start()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         pipeline.run()
     finally:
+        finished.set()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    _report_replays(pipeline, log, stopped=bool(signals))
     return 0
+
+
+def _report_replays(pipeline, log: logging.Logger, stopped: bool) -> None:
+    """Say what a replay had to skip; a recording that gave no valid sample at all is an error (exit 2)."""
+    from prosip.drivers.replay import ReplayDevice
+
+    for device in pipeline.devices:
+        if not isinstance(device, ReplayDevice):
+            continue
+        damage = device.damage()
+        if damage:
+            log.warning("%s: replayed %d samples; %s", device.path, device.samples_delivered, damage)
+        if device.samples_delivered == 0 and not stopped:
+            raise InputFileError(device.path, f"no valid sample in the recording ({damage or 'it holds none'})")
 
 
 def _parser(prog: str, description: str) -> argparse.ArgumentParser:

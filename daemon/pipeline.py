@@ -207,7 +207,13 @@ class Pipeline:
         self.poser = poser or load_model(cfg)
         self.window = self.poser.online_window()
         self.body = builtin_body(cfg.body_height)
-        self.devices = [open_device(d.spec, **d.options) for d in cfg.devices]
+        self.devices = []
+        for i, d in enumerate(cfg.devices):
+            try:
+                self.devices.append(open_device(d.spec, **d.options))
+            except DeviceError as exc:
+                where = f"devices[{i}].options" if d.options else f"devices[{i}]"
+                raise DeviceError(f"{cfg.source}: {where}: {exc}") from None
         self.calibration: Calibration | None = None
         self.calibration_source = "none"
         self._load_calibration()
@@ -237,6 +243,7 @@ class Pipeline:
         self._infer_ms_sum = 0.0
         self._infer_ms_max = 0.0
         self._latency_ms_max = 0.0
+        self.nonfinite_dropped = 0  # poses with NaN/Inf that were not published
         self._last_arrival = math.nan
         self._started = time.monotonic()
         self.ended = False
@@ -340,6 +347,12 @@ class Pipeline:
     def _publish(self, out, arrival: float) -> None:
         tag = out.tag
         _, joints = self.body.forward(out.local_rot)
+        if not (np.isfinite(out.local_rot).all() and np.isfinite(joints).all()):
+            self.nonfinite_dropped += 1  # the last check on the hot path: a non-finite pose is never published
+            if self.nonfinite_dropped in (1, 10, 100) or self.nonfinite_dropped % 1000 == 0:
+                log.error("dropped a pose with non-finite values (%d so far; frame %d)", self.nonfinite_dropped,
+                          tag.index)
+            return
         pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
                          latency_ms=0.0)
         payload = pose_payload(pose)
@@ -375,6 +388,7 @@ class Pipeline:
             "state": self.state,
             "frames": asm["frames"],
             "poses": self.seq,
+            "nonfinite_dropped": self.nonfinite_dropped,
             "sensors": asm["sensors"],
             "assembler": {k: asm[k] for k in ("unmapped", "resyncs", "clock")},
             "devices": [r.status() for r in self.readers],

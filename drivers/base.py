@@ -7,12 +7,31 @@ Sources that produce Samples without bytes (mock, replay) implement `Device` dir
 from __future__ import annotations
 
 import importlib
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
 from prosip.errors import DeviceError
 from prosip.types import Sample
+
+#: Largest |time| in seconds a sample may carry (317 years). Beyond ~1e16 s, t + 1/60 == t in float64
+#: and a 60 Hz grid can no longer advance; well before that the grid loses its millisecond resolution.
+MAX_ABS_TIME = 1e10
+
+
+def time_problem(sample: Sample) -> str | None:
+    """Why a sample's device or host time is unusable (non-finite or absurd), or None when it is fine."""
+    for name in ("device_time", "host_time"):
+        try:
+            value = float(getattr(sample, name))
+        except (TypeError, ValueError, OverflowError):
+            return f"{name} is not a number"
+        if not math.isfinite(value):
+            return f"{name} is {value}"
+        if abs(value) > MAX_ABS_TIME:
+            return f"{name} {value:.3g} s is beyond ±{MAX_ABS_TIME:.0e} s"
+    return None
 
 
 class EndOfStream(DeviceError):
@@ -179,4 +198,8 @@ def open_device(spec: str, **options: Any) -> Device:
         factory = getattr(importlib.import_module(module_name), func_name)
     except ImportError as exc:
         raise DeviceError(f"device spec {spec!r}: driver unavailable ({exc})") from None
-    return factory(address, **options)
+    try:
+        return factory(address, **options)
+    except (TypeError, ValueError) as exc:  # an unknown option, or one of the wrong type or range
+        text = " ".join(str(exc).split())[:200]
+        raise DeviceError(f"device spec {spec!r}: bad option ({text})") from None
