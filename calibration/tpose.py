@@ -49,6 +49,12 @@ DIRECTIONS: dict[str, tuple[float, float, float]] = {
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
+#: Largest calibration file read (they are a few kB; /dev/zero or a log given by mistake is refused).
+MAX_CALIBRATION_BYTES = 1 << 20
+#: Largest plausible accelerometer offset (m/s²): a bias beyond ±5 g is a broken file, not a sensor.
+MAX_ACC_OFFSET = 50.0
+
+
 class CalibrationError(ProsipError):
     """A capture that cannot give a trustworthy calibration (moving, missing site, bad gravity)."""
 
@@ -209,7 +215,7 @@ class Calibration:
             if not isinstance(entry, dict):
                 raise bad(where, "not an object")
             slot = entry.get("slot")
-            if not isinstance(slot, int) or not 0 <= slot < NUM_SENSORS or slot in seen:
+            if not isinstance(slot, int) or isinstance(slot, bool) or not 0 <= slot < NUM_SENSORS or slot in seen:
                 raise bad(f"{where}.slot", f"{slot!r} is not a distinct slot 0..5")
             seen.add(slot)
             if entry.get("site") != SENSOR_SITES[slot]:
@@ -220,16 +226,21 @@ class Calibration:
             ids[slot] = sid
             for name, out in (("r_mi", r_mi), ("r_sb", r_sb)):
                 out[slot] = _rotation(entry.get(name), lambda p, n=f"{where}.{name}": bad(n, p))
-            try:
-                vec = np.asarray(entry.get("acc_offset"), dtype=np.float64)
-            except (TypeError, ValueError):
-                vec = np.zeros(0)
-            if vec.shape != (3,) or not np.all(np.isfinite(vec)):
+            vec = _numbers(entry.get("acc_offset"), (3,))
+            if vec is None or not np.all(np.isfinite(vec)):
                 raise bad(f"{where}.acc_offset", "expected three finite numbers")
+            if np.abs(vec).max() > MAX_ACC_OFFSET:
+                raise bad(f"{where}.acc_offset", f"{np.abs(vec).max():.3g} m/s² is beyond ±{MAX_ACC_OFFSET:g} m/s²")
             offset[slot] = vec
         apply_offset = data.get("apply_acc_offset", True)
         if not isinstance(apply_offset, bool):
             raise bad("apply_acc_offset", "must be true or false")
+        quality = data.get("quality")
+        if quality is not None and not isinstance(quality, dict):
+            raise bad("quality", f"expected an object, got {type(quality).__name__}")
+        for name in ("created", "source"):
+            if data.get(name) is not None and not isinstance(data.get(name), str):
+                raise bad(name, "must be a string")
         return cls(r_mi=r_mi, r_sb=r_sb, acc_offset=offset, sensor_ids=ids, method=method,
                    created=str(data.get("created", "")), quality=dict(data.get("quality") or {}),
                    source=str(data.get("source", "")), apply_acc_offset=apply_offset)
@@ -238,7 +249,11 @@ class Calibration:
     def load(cls, path: str | Path) -> Calibration:
         path = Path(path)
         try:
-            text = path.read_text()
+            with path.open("rb") as f:
+                raw = f.read(MAX_CALIBRATION_BYTES + 1)
+            if len(raw) > MAX_CALIBRATION_BYTES:
+                raise InputFileError(path, f"larger than {MAX_CALIBRATION_BYTES} bytes; not a calibration file")
+            text = raw.decode("utf-8")
         except FileNotFoundError:
             raise InputFileError(path, "calibration file not found") from None
         except (OSError, UnicodeDecodeError) as exc:
@@ -247,15 +262,31 @@ class Calibration:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise InputFileError(path, f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
+        except RecursionError:
+            raise InputFileError(path, "not a calibration (JSON nested too deeply)") from None
         return cls.from_dict(data, source=str(path))
 
 
-def _rotation(value: Any, bad) -> np.ndarray:
+def _numbers(value: Any, shape: tuple[int, ...]) -> np.ndarray | None:
+    """JSON numbers (not strings, not booleans) nested as `shape`, as float64; None when they are not."""
+    def ok(v: Any, dims: tuple[int, ...]) -> bool:
+        if not dims:
+            return isinstance(v, (int, float)) and not isinstance(v, bool)
+        return isinstance(v, list) and len(v) == dims[0] and all(ok(x, dims[1:]) for x in v)
+
+    if not ok(value, shape):
+        return None
     try:
-        m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise bad("expected a 3x3 matrix of numbers") from None
-    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        return np.asarray(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64
+        return None
+
+
+def _rotation(value: Any, bad) -> np.ndarray:
+    m = _numbers(value, (3, 3))
+    if m is None:
+        raise bad("expected a 3x3 matrix of numbers")
+    if not np.all(np.isfinite(m)):
         raise bad("expected a 3x3 matrix of finite numbers")
     if np.abs(m @ m.T - np.eye(3)).max() > 1e-4 or np.linalg.det(m) < 0:
         raise bad(f"not a rotation matrix (det {np.linalg.det(m):+.3f})")

@@ -6,6 +6,14 @@ WebSocket at ``/ws`` on the same port; a bridge task subscribes to the daemon's 
 skips frames instead of building a backlog, so the view never lags behind the body.
 With ``--play FILE`` the bridge replays a captured pose stream (prosip-export-motion --capture)
 instead of subscribing, looping, at the rate it was recorded.
+
+Privacy: the stream (poses, and a status that names the model and recording paths) is for this
+machine's user only. Every HTTP request must name a loopback host in its ``Host`` header (127.0.0.1,
+localhost, [::1]; DNS-rebinding pages send their own name and are refused with 403), and a WebSocket
+handshake that carries an ``Origin`` (every browser sends one) must come from the viewer's own page,
+so another site open in the browser cannot read ``ws://127.0.0.1:8765/ws``. ``--allow-host`` and
+``--allow-origin`` add names; serving on anything but loopback needs ``--allow-remote`` (as
+``prosipd --allow-remote``) and is logged as a warning.
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import ipaddress
 import json
 import logging
 import mimetypes
@@ -55,6 +64,63 @@ DEFAULT_PORT = 8765
 #: A page whose socket holds more than this many unsent bytes skips frames until it drains.
 MAX_CLIENT_BACKLOG = 256 * 1024
 _STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
+#: Longest request path served (anything longer is a 414, never a traceback).
+MAX_PATH_LENGTH = 1024
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+
+
+def is_loopback_host(host: str) -> bool:
+    host = host.strip("[]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _host_name(value: str) -> str:
+    """'127.0.0.1:8765' -> '127.0.0.1', '[::1]:8765' -> '::1', 'LocalHost' -> 'localhost'."""
+    value = value.strip().lower()
+    if value.startswith("["):
+        return value[1:].split("]", 1)[0]
+    return value.rsplit(":", 1)[0] if value.count(":") == 1 else value
+
+
+class AccessPolicy:
+    """Which Host headers and Origins may reach the page and the stream (see the module docstring)."""
+
+    def __init__(self, extra_hosts: tuple[str, ...] = (), extra_origins: tuple[str, ...] = ()) -> None:
+        self.hosts = {*LOOPBACK_NAMES, *(_host_name(h) for h in extra_hosts)}
+        self.extra_origins = {o.rstrip("/").lower() for o in extra_origins}
+        self.port: int | None = None
+        self.refused = 0
+
+    def bind(self, host: str, port: int) -> None:
+        """Called once the server listens: its own address is an allowed name too."""
+        self.port = port
+        if host not in ("", "0.0.0.0", "::"):
+            self.hosts.add(_host_name(f"[{host}]" if ":" in host else host))
+
+    def origins(self) -> set[str]:
+        own = set()
+        for host in self.hosts:
+            shown = f"[{host}]" if ":" in host else host
+            own.add(f"http://{shown}:{self.port}")
+            if self.port == 80:
+                own.add(f"http://{shown}")
+        return own | self.extra_origins
+
+    def problem(self, request: Request) -> str | None:
+        """Why this request is refused (None: allowed)."""
+        host = request.headers.get("Host")
+        if host is None or _host_name(host) not in self.hosts:
+            return f"Host {str(host)[:80]!r} is not this viewer's"
+        origin = request.headers.get("Origin")
+        if (origin is not None and request.path.split("?", 1)[0] == "/ws"
+                and origin.rstrip("/").lower() not in self.origins()):
+            return f"Origin {origin[:80]!r} is not this viewer's page"
+        return None
 
 
 def static_dir() -> Path:
@@ -232,32 +298,51 @@ async def pump(bridge: Bridge, messages: AsyncIterator[tuple[str, dict]]) -> Non
             log.exception("could not forward a %s message", topic)
 
 
+def _plain(status: int, reason: str, text: str) -> Response:
+    return Response(status, reason, Headers([("Content-Type", "text/plain")]), text.encode() + b"\n")
+
+
 def static_response(request: Request, root: Path, mesh: bytes | None = None) -> Response | None:
     """Serve files of the static folder (and /mesh.json) over plain HTTP; None lets the /ws upgrade go ahead."""
     path = request.path.split("?", 1)[0]
+    if len(path) > MAX_PATH_LENGTH:
+        return _plain(414, "URI Too Long", "request path too long")
     if path == "/ws":
         return None
     if path == "/mesh.json" and mesh is not None:
         return Response(200, "OK", Headers([("Content-Type", "application/json")]), mesh)
     name = "index.html" if path in ("/", "/index.html") else path.lstrip("/")
-    file = (root / name).resolve()
-    if root.resolve() not in file.parents or not file.is_file():
-        return Response(404, "Not Found", Headers([("Content-Type", "text/plain")]), b"not found\n")
+    try:
+        file = (root / name).resolve()
+        found = root.resolve() in file.parents and file.is_file()
+    except (OSError, ValueError):  # a name too long for the file system, a NUL byte, …
+        found = False
+    if not found:
+        return _plain(404, "Not Found", "not found")
     kind = _STATIC_TYPES.get(file.suffix) or mimetypes.guess_type(file.name)[0] or "application/octet-stream"
     headers = Headers([("Content-Type", kind), ("Cache-Control", "no-cache")])
     return Response(200, "OK", headers, file.read_bytes())
 
 
 async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, dict]], source: str,
-                     on_ready: Callable[[str], None] | None = None, mesh: bytes | None = None) -> None:
+                     on_ready: Callable[[str], None] | None = None, mesh: bytes | None = None,
+                     policy: AccessPolicy | None = None) -> None:
     """Serve the page and bridge `messages` to it until cancelled; `on_ready` gets the page's URL.
 
-    `mesh` (from `mesh_payload`) makes the page draw the skinned SMPL mesh over the skeleton.
+    `mesh` (from `mesh_payload`) makes the page draw the skinned SMPL mesh over the skeleton. `policy`
+    decides which Host headers and Origins are served (default: loopback names and the page's own origin).
     """
     bridge = Bridge(source, mesh)
     root = static_dir()
+    policy = policy or AccessPolicy()
 
     def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        problem = policy.problem(request)
+        if problem is not None:
+            policy.refused += 1
+            if policy.refused in (1, 10, 100) or policy.refused % 1000 == 0:
+                log.warning("refused a request for %s (%d so far): %s", request.path[:80], policy.refused, problem)
+            return _plain(403, "Forbidden", f"forbidden: {problem}")
         return static_response(request, root, mesh)
 
     try:
@@ -267,6 +352,7 @@ async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, di
         raise ProsipError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
     async with server:
         bound = server.sockets[0].getsockname()
+        policy.bind(bound[0], bound[1])
         url_host = f"[{bound[0]}]" if ":" in bound[0] else bound[0]
         url = f"http://{url_host}:{bound[1]}/"
         print(f"prosip-view: open {url}  (source: {source})", flush=True)
@@ -304,6 +390,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_stream_arguments(parser)
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="allow --host other than loopback (the stream becomes reachable from other machines)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                        help="also accept this name in the Host header (repeatable; default: loopback names only)")
+    parser.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                        help="also accept WebSocket connections from this page origin, e.g. http://myhost:8765")
     parser.add_argument("--smpl", type=Path, metavar="MODEL",
                         help="SMPL model file (.pkl or .npz): draw the skinned mesh instead of capsules")
     parser.add_argument("--play", type=Path, metavar="CAPTURE",
@@ -319,14 +411,23 @@ def main(argv: list[str] | None = None) -> int:
     if not args.verbose:
         logging.getLogger("websockets").setLevel(logging.WARNING)  # we print the address ourselves
     if not 0 <= args.port <= 65535:
-        raise ProsipError(f"--port {args.port} is not a TCP port")
+        raise ProsipError(f"--port {args.port} is not a TCP port (0..65535)")
+    if not is_loopback_host(args.host):
+        if not args.allow_remote:
+            raise ProsipError(f"--host {args.host}: not a loopback address; serving the pose stream to other "
+                              "machines needs --allow-remote")
+        log.warning("serving on %s: the page and the pose stream are reachable from other machines", args.host)
+    for origin in args.allow_origin:
+        if not origin.startswith(("http://", "https://")):
+            raise ProsipError(f"--allow-origin {origin!r}: expected http://HOST:PORT or https://HOST")
+    policy = AccessPolicy(tuple(args.allow_host), tuple(args.allow_origin))
     if args.play is not None:
         read_capture(args.play)  # fail now, with the file's name, rather than inside the event loop
         messages, source = capture_messages(args.play), f"capture {args.play}"
     else:
         messages, source = zmq_messages(args.endpoint, curve_from_args(args)), args.endpoint
     mesh = mesh_payload(args.smpl) if args.smpl is not None else None
-    asyncio.run(run_viewer(args.host, args.port, messages, source, mesh=mesh))
+    asyncio.run(run_viewer(args.host, args.port, messages, source, mesh=mesh, policy=policy))
     return 0
 
 

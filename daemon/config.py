@@ -46,6 +46,7 @@ Example (every key optional; `prosipd --help` lists the command-line equivalents
 from __future__ import annotations
 
 import argparse
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,19 @@ from prosip.skeleton import FPS, SENSOR_SITES, WINDOW_FUTURE, WINDOW_PAST, site_
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 LOG_LEVELS = ("debug", "info", "warning", "error")
+#: A config file is small; a larger "file" (/dev/zero, a log given by mistake) is refused before parsing.
+MAX_CONFIG_BYTES = 1 << 20
+#: Accepted ranges of the numeric settings (inclusive; every value must also be finite).
+RANGES: dict[str, tuple[float, float]] = {
+    "body_height": (0.5, 3.0),  # metres
+    "calibration.capture_seconds": (0.1, 60.0),
+    "assembler.fps": (1.0, 1000.0),
+    "assembler.late_tolerance_ms": (0.0, 1000.0),
+    "publisher.status_interval": (0.01, 3600.0),
+    "publisher.wait_subscriber": (0.0, 3600.0),
+    "model.threads": (1, 256),
+    "publisher.sndhwm": (1, 10_000_000),
+}
 
 
 class ConfigError(ProsipError):
@@ -145,15 +159,22 @@ def load_config_file(path: str | Path) -> DaemonConfig:
     path = Path(path)
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise InputFileError(path, f"larger than {MAX_CONFIG_BYTES} bytes; not a prosipd config file")
+        data = tomllib.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise InputFileError(path, "config file not found") from None
+    except IsADirectoryError:
+        raise InputFileError(path, "is a directory, not a config file") from None
     except OSError as exc:
         raise InputFileError(path, f"cannot read config ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise InputFileError(path, f"not valid TOML ({exc})") from None
+        raise InputFileError(path, f"not valid TOML ({' '.join(str(exc).split())})") from None
     except UnicodeDecodeError as exc:
         raise InputFileError(path, f"not valid TOML (not UTF-8 text: byte {exc.start})") from None
+    except RecursionError:
+        raise InputFileError(path, "not a usable config (tables or arrays nested too deeply)") from None
     try:
         cfg = config_from_dict(data, str(path))
         validate(cfg)
@@ -244,8 +265,48 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             if "options" in t:
                 dev.options = dict(_check_keys(t["options"], set(t["options"]) if isinstance(t["options"], dict)
                                                else set(), f"{where}.options"))
+                for key, value in dev.options.items():
+                    _check_option(value, f"{where}.options.{key}")
             cfg.devices.append(dev)
     return cfg
+
+
+def _check_option(value: Any, where: str, depth: int = 0) -> None:
+    """Device options are passed to the driver as they are: plain values, finite numbers, shallow."""
+    if depth > 4:
+        raise ConfigError(f"{where}: nested too deeply")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}: {value} is not a finite number")
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _check_option(item, f"{where}.{key}", depth + 1)
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _check_option(item, f"{where}[{i}]", depth + 1)
+
+
+def _check_range(name: str, value: float | None) -> None:
+    if value is None:
+        return
+    low, high = RANGES[name]
+    if not (math.isfinite(value) and low <= value <= high):
+        raise ConfigError(f"{name} = {value!r} is out of range (expected a finite number in {low:g}..{high:g})")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why a ZeroMQ endpoint is malformed (tcp port outside 1..65535: ZeroMQ would bind another port)."""
+    scheme, sep, rest = endpoint.partition("://")
+    if not sep or not rest:
+        return "is not a ZeroMQ endpoint (tcp://HOST:PORT)"
+    if scheme == "tcp":
+        host, colon, port = rest.rpartition(":")
+        if not colon or not host:
+            return "needs a port (tcp://HOST:PORT)"
+        if port != "*" and not (port.isdigit() and 1 <= int(port) <= 65535):
+            return f"port {port[:20]!r} is not a TCP port (1..65535 or *)"
+    elif scheme not in ("ipc", "inproc"):
+        return f"transport {scheme[:20]!r} is not tcp, ipc or inproc"
+    return None
 
 
 def validate(cfg: DaemonConfig) -> None:
@@ -276,8 +337,17 @@ def validate(cfg: DaemonConfig) -> None:
             parse_axis(cfg.heading_axis)
         except ValueError as exc:
             raise ConfigError(f"calibration.heading_axis: {exc}") from None
-    if not cfg.endpoint or "://" not in cfg.endpoint:
-        raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} is not a ZeroMQ endpoint (tcp://HOST:PORT)")
+    problem = endpoint_problem(cfg.endpoint or "")
+    if problem:
+        raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} {problem}")
+    _check_range("body_height", cfg.body_height)
+    _check_range("calibration.capture_seconds", cfg.capture_seconds)
+    _check_range("assembler.fps", cfg.fps)
+    _check_range("assembler.late_tolerance_ms", cfg.late_tolerance * 1000.0)
+    _check_range("publisher.status_interval", cfg.status_interval)
+    _check_range("publisher.wait_subscriber", cfg.wait_subscriber)
+    _check_range("model.threads", cfg.threads)
+    _check_range("publisher.sndhwm", cfg.sndhwm)
 
 
 # --- command line -------------------------------------------------------------------------------
@@ -293,6 +363,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--endpoint", help=f"ZeroMQ PUB endpoint to bind (default {DEFAULT_ENDPOINT})")
     parser.add_argument("--allow-remote", action="store_true",
                         help="allow binding an endpoint other than loopback (logged)")
+    parser.add_argument("--curve-secret-key", type=Path, metavar="FILE",
+                        help="encrypt the stream with CURVE: the server's .key_secret file (from prosip-keys)")
+    parser.add_argument("--curve-clients", type=Path, metavar="DIR",
+                        help="with --curve-secret-key: folder of authorised client .key files (others are refused)")
     parser.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default 1)")
     parser.add_argument("--sndhwm", type=int, help="ZeroMQ send high-water mark per subscriber (messages)")
     parser.add_argument("--wait-subscriber", type=float, metavar="SECONDS",
@@ -309,6 +383,8 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         "model": args.model, "calibration": args.calibration, "record": args.record, "endpoint": args.endpoint,
         "threads": args.threads, "sndhwm": args.sndhwm, "log_level": args.log_level,
         "heading_axis": args.heading_axis, "wait_subscriber": args.wait_subscriber,
+        "curve_secret_key": getattr(args, "curve_secret_key", None),
+        "curve_clients": getattr(args, "curve_clients", None),
     }  # fmt: skip
     for key, value in overrides.items():
         if value is not None:
@@ -322,6 +398,9 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         validate(cfg)
     except ConfigError as exc:
         raise ConfigError(f"command line: {exc}") from None
+    if cfg.curve_clients is not None and cfg.curve_secret_key is None:
+        raise ConfigError("command line: --curve-clients / publisher.curve_clients needs --curve-secret-key "
+                          "(publisher.curve_secret_key)")
     if not cfg.devices:
         raise ConfigError("no device given (use --device SPEC, e.g. --device mock or --device /dev/ttyUSB0)")
     return cfg

@@ -9,7 +9,8 @@ are counted in `dropped`.
 Security: the endpoint must be loopback (127.0.0.0/8, ::1, localhost, ipc://, inproc://) unless
 `allow_remote` is set, and then the bind is logged as a warning. Optional CURVE encryption: give the
 server secret key file (from `prosip-keys` or pyzmq's `zmq.auth.create_certificates`) and optionally
-a directory of allowed client public keys (any client with a valid CURVE handshake otherwise).
+a directory of allowed client public keys (any client with a valid CURVE handshake otherwise, which is
+logged as a warning).
 """
 
 from __future__ import annotations
@@ -76,6 +77,11 @@ class Publisher:
     def __init__(self, endpoint: str, sndhwm: int = 1000, allow_remote: bool = False,
                  curve_secret_key: Path | None = None, curve_clients: Path | None = None,
                  context: zmq.Context | None = None) -> None:
+        from prosip.daemon.config import endpoint_problem
+
+        problem = endpoint_problem(endpoint)
+        if problem:
+            raise EndpointError(f"endpoint {endpoint[:200]}: {problem}")
         if not is_loopback_endpoint(endpoint):
             if not allow_remote:
                 raise EndpointError(f"endpoint {endpoint}: not a loopback address; binding other interfaces "
@@ -124,6 +130,8 @@ class Publisher:
                 raise EndpointError(f"{clients}: CURVE client key directory not found")
             self._auth.configure_curve(domain="*", location=str(clients))
         else:
+            log.warning("CURVE without an authorised-keys folder (publisher.curve_clients / --curve-clients): the "
+                        "stream is encrypted, but any client that knows this server's public key can subscribe")
             self._auth.configure_curve(domain="*", location=zmq.auth.CURVE_ALLOW_ANY)
         self.socket.curve_secretkey = secret
         self.socket.curve_publickey = public

@@ -7,6 +7,7 @@ daemon and the evaluator read *only* this to know how to feed the model and read
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,8 @@ class ModelContract:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ContractError(f"{source}: contract is not valid JSON ({exc.msg})") from None
+        except RecursionError:
+            raise ContractError(f"{source}: contract JSON is nested too deeply") from None
         if not isinstance(data, dict):
             raise ContractError(f"{source}: contract is not a JSON object")
         version = data.get("contract_version")
@@ -73,6 +76,7 @@ class ModelContract:
 
     def validate(self, source: str = "model") -> None:
         """Reject contracts this build of prosip cannot serve, naming the field."""
+        self._check_types(source)
         if self.input_layout not in LAYOUTS:
             raise ContractError(f"{source}: contract field input_layout={self.input_layout!r} is unknown")
         if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
@@ -89,6 +93,39 @@ class ModelContract:
             raise ContractError(
                 f"{source}: contract field output_time_index={self.output_time_index} is outside the window"
             )
+
+
+    def _check_types(self, source: str) -> None:
+        """Every field of the type and range the daemon relies on (a string fps, acc_scale 0, …)."""
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def fail(name: str, expected: str) -> ContractError:
+            value = repr(getattr(self, name))
+            return ContractError(f"{source}: contract field {name}={value[:60]} is not {expected}")
+
+        for name in ("input_layout", "input_name", "output_name", "output_convention", "graph"):
+            if not isinstance(getattr(self, name), str):
+                raise fail(name, "a string")
+        if not is_int(self.fps) or not 1 <= self.fps <= 1000:
+            raise fail("fps", "an integer in 1..1000")
+        for name in ("window_past", "window_future"):
+            if not is_int(getattr(self, name)) or not 0 <= getattr(self, name) <= 10_000:
+                raise fail(name, "an integer in 0..10000")
+        scale = self.acc_scale
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
+            raise fail("acc_scale", "a finite positive number")
+        for name in ("sensor_sites",):
+            if not isinstance(getattr(self, name), list) or not all(isinstance(v, str) for v in getattr(self, name)):
+                raise fail(name, "a list of strings")
+        for name in ("sensor_joints", "reduced_joints", "ignored_joints"):
+            if not isinstance(getattr(self, name), list) or not all(is_int(v) for v in getattr(self, name)):
+                raise fail(name, "a list of integers")
+        if self.output_time_index is not None and not is_int(self.output_time_index):
+            raise fail("output_time_index", "an integer or null")
+        for name in ("model", "training"):
+            if not isinstance(getattr(self, name), dict):
+                raise fail(name, "an object")
 
 
 def read_onnx_contract(path: str | Path) -> ModelContract:

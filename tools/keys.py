@@ -48,7 +48,10 @@ def _main(argv: list[str] | None = None) -> int:
     for name in args.name:
         public, secret = make_keypair(args.dir, name)
         print(f"{name}: public {public}  secret {secret}")
-    print("Copy the clients' .key files into the daemon's authorised-keys folder (prosipd --curve-clients DIR).")
+    print("Copy the clients' .key files into an authorised-keys folder and start the daemon with "
+          "prosipd --curve-secret-key SERVER.key_secret --curve-clients DIR (or publisher.curve_secret_key and "
+          "publisher.curve_clients in its config file); without a client folder any client that knows the "
+          "server's public key is let in.")
     return 0
 
 
