@@ -166,7 +166,7 @@ def load_config_file(path: str | Path) -> DaemonConfig:
     except FileNotFoundError:
         raise InputFileError(path, "config file not found") from None
     except IsADirectoryError:
-        raise InputFileError(path, "is a directory, not a config file") from None
+        raise InputFileError(path, "cannot read config (is a directory)") from None
     except OSError as exc:
         raise InputFileError(path, f"cannot read config ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:

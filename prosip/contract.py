@@ -107,8 +107,9 @@ class ModelContract:
         for name in ("input_layout", "input_name", "output_name", "output_convention", "graph"):
             if not isinstance(getattr(self, name), str):
                 raise fail(name, "a string")
-        if not is_int(self.fps) or not 1 <= self.fps <= 1000:
-            raise fail("fps", "an integer in 1..1000")
+        fps = self.fps
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) or not 1 <= fps <= 1000:
+            raise fail("fps", "a number in 1..1000")
         for name in ("window_past", "window_future"):
             if not is_int(getattr(self, name)) or not 0 <= getattr(self, name) <= 10_000:
                 raise fail(name, "an integer in 0..10000")
