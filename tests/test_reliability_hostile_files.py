@@ -95,6 +95,10 @@ def _dip_payload(bad_value) -> dict:
 HOSTILE_PICKLES = {
     # memory-unsafe: a plain f8 dtype whose pickled state sets object flags (SIGSEGV before the fix)
     "object-flags-on-f8": lambda: pickle.dumps(_dip_payload(_PickledArray(_PickledDtype(flags=63))), protocol=2),
+    # the probe that segfaulted the DIP, TotalCapture and SMPL loaders: an object field with flags 0, so
+    # numpy reads the file's bytes as object pointers
+    "object-field-with-flags-0": lambda: pickle.dumps(_dip_payload(_PickledArray(_PickledDtype(
+        "V8", (3, "|", None, ("a",), {"a": (np.dtype("O"), 0)}, 8, 1, 0)), raw=b"\x41" * 24)), protocol=2),
     "object-dtype": lambda: pickle.dumps(_dip_payload(_PickledArray(_PickledDtype(
         "O8", (3, "|", None, None, None, -1, -1, 63)))), protocol=2),
     "structured-dtype-with-object-field": lambda: pickle.dumps(_dip_payload(_PickledArray(_PickledDtype(
@@ -250,11 +254,11 @@ def test_prepare_with_two_jobs_skips_the_memory_unsafe_file_by_name(tmp_path: Pa
     from prosip.motion.cache import load_sequences
     from prosip.motion.prepare import main
 
-    src = _dip_folder(tmp_path / "dip", HOSTILE_PICKLES["object-flags-on-f8"]())
+    src = _dip_folder(tmp_path / "dip", HOSTILE_PICKLES["object-field-with-flags-0"]())
     out = tmp_path / "dip.npz"
     assert main([str(src), "-o", str(out), "--jobs", "2", "--no-progress"]) == 0
     printed = capsys.readouterr().out
-    assert "s_02/02.pkl: unsafe pickle: refusing a dtype state" in printed and "skipped: 1 file(s)" in printed
+    assert "s_02/02.pkl: unsafe pickle: refusing dtype 'V8'" in printed and "skipped: 1 file(s)" in printed
     assert sorted(s.subject for s in load_sequences(out, "train")) == ["s_01", "s_02", "s_03"]
 
 
