@@ -1,7 +1,9 @@
-"""Fuzz every protocol parser (hub, WitMotion, Xsens, BNO08x, SlimeVR HID) with bad bytes; `make fuzz`.
+"""Fuzz every protocol parser (hub, WitMotion, Xsens, BNO08x, SlimeVR HID) with bad bytes, and the file
+readers (restricted unpickler, recording reader: `prosip.tools.fuzz_files`) with hostile files; `make fuzz`.
 
-    python -m prosip.tools.fuzz                  # >= 1,000,000 inputs over the five parsers, seeded
+    python -m prosip.tools.fuzz                  # >= 1,000,000 inputs over the five parsers + 2 x 20,000 files
     python -m prosip.tools.fuzz --inputs 50000 --seed 3 --parser hub
+    python -m prosip.tools.fuzz --parser pickle --parser recording --file-inputs 5000
 
 Each parser is a `FuzzTarget`: how to build valid frames with distinct values, how to put them on the
 wire and how to recompute a frame's checksum. Inputs come from a seeded numpy RNG in four kinds:
@@ -505,10 +507,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-fuzz", description="Fuzz the protocol parsers with bad bytes.")
     parser.add_argument("--inputs", type=int, default=1_000_000, help="inputs in total (default 1,000,000)")
     parser.add_argument("--seed", type=int, default=0, help="numpy RNG seed (default 0)")
-    parser.add_argument("--parser", action="append", choices=sorted(TARGETS), help="only these parsers")
+    from prosip.tools.fuzz_files import FILE_TARGETS
+
+    parser.add_argument("--parser", action="append", choices=sorted([*TARGETS, *FILE_TARGETS]),
+                        help="only these parsers / file readers (pickle, recording)")
+    parser.add_argument("--file-inputs", type=int, default=20_000,
+                        help="inputs per file reader (pickle, recording; default 20,000)")
     parser.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (default 2)")
     args = parser.parse_args(argv)
-    names = args.parser or list(TARGETS)
+    chosen = args.parser or [*TARGETS, *FILE_TARGETS]
+    file_names = [n for n in chosen if n in FILE_TARGETS]
+    names = [n for n in chosen if n in TARGETS]
+    file_failed = _fuzz_files(file_names, args.file_inputs, args.seed, args.jobs) if file_names else 0
+    if not names:
+        return 1 if file_failed else 0
     per_target = -(-args.inputs // len(names))
     work = []
     for k, name in enumerate(names):
@@ -550,7 +562,36 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in reports.items():
         if r.first_violation:
             print(f"{name}: first violation: {r.first_violation}")
-    return 1 if failed else 0
+    return 1 if failed or file_failed else 0
+
+
+FILE_CHUNK = 2_000  # file inputs per work item (own seeded RNG each: results do not depend on --jobs)
+
+
+def _fuzz_files(names: list[str], inputs: int, seed: int, jobs: int) -> int:
+    """Run the file-reader fuzzers; print their table; return the number of violations (a crash counts)."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from prosip.tools.fuzz_files import FileReport, format_reports, run_file_target
+
+    work = [(name, min(FILE_CHUNK, inputs - start), seed, c) for name in names
+            for c, start in enumerate(range(0, inputs, FILE_CHUNK))]
+    print(f"fuzzing file readers {', '.join(names)}: {inputs:,} inputs each, seed {seed}, {jobs} process(es)",
+          flush=True)
+    reports = {name: FileReport() for name in names}
+    started = time.monotonic()
+    try:
+        with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+            futures = [pool.submit(run_file_target, *item) for item in work]
+            for future in as_completed(futures):
+                name, part = future.result()
+                reports[name].merge(part)
+    except BrokenProcessPool:  # a reader crashed its process (a segfault): the worst violation there is
+        for report in reports.values():
+            report.violation("crash", "a fuzzing worker died (segfault or out of memory)")
+    print(format_reports(reports, time.monotonic() - started, seed), flush=True)
+    return sum(sum(r.violations.values()) for r in reports.values())
 
 
 if __name__ == "__main__":
