@@ -16,8 +16,10 @@
   overwritten, zeroed, inserted or deleted runs, truncation, or a crafted sync marker with a huge
   length. Checked: `read_recording` never raises for a file whose header survived (and raises only
   InputFileError otherwise); every sample it returns is one that was written (nothing invented); every
-  record whose bytes lie wholly outside the damage is recovered (resynchronisation), in order; the bytes
-  reported as skipped cover the damage; each read finishes within `MAX_SECONDS`.
+  record whose bytes lie wholly outside the damage is recovered (resynchronisation), in order; a loss is
+  always reported (skipped region or torn tail) — except whole records cut out exactly at record
+  boundaries (or the file cut at one), which no reader can tell from records never written; each read
+  finishes within `MAX_SECONDS`.
 """
 
 from __future__ import annotations
@@ -348,7 +350,8 @@ def mutate_recording(rng: np.random.Generator, data: bytes) -> tuple[str, bytes,
     length = int(rng.integers(1, 600))
     end = min(n, at + length)
     if r < 0.45:
-        return "overwrite", data[:at] + rng.integers(0, 256, end - at, dtype=np.uint8).tobytes() + data[end:], at, end, 0
+        junk = rng.integers(0, 256, end - at, dtype=np.uint8).tobytes()
+        return "overwrite", data[:at] + junk + data[end:], at, end, 0
     if r < 0.55:
         return "zeros", data[:at] + bytes(end - at) + data[end:], at, end, 0
     if r < 0.7:
@@ -409,7 +412,10 @@ def fuzz_recordings(inputs: int, rng: np.random.Generator) -> FileReport:
                 report.violation(kind, f"{version}: {missing} intact record(s) not recovered (damage {lo}..{hi})")
             if got != sorted(got, key=lambda k: (k[2], k[0])):
                 report.violation(kind, f"{version}: samples out of order")
-            if not rec.skipped and rec.torn is None and (hi > lo or shift) and len(got) < len(written):
+            ends = {b for _, b in seed.spans}  # a cut at a record boundary looks like the file's end, and
+            at_boundary = (kind == "truncate" and lo in ends) or (  # whole records cut out look like none written
+                kind == "delete" and lo in ends and (hi in ends or hi == len(seed.data)))
+            if not rec.skipped and rec.torn is None and not at_boundary and len(got) < len(written):
                 report.violation(kind, f"{version}: records lost without a report")
             report.outcomes["resynced" if rec.skipped else "torn" if rec.torn else "clean"] += 1
     report.peak_rss_mb = _peak_rss_mb()
