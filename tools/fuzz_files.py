@@ -17,9 +17,9 @@
   length. Checked: `read_recording` never raises for a file whose header survived (and raises only
   InputFileError otherwise); every sample it returns is one that was written (nothing invented); every
   record whose bytes lie wholly outside the damage is recovered (resynchronisation), in order; a loss is
-  always reported (skipped region or torn tail) — except whole records cut out exactly at record
-  boundaries (or the file cut at one), which no reader can tell from records never written; each read
-  finishes within `MAX_SECONDS`.
+  always reported (skipped region or torn tail) — unless the damaged file is itself a clean sequence of
+  checksummed records (whole records cut out at record boundaries, a cut that rejoins into a valid
+  record), which no reader can tell from records never written; each read finishes within `MAX_SECONDS`.
 """
 
 from __future__ import annotations
@@ -367,6 +367,25 @@ def mutate_recording(rng: np.random.Generator, data: bytes) -> tuple[str, bytes,
     return "fake-marker", data[:at] + fake + data[at:], at, at, len(fake)
 
 
+def _well_framed(data: bytes, version: str) -> bool:
+    """Is the damaged file still a clean sequence of checksummed records? Then no reader can see the loss
+    (whole records cut out at record boundaries, or a cut that happens to rejoin into a valid record)."""
+    from prosip.recording import SYNC
+
+    pos = 10
+    while pos < len(data):
+        head = 12 if version == "v2" else 8
+        if pos + head > len(data) or (version == "v2" and data[pos:pos + 4] != SYNC):
+            return False
+        length, crc = struct.unpack_from("<II", data, pos + head - 8)
+        payload = data[pos + head:pos + head + length]
+        check = zlib.crc32(payload, zlib.crc32(data[pos + 4:pos + 8])) if version == "v2" else zlib.crc32(payload)
+        if len(payload) != length or check != crc:
+            return False
+        pos += head + length
+    return True
+
+
 def fuzz_recordings(inputs: int, rng: np.random.Generator) -> FileReport:
     from prosip.errors import InputFileError
     from prosip.recording import read_recording
@@ -412,11 +431,8 @@ def fuzz_recordings(inputs: int, rng: np.random.Generator) -> FileReport:
                 report.violation(kind, f"{version}: {missing} intact record(s) not recovered (damage {lo}..{hi})")
             if got != sorted(got, key=lambda k: (k[2], k[0])):
                 report.violation(kind, f"{version}: samples out of order")
-            ends = {b for _, b in seed.spans}  # a cut at a record boundary looks like the file's end, and
-            at_boundary = (kind == "truncate" and lo in ends) or (  # whole records cut out look like none written
-                kind == "delete" and lo in ends and (hi in ends or hi == len(seed.data)))
-            if not rec.skipped and rec.torn is None and not at_boundary and len(got) < len(written):
-                report.violation(kind, f"{version}: records lost without a report")
+            if not rec.skipped and rec.torn is None and len(got) < len(written) and not _well_framed(data, version):
+                report.violation(kind, f"{version}: records lost without a report (damage {lo}..{hi}, shift {shift})")
             report.outcomes["resynced" if rec.skipped else "torn" if rec.torn else "clean"] += 1
     report.peak_rss_mb = _peak_rss_mb()
     return report
