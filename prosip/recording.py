@@ -32,7 +32,6 @@ make it quadratic); past that the rest is reported as a torn tail.
 from __future__ import annotations
 
 import datetime as _dt
-import mmap
 import os
 import re
 import stat
@@ -293,38 +292,90 @@ def _open_for_reading(path: Path):
     return f
 
 
-class _Reader:
-    """Parses records out of the whole file's bytes (an mmap), resynchronising after damage."""
+class _Source:
+    """The file's bytes through a moving window of positional reads (`os.pread`): memory stays at one
+    window however large the file, and a file that shrinks or a medium that vanishes while it is read
+    gives an OSError (a torn tail), never the SIGBUS an mmap would raise. Pipes are read into memory."""
 
-    def __init__(self, buf: Any, version: int) -> None:
-        self.buf = buf
-        self.size = len(buf)
+    WINDOW = 1 << 22
+
+    def __init__(self, f, path: Path) -> None:
+        st = os.fstat(f.fileno())
+        self.fd = f.fileno()
+        self.data: bytes | None = None
+        if not stat.S_ISREG(st.st_mode):
+            data = f.read(MAX_STREAM_BYTES + 1)
+            if len(data) > MAX_STREAM_BYTES:
+                raise InputFileError(path, f"not a regular file and larger than {MAX_STREAM_BYTES} bytes")
+            self.data = b"\0" * _PREAMBLE.size + data
+            self.size = len(self.data)
+        else:
+            self.size = st.st_size
+        self._start = 0
+        self._buf = b""
+
+    def get(self, pos: int, n: int) -> bytes:
+        """Up to n bytes at pos (fewer at the end of the file)."""
+        if self.data is not None:
+            return self.data[pos:pos + n]
+        off = pos - self._start
+        if off < 0 or off + n > len(self._buf):
+            if pos >= self.size:
+                return b""
+            self._buf = os.pread(self.fd, max(n, self.WINDOW), pos)
+            self._start, off = pos, 0
+        return self._buf[off:off + n]
+
+    def find(self, pattern: re.Pattern | bytes, pos: int) -> int:
+        """First offset >= pos where `pattern` (bytes or a compiled regex) starts; -1 if none."""
+        overlap = 16
+        while pos < self.size:
+            chunk = self.get(pos, self.WINDOW + overlap)
+            if isinstance(pattern, bytes):
+                k = chunk.find(pattern)
+            else:
+                m = pattern.search(chunk)
+                k = -1 if m is None else m.start()
+            if k >= 0:
+                return pos + k
+            if len(chunk) <= overlap:
+                return -1
+            pos += len(chunk) - overlap
+        return -1
+
+
+class _Reader:
+    """Parses records out of a recording's bytes, resynchronising after damage."""
+
+    def __init__(self, src: _Source, version: int) -> None:
+        self.src = src
+        self.size = src.size
         self.version = version
         self.budget = RESYNC_BUDGET_FACTOR * self.size + (64 << 20)
 
     def parse_at(self, pos: int) -> tuple[list | None, int, str | None]:
         """(record, end offset, problem) for a record starting at pos."""
-        buf, size = self.buf, self.size
+        size = self.size
+        head_size = _RECORD_HEAD_V2.size if self.version >= 2 else _RECORD_HEAD.size
+        head = self.src.get(pos, head_size)
+        if len(head) < head_size:
+            return None, size, "incomplete record header"
         if self.version >= 2:
-            head_size = _RECORD_HEAD_V2.size
-            if pos + head_size > size:
-                return None, size, "incomplete record header"
-            sync, length, crc = _RECORD_HEAD_V2.unpack_from(buf, pos)
+            sync, length, crc = _RECORD_HEAD_V2.unpack(head)
             if sync != SYNC:
                 return None, pos, "no sync marker where a record should start"
         else:
-            head_size = _RECORD_HEAD.size
-            if pos + head_size > size:
-                return None, size, "incomplete record header"
-            length, crc = _RECORD_HEAD.unpack_from(buf, pos)
+            length, crc = _RECORD_HEAD.unpack(head)
         if length > MAX_RECORD_BYTES:
             return None, pos, f"record length {length} is implausible"
         end = pos + head_size + length
         if end > size:
             return None, size, f"incomplete record ({size - pos - head_size} of {length} bytes)"
-        payload = buf[pos + head_size:end]
+        payload = self.src.get(pos + head_size, length)
+        if len(payload) < length:
+            return None, size, f"incomplete record ({len(payload)} of {length} bytes)"
         self.budget -= length
-        check = zlib.crc32(payload, zlib.crc32(buf[pos + 4:pos + 8])) if self.version >= 2 else zlib.crc32(payload)
+        check = zlib.crc32(payload, zlib.crc32(head[4:8])) if self.version >= 2 else zlib.crc32(payload)
         if check != crc:
             return None, end, "record checksum mismatch"
         try:
@@ -340,10 +391,10 @@ class _Reader:
         pos = start
         while self.budget > 0:
             if self.version >= 2:
-                k = self.buf.find(SYNC, pos)
+                k = self.src.find(SYNC, pos)
             else:
-                m = _V1_START.search(self.buf, pos + _RECORD_HEAD.size)
-                k = -1 if m is None else m.start() - _RECORD_HEAD.size
+                k = self.src.find(_V1_START, pos + _RECORD_HEAD.size)
+                k = -1 if k < 0 else k - _RECORD_HEAD.size
             if k < 0:
                 return None
             rec, end, problem = self.parse_at(k)
@@ -351,19 +402,6 @@ class _Reader:
                 return k, rec, end
             pos = k + 1
         return None
-
-
-def _map(f, path: Path, preamble: int):
-    """The file's bytes: an mmap of a regular file, else (a pipe) read into memory up to a limit."""
-    st = os.fstat(f.fileno())
-    if not stat.S_ISREG(st.st_mode):
-        data = f.read(MAX_STREAM_BYTES + 1)
-        if len(data) > MAX_STREAM_BYTES:
-            raise InputFileError(path, f"not a regular file and larger than {MAX_STREAM_BYTES} bytes")
-        return b"\0" * preamble + data
-    if st.st_size <= preamble:
-        return b"\0" * preamble
-    return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
 
 
 def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
@@ -387,12 +425,10 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
             raise InputFileError(path, f"recording format version {version} is newer than supported {FORMAT_VERSION}")
         if version < 1:
             raise InputFileError(path, f"recording format version {version} is not a prosip version")
-        buf = _map(f, path, _PREAMBLE.size)
         try:
-            yield from _records(_Reader(buf, version), path)
-        finally:
-            if isinstance(buf, mmap.mmap):
-                buf.close()
+            yield from _records(_Reader(_Source(f, path), version), path)
+        except OSError as exc:  # only the header's read can get here (later ones end in a torn tail)
+            raise InputFileError(path, f"cannot read recording ({exc.strerror or exc})") from None
 
 
 def _records(reader: _Reader, path: Path) -> Iterator[tuple[str, Any]]:
@@ -412,7 +448,12 @@ def _records(reader: _Reader, path: Path) -> Iterator[tuple[str, Any]]:
         yield "skipped", SkippedRegion(offset=pos, length=found[0] - pos, problem=f"header: {problem}")
         pos = found[0]
     while pos < reader.size:
-        rec, end, problem = reader.parse_at(pos)
+        try:
+            rec, end, problem = reader.parse_at(pos)
+        except OSError as exc:  # the medium vanished or the file shrank while it was read
+            yield "torn_tail", TornTail(offset=pos, dropped_bytes=reader.size - pos,
+                                        problem=f"read error ({exc.strerror or exc})")
+            return
         item = None
         if problem is None:
             try:
@@ -426,7 +467,10 @@ def _records(reader: _Reader, path: Path) -> Iterator[tuple[str, Any]]:
             yield item
             pos = end
             continue
-        found = reader.resync(pos + 1)
+        try:
+            found = reader.resync(pos + 1)
+        except OSError as exc:
+            found, problem = None, f"{problem}; read error ({exc.strerror or exc})"
         if found is None:
             if reader.budget <= 0:
                 problem = f"{problem}; damage too extensive to resynchronise"
