@@ -136,7 +136,7 @@ def load_clip_npz(path: str | Path) -> MotionClip:
     """Read the compact clip format written by `save_clip_npz`."""
     from prosip.npz_limits import check_npz
 
-    check_npz(path)
+    check_npz(path, "prosip clip npz")
     try:
         with np.load(path, allow_pickle=False) as z:
             quat = z["local_quat"].astype(np.float64)

@@ -46,7 +46,7 @@ def load_amass(path: str | Path, name: str | None = None, subject: str | None = 
                target_fps: float = FPS) -> MotionClip:
     """One AMASS motion file as a MotionClip at `target_fps` (default 60 Hz)."""
     path = Path(path)
-    check_npz(path)
+    check_npz(path, "AMASS .npz")
     try:
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("poses", "trans") if k not in data.files]

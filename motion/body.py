@@ -192,7 +192,7 @@ def load_smpl(path: str | Path, betas: np.ndarray | None = None) -> BodyModel:
     if path.suffix.lower() == ".npz":
         from prosip.npz_limits import check_npz
 
-        check_npz(path)
+        check_npz(path, "SMPL .npz")
         try:
             with np.load(path, allow_pickle=False) as data:
                 model = {k: data[k] for k in data.files}

@@ -100,7 +100,7 @@ def _read(path: Path, with_arrays: bool) -> tuple[dict, dict[str, np.ndarray]]:
         raise InputFileError(path, "cache file not found" if not path.exists() else "not a file")
     from prosip.npz_limits import check_npz
 
-    check_npz(path)
+    check_npz(path, "prosip cache")
     try:
         with np.load(path, allow_pickle=False) as data:
             if "index" not in data.files:

@@ -18,8 +18,8 @@ allows only a short list of globals, and none of them is a real numpy constructo
 
 Anything else (``os.system``, ``builtins.eval``, ``subprocess.Popen``, …) is refused with a one-line
 error. Memory bombs are refused *before* anything is allocated: the file is scanned opcode by opcode
-(``pickletools``, which executes nothing) and every declared length must fit in the file, every memo
-index must be one a real pickler could have written; a sparse matrix may not expand beyond
+(with ``pickletools``' opcode table; nothing is executed or decoded) and every declared length must fit
+in the file, every memo index must be one a real pickler could have written; a sparse matrix may not expand beyond
 ``MAX_DENSE_ELEMENTS``, nested lists may not expand (through shared references) beyond
 ``MAX_LOGICAL_ITEMS`` or nest deeper than ``MAX_DEPTH``, and the file may not exceed ``MAX_PICKLE_BYTES``.
 """
@@ -33,6 +33,7 @@ import os
 import pickle
 import pickletools
 import re
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -278,27 +279,62 @@ class SafeUnpickler(pickle.Unpickler):
 
 # --- the pre-scan: refuse bombs before the unpickler allocates anything --------------------------------
 _PUT_OPS = frozenset(("PUT", "BINPUT", "LONG_BINPUT"))
+_OPS: list[Any] = [None] * 256
+for _op in pickletools.opcodes:
+    _OPS[ord(_op.code)] = _op
+_COUNTS = {pickletools.TAKEN_FROM_ARGUMENT1: struct.Struct("<B"),
+           pickletools.TAKEN_FROM_ARGUMENT4: struct.Struct("<i"),
+           pickletools.TAKEN_FROM_ARGUMENT4U: struct.Struct("<I"),
+           pickletools.TAKEN_FROM_ARGUMENT8U: struct.Struct("<Q")}
 
 
 def prescan(data: bytes) -> None:
-    """Walk the opcodes without executing them; raise PickleLimitError for lengths or memo indices a real
-    pickler could not have written (the C unpickler would allocate them: 9 bytes can ask for 1 GB)."""
-    puts = 0
-    try:
-        for op, arg, _pos in pickletools.genops(io.BytesIO(data)):
-            name = op.name
-            if name in _PUT_OPS:
-                if not isinstance(arg, int) or arg < 0 or arg > puts:
-                    raise PickleLimitError(f"memo index {arg} out of sequence ({puts} entries so far)")
-                puts = max(puts, arg + 1)
-            elif name == "MEMOIZE":
-                puts += 1
-            elif name == "FRAME" and arg > len(data):
-                raise PickleLimitError(f"frame of {arg} bytes in a {len(data)}-byte file")
-            elif name == "STOP":
-                return
-    except ValueError as exc:  # pickletools: a declared length beyond the end, an unknown opcode, …
-        raise pickle.UnpicklingError(str(exc)[:200]) from None
+    """Walk the opcodes without executing or decoding them (pickletools' opcode table, lengths only);
+    raise PickleLimitError for a declared length beyond the file or a memo index a real pickler could not
+    have written (the C unpickler allocates the memo up to the index: 9 bytes can ask for 1 GB)."""
+    pos, size, puts = 0, len(data), 0
+    while pos < size:
+        op = _OPS[data[pos]]
+        if op is None:
+            raise pickle.UnpicklingError(f"unknown opcode {data[pos]:#04x} at byte {pos}")
+        pos += 1
+        arg, raw = op.arg, b""
+        if arg is not None:
+            if arg.n >= 0:
+                if pos + arg.n > size:
+                    raise pickle.UnpicklingError(f"{op.name} at byte {pos - 1} is truncated")
+                raw = data[pos:pos + arg.n]
+                pos += arg.n
+            elif arg.n == pickletools.UP_TO_NEWLINE:
+                for _ in range(2 if arg.name == "stringnl_noescape_pair" else 1):
+                    newline = data.find(b"\n", pos)
+                    if newline < 0:
+                        raise pickle.UnpicklingError(f"{op.name} at byte {pos - 1} has no end of line")
+                    raw, pos = data[pos:newline], newline + 1
+            else:
+                counter = _COUNTS[arg.n]
+                if pos + counter.size > size:
+                    raise pickle.UnpicklingError(f"{op.name} at byte {pos - 1} is truncated")
+                (count,) = counter.unpack_from(data, pos)
+                pos += counter.size
+                if count < 0 or count > size - pos:  # truncated, or a length bomb: refused before allocating
+                    raise pickle.UnpicklingError(f"{op.name} declares {count} bytes but {size - pos} remain")
+                pos += count
+        name = op.name
+        if name in _PUT_OPS:
+            try:
+                index = int(raw) if name == "PUT" else int.from_bytes(raw, "little")
+            except ValueError:
+                raise pickle.UnpicklingError(f"PUT with a bad index {raw[:20]!r}") from None
+            if index < 0 or index > puts:
+                raise PickleLimitError(f"memo index {index} out of sequence ({puts} entries so far)")
+            puts = max(puts, index + 1)
+        elif name == "MEMOIZE":
+            puts += 1
+        elif name == "FRAME" and int.from_bytes(raw, "little") > size:
+            raise PickleLimitError(f"frame of {int.from_bytes(raw, 'little')} bytes in a {size}-byte file")
+        elif name == "STOP":
+            return
     raise pickle.UnpicklingError("no STOP opcode (truncated)")
 
 

@@ -42,8 +42,10 @@ def _read_header(f, version: tuple[int, int]):
     return reader(f, version, max_header_size=_MAX_HEADER)
 
 
-def check_npz(path: str | Path) -> None:
-    """Raise InputFileError when the archive's declared sizes are inconsistent or beyond the limits."""
+def check_npz(path: str | Path, kind: str = ".npz") -> None:
+    """Raise InputFileError when the archive's declared sizes are inconsistent or beyond the limits.
+
+    `kind` names the file in messages ("AMASS .npz", "prosip cache", …)."""
     path = Path(path)
     try:
         archive_size = os.stat(path).st_size
@@ -79,8 +81,8 @@ def check_npz(path: str | Path) -> None:
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
     except IsADirectoryError:
-        raise InputFileError(path, "is a directory, expected an .npz file") from None
+        raise InputFileError(path, f"is a directory, expected a {kind} file") from None
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, OSError, NotImplementedError,
             RuntimeError, OverflowError) as exc:
         text = " ".join(str(exc).split())[:160]
-        raise InputFileError(path, f"not a readable .npz ({type(exc).__name__}: {text})") from None
+        raise InputFileError(path, f"unreadable or truncated {kind} ({type(exc).__name__}: {text})") from None

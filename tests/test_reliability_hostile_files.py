@@ -219,7 +219,7 @@ def _object_npz(path: Path) -> None:
 @pytest.mark.parametrize(("make", "problem"), [
     (_zip_bomb, "zip bomb"),
     (_header_bomb, r"declares shape \(1000000000000,\)"),
-    (_truncated, "not a readable .npz"),
+    (_truncated, "unreadable or truncated"),
     (_object_npz, "object array"),
 ])
 def test_npz_bombs_are_refused_before_allocating(tmp_path: Path, make, problem: str) -> None:
