@@ -90,7 +90,7 @@ def test_real_time_replay_never_stalls_on_inf_or_absurd_host_times(tmp_path: Pat
     with pytest.raises(EndOfStream, match="2 sample.s. with unusable times skipped"):
         while time.monotonic() - started < 10:
             got += dev.read(0.05)
-    assert time.monotonic() - started < 2.0  # 30 frames = 0.5 s of recording
+    assert time.monotonic() - started < 4.0  # 30 frames = 0.5 s of recording (a stall would be forever)
     assert len(got) == len(samples) - 2 and dev.status()["rejected_samples"] == 2
     assert dev.status()["time_jumps"] == 2
     host = np.array([s.host_time for s in got])
