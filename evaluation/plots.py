@@ -175,3 +175,44 @@ def metric_sweep(values: Sequence[float], metrics: dict[str, Sequence[float]], p
     fig.suptitle(title or f"Effect of {xlabel}", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def training_curves(logs: Sequence[tuple[str, Path]], path: Path, title: str = "") -> Path:
+    """Training loss terms and the validation loss/angle of one or more consecutive runs (prosip-train log.csv).
+
+    The runs are drawn one after the other on a common step axis (stage 2 continues stage 1), so a
+    reader sees where the training loss keeps falling while the validation stops.
+    """
+    import csv
+
+    fig, (ax_loss, ax_angle) = plt.subplots(1, 2, figsize=(10, 3.6))
+    offset = 0
+    for label, log in logs:
+        with Path(log).open(newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        if not rows:
+            continue
+        steps = np.array([float(r["step"]) for r in rows]) + offset
+        for key, style in (("train_rec", "-"), ("train_prior_rec", "-."), ("val_loss", "--")):
+            if key in rows[0]:
+                ax_loss.plot(steps, [float(r[key]) for r in rows], style, label=f"{label}: {key}")
+        ax_angle.plot(steps, [float(r["val_angle_deg"]) for r in rows], "o-", ms=3, label=label)
+        offset = int(steps[-1])
+    ax_loss.set_xlabel("training step")
+    ax_loss.set_ylabel("reconstruction error (sum of squares per frame)")
+    ax_loss.set_yscale("log")
+    ax_loss.legend(fontsize=7)
+    ax_angle.set_xlabel("training step")
+    ax_angle.set_ylabel("validation angle (deg, reduced joints)")
+    ax_angle.legend(fontsize=7)
+    fig.suptitle(title or "training (posterior path: train_rec) vs inference path (val_loss, train_prior_rec)",
+                 fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+if __name__ == "__main__":  # python -m prosip.evaluation.plots OUT.png LABEL=LOG.csv [LABEL=LOG.csv ...]
+    import sys
+
+    out, *specs = sys.argv[1:]
+    print(training_curves([tuple(s.split("=", 1)) for s in specs], Path(out)))

@@ -133,3 +133,17 @@ def test_static_poses_are_the_poses_they_are_named_after():
     np.testing.assert_allclose(shin, down, atol=1e-9)  # sitting: shins upright
     arms = local_to_global(seqs["A-pose"].pose[:1])[0][JOINT_NAMES.index("left_shoulder")]
     assert np.degrees(geodesic_angle(arms, np.eye(3))) == pytest.approx(45.0, abs=1e-6)
+
+
+def test_training_curves_figure(tmp_path):
+    from prosip.evaluation.plots import training_curves
+
+    logs = []
+    for k, extra in enumerate(("", ",train_prior_rec")):
+        path = tmp_path / f"log{k}.csv"
+        rows = [f"step,train_rec,val_loss,val_angle_deg{extra}"]
+        rows += [f"{s},{1.0 / s},{2.0 / s},{10 + 1.0 / s}" + (f",{1.5 / s}" if extra else "") for s in (1, 2, 3)]
+        path.write_text("\n".join(rows) + "\n")
+        logs.append((f"stage{k + 1}", path))
+    out = training_curves(logs, tmp_path / "curves.png")
+    assert out.stat().st_size > 5000
