@@ -154,6 +154,7 @@ DEVICE_FACTORIES: dict[str, str] = {
     "xsens": "prosip.drivers.xsens:open_xsens",
     "bno08x": "prosip.drivers.bno08x:open_bno08x",
     "slimevr-hid": "prosip.drivers.slimevr:open_slimevr_hid",
+    "slimevr-udp": "prosip.drivers.slimevr_udp:open_slimevr_udp",
 }
 
 
