@@ -27,9 +27,10 @@ from prosip.calibration.tpose import (
     calibrate_tpose,
     parse_axis,
     parse_held_orientation,
+    resolve_method,
 )
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
-from prosip.daemon.config import DeviceConfig, load_config_file, parse_device_arg
+from prosip.daemon.config import DeviceConfig, load_config_file, parse_device_arg, share_device_context
 from prosip.errors import ProsipError, cli_entry
 from prosip.skeleton import FPS, SENSOR_SITES, site_index
 from prosip.types import Frame
@@ -117,9 +118,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", action="append", default=[], metavar="[SITE=]SPEC", help="device spec (repeatable)")
     parser.add_argument("--config", type=Path, help="prosipd TOML config to take the devices from")
     parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
-    parser.add_argument("--method", choices=("gravity_heading", "held"), default="gravity_heading",
-                        help="how to find the world alignment R_MI (default gravity_heading)")
+    parser.add_argument("--method", choices=("auto", "gravity_heading", "per_sensor_heading", "held"), default="auto",
+                        help="how to find the world alignment R_MI (default auto: per_sensor_heading for trackers "
+                             "with a heading each, such as SlimeVR's, else gravity_heading)")
     parser.add_argument("--heading-axis", help="gravity_heading: pelvis sensor axis that points forward (default +z)")
+    parser.add_argument("--sensor-axis", action="append", default=[], metavar="SITE=AXIS",
+                        help="per_sensor_heading: the axis of that site's sensor that points forward in the T-pose "
+                             "(repeatable; others use --heading-axis, default +z)")
+    parser.add_argument("--allow-remote", action="store_true",
+                        help="let network devices (slimevr-udp) listen on addresses other than loopback")
     parser.add_argument("--held-site", default="pelvis",
                         help="held: the sensor held in a known orientation (default pelvis), or 'all': every "
                              "sensor held at once, all aligned the same way (6-axis sensors: one R_MI each)")
@@ -138,6 +145,16 @@ def main(argv: list[str] | None = None) -> int:
         devices = load_config_file(args.config).devices
     if not devices:
         raise ProsipError("no device given (use --device SPEC or --config FILE)")
+    share_device_context(devices, args.allow_remote, {})
+    sensor_axes = {}
+    for item in args.sensor_axis:
+        site, sep, axis = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError(f"{item!r} is not SITE=AXIS")
+            sensor_axes[site_index(site.strip())] = parse_axis(axis)
+        except ValueError as exc:
+            raise ProsipError(f"--sensor-axis: {exc}") from None
     if not args.seconds > 0:
         raise ProsipError(f"--seconds must be positive, got {args.seconds}")
     held_slot: int | None = None
@@ -152,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     n = max(1, round(args.seconds * FPS))
     source = FrameSource(devices)
     try:
+        independent = [d.name for d in source.devices if getattr(d, "independent_headings", False)]
+        try:
+            method = resolve_method(args.method, independent, held_all=held_slot is None)
+        except CalibrationError as exc:
+            raise CalibrationError(f"capture refused: {exc}") from None
         from prosip.daemon.pipeline import heading_hint
 
         if args.heading_axis is not None:
@@ -179,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             source.discard()
         frames = source.capture(n, "T-pose", interactive)
         try:
-            cal = calibrate_tpose(frames, method=args.method, heading_axis=np.asarray(heading), held=held,
+            cal = calibrate_tpose(frames, method=method, heading_axis=np.asarray(heading), held=held,
+                                  sensor_axes=sensor_axes,
                                   limits=CaptureLimits(), sensor_ids=source.assembler.sensor_ids(),
                                   source=", ".join(d.spec for d in devices), apply_acc_offset=not args.no_acc_offset)
         except CalibrationError as exc:

@@ -11,6 +11,11 @@ Model: R_MB(t) = R_MI · R_IS(t) · R_SB and a_M(t) = R_MI · a_I(t) (+ gravity 
     and a known pelvis-sensor axis (`heading_axis`, in S; the one that points forward out of the
     belly, or backward on a belt clip) gives the facing direction; M's rows are left = up × forward,
     up, forward. One R_MI for all sensors (shared world frame).
+  - ``per_sensor_heading``: as gravity_heading, but for every sensor on its own: its up from its own
+    gravity (or, for free-acceleration sensors, the +z of its z-up world frame), its forward from its
+    own heading axis (default `heading_axis`, per site in `sensor_axes`). One R_MI per sensor, for
+    trackers whose world frames have unrelated headings (6-axis fusion: SlimeVR trackers) — what
+    SlimeVR's full reset does with each tracker's configured mounting.
 * R_SB per sensor from the T-pose, where every bone frame is M: R_SB = (R_MI R̄_IS)ᵀ.
 * Acceleration offsets (TransPose): the mean free acceleration in M during the T-pose, subtracted
   every frame.
@@ -24,7 +29,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +43,7 @@ from prosip.types import CalibratedFrame, Frame
 
 FORMAT = "prosip-calibration"
 VERSION = 1
-METHODS = ("gravity_heading", "held")
+METHODS = ("gravity_heading", "held", "per_sensor_heading")
 GRAVITY = float(np.linalg.norm(GRAVITY_M))
 
 #: Body directions in M (x = body-left, y = up, z = forward) used to name sensor axes.
@@ -333,15 +338,24 @@ def _checked_stats(frames: Sequence[Frame], limits: CaptureLimits, what: str,
     return stats
 
 
-def _gravity_heading_r_mi(pelvis: _SlotStats, heading_axis: np.ndarray, max_tilt_deg: float = 70.0) -> np.ndarray:
-    """R_MI from the pelvis sensor: up = measured specific force, forward = its heading axis, levelled."""
-    if not pelvis.acc_gravity:
+def _gravity_heading_r_mi(pelvis: _SlotStats, heading_axis: np.ndarray, max_tilt_deg: float = 70.0,
+                          slot: int | None = None) -> np.ndarray:
+    """R_MI from one sensor (the pelvis, or `slot` for per_sensor_heading): up = measured specific force,
+    forward = its heading axis, levelled."""
+    if slot is None and not pelvis.acc_gravity:
         raise CalibrationError("gravity_heading calibration: the pelvis sensor reports free acceleration "
                                "(no gravity to find 'up' from); use the held method")
-    up = pelvis.force_i / np.linalg.norm(pelvis.force_i)
+    # free acceleration: gravity is along the +z of the sensor's (z-up) world frame
+    up = pelvis.force_i / np.linalg.norm(pelvis.force_i) if pelvis.acc_gravity else np.array([0.0, 0.0, 1.0])
     forward = pelvis.r_is @ (np.asarray(heading_axis, dtype=np.float64) / np.linalg.norm(heading_axis))
     tilt = math.degrees(math.acos(min(1.0, abs(float(forward @ up)))))
     if 90.0 - tilt > max_tilt_deg:
+        if slot is not None:
+            axis = ",".join(f"{v:g}" for v in np.round(heading_axis, 3))
+            raise CalibrationError(f"per_sensor_heading calibration: the {SENSOR_SITES[slot]} sensor's heading "
+                                   f"axis ({axis}) points {90 - tilt:.0f}° away from horizontal in the T-pose, so "
+                                   "its heading cannot be found; give the axis of that sensor that points forward "
+                                   f"(prosip-calibrate --sensor-axis {SENSOR_SITES[slot]}=AXIS)")
         raise CalibrationError(f"gravity_heading calibration: the pelvis heading axis points {90 - tilt:.0f}° "
                                "away from horizontal; set heading_axis to the sensor axis that points forward")
     forward = forward - (forward @ up) * up
@@ -353,15 +367,23 @@ def _gravity_heading_r_mi(pelvis: _SlotStats, heading_axis: np.ndarray, max_tilt
 def calibrate_tpose(tpose: Sequence[Frame], method: str = "gravity_heading",
                     heading_axis: np.ndarray | str = "+z", held: HeldCapture | None = None,
                     limits: CaptureLimits | None = None, sensor_ids: Sequence[str | None] | None = None,
-                    source: str = "", apply_acc_offset: bool = True) -> Calibration:
-    """Compute a Calibration from a still T-pose capture (and, for `held`, the held-sensor capture)."""
+                    source: str = "", apply_acc_offset: bool = True,
+                    sensor_axes: Mapping[int, np.ndarray | str] | None = None) -> Calibration:
+    """Compute a Calibration from a still T-pose capture (and, for `held`, the held-sensor capture).
+
+    `sensor_axes` (per_sensor_heading): slot -> that sensor's forward axis, overriding `heading_axis`.
+    """
     limits = limits or CaptureLimits()
     if method not in METHODS:
         raise CalibrationError(f"unknown calibration method {method!r} (expected one of {', '.join(METHODS)})")
     stats = _checked_stats(tpose, limits, "T-pose capture")
+    axis = parse_axis(heading_axis) if isinstance(heading_axis, str) else np.asarray(heading_axis, float)
     if method == "gravity_heading":
-        axis = parse_axis(heading_axis) if isinstance(heading_axis, str) else np.asarray(heading_axis, float)
         r_mi = np.broadcast_to(_gravity_heading_r_mi(stats[ROOT_SENSOR], axis), (NUM_SENSORS, 3, 3)).copy()
+    elif method == "per_sensor_heading":
+        axes = {s: parse_axis(a) if isinstance(a, str) else np.asarray(a, float)
+                for s, a in (sensor_axes or {}).items()}
+        r_mi = np.stack([_gravity_heading_r_mi(stats[s], axes.get(s, axis), slot=s) for s in range(NUM_SENSORS)])
     else:
         if held is None:
             raise CalibrationError("held calibration: no held-sensor capture was given")
@@ -390,3 +412,23 @@ def calibrate_tpose(tpose: Sequence[Frame], method: str = "gravity_heading",
     }
     return Calibration(r_mi=r_mi, r_sb=r_sb, acc_offset=offset, sensor_ids=ids, method=method, quality=quality,
                        source=source, apply_acc_offset=apply_acc_offset)
+
+
+def resolve_method(method: str, independent: Sequence[str] = (), held_all: bool = False) -> str:
+    """The method to use with these devices ('auto' picks one); refuse one that cannot calibrate them.
+
+    `independent` names the devices whose sensors each have their own world heading (6-axis trackers):
+    methods that take one R_MI for every sensor (gravity_heading, held with one sensor) would leave
+    every other tracker turned by an unknown angle, so they are refused with a one-line reason.
+    """
+    if method == "auto":
+        return "per_sensor_heading" if independent else "gravity_heading"
+    if method not in METHODS:
+        raise CalibrationError(f"unknown calibration method {method!r} (expected auto or one of {', '.join(METHODS)})")
+    shared = method == "gravity_heading" or (method == "held" and not held_all)
+    if shared and independent:
+        raise CalibrationError(f"these sensors cannot be calibrated with {method}: it assumes one world frame for "
+                               f"all six, but every tracker of {', '.join(independent)} has its own heading; use "
+                               "per_sensor_heading (the default, auto) or held with every sensor held "
+                               "(--held-site all)")
+    return method

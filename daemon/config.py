@@ -13,9 +13,13 @@ Example (every key optional; `prosipd --help` lists the command-line equivalents
 
     [calibration]
     file = "calibration.json"      # absent: capture a T-pose when the stream starts
-    method = "gravity_heading"
-    heading_axis = "+z"            # pelvis sensor axis pointing forward (gravity_heading)
+    method = "auto"                # auto: per_sensor_heading for trackers with their own headings, else gravity_heading
+    heading_axis = "+z"            # pelvis sensor axis pointing forward (gravity_heading; every sensor's default)
+    sensor_axes = { left_forearm = "-y" }   # per_sensor_heading: a sensor's own forward axis
     capture_seconds = 2.0
+
+    [sites]                        # sensor id or SlimeVR tracker MAC -> body site, for every device
+    "aa:bb:cc:dd:ee:01" = "head"
 
     [publisher]
     endpoint = "tcp://127.0.0.1:5555"
@@ -55,6 +59,9 @@ from prosip.errors import InputFileError, ProsipError
 from prosip.skeleton import FPS, SENSOR_SITES, WINDOW_FUTURE, WINDOW_PAST, site_index
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+CAPTURE_METHODS = ("auto", "gravity_heading", "per_sensor_heading")
+#: Devices that listen on the network: they take the --allow-remote opt-in, a SITE= and [sites] MACs.
+NETWORK_SCHEMES = ("slimevr-udp",)
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -79,7 +86,9 @@ class DaemonConfig:
     expect_window: tuple[int, int, int] = (WINDOW_PAST, 1, WINDOW_FUTURE)
     calibration: Path | None = None
     calibrate_on_start: bool = False
-    calibration_method: str = "gravity_heading"
+    calibration_method: str = "auto"  # auto: per_sensor_heading when a device's sensors have their own headings
+    sensor_axes: dict[int, str] = field(default_factory=dict)  # slot -> forward axis (per_sensor_heading)
+    sites: dict[str, int] = field(default_factory=dict)  # [sites]: sensor id or tracker MAC -> slot
     heading_axis: str | None = None  # None: a device's own hint (the mock knows its mounting), else "+z"
     capture_seconds: float = 2.0
     endpoint: str = DEFAULT_ENDPOINT
@@ -157,6 +166,7 @@ def load_config_file(path: str | Path) -> DaemonConfig:
     try:
         cfg = config_from_dict(data, str(path))
         validate(cfg)
+        share_device_context(cfg.devices, cfg.allow_remote, cfg.sites)
         return cfg
     except ConfigError as exc:
         raise InputFileError(path, str(exc)) from None
@@ -165,7 +175,7 @@ def load_config_file(path: str | Path) -> DaemonConfig:
 def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConfig:
     cfg = DaemonConfig(source=source)
     top = _check_keys(data, {"log_level", "model", "calibration", "publisher", "recording", "assembler",
-                             "devices", "body_height"}, "top level")
+                             "devices", "body_height", "sites"}, "top level")
     if "log_level" in top:
         cfg.log_level = _typed(top, "log_level", str, "top level").lower()
     if "body_height" in top:
@@ -184,8 +194,8 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
                 raise ConfigError(f"model.window: expected [past, 1, future], got {w!r}")
             cfg.expect_window = (w[0], w[1], w[2])
     if "calibration" in top:
-        t = _check_keys(top["calibration"], {"file", "on_start", "method", "heading_axis", "capture_seconds"},
-                        "[calibration]")
+        t = _check_keys(top["calibration"], {"file", "on_start", "method", "heading_axis", "capture_seconds",
+                                             "sensor_axes"}, "[calibration]")
         if "file" in t:
             cfg.calibration = Path(_typed(t, "file", str, "calibration"))
         if "on_start" in t:
@@ -196,6 +206,13 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             cfg.heading_axis = _typed(t, "heading_axis", str, "calibration")
         if "capture_seconds" in t:
             cfg.capture_seconds = float(_typed(t, "capture_seconds", (int, float), "calibration"))
+        if "sensor_axes" in t:
+            axes = _typed(t, "sensor_axes", dict, "calibration")
+            cfg.sensor_axes = {_site(k, f"calibration.sensor_axes.{k}"): _typed(axes, k, str, "calibration.sensor_axes")
+                               for k in axes}
+    if "sites" in top:
+        sites = _typed(top, "sites", dict, "top level")
+        cfg.sites = {str(k): _site(v, f"sites.{k}") for k, v in sites.items()}
     if "publisher" in top:
         t = _check_keys(top["publisher"], {"endpoint", "allow_remote", "sndhwm", "status_interval",
                                            "curve_secret_key", "curve_clients", "wait_subscriber"}, "[publisher]")
@@ -264,9 +281,9 @@ def validate(cfg: DaemonConfig) -> None:
         raise ConfigError("assembler.late_tolerance_ms must not be negative")
     if cfg.clock not in ("auto", "device", "aligned"):
         raise ConfigError(f"assembler.clock {cfg.clock!r} is not one of auto, device, aligned")
-    if cfg.calibration_method != "gravity_heading":
+    if cfg.calibration_method not in CAPTURE_METHODS:
         raise ConfigError(f"calibration.method {cfg.calibration_method!r}: the daemon captures "
-                          "gravity_heading at start; make a held calibration with prosip-calibrate")
+                          f"{', '.join(CAPTURE_METHODS)} at start; make a held calibration with prosip-calibrate")
     if not cfg.capture_seconds > 0:
         raise ConfigError("calibration.capture_seconds must be positive")
     if cfg.heading_axis is not None:
@@ -276,6 +293,13 @@ def validate(cfg: DaemonConfig) -> None:
             parse_axis(cfg.heading_axis)
         except ValueError as exc:
             raise ConfigError(f"calibration.heading_axis: {exc}") from None
+    for slot, text in cfg.sensor_axes.items():
+        from prosip.calibration.tpose import parse_axis
+
+        try:
+            parse_axis(text)
+        except ValueError as exc:
+            raise ConfigError(f"calibration.sensor_axes.{SENSOR_SITES[slot]}: {exc}") from None
     if not cfg.endpoint or "://" not in cfg.endpoint:
         raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} is not a ZeroMQ endpoint (tcp://HOST:PORT)")
 
@@ -322,6 +346,39 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         validate(cfg)
     except ConfigError as exc:
         raise ConfigError(f"command line: {exc}") from None
+    share_device_context(cfg.devices, cfg.allow_remote, cfg.sites)
     if not cfg.devices:
         raise ConfigError("no device given (use --device SPEC, e.g. --device mock or --device /dev/ttyUSB0)")
     return cfg
+
+
+def share_device_context(devices: list[DeviceConfig], allow_remote: bool, sites: dict[str, int]) -> None:
+    """Hand network drivers what the daemon-wide settings say about them; `[sites]` to every device.
+
+    A network device (slimevr-udp) gets the --allow-remote opt-in, the site of `SITE=slimevr-udp:MAC`
+    (so it names the site of a quiet tracker) and the `[sites]` entries keyed by tracker MAC. Other
+    `[sites]` keys are sensor ids, mapped for every device (a device's own `sites` table wins).
+    """
+    from prosip.drivers.slimevr_udp import normalise_mac
+
+    macs: dict[str, int] = {}
+    for key, slot in sites.items():
+        text = key[len("slimevr-udp:"):] if key.lower().startswith("slimevr-udp:") else key
+        if normalise_mac(text.partition("/")[0]) is not None:
+            macs[text] = slot
+        else:
+            for dev in devices:
+                dev.sensor_sites.setdefault(key, slot)
+    for dev in devices:
+        if dev.spec.strip().partition(":")[0] not in NETWORK_SCHEMES:
+            continue
+        dev.options["allow_remote"] = bool(allow_remote or dev.options.get("allow_remote", False))
+        if dev.site is not None:
+            dev.options.setdefault("site", dev.site)
+        if macs:
+            trackers = dev.options.get("trackers") or {}
+            if isinstance(trackers, str):
+                trackers = trackers + "," + ",".join(f"{k}={v}" for k, v in macs.items())
+            else:
+                trackers = {**macs, **trackers}
+            dev.options["trackers"] = trackers

@@ -59,17 +59,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser("prosipd", "Stream SMPL poses from six IMUs over ZeroMQ (docs/PROTOCOL.md).")
     parser.add_argument("--device", action="append", default=[], metavar="[SITE=]SPEC",
                         help="device spec (repeatable): /dev/ttyUSB0 (hub), hub-usb:VID:PID, mock, replay:FILE, "
-                             "witmotion:PORT, xsens:PORT, bno08x:PORT, slimevr-hid:VID:PID; SITE=SPEC maps a "
+                             "witmotion:PORT, xsens:PORT, bno08x:PORT, slimevr-hid:VID:PID, slimevr-udp[:PORT][:MAC]; "
+                             "SITE=SPEC maps a "
                              "one-sensor device to a body site")
     parser.add_argument("--list-devices", action="store_true",
                         help="list serial ports, HID and USB devices with the protocol each likely speaks, then exit")
     parser.add_argument("--probe", action="store_true",
                         help="with --list-devices: also listen on each serial port (nothing is written)")
+    parser.add_argument("--listen", type=float, default=2.0, metavar="SECONDS",
+                        help="with --list-devices: listen this long for SlimeVR trackers announcing themselves on "
+                             "UDP (the --device slimevr-udp addresses, default 127.0.0.1:6969; 0 skips it)")
     args = parser.parse_args(argv)
     if args.list_devices:
         from prosip.drivers.discovery import format_device_list, list_devices
 
         print(format_device_list(list_devices(probe=args.probe)))
+        if args.listen > 0:
+            from prosip.drivers.slimevr_udp import list_trackers
+
+            specs = [parse_device_arg(d).spec for d in args.device]
+            print(list_trackers(specs, args.listen, allow_remote=args.allow_remote))
         return 0
     devices = [parse_device_arg(d) for d in args.device]
     return run_daemon(build_config(args, devices))

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from prosip import skeleton
-from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis
+from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis, resolve_method
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
 from prosip.daemon.config import DaemonConfig, DeviceConfig
 from prosip.daemon.publisher import Publisher, pose_payload
@@ -215,6 +215,10 @@ class Pipeline:
         hint = heading_hint(self.devices[0]) if heading is None else None
         self.heading_axis = parse_axis(heading) if heading is not None else (hint if hint is not None
                                                                              else parse_axis("+z"))
+        # Trackers with a heading each (SlimeVR) need a per-sensor heading; refuse a method that cannot do it.
+        independent = [d.name for d in self.devices if getattr(d, "independent_headings", False)]
+        self.capture_method = resolve_method(cfg.calibration_method, independent)
+        self.sensor_axes = {slot: parse_axis(text) for slot, text in cfg.sensor_axes.items()}
         clock = cfg.clock if cfg.clock != "auto" else ("device" if len(self.devices) == 1 else "aligned")
         device_sites = {i: d.site for i, d in enumerate(cfg.devices) if d.site is not None}
         sensor_sites = {k: v for d in cfg.devices for k, v in d.sensor_sites.items()}
@@ -323,7 +327,8 @@ class Pipeline:
             return
         frames, self._capture = self._capture, []
         try:
-            cal = calibrate_tpose(frames, method="gravity_heading", heading_axis=self.heading_axis,
+            cal = calibrate_tpose(frames, method=self.capture_method, heading_axis=self.heading_axis,
+                                  sensor_axes=self.sensor_axes,
                                   sensor_ids=self.assembler.sensor_ids(), source="prosipd T-pose at start")
         except CalibrationError as exc:
             self.calibration_error = str(exc)

@@ -262,7 +262,7 @@ def parse_address(address: str) -> tuple[str, int, str | None]:
     if len(parts) >= 6 and normalise_mac(":".join(parts[-6:-1] + [tail])):
         key = tracker_key(":".join(parts[-6:]), what)
         text = ":".join(parts[:-6])
-    elif normalise_mac(tail) and len(tail) == 12:
+    elif normalise_mac(tail):  # one part: 12 hex digits or dash-separated
         key = tracker_key(parts[-1], what)
         text = ":".join(parts[:-1])
     host, port = DEFAULT_HOST, DEFAULT_PORT
@@ -875,7 +875,7 @@ def discover_trackers(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, second
             others.add(addr)
     finally:
         sock.close()
-    rows = sorted(found.values(), key=lambda r: r["address"])
+    rows = sorted(found.values(), key=lambda r: r["mac"] or r["address"])
     if others - announced:
         rows.append({"unknown_senders": len(others - announced)})
     return rows
@@ -897,3 +897,24 @@ def format_tracker_list(host: str, port: int, rows: list[dict[str, Any]], second
             lines.append(f"  {r['unknown_senders']} other sender(s) streaming without a handshake "
                          "(connected to another server?)")
     return "\n".join(lines)
+
+
+def list_trackers(specs: list[str], seconds: float, allow_remote: bool = False) -> str:
+    """The `--list-devices` section: listen on each slimevr-udp address of `specs` (default 127.0.0.1:6969)."""
+    addresses = []
+    for spec in specs:
+        scheme, _, rest = spec.strip().partition(":")
+        if scheme == SCHEME:
+            host, port, _ = parse_address(rest)
+            if (host, port) not in addresses:
+                addresses.append((host, port))
+    addresses = addresses or [(DEFAULT_HOST, DEFAULT_PORT)]
+    out = []
+    for host, port in addresses:
+        try:
+            rows = discover_trackers(host, port, seconds, allow_remote=allow_remote)
+        except DeviceError as exc:
+            out.append(f"SlimeVR trackers: {exc}")
+            continue
+        out.append(format_tracker_list(host, port, rows, seconds))
+    return "\n".join(out)
