@@ -159,13 +159,15 @@ class TrackerSim(threading.Thread):
     def __init__(self, port: int, host: str = "127.0.0.1", count: int = NUM_SENSORS, rate_hz: float = 100.0,
                  still_seconds: float = 2.0, loss: float = 0.0, reorder: float = 0.0, duplicate: float = 0.0,
                  reboot: dict[int, float] | None = None, seed: int = 0, face_up: tuple[int, ...] = (),
-                 handshake_interval: float = 0.2, styles: tuple[str, ...] = STYLES) -> None:
+                 handshake_interval: float = 0.2, styles: tuple[str, ...] = STYLES,
+                 tracker_timeout: float = TRACKER_TIMEOUT) -> None:
         super().__init__(name="slimevr-sim", daemon=True)
         self.server = (host, port)
         self.rate_hz = rate_hz
         self.still_seconds = still_seconds
         self.loss, self.reorder, self.duplicate = loss, reorder, duplicate
         self.handshake_interval = handshake_interval
+        self.tracker_timeout = tracker_timeout
         rng = np.random.default_rng(seed)
         self.trackers: list[SimTracker] = []
         for i in range(count):
@@ -299,7 +301,7 @@ class TrackerSim(threading.Thread):
             tracker.heading = float(tracker.rng.uniform(-math.pi, math.pi))  # fusion restarts: a new heading
             tracker.handshake_due = now + 0.2  # boot time
         self._receive(tracker, now)
-        if tracker.connected and now - tracker.last_server > TRACKER_TIMEOUT:
+        if tracker.connected and now - tracker.last_server > self.tracker_timeout:
             tracker.connected = False  # "connection to server timed out": search again
         if not tracker.connected:
             if now >= tracker.handshake_due:
