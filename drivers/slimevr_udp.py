@@ -79,6 +79,8 @@ HANDSHAKE_REPLY = b"\x03Hey OVR =D 5"
 Q15 = 1.0 / 32768.0
 Q7 = 1.0 / 128.0
 GRAVITY = float(np.linalg.norm(GRAVITY_M))  # the magnitude the calibration removes again
+#: Trackers kept per server: a bound on memory against a flood of handshakes with made-up MACs.
+MAX_TRACKERS = 64
 
 #: Names for the handshake's numbers (SlimeVR-Tracker-ESP `src/consts.h`, from memory: unknown numbers
 #: are shown as numbers, and every listing shows the number too).
@@ -355,6 +357,7 @@ class UdpStats:
     unknown_senders: int = 0  # data from an address that never sent a handshake
     ignored: int = 0  # known packet types prosip does not use
     rejected_values: int = 0  # NaN, zero or non-unit quaternions, absurd accelerations
+    refused_trackers: int = 0  # handshakes beyond MAX_TRACKERS
     send_errors: int = 0
 
 
@@ -532,9 +535,12 @@ class SlimeVrUdpServer:
                 log.debug("%s: datagram from %s failed", self.label, addr, exc_info=True)
 
     def _handshake(self, hs: Handshake, addr: tuple[Any, ...], now: float) -> None:
-        self._send(HANDSHAKE_REPLY, addr)
         key = hs.mac or f"{addr[0]}:{addr[1]}"
         tracker = self.trackers.get(key)
+        if tracker is None and len(self.trackers) >= MAX_TRACKERS:
+            self.stats.refused_trackers += 1
+            return
+        self._send(HANDSHAKE_REPLY, addr)
         if tracker is None:
             tracker = TrackerState(key=key, address=addr, handshake=hs, connected_at=now, last_packet=now)
             self.trackers[key] = tracker

@@ -345,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loss", type=float, default=0.0, help="fraction of data datagrams lost")
     parser.add_argument("--reorder", type=float, default=0.0, help="fraction of data datagrams delayed by one")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: until Ctrl-C)")
     args = parser.parse_args(argv)
     sim = TrackerSim(args.port, host=args.host, count=args.count, rate_hz=args.rate, still_seconds=args.still,
                      loss=args.loss, reorder=args.reorder, seed=args.seed)
@@ -352,8 +353,9 @@ def main(argv: list[str] | None = None) -> int:
     print(sim.sites_toml(), flush=True)
     sim.start()
     try:
-        while sim.is_alive():
-            time.sleep(0.5)
+        end = time.monotonic() + args.seconds if args.seconds > 0 else float("inf")
+        while sim.is_alive() and time.monotonic() < end:
+            time.sleep(min(0.1, max(0.0, end - time.monotonic())))
     except KeyboardInterrupt:
         pass
     finally:
