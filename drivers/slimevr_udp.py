@@ -843,6 +843,12 @@ def open_slimevr_udp(address: str, **options: Any) -> SlimeVrUdpDevice:
 
 
 # --- --list-devices -------------------------------------------------------------------------------------
+def _host_prefix(host: str) -> str:
+    if host == DEFAULT_HOST:
+        return ""
+    return f"[{host}]:" if ":" in host else f"{host}:"
+
+
 def discover_trackers(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, seconds: float = 2.0,
                       allow_remote: bool = False) -> list[dict[str, Any]]:
     """Listen (nothing is sent) and return the trackers whose handshake arrived within `seconds`.
@@ -875,7 +881,7 @@ def discover_trackers(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, second
                                   "board": type_name(BOARD_NAMES, hs.board), "imu": type_name(IMU_NAMES, hs.imu),
                                   "mcu": type_name(MCU_NAMES, hs.mcu), "firmware": hs.firmware,
                                   "firmware_build": hs.firmware_build,
-                                  "spec": f"{SCHEME}:{'' if host == DEFAULT_HOST else host + ':'}{port}:{key}"}
+                                  "spec": f"{SCHEME}:{_host_prefix(host)}{port}:{key}"}
                     announced.add(addr)
                     continue
             others.add(addr)
