@@ -282,8 +282,8 @@ def validate(cfg: DaemonConfig) -> None:
     if cfg.clock not in ("auto", "device", "aligned"):
         raise ConfigError(f"assembler.clock {cfg.clock!r} is not one of auto, device, aligned")
     if cfg.calibration_method not in CAPTURE_METHODS:
-        raise ConfigError(f"calibration.method {cfg.calibration_method!r}: the daemon captures "
-                          f"{', '.join(CAPTURE_METHODS)} at start; make a held calibration with prosip-calibrate")
+        raise ConfigError(f"calibration.method {cfg.calibration_method!r} is not one of {', '.join(CAPTURE_METHODS)} "
+                          "(the daemon captures a T-pose at start; make a held calibration with prosip-calibrate)")
     if not cfg.capture_seconds > 0:
         raise ConfigError("calibration.capture_seconds must be positive")
     if cfg.heading_axis is not None:

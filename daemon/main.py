@@ -60,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", action="append", default=[], metavar="[SITE=]SPEC",
                         help="device spec (repeatable): /dev/ttyUSB0 (hub), hub-usb:VID:PID, mock, replay:FILE, "
                              "witmotion:PORT, xsens:PORT, bno08x:PORT, slimevr-hid:VID:PID, slimevr-udp[:PORT][:MAC]; "
-                             "SITE=SPEC maps a "
-                             "one-sensor device to a body site")
+                             "SITE=SPEC maps a one-sensor device (or one SlimeVR tracker) to a body site")
     parser.add_argument("--list-devices", action="store_true",
                         help="list serial ports, HID and USB devices with the protocol each likely speaks, then exit")
     parser.add_argument("--probe", action="store_true",
