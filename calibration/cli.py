@@ -47,7 +47,10 @@ class FrameSource:
         device_sites = {i: d.site for i, d in enumerate(devices) if d.site is not None}
         sensor_sites = {k: v for d in devices for k, v in d.sensor_sites.items()}
         clock = "device" if len(devices) == 1 else "aligned"
-        self.assembler = FrameAssembler(SiteMapping(device_sites, sensor_sites), fps=fps, clock=clock)
+        # A still capture has no latency to keep: wait longer for late samples (Wi-Fi trackers, a busy
+        # host) than the daemon does, so that they count as fresh instead of held.
+        self.assembler = FrameAssembler(SiteMapping(device_sites, sensor_sites), fps=fps, clock=clock,
+                                        late_tolerance=0.25)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.stop_event = threading.Event()
         self.readers = [DeviceReader(i, d, dev, self.queue, self.stop_event)
@@ -79,12 +82,19 @@ class FrameSource:
                 for sample in samples:
                     self.assembler.add(sample, device)
 
-    def capture(self, n: int, label: str, show: bool, timeout: float = 10.0) -> list[Frame]:
+    def capture(self, n: int, label: str, show: bool, timeout: float = 10.0, settle: float = 5.0) -> list[Frame]:
+        """The next n frames, starting at the first one with every site fresh (sensors that connect one by
+        one, like Wi-Fi trackers, would otherwise start it with gaps) — waiting at most `settle` seconds,
+        after which a missing site is named by the capture checks."""
         frames: list[Frame] = []
-        last = time.monotonic()
+        last = started = time.monotonic()
         with tqdm(total=n, desc=label, unit="frame", disable=not show, leave=True, file=sys.stdout) as bar:
             while len(frames) < n:
                 new = self._frames(0.1)
+                if new and not frames and time.monotonic() - started < settle:
+                    while new and new[0].stale.any():
+                        new.pop(0)
+                    last = time.monotonic()
                 if new:
                     last = time.monotonic()
                     take = new[: n - len(frames)]

@@ -333,8 +333,7 @@ class TrackerSim(threading.Thread):
             self._send(tracker, packet(12, tracker.number, struct.pack(">2f", 4.1, 0.9)))
 
 
-@cli_entry("prosip-slimevr-sim")
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m prosip.tools.slimevr_sim",
                                      description="Simulated SlimeVR Wi-Fi trackers on a body (UDP).")
     parser.add_argument("--host", default="127.0.0.1", help="server address (default 127.0.0.1)")
@@ -344,11 +343,36 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--still", type=float, default=3.0, help="seconds of T-pose before moving")
     parser.add_argument("--loss", type=float, default=0.0, help="fraction of data datagrams lost")
     parser.add_argument("--reorder", type=float, default=0.0, help="fraction of data datagrams delayed by one")
+    parser.add_argument("--duplicate", type=float, default=0.0, help="fraction of data datagrams sent twice")
+    parser.add_argument("--reboot", action="append", default=[], metavar="INDEX:SECONDS",
+                        help="tracker INDEX reboots SECONDS after the start (repeatable)")
+    parser.add_argument("--face-up", action="append", type=int, default=[], metavar="INDEX",
+                        help="tracker INDEX is worn face up (no heading from its +z in a T-pose)")
+    parser.add_argument("--handshake-interval", type=float, default=0.2, help="seconds between handshakes")
+    parser.add_argument("--tracker-timeout", type=float, default=TRACKER_TIMEOUT,
+                        help="seconds without a server packet before a tracker searches again")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: until Ctrl-C)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def simulator(argv: list[str]) -> tuple[TrackerSim, argparse.Namespace]:
+    """The (not yet started) simulator a command line describes: tests build it for the truth of a run."""
+    args = build_parser().parse_args(argv)
+    reboot = {}
+    for item in args.reboot:
+        index, _, seconds = item.partition(":")
+        reboot[int(index)] = float(seconds)
     sim = TrackerSim(args.port, host=args.host, count=args.count, rate_hz=args.rate, still_seconds=args.still,
-                     loss=args.loss, reorder=args.reorder, seed=args.seed)
+                     loss=args.loss, reorder=args.reorder, duplicate=args.duplicate, reboot=reboot, seed=args.seed,
+                     face_up=tuple(args.face_up), handshake_interval=args.handshake_interval,
+                     tracker_timeout=args.tracker_timeout)
+    return sim, args
+
+
+@cli_entry("prosip-slimevr-sim")
+def main(argv: list[str] | None = None) -> int:
+    sim, args = simulator(sys.argv[1:] if argv is None else argv)
     print(f"# {args.count} simulated trackers -> {args.host}:{args.port}; map them with this config table:")
     print(sim.sites_toml(), flush=True)
     sim.start()
