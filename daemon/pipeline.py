@@ -217,7 +217,12 @@ class Pipeline:
                                                                              else parse_axis("+z"))
         # Trackers with a heading each (SlimeVR) need a per-sensor heading; refuse a method that cannot do it.
         independent = [d.name for d in self.devices if getattr(d, "independent_headings", False)]
-        self.capture_method = resolve_method(cfg.calibration_method, independent)
+        try:
+            self.capture_method = resolve_method(cfg.calibration_method, independent)
+        except CalibrationError:
+            if self.calibration is None:
+                raise  # a T-pose will be captured with a method that cannot calibrate these sensors
+            self.capture_method = "per_sensor_heading"  # a calibration file is used: nothing is captured
         self.sensor_axes = {slot: parse_axis(text) for slot, text in cfg.sensor_axes.items()}
         clock = cfg.clock if cfg.clock != "auto" else ("device" if len(self.devices) == 1 else "aligned")
         device_sites = {i: d.site for i, d in enumerate(cfg.devices) if d.site is not None}

@@ -100,3 +100,11 @@ def test_a_flood_of_handshakes_is_bounded() -> None:
         mac = (0x020000000000 + k).to_bytes(6, "big")
         server._handle(udp.server_packet(udp.HANDSHAKE, 0, bytes(28) + b"\x00" + mac), ("127.0.0.1", 6000 + k), 0.0)
     assert len(server.trackers) == udp.MAX_TRACKERS and server.stats.refused_trackers == 36
+
+
+def test_prosipd_refuses_a_shared_frame_method_for_trackers(tiny_model_path, tmp_path, capsys) -> None:
+    config = tmp_path / "shared.toml"
+    config.write_text('[calibration]\nmethod = "gravity_heading"\n')
+    code = prosipd_main(["--config", str(config), "--device", "slimevr-udp:7003", "--model", str(tiny_model_path)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "cannot be calibrated with gravity_heading" in err and len(err.splitlines()) == 1
