@@ -4,6 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH_PIN := torch==2.13.0
+# setuptools' one notice for every editable install of a package-dir layout ("Editable installation … be careful
+# with folders … of the same name"): nothing in pyproject.toml removes it, so the install hides that one message.
+EDITABLE_QUIET := PYTHONWARNINGS='ignore:Editable installation:UserWarning'
 
 .PHONY: run test lint bench soak fuzz venv clean
 
@@ -13,7 +16,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet $(TORCH_PIN)
-	$(BIN)/python -m pip install --quiet -e '.[train,viewer,dev]'
+	$(EDITABLE_QUIET) $(BIN)/python -m pip install --quiet -e '.[train,viewer,dev]'
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -28,6 +28,7 @@ from prosip.calibration.tpose import (
     parse_axis,
     parse_held_orientation,
 )
+from prosip.cli import add_version_argument
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
 from prosip.daemon.config import DeviceConfig, load_config_file, parse_device_arg
 from prosip.errors import ProsipError, cli_entry
@@ -100,11 +101,21 @@ class FrameSource:
             reader.join(timeout=2.0)
 
 
+def _stdin_is_terminal() -> bool:
+    try:
+        return sys.stdin is not None and sys.stdin.isatty()
+    except (AttributeError, ValueError):  # closed or replaced stdin
+        return False
+
+
 def countdown(seconds: int, message: str, interactive: bool) -> None:
     print(message, flush=True)
     if not interactive:
         return
-    input("Press Enter when ready… ")
+    try:
+        input("Press Enter when ready… ")
+    except EOFError:  # the terminal went away (or stdin ended) in the middle of the prompts
+        raise ProsipError("stdin ended before Enter was pressed: run with --non-interactive") from None
     for k in range(seconds, 0, -1):
         print(f"  {k}…", flush=True)
         time.sleep(1.0)
@@ -114,6 +125,7 @@ def countdown(seconds: int, message: str, interactive: bool) -> None:
 @cli_entry("prosip-calibrate")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-calibrate", description="T-pose calibration (docs/CALIBRATION.md).")
+    add_version_argument(parser)
     parser.add_argument("--device", action="append", default=[], metavar="[SITE=]SPEC", help="device spec (repeatable)")
     parser.add_argument("--config", type=Path, help="prosipd TOML config to take the devices from")
     parser.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
@@ -149,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             raise ProsipError(str(exc)) from None
     interactive = not args.non_interactive
+    if interactive and not _stdin_is_terminal():
+        raise ProsipError("stdin is not a terminal, so nobody can press Enter for the prompts: "
+                          "run with --non-interactive (the captures then start at once)")
     n = max(1, round(args.seconds * FPS))
     source = FrameSource(devices)
     try:

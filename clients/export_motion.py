@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
+from prosip.cli import add_version_argument
 from prosip.clients.posestream import (
     CAPTURE_SUFFIX,
     CaptureWriter,
@@ -262,6 +263,7 @@ def _drain(sock: zmq.Socket, daemon: subprocess.Popen, capture_path: Path, deadl
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-export-motion", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     parser.add_argument("input", type=Path, nargs="?",
                         help="a pose-stream capture (.posestream) or a recorded session")
     parser.add_argument("-o", "--output", type=Path, action="append", default=[],

@@ -32,6 +32,7 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from prosip.cli import add_version_argument
 from prosip.clients.posestream import (
     DEFAULT_ENDPOINT,
     CurveKeys,
@@ -301,6 +302,7 @@ def launch(endpoint: str = DEFAULT_ENDPOINT, host: str = DEFAULT_HOST, port: int
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-view", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     add_stream_arguments(parser)
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")

@@ -29,6 +29,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import UDPClient
 
+from prosip.cli import add_version_argument
 from prosip.clients.posestream import (
     CurveKeys,
     add_stream_arguments,
@@ -175,6 +176,7 @@ def relay(endpoint: str, sender: VmcSender, max_frames: int | None = None, idle_
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-vmc", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     add_stream_arguments(parser)
     parser.add_argument("--target", default=DEFAULT_TARGET, help="VMC receiver HOST:PORT (UDP)")
     parser.add_argument("--frames", type=int, default=None, help="stop after this many frames (default: run)")

@@ -16,10 +16,17 @@ import argparse
 import logging
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from prosip.cli import add_version_argument
 from prosip.daemon.config import DaemonConfig, DeviceConfig, add_arguments, build_config, parse_device_arg
-from prosip.errors import cli_entry
+from prosip.errors import InputFileError, cli_entry
+from prosip.skeleton import NUM_SENSORS
+
+if TYPE_CHECKING:
+    from prosip.daemon.pipeline import Pipeline
 
 
 def setup_logging(level: str) -> None:
@@ -27,8 +34,11 @@ def setup_logging(level: str) -> None:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
 
 
-def run_daemon(cfg: DaemonConfig) -> int:
-    """Build the pipeline (model + contract check, calibration, devices, sockets) and run it."""
+def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = None) -> int:
+    """Build the pipeline (model + contract check, calibration, devices, sockets) and run it.
+
+    `report` (prosip-replay) looks at the stopped pipeline and gives the exit code.
+    """
     from prosip.daemon.pipeline import Pipeline
 
     setup_logging(cfg.log_level)
@@ -45,11 +55,43 @@ def run_daemon(cfg: DaemonConfig) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    return 0 if report is None else report(pipeline)
+
+
+def replay_report(path: Path, pipeline: Pipeline) -> int:
+    """After a replay: say what a damaged recording lost, and fail when nothing could be replayed.
+
+    A recording cut short (a crash, a full disk, a partial copy) is replayed up to its last whole
+    record; the rest is named here, on stderr, so a short replay never passes for a complete one.
+    """
+    from prosip.drivers.replay import ReplayDevice
+
+    device = next((d for d in pipeline.devices if isinstance(d, ReplayDevice)), None)
+    if device is None:
+        return 0
+    samples = device.samples_delivered
+    seconds = samples / NUM_SENSORS / pipeline.cfg.fps
+    torn = device.torn
+    if torn is not None:
+        print(f"prosip-replay: {path}: the recording is cut short at byte {torn.offset} ({torn.problem}); "
+              f"replayed the {samples} samples before it ({pipeline.seq} poses published), "
+              f"the last {torn.dropped_bytes} bytes were not replayed",
+              file=sys.stderr)
+    if pipeline.seq == 0 and pipeline.ended:  # the whole file was read (not stopped by a signal)
+        if samples == 0:
+            why = "it holds no sensor sample"
+        elif pipeline.calibration is None:
+            why = (f"its {samples} samples (about {seconds:.1f} s) end before the "
+                   f"{pipeline.cfg.capture_seconds:g} s T-pose calibration is complete, and it carries no calibration")
+        else:
+            why = f"its {samples} samples (about {seconds:.1f} s) are too few for one pose"
+        raise InputFileError(path, f"nothing to replay: no pose was published ({why})")
     return 0
 
 
 def _parser(prog: str, description: str) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_version_argument(parser)
     add_arguments(parser)
     return parser
 
@@ -86,7 +128,7 @@ def replay_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     options = {"speed": 0.0 if args.fast else args.speed, "loop": args.loop}
     devices = [DeviceConfig(spec=f"replay:{args.recording}", options=options)]
-    return run_daemon(build_config(args, devices))
+    return run_daemon(build_config(args, devices), report=lambda pipeline: replay_report(args.recording, pipeline))
 
 
 if __name__ == "__main__":

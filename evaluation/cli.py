@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import evaluate_sequences, load_model
@@ -26,6 +27,7 @@ from prosip.types import ImuSequence
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="prosip-eval", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_argument(p)
     p.add_argument("models", nargs="+", metavar="MODEL", help="exported .onnx model(s) or training checkpoint(s)")
     p.add_argument("--cache", required=True, help="prepared cache file (prosip-prepare)")
     p.add_argument("--split", default="test", help="which split of the cache to evaluate (default: test)")
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         ev, kept = evaluate_sequences(model, sequences, body, protocol=args.protocol, label=label,
                                       model_path=str(path), split=args.split, cache=str(args.cache),
                                       body_name=body_name, keep_poses=lambda s: s.name == focus.name,
-                                      progress=not args.quiet and sys.stderr.isatty())
+                                      progress=not args.quiet)
         evaluations.append(ev)
         poses[label] = kept
     table = markdown_tables(evaluations)

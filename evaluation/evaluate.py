@@ -50,9 +50,9 @@ def evaluate_sequences(model: WindowModel, sequences: Sequence[ImuSequence], bod
     kept: dict[str, np.ndarray] = {}
     iterator = sequences
     if progress:
-        from tqdm import tqdm
+        from prosip.cli import progress_bar
 
-        iterator = tqdm(sequences, desc=f"eval {label}", unit="seq", leave=False)
+        iterator = progress_bar(sequences, desc=f"eval {label}", unit="seq", leave=False)
     started = time.perf_counter()
     frames = 0
     for seq in iterator:

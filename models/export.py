@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from prosip import skeleton
+from prosip.cli import add_version_argument
 from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import ACC_SCALE
@@ -219,6 +220,7 @@ def checkpoint_training_summary(state: dict[str, Any], checkpoint: Path) -> dict
 @cli_entry("prosip-export")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-export", description="Export a ProSIP checkpoint to ONNX.")
+    add_version_argument(parser)
     parser.add_argument("checkpoint", type=Path, help="checkpoint written by prosip-train (.pt)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
     parser.add_argument("--graph", choices=sorted(GRAPHS), default="deploy",

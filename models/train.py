@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from torch import distributed as dist
 from torch import nn
-from tqdm import tqdm
 
+from prosip.cli import add_version_argument, progress_bar
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.models.checkpoint import read_checkpoint, save_checkpoint
 from prosip.models.data import DEFAULT_WINDOW, MixedBatches, WindowSource, generate_sequences, split_by_subject
@@ -309,8 +309,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
     window_terms: dict[str, float] = {}
     window_steps = 0
     stop_reason = ""
-    bar = tqdm(total=t.max_steps or None, initial=int(trainer["step"]), disable=not (progress and is_main),
-               desc="prosip-train", unit="step", dynamic_ncols=True)
+    bar = progress_bar(total=t.max_steps or None, initial=int(trainer["step"]), disable=not (progress and is_main),
+                       desc="prosip-train", unit="step", dynamic_ncols=True)
 
     def make_summary(reason: str) -> dict[str, Any]:
         return {"steps": int(trainer["step"]), "best_val_loss": float(trainer["best_val"]),
@@ -402,6 +402,7 @@ def _append_csv(path: Path, row: dict[str, Any]) -> None:
 @cli_entry("prosip-train")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-train", description="Train ProSIP from a TOML config.")
+    add_version_argument(parser)
     parser.add_argument("--config", type=Path, required=True, help="training config (TOML)")
     parser.add_argument("--out", type=Path, help="output folder (overrides train.out_dir)")
     parser.add_argument("--resume", nargs="?", const="last", metavar="CHECKPOINT",

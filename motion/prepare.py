@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from prosip.cli import add_version_argument, progress_bar
 from prosip.errors import ProsipError, cli_entry
 from prosip.motion.augment import change_speed, mirror, resample
 from prosip.motion.body import BodyModel, load_body
@@ -253,7 +253,7 @@ def _at_speed(clip: MotionClip, factor: float) -> MotionClip:
 
 def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool = True) -> Iterator[ItemResult]:
     """Results in item order (deterministic), computed by `jobs` worker processes."""
-    bar = tqdm(total=len(items), desc="prosip-prepare", unit="file", disable=not progress or None)
+    bar = progress_bar(total=len(items), desc="prosip-prepare", unit="file", disable=not progress)
     try:
         if jobs <= 1 or len(items) <= 1:
             _init_worker(options)
@@ -315,6 +315,7 @@ def format_summary(summary: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="prosip-prepare", description=__doc__.split("\n\n")[0])
+    add_version_argument(p)
     p.add_argument("src", help="data folder (CMU with index.tsv, AMASS tree, DIP-IMU, TotalCapture) or one file")
     p.add_argument("-o", "--output", required=True, help="cache file to write (.npz)")
     p.add_argument("--format", choices=("auto", *FORMATS), default="auto")

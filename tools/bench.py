@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from prosip import skeleton
+from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
 
 #: Graph variants, in table order; "deploy_fp32" is what prosip-export writes for the daemon by default.
@@ -590,6 +591,7 @@ def default_cache() -> Path | None:
 @cli_entry("prosip-bench")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-bench", description=__doc__.split("\n\n")[0])
+    add_version_argument(p)
     p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: the packaged models/default.pt)")
     p.add_argument("--paper-size", action="store_true", help="the paper-size network with random weights instead")
     p.add_argument("--cache", type=Path, help="prepared cache with a test split (default: cache/cmu_eval.npz; "

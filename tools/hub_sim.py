@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prosip.cli import add_version_argument
 from prosip.drivers.hub import FORMAT_F32, FORMAT_I16, HubReading, encode_frame
 from prosip.drivers.mock import MockDevice
 from prosip.errors import DeviceError, ProsipError, cli_entry
@@ -183,6 +184,7 @@ def start_background(frames: Iterator[bytes], write: Callable[[bytes], int | Non
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="prosip-hub-sim", description=__doc__.split("\n\n")[0])
+    add_version_argument(p)
     p.add_argument("port", help="serial port to write to (e.g. /dev/ttyUSB1), or 'pty' to create one")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--mock", action="store_true", help="the mock device's bundled motion")

@@ -15,6 +15,7 @@ from pathlib import Path
 import zmq
 import zmq.auth
 
+from prosip.cli import add_version_argument
 from prosip.errors import ProsipError, cli_entry
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -42,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
 @cli_entry("prosip-keys")
 def _main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-keys", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     parser.add_argument("name", nargs="+", help="key pair name(s), e.g. 'server' and one per client")
     parser.add_argument("-d", "--dir", type=Path, default=Path("keys"), help="output folder (default: keys/)")
     args = parser.parse_args(argv)

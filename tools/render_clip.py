@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prosip.cli import add_version_argument
 from prosip.errors import ProsipError, cli_entry
 from prosip.features import local_to_global
 from prosip.skeleton import JOINT_NAMES, PARENTS
@@ -94,6 +95,7 @@ def render(clip: MotionClip, out: Path, frames: list[int] | None = None, title: 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-render", description=__doc__.split("\n\n")[0])
+    add_version_argument(parser)
     parser.add_argument("clip", type=Path, help="motion file (.bvh or .amc)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="PNG to write")
     parser.add_argument("--frames", type=int, nargs="+", help="frame indices at 60 Hz (default: four spread out)")
