@@ -18,7 +18,7 @@ import numpy as np
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.evaluation import plots
-from prosip.evaluation.evaluate import evaluate_sequences, load_model
+from prosip.evaluation.evaluate import check_protocol, evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
 from prosip.evaluation.report import ModelEvaluation, markdown_tables, write_outputs
 from prosip.types import ImuSequence
@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_version_argument(p)
     p.add_argument("models", nargs="+", metavar="MODEL", help="exported .onnx model(s) or training checkpoint(s)")
     p.add_argument("--cache", required=True, help="prepared cache file (prosip-prepare)")
-    p.add_argument("--split", default="test", help="which split of the cache to evaluate (default: test)")
+    p.add_argument("--split", default="test", help="which split of the cache to evaluate (default: test; all: every "
+                                                   "sequence)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--online", dest="protocol", action="store_const", const="online",
                       help="20 past / 1 current / 5 future frames per output, the paper's Table 1 (default)")
@@ -70,7 +71,13 @@ def load_split(cache: str, split: str, limit: int = 0) -> list[ImuSequence]:
     path = Path(cache)
     if not path.is_file():
         raise InputFileError(path, "cache file not found (build one with prosip-prepare)")
-    sequences = list(load_sequences(path, split))
+    try:
+        sequences = list(load_sequences(path, None if split == "all" else split))
+    except InputFileError as exc:  # a cache prepared without a split: say how to get one, or how to use it whole
+        if "no sequences in split" not in exc.problem:
+            raise
+        raise InputFileError(path, f"{exc.problem}; evaluate every sequence with --split all, or prepare the "
+                                   "cache with a test split (prosip-prepare ... --test-subjects A,B)") from None
     if not sequences:
         raise InputFileError(path, f"split {split!r} has no sequences")
     sequences.sort(key=lambda s: (s.subject, s.name))
@@ -148,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         raise ProsipError(f"--histogram names unknown label(s) {', '.join(unknown)} (labels: {', '.join(labels)})")
     models = [load_model(m, threads=args.threads) for m in args.models]
+    check_protocol(models, args.models, args.protocol)
     sequences = load_split(args.cache, args.split, args.limit)
     body, body_name = load_body(args.smpl)
     if args.sequence:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.errors import InputFileError
+from prosip.errors import InputFileError, ProsipError
 from prosip.evaluation.metrics import BodyLike, frame_errors, sequence_metrics
 from prosip.evaluation.protocol import WindowModel, predict_pose
 from prosip.evaluation.report import ModelEvaluation, SequenceResult
@@ -37,6 +37,18 @@ def load_model(path: str | Path, threads: int = 1) -> WindowModel:
         return CheckpointWindowModel(path, threads=threads)
     raise InputFileError(path, f"unknown model kind {path.suffix!r} (expected .onnx or a checkpoint "
                                f"{'/'.join(CHECKPOINT_SUFFIXES)})")
+
+
+def check_protocol(models: Sequence[WindowModel], paths: Sequence[str | Path], protocol: str) -> None:
+    """Refuse --offline for a graph that only serves windows, saying what to type instead."""
+    if protocol != "offline":
+        return
+    for path, model in zip(paths, models, strict=True):
+        if not getattr(model, "full_sequence", True):
+            raise ProsipError(f"{path}: --offline needs a full-sequence graph, but this is the "
+                              f"{model.contract.graph!r} graph (one window at a time): evaluate it online "
+                              "(leave out --offline), or export a full-sequence graph with "
+                              "prosip-export CHECKPOINT --graph full -o FILE.onnx")
 
 
 def evaluate_sequences(model: WindowModel, sequences: Sequence[ImuSequence], body: BodyLike, *,

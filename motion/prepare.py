@@ -88,8 +88,13 @@ def detect_format(src: Path) -> str:
     if src.is_dir() and (src / "index.tsv").is_file():
         return "cmu"
     if src.is_file():
+        if src.suffix.lower() == ".bvh":
+            return "cmu"  # one motion-capture file: read like the CMU folder's files (rig detected)
         if src.suffix == ".npz":
             return "amass"
+        if src.suffix.lower() != ".pkl":
+            raise ProsipError(f"{src}: not a file prosip-prepare reads (.bvh, AMASS .npz, DIP-IMU or TotalCapture "
+                              ".pkl); give one of those, or a data folder")
         return "dip" if re.fullmatch(r"s_\d+", src.parent.name) else "totalcapture"
     if next(iter(sorted(src.rglob("*.npz"))), None) is not None:
         return "amass"
@@ -105,6 +110,8 @@ def _files(src: Path, pattern: str) -> list[Path]:
 
 def discover(src: Path, options: Options) -> list[WorkItem]:
     """The files to process, in a fixed (sorted) order."""
+    if options.fmt == "cmu" and src.is_file():  # one BVH file, no index: rig detected, subject = its folder
+        return [WorkItem(0, str(src), f"motion/{src.stem}", src.parent.name, {"row": {}})]
     if options.fmt == "cmu":
         from prosip.motion.load import load_cmu_index
 
