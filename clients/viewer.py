@@ -55,7 +55,8 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 #: A page whose socket holds more than this many unsent bytes skips frames until it drains.
 MAX_CLIENT_BACKLOG = 256 * 1024
-_STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
+_STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png",
+                 ".ico": "image/x-icon"}
 
 
 def static_dir() -> Path:

@@ -121,6 +121,19 @@ def test_bridge_serves_page_and_forwards_poses():
         assert np.allclose(np.linalg.norm(np.reshape(msg["quats"], (24, 4)), axis=1), 1, atol=1e-4)
 
 
+def test_viewer_serves_its_favicon():
+    """Browsers ask every page for /favicon.ico: the viewer ships one (a real ICO) instead of a 404."""
+    assert 'rel="icon" href="favicon.ico"' in (static_dir() / "index.html").read_text()
+    with (FakeDaemon() as daemon, ViewerThread(lambda: zmq_messages(daemon.endpoint)) as viewer,
+          urllib.request.urlopen(viewer.url + "favicon.ico") as resp):
+        assert resp.status == 200 and resp.headers["Content-Type"] == "image/x-icon"
+        icon = resp.read()
+    assert icon[:4] == b"\x00\x00\x01\x00"  # ICONDIR: reserved 0, type 1 (icon)
+    count = int.from_bytes(icon[4:6], "little")
+    sizes = {(icon[6 + 16 * i] or 256, icon[7 + 16 * i] or 256) for i in range(count)}
+    assert {(16, 16), (32, 32)} <= sizes
+
+
 def test_launch_starts_the_cli_and_returns_its_address(tmp_path):
     from prosip.clients.viewer import launch
 

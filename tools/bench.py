@@ -109,7 +109,7 @@ def build_model(checkpoint: Path | None, tiny: bool, seed: int = 0):
 
     if checkpoint is not None:
         model, _ = load_checkpoint(checkpoint)
-        return model, f"checkpoint {checkpoint}"
+        return model, f"checkpoint {display_path(checkpoint)}"
     cfg = ModelConfig(**TINY_MODEL_CONFIG) if tiny else ModelConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -573,6 +573,19 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def display_path(path: Path) -> str:
+    """A path as the report shows it: relative to the working directory or to the installed package
+    (``models/default.pt``), never this machine's absolute path."""
+    path = Path(path).resolve()
+    import prosip
+
+    package_root = Path(prosip.__file__).resolve().parents[1]  # the checkout (editable) or site-packages
+    for base in (Path.cwd().resolve(), package_root):
+        if path.is_relative_to(base):
+            return str(path.relative_to(base))
+    return path.name
+
+
 def default_checkpoint() -> Path | None:
     """The weights of the packaged default model (models/default.pt beside models/default.onnx)."""
     from prosip.daemon.pipeline import default_model_path
@@ -595,7 +608,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: the packaged models/default.pt)")
     p.add_argument("--paper-size", action="store_true", help="the paper-size network with random weights instead")
     p.add_argument("--cache", type=Path, help="prepared cache with a test split (default: cache/cmu_eval.npz; "
-                                              "build with prosip-prepare /work/shared/data/cmu -o FILE)")
+                                              "build with prosip-prepare ../shared/data/cmu -o FILE)")
     p.add_argument("--out", type=Path, default=Path("runs/bench/bench.json"), help="JSON file to write")
     p.add_argument("--tiny", action="store_true", help="tiny model and short runs (smoke test)")
     p.add_argument("--iterations", type=int, help="timed calls per graph and thread count (default 2000)")
