@@ -11,8 +11,12 @@ for a quaternion (w, x, y, z) is (w, x, −y, −z); Unity's wire order is (x, y
 are the rest offsets of the daemon's skeleton (recovered from the stream's joints) in Unity axes;
 Hips carries the pelvis position (the daemon's translation, or the standing height when it sends none).
 
-Every frame is one OSC bundle: ``/VMC/Ext/Root/Pos``, one ``/VMC/Ext/Bone/Pos`` per mapped bone,
-``/VMC/Ext/OK`` (loaded, calibration state, calibration mode, tracking state) and ``/VMC/Ext/T``.
+Every frame is ``/VMC/Ext/Root/Pos``, one ``/VMC/Ext/Bone/Pos`` per mapped bone, ``/VMC/Ext/OK`` (loaded,
+calibration state, calibration mode, tracking state) and ``/VMC/Ext/T``, in that order, packed into as few
+OSC bundles as keep every UDP datagram within MAX_DATAGRAM_BYTES (all in one would be 1,844 bytes, over a
+1,500-byte Ethernet MTU once IP/UDP headers are added, so it would be fragmented or dropped on a real
+network); VMC senders split a frame into several bundles the same way, and receivers apply each message
+as it comes.
 """
 
 from __future__ import annotations
@@ -49,6 +53,9 @@ from prosip.types import PoseFrame
 log = logging.getLogger("prosip-vmc")
 
 DEFAULT_TARGET = "127.0.0.1:39539"
+#: Largest datagram sent: below a 1,500-byte Ethernet MTU with room for IPv4/IPv6 + UDP headers and tunnels.
+MAX_DATAGRAM_BYTES = 1400
+_BUNDLE_HEADER_BYTES = 16  # "#bundle\0" + 8-byte time tag; each element adds a 4-byte size
 
 #: SMPL joint -> Unity HumanBodyBones name. SMPL's hand joints (22, 23: the finger bases) have no
 #: humanoid bone of their own and are identity in prosip's output, so they are not sent.
@@ -110,8 +117,8 @@ class VmcSender:
         self.started = time.monotonic()
         self.sent = 0
 
-    def bundle(self, frame: PoseFrame, trans: np.ndarray | None = None):
-        """The OSC bundle for one frame (built, not sent)."""
+    def bundles(self, frame: PoseFrame, trans: np.ndarray | None = None) -> list:
+        """The OSC bundles for one frame (built, not sent), each datagram at most MAX_DATAGRAM_BYTES."""
         if self._offsets is None:
             self._offsets = skeleton_from_joints(frame.local_rot, frame.joints)
             self._pelvis_height = standing_pelvis_height(self._offsets)
@@ -119,22 +126,39 @@ class VmcSender:
         positions = to_unity_position(self._offsets)
         positions[0] = to_unity_position(hips)
         quats = to_unity_quaternion(frame.local_rot)
-        builder = OscBundleBuilder(IMMEDIATELY)
-        builder.add_content(_message("/VMC/Ext/Root/Pos", "root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
+        messages = [_message("/VMC/Ext/Root/Pos", "root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)]
         for joint, unity_name in _BONE_JOINTS:
-            builder.add_content(_message("/VMC/Ext/Bone/Pos", unity_name, *positions[joint], *quats[joint]))
+            messages.append(_message("/VMC/Ext/Bone/Pos", unity_name, *positions[joint], *quats[joint]))
         tracking = 0 if bool(np.any(frame.stale)) else 1
-        builder.add_content(_message("/VMC/Ext/OK", 1, 3, 0, tracking))
-        builder.add_content(_message("/VMC/Ext/T", float(time.monotonic() - self.started)))
-        return builder.build()
+        messages.append(_message("/VMC/Ext/OK", 1, 3, 0, tracking))
+        messages.append(_message("/VMC/Ext/T", float(time.monotonic() - self.started)))
+        return pack_bundles(messages)
 
     def send(self, frame: PoseFrame, trans: np.ndarray | None = None) -> None:
         try:
-            self._client.send(self.bundle(frame, trans))
+            for bundle in self.bundles(frame, trans):
+                self._client.send(bundle)
         except OSError as exc:  # e.g. ICMP port unreachable bounced back: the receiver is not up yet
             log.debug("VMC send failed: %s", exc)
             return
         self.sent += 1
+
+
+def pack_bundles(messages: list, limit: int = MAX_DATAGRAM_BYTES) -> list:
+    """Messages, in order, into consecutive bundles of at most `limit` bytes each (one message never splits)."""
+    bundles, builder, size = [], None, 0
+    for message in messages:
+        grow = 4 + message.size
+        if builder is not None and size + grow > limit:
+            bundles.append(builder.build())
+            builder = None
+        if builder is None:
+            builder, size = OscBundleBuilder(IMMEDIATELY), _BUNDLE_HEADER_BYTES
+        builder.add_content(message)
+        size += grow
+    if builder is not None:
+        bundles.append(builder.build())
+    return bundles
 
 
 def _message(address: str, *args):

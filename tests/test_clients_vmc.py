@@ -98,6 +98,42 @@ def test_vmc_bundle_names_and_values():
     assert root[0][0] == "root" and np.allclose(root[0][1:], [0, 0, 0, 0, 0, 0, 1])
 
 
+def test_vmc_datagrams_fit_an_ethernet_mtu():
+    """Every datagram on the wire is under 1,400 bytes; together they carry the whole frame, in order."""
+    import socket
+
+    from pythonosc.osc_bundle import OscBundle
+
+    from prosip.clients.vmc import MAX_DATAGRAM_BYTES
+
+    frame = decode_pose(pose_message(3, 0.05, wave_pose(0.4)))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.bind(("127.0.0.1", 0))
+        raw.settimeout(5.0)
+        sender = VmcSender("127.0.0.1", raw.getsockname()[1])
+        sender.send(frame)
+        sender.send(frame)
+        datagrams = []
+        raw.settimeout(0.5)
+        while True:
+            try:
+                datagrams.append(raw.recv(65536))
+            except TimeoutError:
+                break
+    assert MAX_DATAGRAM_BYTES <= 1400
+    assert len(datagrams) >= 4 and len(datagrams) % 2 == 0, "each frame goes out as several bundles"
+    assert max(len(d) for d in datagrams) <= MAX_DATAGRAM_BYTES
+    per_frame = len(datagrams) // 2
+    addresses = []
+    for dgram in datagrams[:per_frame]:
+        assert OscBundle.dgram_is_bundle(dgram)
+        bundle = OscBundle(dgram)
+        addresses += [(m.address, m.params[0]) for m in bundle]
+    expected = [("/VMC/Ext/Root/Pos", "root")] + [("/VMC/Ext/Bone/Pos", b) for b in UNITY_BONES.values()]
+    assert addresses[: len(expected)] == expected
+    assert [a for a, _ in addresses[len(expected):]] == ["/VMC/Ext/OK", "/VMC/Ext/T"]
+
+
 def test_prosip_vmc_relays_the_daemon_stream():
     with Receiver() as receiver, FakeDaemon() as daemon:
         assert main(["--endpoint", daemon.endpoint, "--target", f"127.0.0.1:{receiver.port}",
