@@ -54,6 +54,44 @@ def test_documented_subscriber_runs(tiny_model_path):
     assert seqs == list(range(seqs[0], seqs[0] + 10))
 
 
+@pytest.mark.timeout(60)
+def test_documented_newest_pose_recipe_runs(tiny_model_path):
+    """docs/PROTOCOL.md "Only the newest pose": a slow client gets fresh poses, skipping the queued ones."""
+    text = DOC.read_text()
+    section = text[text.index("### Only the newest pose"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert "CONFLATE" not in code
+    with running(mock_cfg(tiny_model_path)) as endpoint:
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            exec(code.replace("tcp://127.0.0.1:5555", endpoint), {})
+    seqs = [int(line.split()[0]) for line in out.getvalue().splitlines()]
+    assert len(seqs) == 5
+    steps = [b - a for a, b in zip(seqs, seqs[1:], strict=False)]
+    assert all(step > 0 for step in steps)
+    # 0.2 s of work per pose at 60 Hz: about 12 poses go by each time; the recipe jumps over them
+    assert sum(steps) / len(steps) >= 6, f"stale poses were delivered: {seqs}"
+
+
+@pytest.mark.timeout(60)
+def test_conflate_breaks_two_frame_messages_as_the_doc_says(tiny_model_path):
+    """Why the doc warns against zmq.CONFLATE: no whole [topic, payload] message reaches such a subscriber."""
+    with running(mock_cfg(tiny_model_path)) as endpoint:
+        ctx = zmq.Context.instance()
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.CONFLATE, 1)
+        sub.connect(endpoint)
+        sub.setsockopt(zmq.SUBSCRIBE, b"pose")
+        received = []
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            if sub.poll(50):
+                received.append(sub.recv_multipart())
+        sub.close()
+    assert not any(len(parts) == 2 and parts[0] == b"pose" for parts in received)
+
+
 def test_only_loopback_without_allow_remote():
     assert is_loopback_endpoint("tcp://127.0.0.1:5555") and is_loopback_endpoint("tcp://localhost:1")
     assert is_loopback_endpoint("ipc:///tmp/x") and is_loopback_endpoint("tcp://[::1]:5555")
