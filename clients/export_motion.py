@@ -13,10 +13,18 @@ Outputs (by the suffix of each ``-o``)
     Rest offsets are the daemon's own skeleton, recovered from the stream's joint positions (the
     built-in body for recordings). All bone frames are aligned with the world in the rest pose
     (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local rotation.
-  * ``.npz``: AMASS-style ``poses`` (N, 72: SMPL, not SMPL-H's 156), ``trans`` (N, 3),
-    ``betas`` (10,), ``mocap_framerate``, ``gender``; like AMASS, in a z-up world
-    (root rotation and translation multiplied by Aᵀ, A = [[1,0,0],[0,0,1],[0,−1,0]]), so AMASS
-    loaders, prosip.motion.amass included, read it back unchanged.
+  * ``.npz``: the layout of an AMASS SMPL+H file, so AMASS loaders (TransPose/PIP's ``view(-1, 52, 3)``,
+    smplx, prosip.motion.amass) read it as they read AMASS: ``poses`` (N, 156) axis-angle of the 52
+    SMPL+H joints (body 0–21 from the stream; the hand joints 22–51 zero, except that SMPL's two hand
+    joints go where AMASS loaders take them from, 22 and 37 — identity in prosip's output anyway),
+    ``trans`` (N, 3), ``betas`` (16,), ``dmpls`` (N, 8) zero, ``gender``, ``mocap_framerate``, and
+    ``surface_model_type`` "smplh". ``--npz-layout smpl`` writes the 72-wide SMPL layout instead
+    (``poses`` (N, 72), ``betas`` (10,), no ``dmpls``; ``surface_model_type`` "smpl"). Like AMASS, in
+    a z-up world (root rotation and translation multiplied by Aᵀ, A = [[1,0,0],[0,0,1],[0,−1,0]]).
+    ``trans`` is the **pelvis joint position** (the convention of TransPose/PIP/articulate and of
+    prosip.motion.amass), which the file states in ``trans_convention`` = "pelvis". smplx instead
+    places the pelvis at ``J_0(β) + transl``: to pose an smplx body, pass
+    ``transl = trans − J_0(β)``, J_0 the pelvis joint the SMPL(+H) model regresses for those betas.
 """
 
 from __future__ import annotations
@@ -55,6 +63,10 @@ log = logging.getLogger("prosip-export-motion")
 
 UNITS = {"m": 1.0, "cm": 100.0}
 BVH_ORDERS = ("ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX")
+#: .npz layouts: AMASS's SMPL+H files (the default) or plain SMPL.
+NPZ_LAYOUTS = ("smplh", "smpl")
+SMPLH_JOINTS = 52
+SMPLH_LEFT_INDEX1, SMPLH_RIGHT_INDEX1 = 22, 37
 #: AMASS's z-up world -> prosip's y-up frame M (prosip.motion.amass uses the same matrix).
 AMASS_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 #: End Sites of the leaf joints, as a fraction of the joint's own bone continued (head: straight up).
@@ -157,17 +169,36 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
 # --- AMASS-style npz -------------------------------------------------------------------------------
 
 
-def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gender: str = "neutral") -> None:
-    """Write `clip` as an AMASS-style .npz (SMPL 72 poses, z-up world like AMASS)."""
+def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gender: str = "neutral",
+                    layout: str = "smplh") -> None:
+    """Write `clip` as an AMASS .npz: SMPL+H layout (156-wide poses, the default) or SMPL (72), z-up world."""
+    if layout not in NPZ_LAYOUTS:
+        raise ProsipError(f"unknown .npz layout {layout!r} (expected {', '.join(NPZ_LAYOUTS)})")
     local = np.array(clip.local_rot, dtype=np.float64, copy=True)
     local[:, 0] = AMASS_TO_Y_UP.T @ local[:, 0]
-    poses = matrix_to_axis_angle(local).reshape(len(clip), NUM_JOINTS * 3)
+    smpl = matrix_to_axis_angle(local)  # (N, 24, 3)
     trans = pelvis_path(clip, offsets) @ AMASS_TO_Y_UP  # row-vector form of Aᵀ·t
-    betas = np.zeros(10) if clip.betas is None else np.asarray(clip.betas, dtype=np.float64)[:10]
+    n = len(clip)
+    arrays: dict[str, np.ndarray] = {}
+    if layout == "smplh":
+        poses = np.zeros((n, SMPLH_JOINTS, 3))
+        poses[:, :SMPLH_LEFT_INDEX1] = smpl[:, :SMPLH_LEFT_INDEX1]  # body joints 0-21
+        poses[:, SMPLH_LEFT_INDEX1] = smpl[:, 22]  # SMPL left_hand  <- SMPL+H left_index1 (AMASS loaders)
+        poses[:, SMPLH_RIGHT_INDEX1] = smpl[:, 23]  # SMPL right_hand <- SMPL+H right_index1
+        poses = poses.reshape(n, SMPLH_JOINTS * 3)
+        betas = np.zeros(16)
+        arrays["dmpls"] = np.zeros((n, 8))
+    else:
+        poses = smpl.reshape(n, NUM_JOINTS * 3)
+        betas = np.zeros(10)
+    if clip.betas is not None:
+        given = np.asarray(clip.betas, dtype=np.float64).ravel()[: betas.size]
+        betas[: given.size] = given
     try:
         with Path(path).open("wb") as fh:
             np.savez(fh, poses=poses, trans=trans, betas=betas, mocap_framerate=np.float64(clip.fps),
-                     gender=np.str_(gender), surface_model_type=np.str_("smpl"))
+                     gender=np.str_(gender), surface_model_type=np.str_(layout),
+                     trans_convention=np.str_("pelvis"), **arrays)
     except OSError as exc:
         raise InputFileError(path, f"cannot write: {exc.strerror}") from None
 
@@ -273,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
     parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
     parser.add_argument("--gender", default="neutral", help="gender field of the .npz")
+    parser.add_argument("--npz-layout", choices=NPZ_LAYOUTS, default="smplh",
+                        help="smplh: AMASS's SMPL+H layout, poses (N, 156), hands zero (default); "
+                             "smpl: poses (N, 72)")
     grab = parser.add_argument_group("capturing the live stream")
     grab.add_argument("--capture", type=Path, metavar="FILE",
                       help=f"subscribe to the daemon and write its pose stream to FILE ({CAPTURE_SUFFIX})")
@@ -316,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         if out.suffix.lower() == ".bvh":
             write_bvh(clip, out, offsets, units=args.units, order=args.order)
         else:
-            write_amass_npz(clip, out, offsets, gender=args.gender)
+            write_amass_npz(clip, out, offsets, gender=args.gender, layout=args.npz_layout)
         print(f"wrote {out} ({len(clip)} frames, {clip.fps:g} fps)")
     filled = clip.meta.get("filled", 0)
     if filled:

@@ -11,9 +11,9 @@ from clients_support import REST_OFFSETS, FakeDaemon, RealDaemon, pose_message, 
 
 from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, recording_to_clip, write_bvh
 from prosip.clients.posestream import CaptureWriter, capture, capture_to_clip, decode_pose, poses_to_clip, read_capture
-from prosip.motion.amass import load_amass
+from prosip.motion.amass import AMASS_TO_Y_UP, load_amass
 from prosip.motion.bvh import read_bvh
-from prosip.rotations import euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
+from prosip.rotations import axis_angle_to_matrix, euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
 from prosip.skeleton import JOINT_NAMES
 
 
@@ -73,15 +73,59 @@ def test_npz_is_amass_style_and_loads_back(tmp_path):
     out = tmp_path / "wave.npz"
     assert main([str(capture), "-o", str(out), "--gender", "male"]) == 0
     with np.load(out) as data:
-        assert data["poses"].shape == (90, 72) and data["trans"].shape == (90, 3)
-        assert data["betas"].shape == (10,) and float(data["mocap_framerate"]) == 60.0
-        assert str(data["gender"]) == "male"
-        np.testing.assert_allclose(data["trans"][:, 2], 0.93)  # AMASS is z-up: the height is z
+        assert data["poses"].shape == (90, 156) and data["trans"].shape == (90, 3)
+        assert data["betas"].shape == (16,) and data["dmpls"].shape == (90, 8)
+        assert float(data["mocap_framerate"]) == 60.0
+        assert str(data["gender"]) == "male" and str(data["surface_model_type"]) == "smplh"
+        assert str(data["trans_convention"]) == "pelvis"
+        np.testing.assert_allclose(data["trans"][:, 2], 0.93, atol=1e-9)  # AMASS is z-up: the height is z
+        hands = data["poses"].reshape(90, 52, 3)[:, 22:]
+        np.testing.assert_allclose(hands, 0.0, atol=1e-12)  # hand joints zero (prosip's hands are identity)
     clip = capture_to_clip(capture)
     back = load_amass(out)
     assert len(back) == 90 and back.fps == 60
     assert np.max(geodesic_angle(back.local_rot, clip.local_rot)) < 1e-6
     np.testing.assert_allclose(back.trans, [[0.0, 0.93, 0.0]] * 90, atol=1e-9)
+
+
+def _transpose_style_load(path):
+    """AMASS the way TransPose/PIP's preprocess.py reads it (public code, in numpy): poses viewed as
+    (N, 52, 3), SMPL's right hand taken from SMPL+H joint 37, the first 24 joints kept, betas[:10]."""
+    data = np.load(path)
+    assert int(data["mocap_framerate"]) == 60  # their 60 Hz branch keeps every frame
+    pose = np.asarray(data["poses"], np.float32).reshape(-1, 52, 3)
+    pose[:, 23] = pose[:, 37]
+    pose = pose[:, :24].copy()
+    tran = np.asarray(data["trans"], np.float32)
+    shape = np.asarray(data["betas"][:10], np.float32).reshape(-1, 10)
+    return pose, tran, shape
+
+
+def test_npz_loads_in_a_transpose_style_amass_loader(tmp_path):
+    """117 frames (a multiple of 13): a 72-wide file would silently become 54 garbage frames here."""
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=117)
+    out = tmp_path / "wave.npz"
+    assert main([str(capture), "-o", str(out)]) == 0
+    pose, tran, shape = _transpose_style_load(out)
+    assert pose.shape == (117, 24, 3) and tran.shape == (117, 3) and shape.shape == (1, 10)
+    clip = capture_to_clip(capture)
+    local = axis_angle_to_matrix(pose.astype(np.float64))
+    local[:, 0] = AMASS_TO_Y_UP @ local[:, 0]  # their z-up -> y-up step
+    assert np.max(geodesic_angle(local, clip.local_rot)) < 1e-5  # float32 in their loader
+    np.testing.assert_allclose(tran @ AMASS_TO_Y_UP.T, [[0.0, 0.93, 0.0]] * 117, atol=1e-6)
+
+
+def test_npz_smpl_layout_behind_a_flag(tmp_path):
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=30)
+    out = tmp_path / "wave72.npz"
+    assert main([str(capture), "-o", str(out), "--npz-layout", "smpl"]) == 0
+    with np.load(out) as data:
+        assert data["poses"].shape == (30, 72) and data["betas"].shape == (10,) and "dmpls" not in data.files
+        assert str(data["surface_model_type"]) == "smpl" and str(data["trans_convention"]) == "pelvis"
+    back = load_amass(out)
+    assert np.max(geodesic_angle(back.local_rot, capture_to_clip(capture).local_rot)) < 1e-6
 
 
 def test_live_capture_then_export(tmp_path):
@@ -93,7 +137,7 @@ def test_live_capture_then_export(tmp_path):
     motion = read_bvh(bvh)
     assert len(motion) >= 60
     with np.load(npz) as data:
-        assert data["poses"].shape == (len(motion), 72)
+        assert data["poses"].shape == (len(motion), 156)
 
 
 @pytest.mark.slow
@@ -121,7 +165,7 @@ def test_recording_export_matches_the_live_stream(tmp_path, tiny_model_path):
     motion = read_bvh(out_bvh)
     assert len(motion) == len(clip)
     with np.load(out_npz) as data:
-        assert data["poses"].shape == (len(clip), 72)
+        assert data["poses"].shape == (len(clip), 156)
 
 
 def test_gap_filled_clip_writes_every_frame(tmp_path):
