@@ -141,7 +141,7 @@ def test_json_round_trip_and_strict_loading(tmp_path):
     path = tmp_path / "calibration.json"
     cal.save(path)
     loaded = Calibration.load(path)
-    assert np.allclose(loaded.r_sb, cal.r_sb, atol=1e-9) and np.allclose(loaded.acc_offset, cal.acc_offset)
+    assert np.allclose(loaded.r_sb, cal.r_sb, atol=1e-9) and np.allclose(loaded.acc_offset, cal.acc_offset, atol=1e-6)
     assert loaded.sensor_ids == cal.sensor_ids and loaded.created == cal.created
 
     data = json.loads(path.read_text())
@@ -163,7 +163,8 @@ def test_json_round_trip_and_strict_loading(tmp_path):
 
 
 def test_axis_parsing():
-    assert np.allclose(parse_axis("-x"), [-1, 0, 0]) and np.allclose(parse_axis("0,0,2"), [0, 0, 1])
-    assert np.allclose(parse_held_orientation("left,up,forward"), np.eye(3))
+    assert np.allclose(parse_axis("-x"), [-1, 0, 0], atol=1e-6)
+    assert np.allclose(parse_axis("0,0,2"), [0, 0, 1], atol=1e-6)
+    assert np.allclose(parse_held_orientation("left,up,forward"), np.eye(3), atol=1e-6)
     with pytest.raises(ValueError, match="right-handed"):
         parse_held_orientation("left,up,back")

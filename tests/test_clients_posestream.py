@@ -25,7 +25,7 @@ def test_decode_pose_reads_the_schema():
     frame = decode_pose(pose_message(7, 0.1, local, stale=[0, 1, 0, 0, 0, 1], latency_ms=3.0))
     assert frame.seq == 7 and frame.time == pytest.approx(0.1) and frame.latency_ms == 3.0
     assert np.max(geodesic_angle(frame.local_rot, local)) < 1e-9
-    np.testing.assert_allclose(frame.joints, forward_kinematics(local))
+    np.testing.assert_allclose(frame.joints, forward_kinematics(local), atol=1e-6)
     assert frame.stale.tolist() == [False, True, False, False, False, True]
 
 

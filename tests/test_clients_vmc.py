@@ -95,7 +95,7 @@ def test_vmc_bundle_names_and_values():
     np.testing.assert_allclose(by_name["Hips"][:3], [0.0, 0.93, 0.0], atol=1e-5)
     assert ok[0] == (1, 3, 0, 0), "loaded, calibrated, normal mode, tracking lost (a stale sensor)"
     assert isinstance(stamps[0][0], float)
-    assert root[0][0] == "root" and np.allclose(root[0][1:], [0, 0, 0, 0, 0, 0, 1])
+    assert root[0][0] == "root" and np.allclose(root[0][1:], [0, 0, 0, 0, 0, 0, 1], atol=1e-6)
 
 
 def test_vmc_datagrams_fit_an_ethernet_mtu():

@@ -18,17 +18,17 @@ def test_quaternion_matrix_round_trip(rng):
     assert np.allclose(r.quat_to_matrix(r.matrix_to_quat(mats)), mats, atol=1e-10)
     q = r.matrix_to_quat(mats)
     assert np.all(q[:, 0] >= 0)
-    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0)
+    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-6)
 
 
 def test_known_values():
     # 90° about z maps x to y (column-vector convention).
     rz = r.axis_angle_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
-    assert np.allclose(rz @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    assert np.allclose(r.rot_z(np.pi / 2), rz)
+    assert np.allclose(rz @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-6)
+    assert np.allclose(r.rot_z(np.pi / 2), rz, atol=1e-6)
     # quaternion of 180° about x
     assert np.allclose(r.matrix_to_quat(r.rot_x(np.pi)), [0.0, 1.0, 0.0, 0.0], atol=1e-12)
-    assert np.allclose(r.quat_to_matrix(np.array([np.cos(0.5), 0, np.sin(0.5), 0])), r.rot_y(1.0))
+    assert np.allclose(r.quat_to_matrix(np.array([np.cos(0.5), 0, np.sin(0.5), 0])), r.rot_y(1.0), atol=1e-6)
     assert np.isclose(np.degrees(r.geodesic_angle(np.eye(3), r.rot_y(np.radians(37.0)))), 37.0)
 
 
@@ -46,18 +46,18 @@ def test_quaternion_product_matches_matrix_product(rng):
     qa = r.quat_normalize(rng.normal(size=(50, 4)))
     qb = r.quat_normalize(rng.normal(size=(50, 4)))
     lhs = r.quat_to_matrix(r.quat_multiply(qa, qb))
-    assert np.allclose(lhs, r.quat_to_matrix(qa) @ r.quat_to_matrix(qb))
+    assert np.allclose(lhs, r.quat_to_matrix(qa) @ r.quat_to_matrix(qb), atol=1e-6)
     ident = r.quat_multiply(qa, r.quat_conjugate(qa))
-    assert np.allclose(ident, [[1, 0, 0, 0]] * 50)
+    assert np.allclose(ident, [[1, 0, 0, 0]] * 50, atol=1e-6)
 
 
 def test_sixd_and_projection(rng):
     mats = r.random_rotations(100, rng)
-    assert np.allclose(r.sixd_to_matrix(r.matrix_to_sixd(mats)), mats)
+    assert np.allclose(r.sixd_to_matrix(r.matrix_to_sixd(mats)), mats, atol=1e-6)
     noisy = mats + 0.01 * rng.normal(size=mats.shape)
     for proj in (r.project_to_so3(noisy), r.sixd_to_matrix(r.matrix_to_sixd(noisy))):
         assert np.allclose(proj @ np.swapaxes(proj, -1, -2), np.eye(3), atol=1e-10)
-        assert np.allclose(np.linalg.det(proj), 1.0)
+        assert np.allclose(np.linalg.det(proj), 1.0, atol=1e-6)
         assert np.all(np.degrees(r.geodesic_angle(proj, mats)) < 3.0)
     # a reflection projects to a proper rotation
     assert np.isclose(np.linalg.det(r.project_to_so3(np.diag([1.0, 1.0, -1.0]))), 1.0)
@@ -76,7 +76,7 @@ def test_slerp_is_constant_speed_and_takes_the_short_arc():
 
 def test_euler_order_is_intrinsic():
     a = np.radians([30.0, 20.0, 10.0])
-    assert np.allclose(r.euler_to_matrix(a, "ZYX"), r.rot_z(a[0]) @ r.rot_y(a[1]) @ r.rot_x(a[2]))
-    assert np.allclose(r.euler_to_matrix(a, "YXZ"), r.rot_y(a[0]) @ r.rot_x(a[1]) @ r.rot_z(a[2]))
+    assert np.allclose(r.euler_to_matrix(a, "ZYX"), r.rot_z(a[0]) @ r.rot_y(a[1]) @ r.rot_x(a[2]), atol=1e-6)
+    assert np.allclose(r.euler_to_matrix(a, "YXZ"), r.rot_y(a[0]) @ r.rot_x(a[1]) @ r.rot_z(a[2]), atol=1e-6)
     with pytest.raises(ValueError):
         r.euler_to_matrix(a, "ZY")

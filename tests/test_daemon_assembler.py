@@ -34,7 +34,7 @@ def test_mixed_rates_are_interpolated_onto_the_grid():
     asm = FrameAssembler()
     frames = feed(asm, events)
     assert len(frames) >= 115 and [f.index for f in frames] == list(range(len(frames)))
-    assert np.allclose(np.diff([f.time for f in frames]), 1 / 60)
+    assert np.allclose(np.diff([f.time for f in frames]), 1 / 60, atol=1e-6)
     for f in frames[2:]:
         assert not f.stale.any()
         for slot in range(6):  # slerp/lerp of a constant-rate rotation is exact

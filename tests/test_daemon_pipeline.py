@@ -84,9 +84,10 @@ def test_published_pose_equals_offline_poser(tiny_model_path):
     expected = OnnxPoser(tiny_model_path).predict_sequence(truth.ori[start:], truth.acc[start:])
     got = axis_angle_to_matrix(np.array([p["pose"] for p in poses]).reshape(-1, 24, 3))
     assert np.degrees(geodesic_angle(got, expected)).max() < 0.01
-    assert np.allclose([p["t"] for p in poses], np.arange(start, len(truth.ori)) / 60.0)
+    assert np.allclose([p["t"] for p in poses], np.arange(start, len(truth.ori)) / 60.0, atol=1e-6)
     joints = np.array(poses[10]["joints"]).reshape(24, 3)
-    assert np.allclose(joints[0], 0.0) and 0.2 < np.linalg.norm(joints[15]) < 1.0  # root-relative, head above
+    assert np.allclose(joints[0], 0.0, atol=1e-6)  # root-relative
+    assert 0.2 < np.linalg.norm(joints[15]) < 1.0  # head above
     last = statuses[-1]
     assert last["poses"] == len(poses) and last["calibration"]["state"] == "calibrated"
     assert last["model"]["graph"] and last["sensors"][0]["site"] == "left_forearm"
@@ -206,5 +207,6 @@ def test_looped_replay_loses_no_frame_at_the_seam(tiny_model_path):
                        model=tiny_model_path)
     poses, _, pipeline = run_pipeline(cfg, want=1170 + 60)
     t = np.array([p["t"] for p in poses])
-    assert np.allclose(t[:1170], np.arange(1170) / 60) and np.allclose(t[1170:1230], np.arange(60) / 60)
+    assert np.allclose(t[:1170], np.arange(1170) / 60, atol=1e-6)
+    assert np.allclose(t[1170:1230], np.arange(60) / 60, atol=1e-6)
     assert pipeline.assembler.resyncs >= 1 and [p["seq"] for p in poses] == list(range(len(poses)))

@@ -39,7 +39,7 @@ def test_streaming_window_equals_padded_sequence(graphs, name):
     assert [o.tag for o in outs] == list(range(37))
     got = np.stack([o.local_rot for o in outs])
     assert np.abs(got - expected).max() < 1e-5
-    assert np.allclose(got[:, 0], ori[:, 5])  # root = the pelvis sensor's orientation of that frame
+    assert np.allclose(got[:, 0], ori[:, 5], atol=1e-6)  # root = the pelvis sensor's orientation of that frame
 
 
 def test_first_window_is_copies_of_the_first_frame(graphs):

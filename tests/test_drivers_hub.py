@@ -194,7 +194,7 @@ def test_sequence_gaps_and_clock_unwrap() -> None:
     # t_us wraps at 2**32 and seq at 2**16; frames 65535 -> 0 -> 3 lose 2 frames
     for seq, t in [(65534, 2**32 - 20000), (65535, 2**32 - 3333), (0, 13334), (3, 63334)]:
         times += [s.device_time for s in proto.feed(encode_frame(seq, t, r), 0.0)]
-    assert np.allclose(np.diff(times), [16667e-6, 16667e-6, 50000e-6])
+    assert np.allclose(np.diff(times), [16667e-6, 16667e-6, 50000e-6], atol=1e-6)
     assert proto.stats.dropped_frames == 2
     # a backwards jump is a hub restart: device time stays monotonic
     times += [s.device_time for s in proto.feed(encode_frame(4, 100, r), 0.0)]

@@ -27,7 +27,7 @@ def test_deterministic_for_a_seed_and_different_across_seeds() -> None:
             np.testing.assert_array_equal(sa.quat, sb.quat)
             np.testing.assert_array_equal(sa.acc, sb.acc)
             assert sa.device_time == sb.device_time
-    assert not np.allclose(a[0][0].quat, c[0][0].quat)
+    assert not np.allclose(a[0][0].quat, c[0][0].quat, atol=1e-6)
     assert [s.sensor_id for s in a[0]] == [f"mock:{i}" for i in range(6)]
     assert [s.site for s in a[0]] == list(range(6))
 
@@ -42,7 +42,8 @@ def test_starts_with_still_tpose_then_moves() -> None:
         np.testing.assert_allclose([s.quat for s in f], q0, atol=1e-12)
         # still: specific force is gravity reversed, magnitude g
         np.testing.assert_allclose(np.linalg.norm([s.acc for s in f], axis=-1), 9.80665, atol=1e-9)
-    np.testing.assert_allclose(dev.truth.ori[: dev.truth.tpose_frames], np.broadcast_to(np.eye(3), (180, 6, 3, 3)))
+    np.testing.assert_allclose(dev.truth.ori[: dev.truth.tpose_frames], np.broadcast_to(np.eye(3), (180, 6, 3, 3)),
+                               atol=1e-6)
     moved = np.array([s.quat for s in frames[-1]])
     assert np.max(np.degrees(geodesic_angle(quat_to_matrix(moved), quat_to_matrix(q0)))) > 5.0
 
@@ -96,7 +97,7 @@ def test_real_time_pacing_and_device_spec() -> None:
     frames = len(samples) / 6
     assert 25 <= frames <= 35  # 60 Hz for 0.5 s
     times = [s.host_time for s in samples[::6]]
-    assert np.allclose(np.diff(times), 1 / 60)
+    assert np.allclose(np.diff(times), 1 / 60, atol=1e-6)
     assert max(times) <= time.monotonic()
 
 

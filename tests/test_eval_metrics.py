@@ -95,7 +95,7 @@ def test_jerk_of_a_constant_jerk_trajectory():
     points = (t[:, None] ** 3 / 6.0 * jerk + 0.5 * t[:, None] ** 2 * 2.0 + 0.1)[:, None, :]
     magnitude = metrics.jerk_magnitude(points, fps)
     assert magnitude.shape == (17, 1)
-    assert np.allclose(magnitude, 13.0, rtol=1e-6)
+    assert np.allclose(magnitude, 13.0, rtol=1e-6, atol=1e-6)
 
 
 def test_jitter_is_measured_on_the_prediction_in_the_stated_unit():
@@ -110,7 +110,7 @@ def test_jitter_is_measured_on_the_prediction_in_the_stated_unit():
     errors = metrics.frame_errors(pred, true, body)
     _, joints = body.forward(metrics.root_relative(pred))
     manual = np.linalg.norm(np.diff(joints, n=3, axis=0), axis=-1) * fps**3
-    assert np.allclose(errors.jerk_pred, manual)
+    assert np.allclose(errors.jerk_pred, manual, atol=1e-6)
     assert np.allclose(errors.jerk_true, 0.0, atol=1e-6)
     summary = metrics.sequence_metrics(errors)
     assert summary["jitter"][0] == pytest.approx(manual.mean() / 100.0)

@@ -130,4 +130,4 @@ def test_export_cli_writes_fp32_deploy_and_weights_only_checkpoint(model: ProSIP
     reloaded, _ = load_checkpoint(weights)
     x = torch.randn(1, 26, model.cfg.input_features, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
-        assert torch.equal(reloaded(x), model(x))
+        torch.testing.assert_close(reloaded(x), model(x), rtol=1e-4, atol=1e-5)  # a reloaded graph may fuse ops

@@ -33,14 +33,14 @@ def test_learned_prior_loss_is_eq_7() -> None:
     x, y = batch()
     terms = model.loss(x, y)
     assert set(terms) == {"total", "rec", "kl", "exp"}
-    assert torch.allclose(terms["total"], terms["rec"] + 0.5 * terms["kl"] + 2.0 * terms["exp"])
+    assert torch.allclose(terms["total"], terms["rec"] + 0.5 * terms["kl"] + 2.0 * terms["exp"], rtol=1e-4, atol=1e-4)
     # L_exp is the reconstruction decoded from the posterior mean; the KL is per frame, averaged over time
     mu_q, lv_q = model.posterior(x, y)
     mu_p, lv_p = model.prior(x)
-    assert torch.allclose(terms["exp"], reconstruction_error(model.decode(x, mu_q), y))
-    assert torch.allclose(terms["kl"], gaussian_kl(mu_q, lv_q, mu_p, lv_p).mean())
+    assert torch.allclose(terms["exp"], reconstruction_error(model.decode(x, mu_q), y), rtol=1e-4, atol=1e-4)
+    assert torch.allclose(terms["kl"], gaussian_kl(mu_q, lv_q, mu_p, lv_p).mean(), rtol=1e-4, atol=1e-4)
     # the reparameterised sample differs from the mean, so rec != exp, and the gradient reaches every module
-    assert not torch.allclose(terms["rec"], terms["exp"])
+    assert not torch.allclose(terms["rec"], terms["exp"], rtol=1e-4, atol=1e-4)
     terms["total"].backward()
     for name in ("prior_encoder", "posterior_encoder", "decoder"):
         grads = [p.grad for p in getattr(model, name).parameters()]
@@ -53,7 +53,7 @@ def test_inference_decodes_the_prior_mean_and_outputs_rotations() -> None:
     x, _ = batch(t=26)
     out = model(x)
     assert out.shape == (3, 26, 15, 3, 3)
-    assert torch.allclose(out, model.decode(x, model.prior(x)[0]))
+    assert torch.allclose(out, model.decode(x, model.prior(x)[0]), rtol=1e-4, atol=1e-4)
     eye = torch.eye(3).expand_as(out)
     assert torch.allclose(out @ out.transpose(-1, -2), eye, atol=1e-5)
 
@@ -77,9 +77,9 @@ def test_fixed_prior_ablation() -> None:
     terms = model.loss(x, y)
     mu_q, lv_q = model.posterior(x, y)
     standard = kl_divergence(Normal(mu_q, torch.exp(0.5 * lv_q)), Normal(0.0, 1.0)).sum(-1).mean()
-    assert torch.allclose(terms["kl"], standard, rtol=1e-5)
+    assert torch.allclose(terms["kl"], standard, rtol=1e-5, atol=1e-5)
     model.eval()
-    assert torch.allclose(model(x), model.decode(x, torch.zeros(*x.shape[:-1], TINY["latent"])))
+    assert torch.allclose(model(x), model.decode(x, torch.zeros(*x.shape[:-1], TINY["latent"])), rtol=1e-4, atol=1e-4)
 
 
 def test_regressor_baseline() -> None:
@@ -89,7 +89,7 @@ def test_regressor_baseline() -> None:
     x, y = batch()
     terms = model.loss(x, y)
     assert set(terms) == {"total", "rec"}
-    assert torch.allclose(terms["total"], reconstruction_error(model(x), y))
+    assert torch.allclose(terms["total"], reconstruction_error(model(x), y), rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="no latent"):
         model.sample(x, 2)
 

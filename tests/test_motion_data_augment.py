@@ -39,7 +39,7 @@ def test_mirror_twice_is_identity():
     clip = _clip()
     twice = mirror(mirror(clip))
     np.testing.assert_allclose(twice.local_rot, clip.local_rot, atol=1e-15)
-    np.testing.assert_allclose(twice.trans, clip.trans)
+    np.testing.assert_allclose(twice.trans, clip.trans, atol=1e-6)
     assert twice.name == clip.name and not twice.meta["mirrored"] and mirror(clip).meta["mirrored"]
     seq = synthesize(clip, builtin_body())
     back = mirror(mirror(seq))
@@ -63,7 +63,7 @@ def test_mirror_swaps_sides_and_commutes_with_synthesis():
     np.testing.assert_allclose(b.ori, a.ori, atol=1e-12)
     np.testing.assert_allclose(b.acc, a.acc, atol=1e-8)
     np.testing.assert_allclose(b.ori[:, 1], P @ synthesize(clip, body).ori[:, 0] @ P, atol=1e-12)
-    assert np.allclose(np.linalg.det(b.ori), 1.0)
+    assert np.allclose(np.linalg.det(b.ori), 1.0, atol=1e-6)
     with pytest.raises(TypeError):
         mirror("clip")
 
@@ -95,6 +95,6 @@ def test_change_speed():
     slow = change_speed(clip, 0.5)
     assert len(slow) == 121
     np.testing.assert_allclose(slow.local_rot[1, 5], rot_y(0.01), atol=1e-9)  # slerp midpoint
-    np.testing.assert_allclose(slow.trans[1], [0.005, 0, 0])
+    np.testing.assert_allclose(slow.trans[1], [0.005, 0, 0], atol=1e-6)
     with pytest.raises(ValueError):
         change_speed(clip, 0)

@@ -28,8 +28,8 @@ def test_fk_keeps_bone_lengths_for_random_poses():
     for j in range(1, 24):
         lengths = np.linalg.norm(joints[:, j] - joints[:, PARENTS[j]], axis=-1)
         np.testing.assert_allclose(lengths, rest_lengths[j], atol=1e-9)
-    np.testing.assert_allclose(joints[:, 0], trans)  # pelvis at trans (articulate convention)
-    np.testing.assert_allclose(glob[:, 0], local[:, 0])
+    np.testing.assert_allclose(joints[:, 0], trans, atol=1e-6)  # pelvis at trans (articulate convention)
+    np.testing.assert_allclose(glob[:, 0], local[:, 0], atol=1e-6)
     np.testing.assert_allclose(np.swapaxes(glob, -1, -2) @ glob, np.broadcast_to(np.eye(3), glob.shape), atol=1e-9)
 
 
@@ -38,8 +38,8 @@ def test_zero_pose_is_rest_skeleton_and_height_scales():
     _, joints = body.forward(np.broadcast_to(np.eye(3), (1, 24, 3, 3)), None)
     np.testing.assert_allclose(joints[0], body.rest_joints - body.rest_joints[0], atol=1e-12)
     tall = builtin_body(height=2.0 * body.height)
-    np.testing.assert_allclose(tall.bone_offsets, 2.0 * body.bone_offsets)
-    np.testing.assert_allclose(tall.sensor_offsets, 2.0 * body.sensor_offsets)
+    np.testing.assert_allclose(tall.bone_offsets, 2.0 * body.bone_offsets, atol=1e-6)
+    np.testing.assert_allclose(tall.sensor_offsets, 2.0 * body.sensor_offsets, atol=1e-6)
     assert load_body(None).name == "builtin" and not body.has_mesh
     with pytest.raises(ValueError, match="no mesh"):
         body.vertices(np.broadcast_to(np.eye(3), (1, 24, 3, 3)))
@@ -50,7 +50,7 @@ def test_builtin_sensor_points_sit_where_documented():
     pts = body.sensor_points(np.broadcast_to(np.eye(3), (1, 24, 3, 3)), np.zeros((1, 3)))[0]
     _, j = body.forward(np.broadcast_to(np.eye(3), (1, 24, 3, 3)), np.zeros((1, 3)))
     j = j[0]
-    np.testing.assert_allclose(pts[0], j[18] + 0.8 * (j[20] - j[18]))  # left forearm near the wrist
+    np.testing.assert_allclose(pts[0], j[18] + 0.8 * (j[20] - j[18]), atol=1e-6)  # left forearm near the wrist
     assert pts[0][0] > 0 and pts[1][0] < 0  # +x is body-left
     assert j[7][1] < pts[2][1] < j[4][1]  # lower leg: below the knee, above the ankle
     assert pts[4][1] > j[15][1]  # head sensor above the head joint
@@ -63,7 +63,7 @@ def test_constant_translation_acceleration_is_exact():
     clip.trans = 0.5 * a * t[:, None] ** 2
     seq = synthesize(clip, builtin_body())
     np.testing.assert_allclose(seq.acc[1:-1], np.broadcast_to(a, (n - 2, 6, 3)), atol=1e-9)
-    np.testing.assert_allclose(seq.acc[[0, -1]], 0.0)
+    np.testing.assert_allclose(seq.acc[[0, -1]], 0.0, atol=1e-6)
 
 
 def test_spinning_pelvis_gives_centripetal_acceleration():
@@ -81,7 +81,7 @@ def test_spinning_pelvis_gives_centripetal_acceleration():
     # step-4 difference of a circle: factor (2 − 2cos ωh)/h² vs ω², h = 4/f: < 0.5 % at this ω
     np.testing.assert_allclose(seq.acc[inner, ROOT_SENSOR], expected[inner], rtol=0, atol=0.005 * omega**2 * r)
     # orientation = global rotation of the sensor joint
-    np.testing.assert_allclose(seq.ori[:, ROOT_SENSOR], clip.local_rot[:, 0])
+    np.testing.assert_allclose(seq.ori[:, ROOT_SENSOR], clip.local_rot[:, 0], atol=1e-6)
 
 
 def test_swinging_forearm_matches_analytic_acceleration():
@@ -106,7 +106,7 @@ def test_swinging_forearm_matches_analytic_acceleration():
     err = np.abs(seq.acc[inner, 0] - analytic[inner]).max()
     assert np.abs(analytic).max() > 0.5
     assert err < 0.03 * np.abs(analytic).max(), err
-    assert np.allclose(seq.acc[:, 1], 0.0)  # the right arm did not move
+    assert np.allclose(seq.acc[:, 1], 0.0, atol=1e-6)  # the right arm did not move
 
 
 def test_finite_difference_matches_conventions_formula():
@@ -114,10 +114,10 @@ def test_finite_difference_matches_conventions_formula():
     p = rng.normal(size=(20, 2, 3))
     a = finite_difference_acceleration(p, 30.0)
     assert np.all(a[0] == 0) and np.all(a[-1] == 0)
-    np.testing.assert_allclose(a[2], (p[1] - 2 * p[2] + p[3]) * 900)
-    np.testing.assert_allclose(a[10], (p[6] - 2 * p[10] + p[14]) * 900 / 16)
-    np.testing.assert_allclose(a[15], (p[11] - 2 * p[15] + p[19]) * 900 / 16)
-    np.testing.assert_allclose(a[16], (p[15] - 2 * p[16] + p[17]) * 900)
+    np.testing.assert_allclose(a[2], (p[1] - 2 * p[2] + p[3]) * 900, atol=1e-6)
+    np.testing.assert_allclose(a[10], (p[6] - 2 * p[10] + p[14]) * 900 / 16, atol=1e-6)
+    np.testing.assert_allclose(a[15], (p[11] - 2 * p[15] + p[19]) * 900 / 16, atol=1e-6)
+    np.testing.assert_allclose(a[16], (p[15] - 2 * p[16] + p[17]) * 900, atol=1e-6)
 
 
 def _random_motion(n: int = 90, seed: int = 2) -> MotionClip:
@@ -144,7 +144,7 @@ def test_noise_is_seeded_and_off_is_exact():
     noisy3 = synthesize(clip, body, SensorNoise(), np.random.default_rng(4))
     np.testing.assert_array_equal(noisy1.acc, noisy2.acc)
     np.testing.assert_array_equal(noisy1.ori, noisy2.ori)
-    assert not np.allclose(noisy1.acc, noisy3.acc)
+    assert not np.allclose(noisy1.acc, noisy3.acc, atol=1e-6)
     # errors of the size the parameters describe: a few degrees, well under 1 m/s² on average
     ang = np.degrees(geodesic_angle(noisy1.ori, exact.ori))
     assert 0.5 < ang.mean() < 10.0

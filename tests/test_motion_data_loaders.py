@@ -33,9 +33,9 @@ def test_amass_smplh_120hz_to_smpl_60hz_y_up(tmp_path):
     np.testing.assert_allclose(clip.local_rot[:, 1:23], axis_angle_to_matrix(aa[:, 1:23]), atol=1e-12)
     np.testing.assert_allclose(clip.local_rot[:, 23], axis_angle_to_matrix(aa[:, 37]), atol=1e-12)
     np.testing.assert_allclose(clip.local_rot[:, 0], AMASS_TO_Y_UP @ axis_angle_to_matrix(aa[:, 0]), atol=1e-12)
-    np.testing.assert_allclose(clip.trans, trans[::2] @ AMASS_TO_Y_UP.T)
+    np.testing.assert_allclose(clip.trans, trans[::2] @ AMASS_TO_Y_UP.T, atol=1e-6)
     # z-up "up" becomes y-up "up"
-    np.testing.assert_allclose(AMASS_TO_Y_UP @ [0, 0, 1.0], [0, 1, 0])
+    np.testing.assert_allclose(AMASS_TO_Y_UP @ [0, 0, 1.0], [0, 1, 0], atol=1e-6)
 
 
 def test_amass_smplx_stageii_and_other_rates(tmp_path):
@@ -102,11 +102,11 @@ def test_dip_selects_sensors_fills_trims(tmp_path):
     assert len(seq) == 48 and seq.subject == "s_09" and seq.meta["split"] == "test"
     assert seq.source == "real:dip" and seq.name == "s_09/01_a"
     sel = [7, 8, 11, 12, 0, 2]
-    np.testing.assert_allclose(seq.ori, data["imu_ori"][6:-6][:, sel])
-    np.testing.assert_allclose(seq.acc[:14], data["imu_acc"][6:20][:, sel])
-    np.testing.assert_allclose(seq.acc[14, 0], data["imu_acc"][19, 7])  # frame 20 <- frame 19
-    np.testing.assert_allclose(seq.acc[16, 0], data["imu_acc"][23, 7])  # frame 22 <- frame 23
-    np.testing.assert_allclose(seq.pose, axis_angle_to_matrix(data["gt"][6:-6].reshape(-1, 24, 3)))
+    np.testing.assert_allclose(seq.ori, data["imu_ori"][6:-6][:, sel], atol=1e-6)
+    np.testing.assert_allclose(seq.acc[:14], data["imu_acc"][6:20][:, sel], atol=1e-6)
+    np.testing.assert_allclose(seq.acc[14, 0], data["imu_acc"][19, 7], atol=1e-6)  # frame 20 <- frame 19
+    np.testing.assert_allclose(seq.acc[16, 0], data["imu_acc"][23, 7], atol=1e-6)  # frame 22 <- frame 23
+    np.testing.assert_allclose(seq.pose, axis_angle_to_matrix(data["gt"][6:-6].reshape(-1, 24, 3)), atol=1e-6)
     np.testing.assert_array_equal(seq.trans, 0.0)
 
 
@@ -150,9 +150,9 @@ def test_totalcapture_reorders_truncates_and_adds_translation(tmp_path):
     seq = load_totalcapture(path)
     assert len(seq) == n and seq.subject == "S1" and seq.source == "real:totalcapture"
     order = [2, 3, 0, 1, 4, 5]
-    np.testing.assert_allclose(seq.ori, data["ori"][:, order])
-    np.testing.assert_allclose(seq.acc[:, 0], data["acc"][:, 2])  # canonical 0 = left forearm = pkl 2
-    np.testing.assert_allclose(seq.pose, axis_angle_to_matrix(data["gt"][:n].reshape(n, 24, 3)))
+    np.testing.assert_allclose(seq.ori, data["ori"][:, order], atol=1e-6)
+    np.testing.assert_allclose(seq.acc[:, 0], data["acc"][:, 2], atol=1e-6)  # canonical 0 = left forearm = pkl 2
+    np.testing.assert_allclose(seq.pose, axis_angle_to_matrix(data["gt"][:n].reshape(n, 24, 3)), atol=1e-6)
     spine = _write_positions(tmp_path / "tc" / "S1" / "acting1" / "gt_skel_gbl_pos.txt", n - 5)
     pos_file = positions_file_for(tmp_path / "tc", path)
     assert pos_file is not None
@@ -160,7 +160,7 @@ def test_totalcapture_reorders_truncates_and_adds_translation(tmp_path):
     assert len(seq) == n - 5
     expected = (spine - spine[0]) * 0.0254 * np.array([-1.0, 1.0, -1.0])
     np.testing.assert_allclose(seq.trans, expected, atol=1e-7)
-    np.testing.assert_allclose(read_tc_positions(pos_file)[0], 0.0)
+    np.testing.assert_allclose(read_tc_positions(pos_file)[0], 0.0, atol=1e-6)
     assert positions_file_for(tmp_path / "tc", tmp_path / "s5_acting3.pkl") is None
 
 

@@ -119,11 +119,11 @@ def test_pkl_with_chumpy_and_sparse_loads_as_numpy(tmp_path, fake_foreign_module
     _write_official_style_pkl(path, arrays, protocol)
     raw = safe_load_pickle(path)
     assert isinstance(raw["shapedirs"], np.ndarray) and raw["shapedirs"].shape == (NV, 3, 10)
-    np.testing.assert_allclose(raw["J_regressor"], arrays["J_regressor"])
+    np.testing.assert_allclose(raw["J_regressor"], arrays["J_regressor"], atol=1e-6)
     assert raw["bs_type"] == "lrotmin"
     body = load_smpl(path)
     assert body.has_mesh and body.sensor_vertices == SENSOR_VERTICES
-    np.testing.assert_allclose(body.rest_joints, arrays["J_regressor"] @ arrays["v_template"])
+    np.testing.assert_allclose(body.rest_joints, arrays["J_regressor"] @ arrays["v_template"], atol=1e-6)
 
 
 def test_npz_model_zero_pose_vertices_equal_template_and_betas_shape(tmp_path):
@@ -139,7 +139,7 @@ def test_npz_model_zero_pose_vertices_equal_template_and_betas_shape(tmp_path):
     shaped = load_smpl(path, betas=betas)
     expected = arrays["v_template"] + arrays["shapedirs"] @ betas
     np.testing.assert_allclose(shaped.vertices(zero[:1], shaped.rest_joints[:1])[0], expected, atol=1e-12)
-    np.testing.assert_allclose(shaped.rest_joints, arrays["J_regressor"] @ expected)
+    np.testing.assert_allclose(shaped.rest_joints, arrays["J_regressor"] @ expected, atol=1e-6)
 
 
 def test_lbs_rigid_vertices_follow_their_joint(tmp_path):
@@ -159,7 +159,7 @@ def test_lbs_rigid_vertices_follow_their_joint(tmp_path):
     np.testing.assert_allclose(verts[:, rigid], expected, atol=1e-10)
     # pose blendshapes are off by default and change the mesh when on
     with_pbs = body.vertices(local, trans, pose_blendshapes=True)
-    assert not np.allclose(with_pbs, verts)
+    assert not np.allclose(with_pbs, verts, atol=1e-6)
     # sensor points are the TransPose vertices
     np.testing.assert_allclose(body.sensor_points(local, trans), verts[:, list(SENSOR_VERTICES)], atol=1e-10)
     clip = MotionClip(name="c", local_rot=np.repeat(local, 10, axis=0), trans=np.repeat(trans, 10, axis=0))

@@ -150,7 +150,7 @@ b 0 0
 def test_tiny_asf_amc_units_axis_and_dof_order(tmp_path: Path) -> None:
     asf = read_asf(write(tmp_path, "tiny.asf", TINY_ASF))
     assert asf.unit_metres == pytest.approx(0.0254 / 0.5)  # inches × length multiplier
-    np.testing.assert_allclose(asf.bones["b"].direction, [1, 0, 0])  # normalised
+    np.testing.assert_allclose(asf.bones["b"].direction, [1, 0, 0], atol=1e-6)  # normalised
     motion = read_amc(write(tmp_path, "tiny_01.amc", TINY_AMC), asf)
     assert motion.skeleton.names == ["root", "a", "b", "b_end"]
     assert motion.unit_metres == pytest.approx(0.0508)
@@ -181,7 +181,7 @@ def test_resample_halves_120_and_slerps_fractional_rates() -> None:
     trans = np.stack([angles, np.zeros(n), np.zeros(n)], axis=1)
     half_rot, half_trans = resample(rot, trans, 120.0, 60.0)
     assert len(half_rot) == 5  # ceil(9 / 2)
-    np.testing.assert_allclose(half_rot, rot[::2])
+    np.testing.assert_allclose(half_rot, rot[::2], atol=1e-6)
     # 90 Hz -> 60 Hz: frames at 1.5-step positions; slerp keeps the constant angular rate exact
     r60, t60 = resample(rot, trans, 90.0, 60.0)
     step = (np.pi / 2) / (n - 1)

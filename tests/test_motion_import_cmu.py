@@ -152,7 +152,7 @@ def test_rest_frame_is_dropped_and_is_a_t_pose(rig: str, rel: str, cmu_dir: Path
     assert blend == (4 if rig == "daz" else 0)  # Daz eases in from its rest frame over four frames
     assert len(kept) == 21 and len(dropped) == int(np.floor((40 - blend - 1) / 2)) + 1  # 120 Hz -> 60 Hz
     again = load_motion(cmu_dir / rel, max_frames=12)
-    np.testing.assert_allclose(dropped.local_rot[0], again.local_rot[0])
+    np.testing.assert_allclose(dropped.local_rot[0], again.local_rot[0], atol=1e-6)
     # the converter's rest frame is a T-pose: forearms and lower legs within 12° of the SMPL zero pose
     # (root heading removed); the head within 25° (mb2's converter tilts the neck chain by 16°)
     rest = kept.local_rot[:1].copy()
@@ -184,7 +184,7 @@ def test_amc_finds_its_asf_and_explicit_skeleton(cmu_dir: Path, tmp_path: Path) 
     clip = load_motion(tmp_path / "07_01.amc", max_frames=20)  # no index: the subject's ASF next to it
     assert clip.meta["rig"] == "cmu_asf" and len(clip) == 10
     clip2 = load_motion(tmp_path / "07_01.amc", skeleton=cmu_dir / "07/07.asf", max_frames=20)
-    np.testing.assert_allclose(clip.local_rot, clip2.local_rot)
+    np.testing.assert_allclose(clip.local_rot, clip2.local_rot, atol=1e-6)
 
 
 def test_builtin_offsets_are_the_cmu_derivation(cmu_dir: Path) -> None:

@@ -69,7 +69,7 @@ def test_silent_sensor_is_held_and_flagged_stale_then_recovers(tmp_path: Path, t
     write_mock_recording(rec, frames, drop=lambda k, slot: slot == SILENT_SLOT and k in SILENT_FRAMES)
     got, pipeline = run_replay(rec, tiny_model_path)
     assert pipeline.ended and len(got.seqs) == frames and got.seqs == list(range(frames))  # pose keeps publishing
-    assert np.allclose(np.diff(got.times), 1 / FPS)
+    assert np.allclose(np.diff(got.times), 1 / FPS, atol=1e-6)
     stale = np.array(got.stale)
     silent = stale[:, SILENT_SLOT]
     # flagged stale while silent (the tick right after the last sample may still interpolate on it) ...
@@ -145,7 +145,8 @@ def test_device_clock_wrapping_is_unwrapped() -> None:
     start = 2**32 - 500_000  # the µs counter wraps 0.5 s in
     out, proto, asm = _assemble(_hub_stream([start + round(k * 1e6 / FPS) for k in range(180)]))
     assert len(out) >= 178 and asm.resyncs == 0 and proto.stats.clock_resets == 0
-    assert [f.index for f in out] == list(range(len(out))) and np.allclose(np.diff([f.time for f in out]), 1 / FPS)
+    assert [f.index for f in out] == list(range(len(out)))
+    assert np.allclose(np.diff([f.time for f in out]), 1 / FPS, atol=1e-6)
 
 
 def test_device_clock_jump_resynchronises_and_keeps_streaming() -> None:

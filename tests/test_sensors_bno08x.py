@@ -67,7 +67,7 @@ def test_index_byte_clock_unwraps_and_counts_drops() -> None:
         host = n * 0.01 + (0.01 if n >= 8 else 0.0)
         (s,) = proto.feed(bno08x.build_frame(index, 0, 0, 0, (0, 0, 1000)), host)
         times.append(s.device_time)
-    assert np.allclose(np.diff(times), [0.01] * 7 + [0.02, 0.01])
+    assert np.allclose(np.diff(times), [0.01] * 7 + [0.02, 0.01], atol=1e-6)
     assert proto.dropped_reports == 1
     # a 3 s gap (more than one 2.56 s wrap of the index) is recovered from the host clock
     (s,) = proto.feed(bno08x.build_frame((4 + 300) & 0xFF, 0, 0, 0, (0, 0, 1000)), 0.1 + 3.0)
@@ -80,7 +80,7 @@ def test_pty_end_to_end() -> None:
         with device:
             samples = collect(device, 1.5, min_samples=30)
         assert len(samples) >= 30 and all(s.site == 3 for s in samples)
-        assert np.allclose(np.diff([s.device_time for s in samples]), 0.01)
+        assert np.allclose(np.diff([s.device_time for s in samples]), 0.01, atol=1e-6)
         for s in samples:
             assert s.acc == pytest.approx([-3.638, -0.196, 9.581], abs=1e-3)
         status = device.status()

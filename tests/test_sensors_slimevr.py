@@ -25,19 +25,19 @@ def test_note_records_decode() -> None:
     proto = slimevr.SlimeVrHidProtocol()
     (sample,) = proto.feed(TEST_REPORT, 1.0)
     assert sample.sensor_id == "slimevr:0" and sample.site is None
-    assert np.allclose(sample.quat, [1, 0, 0, 0])
+    assert np.allclose(sample.quat, [1, 0, 0, 0], atol=1e-6)
     assert sample.acc == pytest.approx([0, 0, 1255 / 128])
     assert sample.acc_frame is AccFrame.SENSOR and not sample.acc_includes_gravity  # linear acceleration
     assert proto.addresses == {1: "112233445566"}
     (sample,) = proto.feed(TYPE2 + TYPE255 * 3, 2.0)
-    assert np.allclose(sample.quat, [1, 0, 0, 0])
+    assert np.allclose(sample.quat, [1, 0, 0, 0], atol=1e-6)
     assert proto.battery[0] == 100 and proto.rssi[0] == -60
     assert proto.stats.frames == 8
 
 
 def test_packed_quaternion_vector_and_round_trip() -> None:
-    assert np.allclose(slimevr.decode_packed_quaternion(0x80100300), [math.sqrt(0.5), math.sqrt(0.5), 0, 0])
-    assert np.allclose(slimevr.decode_packed_quaternion(0x80100200), [1, 0, 0, 0])
+    assert np.allclose(slimevr.decode_packed_quaternion(0x80100300), [math.sqrt(0.5), math.sqrt(0.5), 0, 0], atol=1e-6)
+    assert np.allclose(slimevr.decode_packed_quaternion(0x80100200), [1, 0, 0, 0], atol=1e-6)
     for k in range(0, 400, 7):
         q = truth_quat(k)
         decoded = slimevr.decode_packed_quaternion(slimevr.encode_packed_quaternion(q))

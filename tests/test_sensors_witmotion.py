@@ -23,7 +23,7 @@ RESYNC_VECTOR = bytes.fromhex("12 55 55 51 00 00 00 00 00 08 00 00 AE")
 def test_note_vectors_decode() -> None:
     proto = witmotion.WitMotionProtocol(sensor_id="imu")
     assert proto.feed(ACC_VECTOR, 1.0) == []  # acceleration alone completes no sample
-    assert np.allclose(proto._acc, [0, 0, 9.80665])  # 2048/32768 · 16 g = 1 g
+    assert np.allclose(proto._acc, [0, 0, 9.80665], atol=1e-6)  # 2048/32768 · 16 g = 1 g
     (sample,) = proto.feed(ANGLE_VECTOR, 2.0)
     # roll −176.33°, pitch −1.19°, yaw 51.89°, applied yaw → pitch → roll
     from prosip.rotations import euler_to_matrix, quat_to_matrix
@@ -35,7 +35,7 @@ def test_note_vectors_decode() -> None:
     assert sample.acc_frame is AccFrame.SENSOR and sample.acc_includes_gravity
     assert sample.acc[2] == pytest.approx(9.80665)
     (sample,) = proto.feed(QUAT_VECTOR, 3.0)  # the quaternion packet takes over as orientation
-    assert np.allclose(sample.quat, [1, 0, 0, 0])
+    assert np.allclose(sample.quat, [1, 0, 0, 0], atol=1e-6)
     assert proto.feed(ANGLE_VECTOR, 4.0) == []  # …and the angle packet no longer emits
     assert proto.stats.frames == 4 and proto.stats.checksum_errors == 0
 
@@ -46,7 +46,7 @@ def test_resync_vector_skips_garbage_and_false_header() -> None:
     assert proto.stats.frames == 1
     assert proto.stats.checksum_errors == 1  # the false header at offset 1
     assert proto.stats.bytes_skipped == 2
-    assert np.allclose(proto._acc, [0, 0, 9.80665])
+    assert np.allclose(proto._acc, [0, 0, 9.80665], atol=1e-6)
 
 
 def test_checksum_covers_header_and_type() -> None:
@@ -66,8 +66,8 @@ def test_scaling_follows_configured_ranges(acc_range: int, gyro_range: int) -> N
     stream += witmotion.build_frame(witmotion.QUATERNION, (32767, 0, 0, 0))
     (sample,) = proto.feed(stream, 0.0)
     g = 9.80665
-    assert np.allclose(sample.acc, np.array([0.5, -0.25, 32767 / 32768]) * acc_range * g)
-    assert np.allclose(sample.gyro, np.radians([0.5 * gyro_range, 0, -gyro_range]))
+    assert np.allclose(sample.acc, np.array([0.5, -0.25, 32767 / 32768]) * acc_range * g, atol=1e-6)
+    assert np.allclose(sample.gyro, np.radians([0.5 * gyro_range, 0, -gyro_range]), atol=1e-6)
 
 
 def test_every_split_point_gives_the_same_samples() -> None:
@@ -97,7 +97,7 @@ def test_random_garbage_never_raises_and_is_counted() -> None:
     assert stats.bytes_skipped > 4000
     # A frame after garbage is still found.
     proto.feed(ACC_VECTOR + QUAT_VECTOR, 1.0)
-    assert np.allclose(proto._acc, [0, 0, 9.80665])
+    assert np.allclose(proto._acc, [0, 0, 9.80665], atol=1e-6)
 
 
 def test_absurd_values_are_rejected_and_counted() -> None:

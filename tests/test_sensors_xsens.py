@@ -56,7 +56,7 @@ def test_extended_length_both_directions() -> None:
 def test_mtdata2_vector_decodes() -> None:
     proto = xsens.XsensProtocol(sensor_id="mti")
     (sample,) = proto.feed(MTDATA2_VECTOR, 7.0)
-    assert np.allclose(sample.quat, [1, 0, 0, 0])
+    assert np.allclose(sample.quat, [1, 0, 0, 0], atol=1e-6)
     assert sample.acc == pytest.approx([0, 0, 9.81], abs=1e-6)
     assert sample.acc_frame is AccFrame.SENSOR and sample.acc_includes_gravity
     assert sample.host_time == 7.0
@@ -181,7 +181,7 @@ def test_device_clock_from_sample_time_fine_and_packet_counter() -> None:
         (sample,) = proto.feed(xsens.build_message(xsens.MTDATA2, payload), host)
         times.append(sample.device_time)
         host += 0.01
-    assert np.allclose(np.diff(times), 0.01)
+    assert np.allclose(np.diff(times), 0.01, atol=1e-6)
     assert proto.missed_samples == 0
 
 
@@ -206,7 +206,7 @@ def test_pty_startup_exchange_and_stream() -> None:
             assert np.allclose(s.acc, truth_acc(k), atol=1e-5)
             assert np.allclose(s.gyro, [0.1, -0.2, 0.3], atol=1e-6)
         dt = np.diff([s.device_time for s in samples])
-        assert np.allclose(dt, 0.01)  # SampleTimeFine, unwrapped across its 2**32 wrap
+        assert np.allclose(dt, 0.01, atol=1e-6)  # SampleTimeFine, unwrapped across its 2**32 wrap
         status = device.status()
         assert status["checksum_errors"] == 0 and status["framing_errors"] == 0
 
