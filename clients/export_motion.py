@@ -11,8 +11,10 @@ Outputs (by the suffix of each ``-o``)
   * ``.bvh``: the SMPL-24 skeleton (joint names as prosip.skeleton.JOINT_NAMES), 60 fps, root with
     6 channels, every joint with 3 rotation channels (``--order``, default ZYX), angles in degrees.
     Rest offsets are the daemon's own skeleton, recovered from the stream's joint positions (the
-    built-in body for recordings). All bone frames are aligned with the world in the rest pose
-    (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local rotation.
+    built-in body for recordings), except that collars on the neck point are moved towards their
+    shoulders (``bvh_skeleton``: no two joints coincide). All bone frames are aligned with the world
+    in the rest pose (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local
+    rotation (collars and shoulders: swung to the moved collar point, global orientations kept).
   * ``.npz``: the layout of an AMASS SMPL+H file, so AMASS loaders (TransPose/PIP's ``view(-1, 52, 3)``,
     smplx, prosip.motion.amass) read it as they read AMASS: ``poses`` (N, 156) axis-angle of the 52
     SMPL+H joints (body 0–21 from the stream; the hand joints 22–51 zero, except that SMPL's two hand
@@ -69,6 +71,11 @@ SMPLH_JOINTS = 52
 SMPLH_LEFT_INDEX1, SMPLH_RIGHT_INDEX1 = 22, 37
 #: AMASS's z-up world -> prosip's y-up frame M (prosip.motion.amass uses the same matrix).
 AMASS_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+#: A collar sitting on the neck point (the built-in body: CMU skeletons have no separate collar point) is
+#: exported this fraction of the way from the neck base to its shoulder, so that no two joints coincide
+#: (retargeting tools find LeftShoulder/RightShoulder by position; SMPL's own collars sit ~45 % of the way).
+COLLAR_FRACTION = 0.3
+_NECK, _COLLARS, _SHOULDERS = 12, (13, 14), (16, 17)
 #: End Sites of the leaf joints, as a fraction of the joint's own bone continued (head: straight up).
 _END_SITE_FRACTION = 0.5
 _HEAD_END = np.array([0.0, 0.18, 0.0])
@@ -118,6 +125,35 @@ def bvh_joint_order() -> list[int]:
     return order
 
 
+def bvh_skeleton(local_rot: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rest offsets (24, 3) and local rotations (N, 24, 3, 3) the BVH gets.
+
+    As given, except a collar on the neck point: it moves COLLAR_FRACTION of the way to its shoulder,
+    and its rotation swings (minimally) so that the shoulder stays where the stream had it; the
+    shoulder's local rotation absorbs the swing, so the arm's global orientations are unchanged. The
+    shoulder keeps its position up to the change of the collar bone's length under that swing:
+    COLLAR_FRACTION/(2(1−COLLAR_FRACTION)) · |collar→shoulder| · θ² for a collar turned by θ (about
+    1 mm at 10°, 5 mm at 20° for the built-in body). Every other joint is exact.
+    """
+    from prosip.motion.retarget import minimal_rotations
+
+    offsets = np.array(offsets, dtype=np.float64, copy=True)
+    local = np.array(local_rot, dtype=np.float64, copy=True)
+    for collar, shoulder in zip(_COLLARS, _SHOULDERS, strict=True):
+        if np.linalg.norm(offsets[collar] - offsets[_NECK]) > 1e-4:
+            continue  # a body with collars of its own: keep them
+        shift = COLLAR_FRACTION * offsets[shoulder]
+        bone = offsets[shoulder] - shift
+        turned = local[:, collar]
+        target = turned @ offsets[shoulder] - shift  # the stream's shoulder, seen from the moved collar point
+        swung = minimal_rotations(turned @ bone, target) @ turned
+        local[:, shoulder] = np.swapaxes(swung, -1, -2) @ turned @ local[:, shoulder]
+        local[:, collar] = swung
+        offsets[collar] = offsets[collar] + shift
+        offsets[shoulder] = bone
+    return offsets, local
+
+
 def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: str = "m",
               order: str = "ZYX") -> None:
     """Write `clip` as a BVH of the SMPL-24 skeleton with the given rest offsets (metres, M)."""
@@ -127,6 +163,8 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
         raise ProsipError(f"BVH channel order {order!r} must be one of {', '.join(BVH_ORDERS)}")
     order = order.upper()
     scale = UNITS[units]
+    root = pelvis_path(clip, offsets) * scale
+    offsets, local_rot = bvh_skeleton(clip.local_rot, offsets)
     rot_channels = " ".join(f"{axis}rotation" for axis in order)
     lines = ["HIERARCHY"]
 
@@ -158,8 +196,7 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
 
     emit(0, 0)
     joint_order = bvh_joint_order()
-    euler = np.degrees(matrix_to_euler(clip.local_rot[:, joint_order], order))  # (N, 24, 3)
-    root = pelvis_path(clip, offsets) * scale
+    euler = np.degrees(matrix_to_euler(local_rot[:, joint_order], order))  # (N, 24, 3)
     lines += ["MOTION", f"Frames: {len(clip)}", f"Frame Time: {1.0 / clip.fps:.9f}"]
     for i in range(len(clip)):
         lines.append(fmt(root[i]) + " " + fmt(euler[i].ravel()))

@@ -13,8 +13,17 @@ from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, re
 from prosip.clients.posestream import CaptureWriter, capture, capture_to_clip, decode_pose, poses_to_clip, read_capture
 from prosip.motion.amass import AMASS_TO_Y_UP, load_amass
 from prosip.motion.bvh import read_bvh
-from prosip.rotations import axis_angle_to_matrix, euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
+from prosip.rotations import (
+    axis_angle_to_matrix,
+    euler_to_matrix,
+    geodesic_angle,
+    matrix_to_euler,
+    random_rotations,
+    rot_y,
+    rot_z,
+)
 from prosip.skeleton import JOINT_NAMES
+from prosip.types import MotionClip
 
 
 def write_capture(path, frames: int = 120, start_seq: int = 0, skip=()) -> None:
@@ -192,3 +201,50 @@ def test_bad_input_is_a_one_line_error(tmp_path, args, problem):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert problem in result.stderr and result.stderr.count("\n") == 1, result.stderr
+
+
+def _builtin_clip(frames: int = 20):
+    """The wave with the collars turned (up to ~21°), on the daemon's built-in body (collars on the neck)."""
+    local = np.stack([wave_pose(i / 60) for i in range(frames)])
+    for i in range(frames):
+        local[i, 13] = rot_z(0.3 * np.sin(i / 5)) @ rot_y(0.2)
+        local[i, 14] = rot_z(-0.25)
+    return MotionClip(name="wave", local_rot=local, trans=np.zeros((frames, 3)), fps=60, source="test",
+                      meta={"has_trans": False})
+
+
+def test_bvh_collars_leave_the_neck_and_load_in_a_third_party_parser(tmp_path):
+    """bvhio (PyPI) reads the export; no joint sits on another; the motion is the stream's."""
+    bvhio = pytest.importorskip("bvhio")
+    from prosip.clients.export_motion import COLLAR_FRACTION, builtin_offsets
+    from prosip.motion.body import builtin_body
+
+    clip = _builtin_clip()
+    body_offsets = builtin_offsets()
+    assert np.linalg.norm(body_offsets[13] - body_offsets[12]) < 1e-9  # the built-in body's collars: on the neck
+    out = tmp_path / "builtin.bvh"
+    write_bvh(clip, out, body_offsets)
+    root = bvhio.readAsHierarchy(str(out))
+    names = [joint.Name for joint, _, _ in root.layout()]
+    assert names == [JOINT_NAMES[j] for j in bvh_joint_order()]
+    root.loadRestPose()
+    rest = {joint.Name: np.array(joint.PositionWorld) for joint, _, _ in root.layout()}
+    points = np.array([rest[name] for name in JOINT_NAMES])
+    gaps = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(len(points))
+    assert gaps.min() > 0.03, "two joints of the BVH coincide"
+    for side, (collar, shoulder) in enumerate(((13, 16), (14, 17))):
+        np.testing.assert_allclose(rest[JOINT_NAMES[collar]] - rest["neck"],
+                                   COLLAR_FRACTION * body_offsets[shoulder], atol=1e-6)
+        assert (-1) ** side * (rest[JOINT_NAMES[collar]][0] - rest["neck"][0]) > 0.04  # to its own side
+    _, joints = builtin_body().forward(clip.local_rot)
+    worst = np.zeros(24)
+    for frame in range(len(clip)):
+        root.loadPose(frame)
+        posed = {joint.Name: np.array(joint.PositionWorld) for joint, _, _ in root.layout()}
+        got = np.array([posed[name] for name in JOINT_NAMES])
+        error = np.linalg.norm((got - got[0]) - (joints[frame] - joints[frame, 0]), axis=-1)
+        worst = np.maximum(worst, error)
+    arm = [16, 17, 18, 19, 20, 21, 22, 23]
+    body = [j for j in range(24) if j not in (13, 14, *arm)]
+    assert worst[body].max() < 1e-5  # exact (6 decimals in the file)
+    assert worst[arm].max() < 0.006  # collars turned by up to 21°: the documented swing bound (5 mm at 20°)
