@@ -65,4 +65,4 @@ def test_parallel_batches_give_the_same_poses(tiny_model_path):
     one = OnnxPoser(tiny_model_path, threads=1).run_windows(windows)
     two = OnnxPoser(tiny_model_path, threads=2).run_windows(windows)
     assert one.shape == (100, 15, 3, 3)
-    np.testing.assert_array_equal(one, two)
+    np.testing.assert_allclose(one, two, rtol=0, atol=1e-6)  # float32 graph: no bit-exactness across kernels

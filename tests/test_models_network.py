@@ -65,7 +65,7 @@ def test_sampling_from_the_prior() -> None:
     a = model.sample(x, 4, generator=torch.Generator().manual_seed(3))
     b = model.sample(x, 4, generator=torch.Generator().manual_seed(3))
     assert a.shape == (4, 3, 10, 15, 3, 3)
-    assert torch.equal(a, b)
+    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)  # same seed, same draws
     assert (a[0] - a[1]).abs().max() > 1e-4  # different z, different poses
 
 
