@@ -133,7 +133,7 @@ def bvh_skeleton(local_rot: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray
     shoulder's local rotation absorbs the swing, so the arm's global orientations are unchanged. The
     shoulder keeps its position up to the change of the collar bone's length under that swing:
     COLLAR_FRACTION/(2(1−COLLAR_FRACTION)) · |collar→shoulder| · θ² for a collar turned by θ (about
-    1 mm at 10°, 5 mm at 20° for the built-in body). Every other joint is exact.
+    1.3 mm at 10°, 5 mm at 20° for the built-in body). Every other joint is exact.
     """
     from prosip.motion.retarget import minimal_rotations
 
