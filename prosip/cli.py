@@ -83,7 +83,8 @@ def progress_bar(iterable: Any = None, *, file: TextIO | None = None, disable: b
             interval = float(os.environ.get("PROSIP_PROGRESS_INTERVAL", LOG_PROGRESS_INTERVAL_S))
         except ValueError:
             interval = LOG_PROGRESS_INTERVAL_S
-    kwargs.pop("dynamic_ncols", None)
+    for terminal_only in ("dynamic_ncols", "mininterval", "maxinterval", "miniters", "ascii"):
+        kwargs.pop(terminal_only, None)
     kwargs["leave"] = True  # a log keeps the last line (a terminal bar may vanish when done)
     kwargs.setdefault("ncols", 100)
     return tqdm(iterable, file=_LineStream(stream), disable=False, mininterval=interval, maxinterval=interval,

@@ -500,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from tqdm import tqdm
+    from prosip.cli import progress_bar
 
     parser = argparse.ArgumentParser(prog="prosip-fuzz", description="Fuzz the protocol parsers with bad bytes.")
     parser.add_argument("--inputs", type=int, default=1_000_000, help="inputs in total (default 1,000,000)")
@@ -518,7 +518,7 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     reports = {name: TargetReport() for name in names}
     started = time.monotonic()
-    with tqdm(total=per_target * len(names), unit="input", mininterval=2.0, file=sys.stderr) as bar:
+    with progress_bar(total=per_target * len(names), unit="input", mininterval=2.0, file=sys.stderr) as bar:
         if args.jobs <= 1:
             for item in work:
                 name, part = _run_chunk(*item)
