@@ -83,14 +83,24 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path):
 
 
 def test_ctrl_c_in_a_real_command_start_up(tmp_path):
-    """The real prosip-train: interrupted while it imports torch (skipped if it starts too fast to hit)."""
+    """The real prosip-train, interrupted while it imports torch (seen in /proc: torch's libraries are mapped)."""
     script = Path(sys.executable).parent / "prosip-train"
     if not script.is_file():
         pytest.skip("prosip is not installed as console scripts in this environment")
+    if not Path("/proc/self/maps").is_file():
+        pytest.skip("needs /proc to see when the command is importing torch")
     proc = subprocess.Popen([str(script), "--help"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.3)
+    maps = Path(f"/proc/{proc.pid}/maps")
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            if "libtorch" in maps.read_text():
+                break
+        except OSError:
+            pass
+        time.sleep(0.005)
     if proc.poll() is not None:
-        pytest.skip("prosip-train started before the signal could be sent")
+        pytest.skip("prosip-train finished importing before the signal could be sent")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
