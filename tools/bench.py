@@ -38,6 +38,7 @@ import tempfile
 import termios
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -266,13 +267,26 @@ def _proc_status(pid: int) -> dict[str, float]:
     return out
 
 
-def _calibrate_over_pty(port: str, heading: str, out: Path) -> None:
-    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step)."""
+def _calibrate_over_pty(port: str, heading: str, out: Path, when_open: Callable[[], None]) -> None:
+    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step).
+
+    `when_open` starts the mock once prosip-calibrate holds the port, so its T-pose is what the capture
+    sees however long the command takes to start (seconds on a loaded CI machine).
+    """
     cmd = [sys.executable, "-m", "prosip.calibration.cli", "--device", port, "--out", str(out), "--non-interactive",
            "--seconds", "1", "--heading-axis", heading]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    if done.returncode != 0 or not out.is_file():
-        raise ProsipError(f"prosip-calibrate over {port} failed: {done.stderr.strip().splitlines()[-1:]}")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and not _holds_file(proc.pid, port) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    when_open()
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    if proc.returncode != 0 or not out.is_file():
+        raise ProsipError(f"prosip-calibrate over {port} failed: {err.strip().splitlines()[-1:]}")
 
 
 class GatedWriter:
@@ -327,8 +341,12 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             calibration = Path(tmp) / "calibration.json"
             writer = GatedWriter(master)
             writer.open.set()
-            sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
-            _calibrate_over_pty(port, heading, calibration)
+
+            def start_sim() -> None:
+                nonlocal sim
+                sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
+
+            _calibrate_over_pty(port, heading, calibration, start_sim)
             writer.open.clear()
             endpoint = _free_endpoint()
             config = Path(tmp) / "prosipd.toml"
