@@ -322,6 +322,10 @@ def _holds_file(pid: int, path: str) -> bool:
     return False
 
 
+#: How long prosipd may take from its start to its first pose before the daemon section gives up.
+DAEMON_START_LIMIT_S = 120.0
+
+
 def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1) -> dict[str, Any]:
     """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc."""
     import msgpack
@@ -362,7 +366,8 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             latencies, received, first_pose, rss, cpu_marks, port_open = [], [], None, None, [], None
             deadline = started + max(seconds, rss_after) + 0.5
-            while time.monotonic() < deadline:
+            # `seconds` of streaming from the first pose on: a loaded machine may take seconds to start prosipd
+            while time.monotonic() < (deadline if first_pose is not None else started + DAEMON_START_LIMIT_S):
                 if port_open is None and _holds_file(proc.pid, port):
                     port_open = time.monotonic() - started
                     termios.tcflush(slave, termios.TCIFLUSH)
@@ -375,6 +380,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
                     msg = msgpack.unpackb(payload)
                     if first_pose is None:
                         first_pose = now - started
+                        deadline = max(deadline, now + seconds)
                         cpu_marks.append((now, _proc_status(proc.pid).get("cpu_s", 0.0)))
                     if msg.get("latency_ms") is not None:
                         latencies.append(float(msg["latency_ms"]))
