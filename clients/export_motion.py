@@ -11,12 +11,22 @@ Outputs (by the suffix of each ``-o``)
   * ``.bvh``: the SMPL-24 skeleton (joint names as prosip.skeleton.JOINT_NAMES), 60 fps, root with
     6 channels, every joint with 3 rotation channels (``--order``, default ZYX), angles in degrees.
     Rest offsets are the daemon's own skeleton, recovered from the stream's joint positions (the
-    built-in body for recordings). All bone frames are aligned with the world in the rest pose
-    (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local rotation.
-  * ``.npz``: AMASS-style ``poses`` (N, 72: SMPL, not SMPL-H's 156), ``trans`` (N, 3),
-    ``betas`` (10,), ``mocap_framerate``, ``gender``; like AMASS, in a z-up world
-    (root rotation and translation multiplied by Aᵀ, A = [[1,0,0],[0,0,1],[0,−1,0]]), so AMASS
-    loaders, prosip.motion.amass included, read it back unchanged.
+    built-in body for recordings), except that collars on the neck point are moved towards their
+    shoulders (``bvh_skeleton``: no two joints coincide). All bone frames are aligned with the world
+    in the rest pose (a T-pose, y up, facing +z), so each joint's BVH rotation *is* its SMPL local
+    rotation (collars and shoulders: swung to the moved collar point, global orientations kept).
+  * ``.npz``: the layout of an AMASS SMPL+H file, so AMASS loaders (TransPose/PIP's ``view(-1, 52, 3)``,
+    smplx, prosip.motion.amass) read it as they read AMASS: ``poses`` (N, 156) axis-angle of the 52
+    SMPL+H joints (body 0–21 from the stream; the hand joints 22–51 zero, except that SMPL's two hand
+    joints go where AMASS loaders take them from, 22 and 37 — identity in prosip's output anyway),
+    ``trans`` (N, 3), ``betas`` (16,), ``dmpls`` (N, 8) zero, ``gender``, ``mocap_framerate``, and
+    ``surface_model_type`` "smplh". ``--npz-layout smpl`` writes the 72-wide SMPL layout instead
+    (``poses`` (N, 72), ``betas`` (10,), no ``dmpls``; ``surface_model_type`` "smpl"). Like AMASS, in
+    a z-up world (root rotation and translation multiplied by Aᵀ, A = [[1,0,0],[0,0,1],[0,−1,0]]).
+    ``trans`` is the **pelvis joint position** (the convention of TransPose/PIP/articulate and of
+    prosip.motion.amass), which the file states in ``trans_convention`` = "pelvis". smplx instead
+    places the pelvis at ``J_0(β) + transl``: to pose an smplx body, pass
+    ``transl = trans − J_0(β)``, J_0 the pelvis joint the SMPL(+H) model regresses for those betas.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
+from prosip.cli import add_version_argument
 from prosip.clients.posestream import (
     CAPTURE_SUFFIX,
     CaptureWriter,
@@ -54,8 +65,17 @@ log = logging.getLogger("prosip-export-motion")
 
 UNITS = {"m": 1.0, "cm": 100.0}
 BVH_ORDERS = ("ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX")
+#: .npz layouts: AMASS's SMPL+H files (the default) or plain SMPL.
+NPZ_LAYOUTS = ("smplh", "smpl")
+SMPLH_JOINTS = 52
+SMPLH_LEFT_INDEX1, SMPLH_RIGHT_INDEX1 = 22, 37
 #: AMASS's z-up world -> prosip's y-up frame M (prosip.motion.amass uses the same matrix).
 AMASS_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+#: A collar sitting on the neck point (the built-in body: CMU skeletons have no separate collar point) is
+#: exported this fraction of the way from the neck base to its shoulder, so that no two joints coincide
+#: (retargeting tools find LeftShoulder/RightShoulder by position; SMPL's own collars sit ~45 % of the way).
+COLLAR_FRACTION = 0.3
+_NECK, _COLLARS, _SHOULDERS = 12, (13, 14), (16, 17)
 #: End Sites of the leaf joints, as a fraction of the joint's own bone continued (head: straight up).
 _END_SITE_FRACTION = 0.5
 _HEAD_END = np.array([0.0, 0.18, 0.0])
@@ -105,6 +125,35 @@ def bvh_joint_order() -> list[int]:
     return order
 
 
+def bvh_skeleton(local_rot: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rest offsets (24, 3) and local rotations (N, 24, 3, 3) the BVH gets.
+
+    As given, except a collar on the neck point: it moves COLLAR_FRACTION of the way to its shoulder,
+    and its rotation swings (minimally) so that the shoulder stays where the stream had it; the
+    shoulder's local rotation absorbs the swing, so the arm's global orientations are unchanged. The
+    shoulder keeps its position up to the change of the collar bone's length under that swing:
+    COLLAR_FRACTION/(2(1−COLLAR_FRACTION)) · |collar→shoulder| · θ² for a collar turned by θ (about
+    1.3 mm at 10°, 5 mm at 20° for the built-in body). Every other joint is exact.
+    """
+    from prosip.motion.retarget import minimal_rotations
+
+    offsets = np.array(offsets, dtype=np.float64, copy=True)
+    local = np.array(local_rot, dtype=np.float64, copy=True)
+    for collar, shoulder in zip(_COLLARS, _SHOULDERS, strict=True):
+        if np.linalg.norm(offsets[collar] - offsets[_NECK]) > 1e-4:
+            continue  # a body with collars of its own: keep them
+        shift = COLLAR_FRACTION * offsets[shoulder]
+        bone = offsets[shoulder] - shift
+        turned = local[:, collar]
+        target = turned @ offsets[shoulder] - shift  # the stream's shoulder, seen from the moved collar point
+        swung = minimal_rotations(turned @ bone, target) @ turned
+        local[:, shoulder] = np.swapaxes(swung, -1, -2) @ turned @ local[:, shoulder]
+        local[:, collar] = swung
+        offsets[collar] = offsets[collar] + shift
+        offsets[shoulder] = bone
+    return offsets, local
+
+
 def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: str = "m",
               order: str = "ZYX") -> None:
     """Write `clip` as a BVH of the SMPL-24 skeleton with the given rest offsets (metres, M)."""
@@ -114,6 +163,8 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
         raise ProsipError(f"BVH channel order {order!r} must be one of {', '.join(BVH_ORDERS)}")
     order = order.upper()
     scale = UNITS[units]
+    root = pelvis_path(clip, offsets) * scale
+    offsets, local_rot = bvh_skeleton(clip.local_rot, offsets)
     rot_channels = " ".join(f"{axis}rotation" for axis in order)
     lines = ["HIERARCHY"]
 
@@ -145,8 +196,7 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
 
     emit(0, 0)
     joint_order = bvh_joint_order()
-    euler = np.degrees(matrix_to_euler(clip.local_rot[:, joint_order], order))  # (N, 24, 3)
-    root = pelvis_path(clip, offsets) * scale
+    euler = np.degrees(matrix_to_euler(local_rot[:, joint_order], order))  # (N, 24, 3)
     lines += ["MOTION", f"Frames: {len(clip)}", f"Frame Time: {1.0 / clip.fps:.9f}"]
     for i in range(len(clip)):
         lines.append(fmt(root[i]) + " " + fmt(euler[i].ravel()))
@@ -156,17 +206,36 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
 # --- AMASS-style npz -------------------------------------------------------------------------------
 
 
-def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gender: str = "neutral") -> None:
-    """Write `clip` as an AMASS-style .npz (SMPL 72 poses, z-up world like AMASS)."""
+def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gender: str = "neutral",
+                    layout: str = "smplh") -> None:
+    """Write `clip` as an AMASS .npz: SMPL+H layout (156-wide poses, the default) or SMPL (72), z-up world."""
+    if layout not in NPZ_LAYOUTS:
+        raise ProsipError(f"unknown .npz layout {layout!r} (expected {', '.join(NPZ_LAYOUTS)})")
     local = np.array(clip.local_rot, dtype=np.float64, copy=True)
     local[:, 0] = AMASS_TO_Y_UP.T @ local[:, 0]
-    poses = matrix_to_axis_angle(local).reshape(len(clip), NUM_JOINTS * 3)
+    smpl = matrix_to_axis_angle(local)  # (N, 24, 3)
     trans = pelvis_path(clip, offsets) @ AMASS_TO_Y_UP  # row-vector form of Aᵀ·t
-    betas = np.zeros(10) if clip.betas is None else np.asarray(clip.betas, dtype=np.float64)[:10]
+    n = len(clip)
+    arrays: dict[str, np.ndarray] = {}
+    if layout == "smplh":
+        poses = np.zeros((n, SMPLH_JOINTS, 3))
+        poses[:, :SMPLH_LEFT_INDEX1] = smpl[:, :SMPLH_LEFT_INDEX1]  # body joints 0-21
+        poses[:, SMPLH_LEFT_INDEX1] = smpl[:, 22]  # SMPL left_hand  <- SMPL+H left_index1 (AMASS loaders)
+        poses[:, SMPLH_RIGHT_INDEX1] = smpl[:, 23]  # SMPL right_hand <- SMPL+H right_index1
+        poses = poses.reshape(n, SMPLH_JOINTS * 3)
+        betas = np.zeros(16)
+        arrays["dmpls"] = np.zeros((n, 8))
+    else:
+        poses = smpl.reshape(n, NUM_JOINTS * 3)
+        betas = np.zeros(10)
+    if clip.betas is not None:
+        given = np.asarray(clip.betas, dtype=np.float64).ravel()[: betas.size]
+        betas[: given.size] = given
     try:
         with Path(path).open("wb") as fh:
             np.savez(fh, poses=poses, trans=trans, betas=betas, mocap_framerate=np.float64(clip.fps),
-                     gender=np.str_(gender), surface_model_type=np.str_("smpl"))
+                     gender=np.str_(gender), surface_model_type=np.str_(layout),
+                     trans_convention=np.str_("pelvis"), **arrays)
     except OSError as exc:
         raise InputFileError(path, f"cannot write: {exc.strerror}") from None
 
@@ -262,6 +331,7 @@ def _drain(sock: zmq.Socket, daemon: subprocess.Popen, capture_path: Path, deadl
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-export-motion", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     parser.add_argument("input", type=Path, nargs="?",
                         help="a pose-stream capture (.posestream) or a recorded session")
     parser.add_argument("-o", "--output", type=Path, action="append", default=[],
@@ -271,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
     parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
     parser.add_argument("--gender", default="neutral", help="gender field of the .npz")
+    parser.add_argument("--npz-layout", choices=NPZ_LAYOUTS, default="smplh",
+                        help="smplh: AMASS's SMPL+H layout, poses (N, 156), hands zero (default); "
+                             "smpl: poses (N, 72)")
     grab = parser.add_argument_group("capturing the live stream")
     grab.add_argument("--capture", type=Path, metavar="FILE",
                       help=f"subscribe to the daemon and write its pose stream to FILE ({CAPTURE_SUFFIX})")
@@ -314,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         if out.suffix.lower() == ".bvh":
             write_bvh(clip, out, offsets, units=args.units, order=args.order)
         else:
-            write_amass_npz(clip, out, offsets, gender=args.gender)
+            write_amass_npz(clip, out, offsets, gender=args.gender, layout=args.npz_layout)
         print(f"wrote {out} ({len(clip)} frames, {clip.fps:g} fps)")
     filled = clip.meta.get("filled", 0)
     if filled:

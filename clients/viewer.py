@@ -41,6 +41,7 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from prosip.cli import add_version_argument
 from prosip.clients.posestream import (
     DEFAULT_ENDPOINT,
     CurveKeys,
@@ -63,7 +64,8 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 #: A page whose socket holds more than this many unsent bytes skips frames until it drains.
 MAX_CLIENT_BACKLOG = 256 * 1024
-_STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
+_STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png",
+                 ".ico": "image/x-icon"}
 #: Longest request path served (anything longer is a 414, never a traceback).
 MAX_PATH_LENGTH = 1024
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
@@ -387,6 +389,7 @@ def launch(endpoint: str = DEFAULT_ENDPOINT, host: str = DEFAULT_HOST, port: int
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prosip-view", description=__doc__.splitlines()[0])
+    add_version_argument(parser)
     add_stream_arguments(parser)
     parser.add_argument("--host", default=DEFAULT_HOST, help="address to serve the page on (loopback by default)")
     parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="HTTP/WebSocket port (0: any free port)")

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from prosip.cli import add_version_argument, progress_bar
 from prosip.errors import ProsipError, cli_entry
 from prosip.motion.augment import change_speed, mirror, resample, with_still_segments
 from prosip.motion.body import BodyModel, load_body
@@ -133,8 +133,13 @@ def detect_format(src: Path) -> str:
     if src.is_dir() and (src / "index.tsv").is_file():
         return "cmu"
     if src.is_file():
+        if src.suffix.lower() == ".bvh":
+            return "cmu"  # one motion-capture file: read like the CMU folder's files (rig detected)
         if src.suffix == ".npz":
             return "amass"
+        if src.suffix.lower() != ".pkl":
+            raise ProsipError(f"{src}: not a file prosip-prepare reads (.bvh, AMASS .npz, DIP-IMU or TotalCapture "
+                              ".pkl); give one of those, or a data folder")
         return "dip" if re.fullmatch(r"s_\d+", src.parent.name) else "totalcapture"
     if next(iter(sorted(src.rglob("*.npz"))), None) is not None:
         return "amass"
@@ -150,6 +155,8 @@ def _files(src: Path, pattern: str) -> list[Path]:
 
 def discover(src: Path, options: Options) -> list[WorkItem]:
     """The files to process, in a fixed (sorted) order."""
+    if options.fmt == "cmu" and src.is_file():  # one BVH file, no index: rig detected, subject = its folder
+        return [WorkItem(0, str(src), f"motion/{src.stem}", src.parent.name, {"row": {}})]
     if options.fmt == "cmu":
         from prosip.motion.load import load_cmu_index
         from prosip.motion.textfile import motion_stem
@@ -318,7 +325,7 @@ def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool
               worker: Callable[[WorkItem], ItemResult] | None = None) -> Iterator[ItemResult]:
     """Results in item order (deterministic), computed by `jobs` worker processes (`worker`: process_item)."""
     worker = worker or process_item
-    bar = tqdm(total=len(items), desc="prosip-prepare", unit="file", disable=not progress or None)
+    bar = progress_bar(total=len(items), desc="prosip-prepare", unit="file", disable=not progress)
     try:
         if jobs <= 1 or len(items) <= 1:
             _init_worker(options)
@@ -439,6 +446,7 @@ def format_summary(summary: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="prosip-prepare", description=__doc__.split("\n\n")[0])
+    add_version_argument(p)
     p.add_argument("src", help="data folder (CMU with index.tsv, AMASS tree, DIP-IMU, TotalCapture) or one file")
     p.add_argument("-o", "--output", required=True, help="cache file to write (.npz)")
     p.add_argument("--format", choices=("auto", *FORMATS), default="auto")

@@ -11,10 +11,19 @@ from clients_support import REST_OFFSETS, FakeDaemon, RealDaemon, pose_message, 
 
 from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, recording_to_clip, write_bvh
 from prosip.clients.posestream import CaptureWriter, capture, capture_to_clip, decode_pose, poses_to_clip, read_capture
-from prosip.motion.amass import load_amass
+from prosip.motion.amass import AMASS_TO_Y_UP, load_amass
 from prosip.motion.bvh import read_bvh
-from prosip.rotations import euler_to_matrix, geodesic_angle, matrix_to_euler, random_rotations
+from prosip.rotations import (
+    axis_angle_to_matrix,
+    euler_to_matrix,
+    geodesic_angle,
+    matrix_to_euler,
+    random_rotations,
+    rot_y,
+    rot_z,
+)
 from prosip.skeleton import JOINT_NAMES
+from prosip.types import MotionClip
 
 
 def write_capture(path, frames: int = 120, start_seq: int = 0, skip=()) -> None:
@@ -73,15 +82,59 @@ def test_npz_is_amass_style_and_loads_back(tmp_path):
     out = tmp_path / "wave.npz"
     assert main([str(capture), "-o", str(out), "--gender", "male"]) == 0
     with np.load(out) as data:
-        assert data["poses"].shape == (90, 72) and data["trans"].shape == (90, 3)
-        assert data["betas"].shape == (10,) and float(data["mocap_framerate"]) == 60.0
-        assert str(data["gender"]) == "male"
-        np.testing.assert_allclose(data["trans"][:, 2], 0.93)  # AMASS is z-up: the height is z
+        assert data["poses"].shape == (90, 156) and data["trans"].shape == (90, 3)
+        assert data["betas"].shape == (16,) and data["dmpls"].shape == (90, 8)
+        assert float(data["mocap_framerate"]) == 60.0
+        assert str(data["gender"]) == "male" and str(data["surface_model_type"]) == "smplh"
+        assert str(data["trans_convention"]) == "pelvis"
+        np.testing.assert_allclose(data["trans"][:, 2], 0.93, atol=1e-9)  # AMASS is z-up: the height is z
+        hands = data["poses"].reshape(90, 52, 3)[:, 22:]
+        np.testing.assert_allclose(hands, 0.0, atol=1e-12)  # hand joints zero (prosip's hands are identity)
     clip = capture_to_clip(capture)
     back = load_amass(out)
     assert len(back) == 90 and back.fps == 60
     assert np.max(geodesic_angle(back.local_rot, clip.local_rot)) < 1e-6
     np.testing.assert_allclose(back.trans, [[0.0, 0.93, 0.0]] * 90, atol=1e-9)
+
+
+def _transpose_style_load(path):
+    """AMASS the way TransPose/PIP's preprocess.py reads it (public code, in numpy): poses viewed as
+    (N, 52, 3), SMPL's right hand taken from SMPL+H joint 37, the first 24 joints kept, betas[:10]."""
+    data = np.load(path)
+    assert int(data["mocap_framerate"]) == 60  # their 60 Hz branch keeps every frame
+    pose = np.asarray(data["poses"], np.float32).reshape(-1, 52, 3)
+    pose[:, 23] = pose[:, 37]
+    pose = pose[:, :24].copy()
+    tran = np.asarray(data["trans"], np.float32)
+    shape = np.asarray(data["betas"][:10], np.float32).reshape(-1, 10)
+    return pose, tran, shape
+
+
+def test_npz_loads_in_a_transpose_style_amass_loader(tmp_path):
+    """117 frames (a multiple of 13): a 72-wide file would silently become 54 garbage frames here."""
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=117)
+    out = tmp_path / "wave.npz"
+    assert main([str(capture), "-o", str(out)]) == 0
+    pose, tran, shape = _transpose_style_load(out)
+    assert pose.shape == (117, 24, 3) and tran.shape == (117, 3) and shape.shape == (1, 10)
+    clip = capture_to_clip(capture)
+    local = axis_angle_to_matrix(pose.astype(np.float64))
+    local[:, 0] = AMASS_TO_Y_UP @ local[:, 0]  # their z-up -> y-up step
+    assert np.max(geodesic_angle(local, clip.local_rot)) < 1e-5  # float32 in their loader
+    np.testing.assert_allclose(tran @ AMASS_TO_Y_UP.T, [[0.0, 0.93, 0.0]] * 117, atol=1e-6)
+
+
+def test_npz_smpl_layout_behind_a_flag(tmp_path):
+    capture = tmp_path / "wave.posestream"
+    write_capture(capture, frames=30)
+    out = tmp_path / "wave72.npz"
+    assert main([str(capture), "-o", str(out), "--npz-layout", "smpl"]) == 0
+    with np.load(out) as data:
+        assert data["poses"].shape == (30, 72) and data["betas"].shape == (10,) and "dmpls" not in data.files
+        assert str(data["surface_model_type"]) == "smpl" and str(data["trans_convention"]) == "pelvis"
+    back = load_amass(out)
+    assert np.max(geodesic_angle(back.local_rot, capture_to_clip(capture).local_rot)) < 1e-6
 
 
 def test_live_capture_then_export(tmp_path):
@@ -93,7 +146,7 @@ def test_live_capture_then_export(tmp_path):
     motion = read_bvh(bvh)
     assert len(motion) >= 60
     with np.load(npz) as data:
-        assert data["poses"].shape == (len(motion), 72)
+        assert data["poses"].shape == (len(motion), 156)
 
 
 @pytest.mark.slow
@@ -121,7 +174,7 @@ def test_recording_export_matches_the_live_stream(tmp_path, tiny_model_path):
     motion = read_bvh(out_bvh)
     assert len(motion) == len(clip)
     with np.load(out_npz) as data:
-        assert data["poses"].shape == (len(clip), 72)
+        assert data["poses"].shape == (len(clip), 156)
 
 
 def test_gap_filled_clip_writes_every_frame(tmp_path):
@@ -148,3 +201,50 @@ def test_bad_input_is_a_one_line_error(tmp_path, args, problem):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert problem in result.stderr and result.stderr.count("\n") == 1, result.stderr
+
+
+def _builtin_clip(frames: int = 20):
+    """The wave with the collars turned (up to ~21°), on the daemon's built-in body (collars on the neck)."""
+    local = np.stack([wave_pose(i / 60) for i in range(frames)])
+    for i in range(frames):
+        local[i, 13] = rot_z(0.3 * np.sin(i / 5)) @ rot_y(0.2)
+        local[i, 14] = rot_z(-0.25)
+    return MotionClip(name="wave", local_rot=local, trans=np.zeros((frames, 3)), fps=60, source="test",
+                      meta={"has_trans": False})
+
+
+def test_bvh_collars_leave_the_neck_and_load_in_a_third_party_parser(tmp_path):
+    """bvhio (PyPI) reads the export; no joint sits on another; the motion is the stream's."""
+    bvhio = pytest.importorskip("bvhio")
+    from prosip.clients.export_motion import COLLAR_FRACTION, builtin_offsets
+    from prosip.motion.body import builtin_body
+
+    clip = _builtin_clip()
+    body_offsets = builtin_offsets()
+    assert np.linalg.norm(body_offsets[13] - body_offsets[12]) < 1e-9  # the built-in body's collars: on the neck
+    out = tmp_path / "builtin.bvh"
+    write_bvh(clip, out, body_offsets)
+    root = bvhio.readAsHierarchy(str(out))
+    names = [joint.Name for joint, _, _ in root.layout()]
+    assert names == [JOINT_NAMES[j] for j in bvh_joint_order()]
+    root.loadRestPose()
+    rest = {joint.Name: np.array(joint.PositionWorld) for joint, _, _ in root.layout()}
+    points = np.array([rest[name] for name in JOINT_NAMES])
+    gaps = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(len(points))
+    assert gaps.min() > 0.03, "two joints of the BVH coincide"
+    for side, (collar, shoulder) in enumerate(((13, 16), (14, 17))):
+        np.testing.assert_allclose(rest[JOINT_NAMES[collar]] - rest["neck"],
+                                   COLLAR_FRACTION * body_offsets[shoulder], atol=1e-6)
+        assert (-1) ** side * (rest[JOINT_NAMES[collar]][0] - rest["neck"][0]) > 0.04  # to its own side
+    _, joints = builtin_body().forward(clip.local_rot)
+    worst = np.zeros(24)
+    for frame in range(len(clip)):
+        root.loadPose(frame)
+        posed = {joint.Name: np.array(joint.PositionWorld) for joint, _, _ in root.layout()}
+        got = np.array([posed[name] for name in JOINT_NAMES])
+        error = np.linalg.norm((got - got[0]) - (joints[frame] - joints[frame, 0]), axis=-1)
+        worst = np.maximum(worst, error)
+    arm = [16, 17, 18, 19, 20, 21, 22, 23]
+    body = [j for j in range(24) if j not in (13, 14, *arm)]
+    assert worst[body].max() < 1e-5  # exact (6 decimals in the file)
+    assert worst[arm].max() < 0.006  # collars turned by up to 21°: the documented swing bound (5 mm at 20°)

@@ -38,12 +38,14 @@ import tempfile
 import termios
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from prosip import skeleton
+from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
 
 #: Graph variants, in table order; "deploy_fp32" is what prosip-export writes for the daemon by default.
@@ -108,7 +110,7 @@ def build_model(checkpoint: Path | None, tiny: bool, seed: int = 0):
 
     if checkpoint is not None:
         model, _ = load_checkpoint(checkpoint)
-        return model, f"checkpoint {checkpoint}"
+        return model, f"checkpoint {display_path(checkpoint)}"
     cfg = ModelConfig(**TINY_MODEL_CONFIG) if tiny else ModelConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -265,13 +267,26 @@ def _proc_status(pid: int) -> dict[str, float]:
     return out
 
 
-def _calibrate_over_pty(port: str, heading: str, out: Path) -> None:
-    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step)."""
+def _calibrate_over_pty(port: str, heading: str, out: Path, when_open: Callable[[], None]) -> None:
+    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step).
+
+    `when_open` starts the mock once prosip-calibrate holds the port, so its T-pose is what the capture
+    sees however long the command takes to start (seconds on a loaded CI machine).
+    """
     cmd = [sys.executable, "-m", "prosip.calibration.cli", "--device", port, "--out", str(out), "--non-interactive",
            "--seconds", "1", "--heading-axis", heading]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    if done.returncode != 0 or not out.is_file():
-        raise ProsipError(f"prosip-calibrate over {port} failed: {done.stderr.strip().splitlines()[-1:]}")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and not _holds_file(proc.pid, port) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    when_open()
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    if proc.returncode != 0 or not out.is_file():
+        raise ProsipError(f"prosip-calibrate over {port} failed: {err.strip().splitlines()[-1:]}")
 
 
 class GatedWriter:
@@ -307,6 +322,10 @@ def _holds_file(pid: int, path: str) -> bool:
     return False
 
 
+#: How long prosipd may take from its start to its first pose before the daemon section gives up.
+DAEMON_START_LIMIT_S = 120.0
+
+
 def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1) -> dict[str, Any]:
     """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc."""
     import msgpack
@@ -326,8 +345,12 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             calibration = Path(tmp) / "calibration.json"
             writer = GatedWriter(master)
             writer.open.set()
-            sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
-            _calibrate_over_pty(port, heading, calibration)
+
+            def start_sim() -> None:
+                nonlocal sim
+                sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
+
+            _calibrate_over_pty(port, heading, calibration, start_sim)
             writer.open.clear()
             endpoint = _free_endpoint()
             config = Path(tmp) / "prosipd.toml"
@@ -343,7 +366,8 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             latencies, received, first_pose, rss, cpu_marks, port_open = [], [], None, None, [], None
             deadline = started + max(seconds, rss_after) + 0.5
-            while time.monotonic() < deadline:
+            # `seconds` of streaming from the first pose on: a loaded machine may take seconds to start prosipd
+            while time.monotonic() < (deadline if first_pose is not None else started + DAEMON_START_LIMIT_S):
                 if port_open is None and _holds_file(proc.pid, port):
                     port_open = time.monotonic() - started
                     termios.tcflush(slave, termios.TCIFLUSH)
@@ -356,6 +380,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
                     msg = msgpack.unpackb(payload)
                     if first_pose is None:
                         first_pose = now - started
+                        deadline = max(deadline, now + seconds)
                         cpu_marks.append((now, _proc_status(proc.pid).get("cpu_s", 0.0)))
                     if msg.get("latency_ms") is not None:
                         latencies.append(float(msg["latency_ms"]))
@@ -572,6 +597,19 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def display_path(path: Path) -> str:
+    """A path as the report shows it: relative to the working directory or to the installed package
+    (``models/default.pt``), never this machine's absolute path."""
+    path = Path(path).resolve()
+    import prosip
+
+    package_root = Path(prosip.__file__).resolve().parents[1]  # the checkout (editable) or site-packages
+    for base in (Path.cwd().resolve(), package_root):
+        if path.is_relative_to(base):
+            return str(path.relative_to(base))
+    return path.name
+
+
 def default_checkpoint() -> Path | None:
     """The weights of the packaged default model (models/default.pt beside models/default.onnx)."""
     from prosip.daemon.pipeline import default_model_path
@@ -590,10 +628,11 @@ def default_cache() -> Path | None:
 @cli_entry("prosip-bench")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-bench", description=__doc__.split("\n\n")[0])
+    add_version_argument(p)
     p.add_argument("--checkpoint", type=Path, help="trained checkpoint (default: the packaged models/default.pt)")
     p.add_argument("--paper-size", action="store_true", help="the paper-size network with random weights instead")
     p.add_argument("--cache", type=Path, help="prepared cache with a test split (default: cache/cmu_eval.npz; "
-                                              "build with prosip-prepare /work/shared/data/cmu -o FILE)")
+                                              "build with prosip-prepare ../shared/data/cmu -o FILE)")
     p.add_argument("--out", type=Path, default=Path("runs/bench/bench.json"), help="JSON file to write")
     p.add_argument("--tiny", action="store_true", help="tiny model and short runs (smoke test)")
     p.add_argument("--iterations", type=int, help="timed calls per graph and thread count (default 2000)")
