@@ -158,7 +158,7 @@ def test_calibrate_with_stdin_not_a_terminal_says_use_non_interactive(tmp_path):
 
 def _replay(path: Path) -> subprocess.CompletedProcess:
     code = "import sys; from prosip.daemon.main import replay_main; sys.exit(replay_main())"
-    return subprocess.run([sys.executable, "-c", code, str(path), "--fast", "--endpoint", "tcp://127.0.0.1:0",
+    return subprocess.run([sys.executable, "-c", code, str(path), "--fast", "--endpoint", "tcp://127.0.0.1:*",
                            "--log-level", "warning"], capture_output=True, text=True, timeout=120)
 
 
