@@ -181,13 +181,14 @@ def _write_text(path: str | Path, text: str) -> None:
 # --- inputs ----------------------------------------------------------------------------------------
 
 
-def load_input(path: Path, model: Path | None = None, calibration: Path | None = None) -> MotionClip:
+def load_input(path: Path, model: Path | None = None, calibration: Path | None = None,
+               translation: Path | None = None) -> MotionClip:
     """A capture or a recording as a MotionClip on the 60 Hz grid."""
     if not path.is_file():
         raise InputFileError(path, "no such file")
     if is_capture_file(path):
         return capture_to_clip(path)
-    return recording_to_clip(path, model, calibration)
+    return recording_to_clip(path, model, calibration, translation=translation)
 
 
 def is_recording_file(path: Path) -> bool:
@@ -202,7 +203,7 @@ def is_recording_file(path: Path) -> bool:
 
 
 def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
-                      timeout_s: float = 600.0) -> MotionClip:
+                      timeout_s: float = 600.0, translation: Path | None = None) -> MotionClip:
     """Run a raw recording through the daemon's own pipeline, as fast as it goes, and collect the poses.
 
     This is `prosip-replay --fast` publishing on a private ipc:// socket that only this process
@@ -224,6 +225,8 @@ def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
             command += ["--model", str(model)]
         if calibration is not None:
             command += ["--calibration", str(calibration)]
+        if translation is not None:  # the translation stage (default: the packaged one with the packaged model)
+            command += ["--translation-model", str(translation)]
         ctx = zmq.Context.instance()
         sock = open_subscriber(ctx, endpoint, rcvhwm=0)
         daemon = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -268,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="output file, .bvh or .npz (repeat for both)")
     parser.add_argument("--model", type=Path, help="ONNX model for recordings (default: the daemon's)")
     parser.add_argument("--calibration", type=Path, help="calibration for recordings (default: the recording's)")
+    parser.add_argument("--translation-model", type=Path,
+                        help="translation model for recordings (default: the daemon's; root translation in the export)")
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
     parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
     parser.add_argument("--gender", default="neutral", help="gender field of the .npz")
@@ -306,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     for out in args.output:
         if out.suffix.lower() not in (".bvh", ".npz"):
             raise ProsipError(f"{out}: unknown output type {out.suffix or '(none)'!r} (expected .bvh or .npz)")
-    clip = load_input(args.input, args.model, args.calibration)
+    clip = load_input(args.input, args.model, args.calibration, args.translation_model)
     if abs(clip.fps - FPS) > 1e-6:
         raise ProsipError(f"{args.input}: {clip.fps:g} fps, the exporter expects prosip's {FPS} fps")
     offsets = clip_offsets(clip)

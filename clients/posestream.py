@@ -1,9 +1,10 @@
 """Subscribe to the daemon's pose stream, and capture it to a file the export tool can read.
 
 The daemon publishes on a ZeroMQ PUB socket, multipart ``[topic, msgpack payload]``:
-``b"pose"`` once per frame (schema version 1: ``v, seq, t, pose[72], joints[72], stale[6], latency_ms``,
-optionally ``trans[3]``) and ``b"status"`` about once a second (a free-form dict). Every client
-(viewer, VMC sender, capture) goes through this module so the schema is checked in one place.
+``b"pose"`` once per frame (schema version 1 or 2: ``v, seq, t, pose[72], joints[72], stale[6], latency_ms``,
+with a translation stage also ``trans[3]`` and, version 2, ``contact[2]``) and ``b"status"`` about once a
+second (a free-form dict). Every client (viewer, VMC sender, capture) goes through this module so the
+schema is checked in one place.
 
 Capture file (``*.posestream``): a plain msgpack stream. The first object is a header
 ``{"format": "prosip-posestream", "version": 1, "endpoint": ..., "created": ...}``, then one object
@@ -36,7 +37,9 @@ log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 POSE_TOPIC = b"pose"
 STATUS_TOPIC = b"status"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Version 2 added the translation stage's optional ``trans`` (3) and ``contact`` (2); both read the same.
+SCHEMA_VERSIONS = (1, 2)
 CAPTURE_FORMAT = "prosip-posestream"
 CAPTURE_VERSION = 1
 CAPTURE_SUFFIX = ".posestream"
@@ -47,8 +50,9 @@ def decode_pose(msg: dict) -> PoseFrame:
     if not isinstance(msg, dict):
         raise ContractError(f"pose message is a {type(msg).__name__}, expected a map")
     version = msg.get("v")
-    if version != SCHEMA_VERSION:
-        raise ContractError(f"pose message schema version {version!r}, this client reads {SCHEMA_VERSION}")
+    if version not in SCHEMA_VERSIONS:
+        raise ContractError(f"pose message schema version {version!r}, this client reads "
+                            f"{' and '.join(map(str, SCHEMA_VERSIONS))}")
 
     def floats(name: str, count: int) -> np.ndarray:
         value = msg.get(name)
@@ -73,6 +77,7 @@ def decode_pose(msg: dict) -> PoseFrame:
     latency = msg.get("latency_ms")  # None when the daemon could not measure it
     if latency is not None and (not isinstance(latency, int | float) or isinstance(latency, bool)):
         raise ContractError("pose message field 'latency_ms' is not a number")
+    contact = msg.get("contact")
     return PoseFrame(
         seq=int(msg["seq"]),
         time=float(msg["t"]),
@@ -80,6 +85,8 @@ def decode_pose(msg: dict) -> PoseFrame:
         joints=joints,
         stale=stale,
         latency_ms=float("nan") if latency is None else float(latency),
+        root_pos=message_trans(msg),
+        contact=None if contact is None else floats("contact", 2),
     )
 
 

@@ -79,6 +79,7 @@ def pose_to_browser(payload: dict, sent_ms: float) -> dict:
         "joints": np.round(frame.joints, 4).ravel().tolist(),
         "quats": np.round(quat_wxyz[:, [1, 2, 3, 0]], 5).ravel().tolist(),
         "trans": None if trans is None else np.round(trans, 4).tolist(),
+        "contact": None if frame.contact is None else np.round(frame.contact, 3).tolist(),
         "stale": [bool(s) for s in frame.stale],
         "latency_ms": frame.latency_ms if np.isfinite(frame.latency_ms) else None,
         "sent_ms": sent_ms,

@@ -9,7 +9,9 @@ x = right, y up, z = forward, the avatar facing +z): the two frames share y and 
 sign of x, so a position maps to (−x, y, z) and a rotation R to S·R·S with S = diag(−1, 1, 1), which
 for a quaternion (w, x, y, z) is (w, x, −y, −z); Unity's wire order is (x, y, z, w). Bone positions
 are the rest offsets of the daemon's skeleton (recovered from the stream's joints) in Unity axes;
-Hips carries the pelvis position (the daemon's translation, or the standing height when it sends none).
+``/VMC/Ext/Root/Pos`` carries the horizontal position of the daemon's translation stage (the body walks
+over the floor) and Hips the pelvis height above it; without a translation the root stays at the origin and
+Hips at the standing height.
 
 Every frame is one OSC bundle: ``/VMC/Ext/Root/Pos``, one ``/VMC/Ext/Bone/Pos`` per mapped bone,
 ``/VMC/Ext/OK`` (loaded, calibration state, calibration mode, tracking state) and ``/VMC/Ext/T``.
@@ -114,12 +116,15 @@ class VmcSender:
         if self._offsets is None:
             self._offsets = skeleton_from_joints(frame.local_rot, frame.joints)
             self._pelvis_height = standing_pelvis_height(self._offsets)
+        # With a translation (the daemon's translation stage) the avatar's root walks over the floor
+        # (x, 0, z) and Hips keeps the pelvis height above it; without one the root stays at the origin.
         hips = np.array([0.0, self._pelvis_height, 0.0]) if trans is None else np.asarray(trans, float)
+        root = np.zeros(3) if trans is None else np.array([hips[0], 0.0, hips[2]])
         positions = to_unity_position(self._offsets)
-        positions[0] = to_unity_position(hips)
+        positions[0] = to_unity_position(hips - root)
         quats = to_unity_quaternion(frame.local_rot)
         builder = OscBundleBuilder(IMMEDIATELY)
-        builder.add_content(_message("/VMC/Ext/Root/Pos", "root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0))
+        builder.add_content(_message("/VMC/Ext/Root/Pos", "root", *to_unity_position(root), 0.0, 0.0, 0.0, 1.0))
         for joint, unity_name in _BONE_JOINTS:
             builder.add_content(_message("/VMC/Ext/Bone/Pos", unity_name, *positions[joint], *quats[joint]))
         tracking = 0 if bool(np.any(frame.stale)) else 1

@@ -74,6 +74,9 @@ class DeviceConfig:
 class DaemonConfig:
     devices: list[DeviceConfig] = field(default_factory=list)
     model: Path | None = None  # None: the packaged default model
+    translation: Path | None = None  # None: the packaged translation model, with the packaged pose model only
+    translation_enabled: bool = True  # false: no translation stage (poses stay root-relative, no `trans`)
+    schema_version: int = 2  # pose messages as schema version 1 (no translation keys) for old subscribers
     threads: int = 1
     expect_layout: str | None = None
     expect_window: tuple[int, int, int] = (WINDOW_PAST, 1, WINDOW_FUTURE)
@@ -171,9 +174,14 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
     if "body_height" in top:
         cfg.body_height = float(_typed(top, "body_height", (int, float), "top level"))
     if "model" in top:
-        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window"}, "[model]")
+        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window", "translation"}, "[model]")
         if "path" in t:
             cfg.model = Path(_typed(t, "path", str, "model"))
+        if "translation" in t:  # a translation model file, or false for none
+            value = _typed(t, "translation", (str, bool), "model")
+            if value is True:
+                raise ConfigError("model.translation: expected a file name or false, got true")
+            cfg.translation, cfg.translation_enabled = (Path(value), True) if value else (None, False)
         if "threads" in t:
             cfg.threads = _typed(t, "threads", int, "model")
         if "input_layout" in t:
@@ -198,7 +206,10 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             cfg.capture_seconds = float(_typed(t, "capture_seconds", (int, float), "calibration"))
     if "publisher" in top:
         t = _check_keys(top["publisher"], {"endpoint", "allow_remote", "sndhwm", "status_interval",
-                                           "curve_secret_key", "curve_clients", "wait_subscriber"}, "[publisher]")
+                                           "curve_secret_key", "curve_clients", "wait_subscriber",
+                                           "schema_version"}, "[publisher]")
+        if "schema_version" in t:
+            cfg.schema_version = _typed(t, "schema_version", int, "publisher")
         if "endpoint" in t:
             cfg.endpoint = _typed(t, "endpoint", str, "publisher")
         if "allow_remote" in t:
@@ -256,6 +267,8 @@ def validate(cfg: DaemonConfig) -> None:
         raise ConfigError(f"model.threads must be at least 1, got {cfg.threads}")
     if cfg.sndhwm < 1:
         raise ConfigError(f"publisher.sndhwm must be at least 1, got {cfg.sndhwm}")
+    if cfg.schema_version not in (1, 2):
+        raise ConfigError(f"publisher.schema_version must be 1 or 2, got {cfg.schema_version}")
     if not cfg.status_interval > 0:
         raise ConfigError("publisher.status_interval must be positive")
     if not cfg.fps > 0:
@@ -285,6 +298,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options prosipd shares with prosip-replay."""
     parser.add_argument("--config", type=Path, help="TOML configuration file")
     parser.add_argument("--model", type=Path, help="ONNX model (default: packaged models/default.onnx)")
+    parser.add_argument("--translation-model", type=Path,
+                        help="translation ONNX model (prosip-train-translation; default: the packaged one, used with "
+                             "the packaged pose model)")
+    parser.add_argument("--no-translation", action="store_true",
+                        help="no translation stage: root-relative poses only, no trans/contact in pose messages")
+    parser.add_argument("--schema-version", type=int, choices=(1, 2),
+                        help="pose message schema (default 2; 1 for subscribers that accept only version 1)")
     parser.add_argument("--calibration", type=Path, help="calibration JSON made by prosip-calibrate")
     parser.add_argument("--calibrate-on-start", action="store_true",
                         help="capture a T-pose when the stream starts (even if a calibration file is set)")
@@ -309,12 +329,18 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         "model": args.model, "calibration": args.calibration, "record": args.record, "endpoint": args.endpoint,
         "threads": args.threads, "sndhwm": args.sndhwm, "log_level": args.log_level,
         "heading_axis": args.heading_axis, "wait_subscriber": args.wait_subscriber,
+        "translation": getattr(args, "translation_model", None),
+        "schema_version": getattr(args, "schema_version", None),
     }  # fmt: skip
     for key, value in overrides.items():
         if value is not None:
             setattr(cfg, key, value)
     if args.calibrate_on_start:
         cfg.calibrate_on_start = True
+    if getattr(args, "translation_model", None) is not None:
+        cfg.translation_enabled = True
+    if getattr(args, "no_translation", False):
+        cfg.translation, cfg.translation_enabled = None, False
     if args.allow_remote:
         cfg.allow_remote = True
     cfg.source = str(args.config) if args.config else "command line"

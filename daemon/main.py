@@ -7,7 +7,7 @@
     prosip-replay session.prosiprec [--speed 2 | --fast]
 
 Subscribe to tcp://127.0.0.1:5555 (docs/PROTOCOL.md). SIGINT/SIGTERM stop cleanly: the recording is
-flushed and closed, the sockets are closed.
+flushed and closed, the sockets are closed. SIGUSR1 puts the body back at the origin (translation stage).
 """
 
 from __future__ import annotations
@@ -39,7 +39,12 @@ def run_daemon(cfg: DaemonConfig) -> int:
         logging.getLogger("prosip.daemon").info("signal %s: stopping", signal.Signals(signum).name)
         pipeline.stop()
 
+    def on_reset(signum, _frame) -> None:
+        pipeline.reset_translation()
+
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if hasattr(signal, "SIGUSR1"):  # the documented reset of the translation stage (docs/PROTOCOL.md)
+        previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
     try:
         pipeline.run()
     finally:

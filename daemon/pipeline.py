@@ -28,6 +28,7 @@ from prosip.daemon.publisher import Publisher, pose_payload
 from prosip.drivers.base import Device, EndOfStream, open_device, split_spec
 from prosip.errors import ContractError, DeviceError, InputFileError, ProsipError
 from prosip.poser import OnnxPoser
+from prosip.translation import OnnxTranslator, RootFuser, default_translation_path
 from prosip.types import Frame, PoseFrame, Sample
 
 log = logging.getLogger("prosip.daemon")
@@ -68,6 +69,32 @@ def check_contract(poser: OnnxPoser, cfg: DaemonConfig) -> None:
     if list(c.sensor_sites) != list(skeleton.SENSOR_SITES) or list(c.sensor_joints) != list(skeleton.SENSOR_JOINTS):
         raise ContractError(f"{src}: model sensor order {c.sensor_sites} differs from the daemon's "
                             f"{list(skeleton.SENSOR_SITES)}")
+
+
+def load_translation(cfg: DaemonConfig, poser: OnnxPoser) -> OnnxTranslator | None:
+    """The translation stage's model: the configured one, else the packaged one beside the packaged pose model.
+
+    None (the daemon streams root-relative poses) when disabled, or when a pose model of the user's own is
+    run without --translation-model. Its window must be the pose model's, so both read the same frame.
+    """
+    if not cfg.translation_enabled:
+        return None
+    path = cfg.translation
+    if path is None:
+        packaged = default_translation_path()
+        if cfg.model is not None or not packaged.is_file():
+            return None
+        path = packaged
+    translator = OnnxTranslator(path, threads=cfg.threads)
+    c, p = translator.contract, poser.contract
+    if (c.window_past, c.window_future, translator.read_index) != (p.window_past, p.window_future, poser.read_index):
+        raise ContractError(f"{path}: translation window {[c.window_past, 1, c.window_future]} (read at "
+                            f"{translator.read_index}) differs from the pose model's "
+                            f"{[p.window_past, 1, p.window_future]} (read at {poser.read_index})")
+    if abs(c.fps - cfg.fps) > 1e-6:
+        raise ContractError(f"{path}: translation model runs at {c.fps} fps but the daemon is configured for "
+                            f"{cfg.fps:g} Hz")
+    return translator
 
 
 def recorded_calibration(path: Path) -> dict[str, Any] | None:
@@ -206,6 +233,10 @@ class Pipeline:
         self.cfg = cfg
         self.poser = poser or load_model(cfg)
         self.window = self.poser.online_window()
+        self.translator = load_translation(cfg, self.poser)
+        self.translation = self.translator.stream() if self.translator is not None else None
+        self.fuser = RootFuser(cfg.fps)
+        self._reset_requested = False
         self.body = builtin_body(cfg.body_height)
         self.devices = [open_device(d.spec, **d.options) for d in cfg.devices]
         self.calibration: Calibration | None = None
@@ -268,6 +299,7 @@ class Pipeline:
             "fps": self.cfg.fps,
             "clock": self.assembler.clock,
             "model": self.poser.summary(),
+            "translation": self.translator.summary() if self.translator is not None else None,
             "heading_axis": [float(v) for v in self.heading_axis],
         }
         self.recorder = RecordingWriter(self.cfg.record, meta)
@@ -308,11 +340,14 @@ class Pipeline:
             self._resyncs_seen = self.assembler.resyncs  # finish the old stretch, start a fresh window
             self._flush_window()
             self.window.reset()
+            if self.translation is not None:
+                self.translation.reset()
         cal = self.calibration.apply(frame)
         out = self.window.push(cal.ori, cal.acc, cal)
+        moved = self.translation.push(cal.ori, cal.acc) if self.translation is not None else None
         self._last_arrival = frame.arrival
         if out is not None:
-            self._publish(out, frame.arrival)
+            self._publish(out, frame.arrival, moved)
 
     def _capture_frame(self, frame: Frame) -> None:
         if self.state != "calibrating":
@@ -337,12 +372,23 @@ class Pipeline:
         log.info("calibrated from a %d-frame T-pose; streaming poses", len(frames))
         self._record(lambda r: r.write_calibration(cal.to_dict()))
 
-    def _publish(self, out, arrival: float) -> None:
+    def reset_translation(self) -> None:
+        """Put the body back at the origin with the next pose (SIGUSR1; safe to call from a signal handler)."""
+        self._reset_requested = True
+
+    def _publish(self, out, arrival: float, moved=None) -> None:
         tag = out.tag
         _, joints = self.body.forward(out.local_rot)
         pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
                          latency_ms=0.0)
-        payload = pose_payload(pose)
+        if moved is not None:  # the translation stage's estimate for the same frame (same window, same delay)
+            if self._reset_requested:
+                self._reset_requested = False
+                self.fuser.reset()
+                log.info("translation reset: the body is back at the origin")
+            pose.root_pos = self.fuser.step(joints, moved.contact, moved.velocity)
+            pose.contact = moved.contact
+        payload = pose_payload(pose, self.cfg.schema_version)
         # Added latency: newest sample's arrival -> this publish call. None when the arrival is not on
         # this host's clock (a fast replay runs on a virtual clock ahead of real time).
         latency = (time.monotonic() - arrival) * 1e3 if math.isfinite(arrival) else -1.0
@@ -379,6 +425,7 @@ class Pipeline:
             "assembler": {k: asm[k] for k in ("unmapped", "resyncs", "clock")},
             "devices": [r.status() for r in self.readers],
             "model": self.poser.summary(),
+            "translation": self.translation_status(),
             "inference_ms": {"mean": round(self._infer_ms_sum / self.seq, 4) if self.seq else None,
                              "max": round(self._infer_ms_max, 4)},
             "latency_ms_max": round(self._latency_ms_max, 4),
@@ -386,6 +433,14 @@ class Pipeline:
             "recording": rec,
             "publisher": self.publisher.status() if self.publisher is not None else None,
         }
+
+    def translation_status(self) -> dict[str, Any] | None:
+        if self.translator is None:
+            return None
+        position = self.fuser.position
+        return {**self.translator.summary(), "position": None if position is None else [round(float(v), 4)
+                                                                                          for v in position],
+                "distance_m": round(self.fuser.distance, 3), "resets": self.fuser.resets}
 
     # --- running ----------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -405,6 +460,10 @@ class Pipeline:
         log.info("model %s (%s, %s, threads %d)", self.poser.path, self.poser.contract.graph,
                  self.poser.contract.input_layout, self.poser.threads)
         log.info("calibration: %s", self.calibration_source if self.calibration else "T-pose capture at start")
+        if self.translator is not None:
+            log.info("translation %s (reset to the origin: SIGUSR1)", self.translator.path)
+        else:
+            log.info("no translation stage: root-relative poses")
         try:
             if cfg.record is not None:
                 self._start_recording()
@@ -453,8 +512,10 @@ class Pipeline:
         """End of a finite source: pad the window so every assembled frame gets its pose."""
         if self.calibration is None:
             return
-        for out in self.window.flush():
-            self._publish(out, self._last_arrival)
+        outs = self.window.flush()
+        moved = self.translation.flush() if self.translation is not None else [None] * len(outs)
+        for out, move in zip(outs, moved, strict=True):
+            self._publish(out, self._last_arrival, move)
 
     def shutdown(self) -> None:
         self.stop_event.set()

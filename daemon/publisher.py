@@ -28,7 +28,9 @@ from prosip.errors import ProsipError
 from prosip.rotations import matrix_to_axis_angle
 from prosip.types import PoseFrame
 
-SCHEMA_VERSION = 1
+#: 2 added the translation stage's optional `trans` and `contact`; `publisher.schema_version = 1` sends v1.
+SCHEMA_VERSION = 2
+SCHEMA_VERSIONS = (1, 2)
 TOPIC_POSE = b"pose"
 TOPIC_STATUS = b"status"
 
@@ -57,10 +59,10 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return False  # an interface name or hostname: may be reachable from outside
 
 
-def pose_payload(pose: PoseFrame) -> dict[str, Any]:
-    """The `pose` message body (docs/PROTOCOL.md)."""
-    return {
-        "v": SCHEMA_VERSION,
+def pose_payload(pose: PoseFrame, version: int = SCHEMA_VERSION) -> dict[str, Any]:
+    """The `pose` message body (docs/PROTOCOL.md); version 1 leaves out what version 2 added."""
+    payload = {
+        "v": version,
         "seq": int(pose.seq),
         "t": float(pose.time),
         "pose": matrix_to_axis_angle(pose.local_rot).reshape(72).tolist(),
@@ -68,6 +70,10 @@ def pose_payload(pose: PoseFrame) -> dict[str, Any]:
         "stale": [bool(s) for s in pose.stale],
         "latency_ms": round(float(pose.latency_ms), 4) if math.isfinite(pose.latency_ms) else None,
     }
+    if version >= 2 and pose.root_pos is not None:
+        payload["trans"] = [round(float(v), 5) for v in pose.root_pos]
+        payload["contact"] = [round(float(v), 4) for v in (pose.contact if pose.contact is not None else (0.0, 0.0))]
+    return payload
 
 
 class Publisher:

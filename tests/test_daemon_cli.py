@@ -78,7 +78,7 @@ def check_stream(poses: list[dict]) -> None:
     seqs = [p["seq"] for p in poses]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # in order, no gaps
     for p in poses:
-        assert set(p) == POSE_KEYS and p["v"] == 1
+        assert set(p) == POSE_KEYS and p["v"] == 2
         assert len(p["pose"]) == 72 and all(isinstance(v, float) for v in p["pose"])
         assert len(p["joints"]) == 72 and len(p["stale"]) == 6 and isinstance(p["latency_ms"], float)
     assert np.all(np.diff([p["t"] for p in poses]) > 0)

@@ -76,7 +76,7 @@ def test_published_pose_equals_offline_poser(tiny_model_path):
     assert pipeline.ended and len(poses) == len(truth.ori) - start
     assert [p["seq"] for p in poses] == list(range(len(poses)))
     for p in poses[:3] + poses[-3:]:
-        assert set(p) == POSE_KEYS and p["v"] == 1 and len(p["pose"]) == 72 and len(p["joints"]) == 72
+        assert set(p) == POSE_KEYS and p["v"] == 2 and len(p["pose"]) == 72 and len(p["joints"]) == 72
         assert len(p["stale"]) == 6 and not any(p["stale"])
     # the calibration captured at start recovers the mock's hidden mounting
     cal = pipeline.calibration

@@ -35,8 +35,21 @@ scene.add(new THREE.HemisphereLight(0xffffff, 0x30343c, 2.2));
 const sun = new THREE.DirectionalLight(0xffffff, 1.6);
 sun.position.set(1.5, 3.0, 2.5);
 scene.add(sun);
-const grid = new THREE.GridHelper(6, 24, 0x586069, 0x3a3f47);
+// A 20 m floor: with the daemon's translation stage the body walks over it (y = 0 is the floor).
+const grid = new THREE.GridHelper(20, 80, 0x586069, 0x3a3f47);
 scene.add(grid);
+// Foot contact: a disc under each foot, green while the translation stage says it is planted.
+const CONTACT_ON = 0x3fb950, CONTACT_OFF = 0x6e7681;
+const contactDiscs = [0, 1].map(() => {
+  const disc = new THREE.Mesh(new THREE.CircleGeometry(0.07, 24),
+    new THREE.MeshBasicMaterial({ color: CONTACT_OFF, transparent: true, opacity: 0.8 }));
+  disc.rotation.x = -Math.PI / 2;
+  disc.visible = false;
+  scene.add(disc);
+  return disc;
+});
+const FOOT_JOINTS = [10, 11]; // left_foot, right_foot (toes)
+let followed = null; // last body position the camera followed
 const axes = new THREE.AxesHelper(0.3); // x red (body left), y green (up), z blue (body front)
 axes.position.set(-2.6, 0.001, -2.6);
 scene.add(axes);
@@ -148,6 +161,14 @@ function drawPose(pose) {
   // Root position: the daemon's translation when it sends one, else the lowest joint on the floor.
   if (pose.trans) {
     body.position.set(pose.trans[0], pose.trans[1], pose.trans[2]);
+    // the camera follows the body over the floor (orbiting still works around it)
+    if (followed) {
+      const dx = pose.trans[0] - followed[0], dz = pose.trans[2] - followed[1];
+      camera.position.x += dx; camera.position.z += dz;
+      controls.target.x += dx; controls.target.z += dz;
+    }
+    followed = [pose.trans[0], pose.trans[2]];
+    state.root = pose.trans;
   } else {
     let minY = Infinity;
     for (let j = 0; j < joints.length / 3; j++) minY = Math.min(minY, joints[3 * j + 1]);
@@ -164,6 +185,18 @@ function drawPose(pose) {
       b.mesh.quaternion.setFromUnitVectors(UP, dir.normalize());
     }
   }
+  state.contact = pose.contact || null;
+  FOOT_JOINTS.forEach((joint, foot) => {
+    const disc = contactDiscs[foot];
+    disc.visible = Boolean(pose.contact);
+    if (!pose.contact) return;
+    const p = jointVec(joints, joint).add(body.position);
+    disc.position.set(p.x, 0.002, p.z);
+    disc.material.color.setHex(pose.contact[foot] > 0.5 ? CONTACT_ON : CONTACT_OFF);
+  });
+  el("contact").textContent = pose.contact
+    ? pose.contact.map((c, i) => (i ? "R " : "L ") + (c > 0.5 ? "●" : "○")).join("  ") : "–";
+  el("root").textContent = pose.trans ? `${pose.trans[0].toFixed(2)}, ${pose.trans[2].toFixed(2)} m` : "–";
   if (skinned) poseMesh(pose);
   const head = state.hello.joint_names.indexOf("head");
   const headRot = new THREE.Quaternion().fromArray(quats, 4 * head);

@@ -1,0 +1,483 @@
+"""The translation network, its training and its ONNX export (prosip-train-translation, prosip-export-translation).
+
+A separate stage from the pose model (prosip.translation describes the fusion): a BiLSTM on the same
+20/1/5 window of IMU readings, ``transpose72`` features (conventions §4: root-relative readings plus the
+pelvis sensor's own acceleration and orientation), two heads per time step:
+
+    contact  (2): left/right foot-contact logits (sigmoid in the exported graph)
+    velocity (3): the pelvis velocity in the pelvis sensor's frame, R_5ᵀ v, m/s
+
+Ground truth comes from any prepared cache (prosip.motion.cache): the mocap root trajectory ``trans``
+gives the velocity, forward kinematics of the true pose on the built-in body (the body the synthetic IMUs
+were made with) gives the feet, contact = foot low and slow (prosip.translation.contact_labels).
+Sequences without a trajectory (DIP-IMU: all zeros) are left out.
+
+Training is on CPU in minutes: random windows of 26 frames, a random heading per window (a turn about
+y changes only R_5 among the features, never the targets), AdamW with a cosine schedule. Batches are a
+pure function of (seed, step), checkpoints are written atomically every ``--checkpoint-every`` steps and
+at the wall-time cap, and ``--resume`` continues exactly where the run stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import time
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from prosip import skeleton
+from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.features import normalize_imu, num_features
+from prosip.skeleton import FPS, ROOT_SENSOR
+from prosip.translation import (
+    TRANSLATION_METADATA_KEY,
+    TranslationContract,
+    contact_labels,
+    root_velocity_targets,
+)
+from prosip.types import ImuSequence
+
+CHECKPOINT_FORMAT = "prosip-translation-checkpoint"
+CHECKPOINT_VERSION = 1
+LAYOUT = "transpose72"
+OPSET = 18
+#: Weight of the read-index (frame 20) terms relative to the mean over the window.
+READ_INDEX_WEIGHT = 1.0
+#: Spans (frames ending at the read index) of the accumulated-displacement loss (TransPose's B2 loss).
+CUMULATIVE_SPANS = (5, 10, 20)
+
+
+@dataclass
+class TranslationNetConfig:
+    width: int = 48
+    hidden: int = 48
+    layers: int = 2
+    input_layout: str = LAYOUT
+
+    @property
+    def input_features(self) -> int:
+        return num_features(self.input_layout)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+TINY_CONFIG = {"width": 16, "hidden": 8, "layers": 1}
+
+
+class TranslationNet(nn.Module):
+    """IMU window [B, T, F] -> contact logits [B, T, 2] and root-frame velocity [B, T, 3] (m/s)."""
+
+    def __init__(self, cfg: TranslationNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.embed = nn.Sequential(nn.Linear(cfg.input_features, cfg.width), nn.ReLU())
+        self.lstm = nn.LSTM(cfg.width, cfg.hidden, num_layers=cfg.layers, batch_first=True, bidirectional=True)
+        self.head = nn.Linear(2 * cfg.hidden, 5)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.head(self.lstm(self.embed(x))[0])
+        return out[..., :2], out[..., 2:]
+
+
+class DeployTranslation(nn.Module):
+    """The exported graph: one 26-frame window -> probabilities and velocity at window index 20 only."""
+
+    def __init__(self, net: TranslationNet, index: int = skeleton.WINDOW_PAST):
+        super().__init__()
+        self.net = net
+        self.index = index
+
+    def forward(self, imu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logits, velocity = self.net(imu)
+        k = self.index
+        return torch.sigmoid(logits[:, k : k + 1]), velocity[:, k : k + 1]
+
+
+# --- data ------------------------------------------------------------------------------------------
+@dataclass
+class TranslationExamples:
+    """Per sequence: features (N, F), pelvis sensor R_5 (N, 3, 3), contact (N, 2), root-frame velocity (N, 3)."""
+
+    features: list[np.ndarray]
+    root: list[np.ndarray]
+    contact: list[np.ndarray]
+    velocity: list[np.ndarray]
+    names: list[str]
+    skipped: int = 0
+
+    @property
+    def frames(self) -> int:
+        return int(sum(len(f) for f in self.features))
+
+
+def has_trajectory(seq: ImuSequence) -> bool:
+    return bool(np.any(np.abs(np.asarray(seq.trans)) > 1e-6))
+
+
+def build_examples(sequences: list[ImuSequence], window: int = skeleton.WINDOW_LENGTH,
+                   body=None) -> TranslationExamples:
+    """Network inputs and targets of every sequence with a root trajectory and at least one window."""
+    from prosip.motion.body import builtin_body
+
+    body = body or builtin_body()
+    out = TranslationExamples([], [], [], [], [])
+    for seq in sequences:
+        if len(seq) < window or not has_trajectory(seq):
+            out.skipped += 1
+            continue
+        _, world = body.forward(seq.pose, seq.trans)
+        out.features.append(normalize_imu(seq.ori, seq.acc, LAYOUT))
+        out.root.append(np.asarray(seq.ori[:, ROOT_SENSOR], dtype=np.float32))
+        out.contact.append(contact_labels(world, seq.fps).astype(np.float32))
+        out.velocity.append(root_velocity_targets(seq.trans, seq.ori[:, ROOT_SENSOR], seq.fps).astype(np.float32))
+        out.names.append(seq.name)
+    return out
+
+
+def _yaw(angles: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    rot = np.zeros((len(angles), 3, 3), dtype=np.float32)
+    rot[:, 0, 0], rot[:, 0, 2], rot[:, 1, 1], rot[:, 2, 0], rot[:, 2, 2] = c, s, 1.0, -s, c
+    return rot
+
+
+def window_batch(data: TranslationExamples, rng: np.random.Generator, count: int, window: int,
+                 turn: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`count` random windows (x [B, L, F], contact [B, L, 2], velocity [B, L, 3]), optionally turned about y."""
+    starts = np.array([len(f) - window + 1 for f in data.features])
+    cumulative = np.cumsum(starts)
+    flat = rng.integers(0, cumulative[-1], size=count)
+    seq = np.searchsorted(cumulative, flat, side="right")
+    offset = flat - np.concatenate([[0], cumulative[:-1]])[seq]
+    span = np.arange(window)
+    x = np.stack([data.features[i][o + span] for i, o in zip(seq, offset, strict=True)])
+    c = np.stack([data.contact[i][o + span] for i, o in zip(seq, offset, strict=True)])
+    v = np.stack([data.velocity[i][o + span] for i, o in zip(seq, offset, strict=True)])
+    if turn:  # transpose72's last 9 values are R_5 (row-major); a heading change is Rot_y · R_5
+        root = x[..., 63:72].reshape(count, window, 3, 3)
+        x = x.copy()
+        x[..., 63:72] = np.einsum("bij,btjk->btik", _yaw(rng.uniform(-np.pi, np.pi, count)), root).reshape(
+            count, window, 9)
+    return x, c, v
+
+
+def tiled_batches(data: TranslationExamples, window: int, max_windows: int = 4096):
+    """Deterministic validation windows: non-overlapping, evenly thinned to at most `max_windows`."""
+    pairs = [(i, s) for i, f in enumerate(data.features) for s in range(0, len(f) - window + 1, window)]
+    if len(pairs) > max_windows:
+        keep = np.linspace(0, len(pairs) - 1, max_windows).round().astype(int)
+        pairs = [pairs[k] for k in keep]
+    span = np.arange(window)
+    x = np.stack([data.features[i][s + span] for i, s in pairs])
+    c = np.stack([data.contact[i][s + span] for i, s in pairs])
+    v = np.stack([data.velocity[i][s + span] for i, s in pairs])
+    return x, c, v
+
+
+# --- loss ------------------------------------------------------------------------------------------
+def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
+                     index: int = skeleton.WINDOW_PAST) -> dict[str, torch.Tensor]:
+    logits, pred = net(x)
+    bce = nn.functional.binary_cross_entropy_with_logits
+    contact_loss = bce(logits, contact) + READ_INDEX_WEIGHT * bce(logits[:, index], contact[:, index])
+    err = pred - velocity
+    velocity_loss = err.square().mean() + READ_INDEX_WEIGHT * err[:, index].square().mean()
+    cumulative = sum(err[:, index + 1 - n : index + 1].sum(dim=1).div(FPS).square().sum(-1).mean() / n
+                     for n in CUMULATIVE_SPANS)
+    total = contact_loss + velocity_loss + 10.0 * cumulative
+    return {"loss": total, "contact": contact_loss, "velocity": velocity_loss, "cumulative": cumulative}
+
+
+@torch.no_grad()
+def validate(net: TranslationNet, batches: tuple[np.ndarray, np.ndarray, np.ndarray],
+             index: int = skeleton.WINDOW_PAST) -> dict[str, float]:
+    net.eval()
+    x, c, v = (torch.from_numpy(a) for a in batches)
+    terms: dict[str, float] = {}
+    logits_all, pred_all = [], []
+    for start in range(0, len(x), 512):
+        sl = slice(start, start + 512)
+        for k, val in translation_loss(net, x[sl], c[sl], v[sl], index).items():
+            terms[k] = terms.get(k, 0.0) + float(val) * len(x[sl])
+        logits, pred = net(x[sl])
+        logits_all.append(logits[:, index])
+        pred_all.append(pred[:, index])
+    net.train()
+    out = {k: val / len(x) for k, val in terms.items()}
+    predicted = torch.cat(logits_all) > 0
+    truth = c[:, index] > 0.5
+    out["contact_accuracy"] = float((predicted == truth).float().mean())
+    out["velocity_rmse_m_s"] = float((torch.cat(pred_all) - v[:, index]).square().sum(-1).mean().sqrt())
+    return out
+
+
+# --- checkpoints -----------------------------------------------------------------------------------
+def save_checkpoint(path: Path, net: TranslationNet, **extra: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "model_config": net.cfg.to_dict(),
+             "model_state": net.state_dict(), **extra}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "checkpoint file not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises pickle, zip and runtime errors for damaged files
+        raise InputFileError(path, f"not a readable checkpoint ({str(exc).splitlines()[0][:160]})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise InputFileError(path, f"not a translation checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
+    if state.get("format_version") != CHECKPOINT_VERSION:
+        raise InputFileError(path, f"checkpoint format_version {state.get('format_version')!r} is not supported")
+    return state
+
+
+def load_net(path: Path) -> tuple[TranslationNet, dict[str, Any]]:
+    state = read_checkpoint(path)
+    try:
+        net = TranslationNet(TranslationNetConfig(**state["model_config"]))
+        net.load_state_dict(state["model_state"])
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise InputFileError(path, f"checkpoint does not describe a translation network "
+                                   f"({str(exc).splitlines()[0][:160]})") from None
+    return net.eval(), state
+
+
+# --- export ----------------------------------------------------------------------------------------
+def export_translation(net: TranslationNet, path: str | Path, training: dict[str, Any] | None = None
+                       ) -> TranslationContract:
+    """The deploy graph ([batch, 26, 72] -> contact [batch, 1, 2], velocity [batch, 1, 3]) with its contract."""
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    contract = TranslationContract(input_layout=net.cfg.input_layout, model=net.cfg.to_dict(), training=training or {})
+    contract.validate(str(path))
+    wrapper = DeployTranslation(net.eval(), contract.output_time_index)
+    example = torch.zeros(1, contract.window_length, net.cfg.input_features)
+    names = [contract.contact_name, contract.velocity_name]
+    axes = {contract.input_name: {0: "batch"}, **{n: {0: "batch"} for n in names}}
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per call
+        torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=False, dynamic_axes=axes,
+                          input_names=[contract.input_name], output_names=names)
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = TRANSLATION_METADATA_KEY, contract.to_json()
+    proto.producer_name = "prosip-export-translation"
+    onnx.save(proto, str(path))
+    return contract
+
+
+def build_tiny_translation_onnx(path: str | Path, seed: int = 0) -> TranslationContract:
+    """A tiny translation network with seeded random weights, exported (pipeline tests)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = TranslationNet(TranslationNetConfig(**TINY_CONFIG))
+    return export_translation(net, path, training={"note": "random weights, not trained", "seed": seed})
+
+
+# --- training --------------------------------------------------------------------------------------
+@dataclass
+class TrainOptions:
+    cache: str
+    out_dir: str
+    steps: int = 10000
+    batch: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    val_subjects: tuple[str, ...] = ()
+    val_fraction: float = 0.15
+    minutes: float | None = None
+    stop_after: int | None = None  # steps of this invocation (then resume), like the wall-time cap but exact
+    checkpoint_every: int = 250
+    eval_every: int = 250
+    threads: int | None = 1  # measured: one thread is ~10x faster than two on a busy 2-core machine
+
+
+def _lr(options: TrainOptions, step: int) -> float:
+    warmup = min(200, max(1, options.steps // 10))
+    if step < warmup:
+        return options.lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, options.steps - warmup)
+    return options.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+def load_training_data(options: TrainOptions) -> tuple[TranslationExamples, TranslationExamples, dict[str, Any]]:
+    """Train split of the cache, divided by subject into training and validation examples."""
+    from prosip.models.data import split_by_subject
+    from prosip.motion.cache import load_sequences
+
+    sequences = load_sequences(options.cache, split="train")
+    train_seqs, val_seqs = split_by_subject(sequences, options.val_subjects, options.val_fraction, options.seed)
+    train, val = build_examples(train_seqs), build_examples(val_seqs)
+    if not train.features:
+        raise ProsipError(f"{options.cache}: no training sequence has a root trajectory and "
+                          f"{skeleton.WINDOW_LENGTH} frames")
+    if not val.features:
+        val = train
+    summary = {"cache": Path(options.cache).name, "train_sequences": len(train.features), "train_frames": train.frames,
+               "val_sequences": len(val.features), "val_frames": val.frames,
+               "val_subjects": sorted({s.subject for s in val_seqs}),
+               "skipped_no_trajectory_or_short": train.skipped + val.skipped}
+    return train, val, summary
+
+
+def train(options: TrainOptions, resume: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Train (or continue training) the translation network; returns the summary stored in the checkpoints."""
+    from tqdm import tqdm
+
+    if options.threads:
+        torch.set_num_threads(options.threads)
+    torch.use_deterministic_algorithms(True)
+    out_dir = Path(options.out_dir)
+    last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    train_data, val_data, data_summary = load_training_data(options)
+    window = skeleton.WINDOW_LENGTH
+    val_batches = tiled_batches(val_data, window)
+    torch.manual_seed(options.seed)
+    net = TranslationNet(TranslationNetConfig())
+    optimizer = torch.optim.AdamW(net.parameters(), lr=options.lr, weight_decay=options.weight_decay)
+    trainer: dict[str, Any] = {"step": 0, "best_val": math.inf, "best_step": 0, "elapsed_s": 0.0, "best_metrics": {}}
+    if resume and last_path.is_file():
+        state = read_checkpoint(last_path)
+        if state.get("model_config") != net.cfg.to_dict():
+            raise InputFileError(last_path, "checkpoint network differs from this run's")
+        net.load_state_dict(state["model_state"])
+        optimizer.load_state_dict(state["optimizer_state"])
+        trainer.update(state["trainer"])
+    started = time.monotonic()
+    elapsed_before = float(trainer["elapsed_s"])
+    deadline = None if options.minutes is None else started + 60.0 * options.minutes
+    params = sum(p.numel() for p in net.parameters())
+
+    def summary(reason: str) -> dict[str, Any]:
+        return {"steps": int(trainer["step"]), "best_step": int(trainer["best_step"]),
+                "best_val_loss": float(trainer["best_val"]), "best_val": trainer["best_metrics"],
+                "parameters": params, "stop_reason": reason, "data": data_summary,
+                "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(options).items()
+                            if k not in ("cache", "out_dir", "stop_after")},
+                "elapsed_s": round(float(trainer["elapsed_s"]), 1),
+                "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
+
+    def save(path: Path, reason: str) -> None:
+        trainer["elapsed_s"] = elapsed_before + time.monotonic() - started
+        save_checkpoint(path, net, optimizer_state=optimizer.state_dict(), trainer=dict(trainer),
+                        summary=summary(reason))
+
+    bar = tqdm(total=options.steps, initial=int(trainer["step"]), desc="prosip-train-translation", unit="step",
+               disable=not progress or None, dynamic_ncols=True)
+    reason = "max_steps"
+    first_step = int(trainer["step"])
+    net.train()
+    try:
+        while trainer["step"] < options.steps:
+            step = int(trainer["step"])
+            if deadline is not None and time.monotonic() >= deadline:
+                reason = "time_cap"
+                break
+            if options.stop_after is not None and step - first_step >= options.stop_after:
+                reason = "stop_after"
+                break
+            rng = np.random.default_rng([options.seed, step])
+            x, c, v = (torch.from_numpy(a) for a in window_batch(train_data, rng, options.batch, window))
+            for group in optimizer.param_groups:
+                group["lr"] = _lr(options, step)
+            loss = translation_loss(net, x, c, v)["loss"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            optimizer.step()
+            trainer["step"] = step + 1
+            bar.update(1)
+            if trainer["step"] % options.eval_every == 0 or trainer["step"] == options.steps:
+                metrics = validate(net, val_batches)
+                bar.set_postfix(val=f"{metrics['loss']:.4f}", vel=f"{metrics['velocity_rmse_m_s']:.3f}",
+                                acc=f"{metrics['contact_accuracy']:.3f}")
+                if metrics["loss"] < trainer["best_val"]:
+                    trainer.update(best_val=metrics["loss"], best_step=trainer["step"],
+                                   best_metrics={k: round(val, 5) for k, val in metrics.items()})
+                    save(best_path, "best so far")
+                with (out_dir / "log.jsonl").open("a") as log:
+                    log.write(json.dumps({"step": trainer["step"], "lr": _lr(options, step),
+                                          **{k: round(val, 6) for k, val in metrics.items()}}) + "\n")
+            if trainer["step"] % options.checkpoint_every == 0:
+                save(last_path, "checkpoint")
+    finally:
+        bar.close()
+    save(last_path, reason)
+    if not best_path.is_file():
+        save(best_path, reason)
+    return summary(reason)
+
+
+def _training_note(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
+    note = dict(state.get("summary") or {})
+    note["checkpoint"] = checkpoint.name
+    note["exported"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    return note
+
+
+@cli_entry("prosip-train-translation")
+def train_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="prosip-train-translation",
+                                description="Train the foot-contact + root-velocity network on a prepared cache.")
+    p.add_argument("cache", help="prepared cache (prosip-prepare); its train split is used")
+    p.add_argument("-o", "--out", default="runs/translation", help="run folder (checkpoints, log.jsonl)")
+    p.add_argument("--steps", type=int, default=TrainOptions.steps)
+    p.add_argument("--batch", type=int, default=TrainOptions.batch)
+    p.add_argument("--lr", type=float, default=TrainOptions.lr)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
+    p.add_argument("--minutes", type=float, default=None, help="wall-time cap of this invocation (resume later)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
+    args = p.parse_args(argv)
+    options = TrainOptions(cache=args.cache, out_dir=args.out, steps=args.steps, batch=args.batch, lr=args.lr,
+                           seed=args.seed, minutes=args.minutes, threads=args.threads,
+                           val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
+    result = train(options, resume=args.resume)
+    print(f"{args.out}: {result['steps']} steps ({result['stop_reason']}), best step {result['best_step']}: "
+          f"{json.dumps(result['best_val'])}")
+    if args.export is not None:
+        best = Path(args.out) / "best.pt"
+        net, state = load_net(best)
+        export_translation(net, args.export, training=_training_note(state, best))
+        print(f"wrote {args.export}")
+    return 0
+
+
+@cli_entry("prosip-export-translation")
+def export_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="prosip-export-translation",
+                                description="Export a translation checkpoint to ONNX with its contract.")
+    p.add_argument("checkpoint", type=Path, help="checkpoint written by prosip-train-translation (.pt)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
+    args = p.parse_args(argv)
+    net, state = load_net(args.checkpoint)
+    try:
+        contract = export_translation(net, args.output, training=_training_note(state, args.checkpoint))
+    except OSError as exc:
+        raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    print(f"wrote {args.output}: {contract.graph}, input {contract.input_name}[batch, {contract.window_length}, "
+          f"{net.cfg.input_features}], outputs {contract.contact_name}[batch, 1, 2], "
+          f"{contract.velocity_name}[batch, 1, 3] at window index {contract.output_time_index}")
+    return 0

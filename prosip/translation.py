@@ -1,0 +1,396 @@
+"""The translation stage: where the body is in the room, for any pose model (numpy + onnxruntime, no torch).
+
+ProSIP estimates a root-relative pose only. This stage adds the pelvis position the way TransPose and PIP
+do it, from two estimates of a small network of its own (prosip-train-translation, models/translation.py):
+
+* per-frame foot-contact probabilities (left, right) and
+* a root velocity (m/s, in the pelvis sensor's frame R_5, so it does not depend on the heading),
+
+both read from the same 20/1/5 window of calibrated IMU readings the pose model sees (its own contract,
+`TranslationContract`, stored in the ONNX metadata under ``prosip_translation_contract``). `RootFuser` then
+combines them with the pose, frame by frame (conventions §1 frame M, y up):
+
+* the foot most likely in contact is the anchor: the root moves by minus that foot's root-relative motion,
+  so a planted foot does not slide; with no foot in contact the network's velocity moves the root; between
+  the two contact probabilities 0.5 and 0.8 the two are blended linearly (TransPose's rule);
+* the pelvis height follows the legs: with a foot in contact its lowest point (ankle or toe joint) is put on
+  the floor y = 0; in flight the height follows the network's vertical velocity, never below the floor.
+
+The floor and "lowest point" are the same as everywhere else in prosip: the lowest joint of the standing
+body touches y = 0 (prosip.clients.posestream.standing_pelvis_height, prosip.motion.load.ground_offset).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from prosip import skeleton
+from prosip.errors import ContractError, InputFileError
+from prosip.features import ACC_SCALE, LAYOUTS, normalize_imu, num_features
+from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
+
+TRANSLATION_CONTRACT_VERSION = 1
+TRANSLATION_METADATA_KEY = "prosip_translation_contract"
+
+#: Per foot (left, right): the ankle and toe joints. The lower of the two is the point that touches the floor.
+FOOT_JOINTS: tuple[tuple[int, int], ...] = ((7, 10), (8, 11))
+#: The toe joints anchor the body while a foot is planted (TransPose uses the same joints).
+ANCHOR_JOINTS: tuple[int, int] = (10, 11)
+#: Ground-truth contact: the foot's lowest point within this height of the floor ...
+CONTACT_HEIGHT_M = 0.10
+#: ... and its toe joint slower than this (TransPose: 0.008 m per 60 Hz frame).
+CONTACT_SPEED_M_S = 0.5
+#: Contact probability below which the network velocity alone moves the root, and above which the anchor alone.
+BLEND_LOW = 0.5
+BLEND_HIGH = 0.8
+
+
+# --- geometry shared by training, fusion and evaluation ----------------------------------------------
+def sole_heights(joints: np.ndarray) -> np.ndarray:
+    """Joint positions (…, 24, 3) -> height of each foot's lowest point (…, 2), left then right."""
+    joints = np.asarray(joints)
+    return np.stack([np.minimum(joints[..., a, 1], joints[..., t, 1]) for a, t in FOOT_JOINTS], axis=-1)
+
+
+def contact_labels(world_joints: np.ndarray, fps: float = FPS, height_m: float = CONTACT_HEIGHT_M,
+                   speed_m_s: float = CONTACT_SPEED_M_S) -> np.ndarray:
+    """Ground-truth contact (N, 2) bool from world joint positions (N, 24, 3): low and slow feet."""
+    world_joints = np.asarray(world_joints, dtype=np.float64)
+    toes = world_joints[:, list(ANCHOR_JOINTS)]
+    speed = np.zeros(toes.shape[:2])
+    if len(toes) > 1:
+        speed[1:] = np.linalg.norm(np.diff(toes, axis=0), axis=-1) * fps
+        speed[0] = speed[1]
+    return (sole_heights(world_joints) < height_m) & (speed < speed_m_s)
+
+
+def root_velocity_targets(trans: np.ndarray, root_ori: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """Pelvis positions (N, 3) in M and pelvis sensor orientations R_5 (N, 3, 3) -> R_5ᵀ v (N, 3), m/s."""
+    trans = np.asarray(trans, dtype=np.float64)
+    vel = np.zeros_like(trans)
+    if len(trans) > 1:
+        vel[1:] = np.diff(trans, axis=0) * fps
+        vel[0] = vel[1]
+    return np.einsum("nji,nj->ni", np.asarray(root_ori, dtype=np.float64), vel)
+
+
+# --- the contract ----------------------------------------------------------------------------------
+@dataclass
+class TranslationContract:
+    """What an exported translation model promises: its input, window and the meaning of its outputs."""
+
+    input_layout: str = "transpose72"
+    acc_scale: float = ACC_SCALE
+    fps: int = FPS
+    window_past: int = skeleton.WINDOW_PAST
+    window_future: int = skeleton.WINDOW_FUTURE
+    sensor_sites: list[str] = field(default_factory=lambda: list(skeleton.SENSOR_SITES))
+    #: ONNX tensor names. Input float32 [batch, time, F]; outputs float32 [batch, out_time, 2] and [.., 3].
+    input_name: str = "imu"
+    contact_name: str = "contact"
+    velocity_name: str = "velocity"
+    #: "probability": sigmoid already applied in the graph (left, right foot).
+    contact_output: str = "probability"
+    #: "root_sensor_mps": the pelvis velocity in the pelvis sensor's frame (R_5ᵀ v), metres per second.
+    velocity_output: str = "root_sensor_mps"
+    #: None: one output per input step. An int k: only window index k is returned (out_time = 1).
+    output_time_index: int | None = skeleton.WINDOW_PAST
+    #: How the ground-truth contact of training was defined (documented, not used at run time).
+    contact_rule: dict[str, Any] = field(default_factory=lambda: {
+        "height_m": CONTACT_HEIGHT_M, "speed_m_s": CONTACT_SPEED_M_S, "joints": [list(f) for f in FOOT_JOINTS]})
+    graph: str = "translation_window"
+    model: dict[str, Any] = field(default_factory=dict)
+    training: dict[str, Any] = field(default_factory=dict)
+    contract_version: int = TRANSLATION_CONTRACT_VERSION
+
+    @property
+    def window_length(self) -> int:
+        return self.window_past + 1 + self.window_future
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model") -> TranslationContract:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ContractError(f"{source}: translation contract is not valid JSON ({exc.msg})") from None
+        if not isinstance(data, dict):
+            raise ContractError(f"{source}: translation contract is not a JSON object")
+        version = data.get("contract_version")
+        if version != TRANSLATION_CONTRACT_VERSION:
+            raise ContractError(f"{source}: translation contract_version {version!r} is not supported "
+                                f"(expected {TRANSLATION_CONTRACT_VERSION})")
+        unknown = sorted(set(data) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ContractError(f"{source}: unknown translation contract field(s) {', '.join(unknown)}")
+        contract = cls(**data)
+        contract.validate(source)
+        return contract
+
+    def validate(self, source: str = "model") -> None:
+        if self.input_layout not in LAYOUTS:
+            raise ContractError(f"{source}: translation contract field input_layout={self.input_layout!r} is unknown")
+        if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
+            raise ContractError(f"{source}: translation contract field sensor_sites differs from the canonical order")
+        if self.contact_output != "probability":
+            raise ContractError(f"{source}: translation contract field contact_output={self.contact_output!r} "
+                                "is unknown")
+        if self.velocity_output != "root_sensor_mps":
+            raise ContractError(f"{source}: translation contract field velocity_output={self.velocity_output!r} "
+                                "is unknown")
+        if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
+            raise ContractError(f"{source}: translation contract fields fps/window_past/window_future are out of range")
+        if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
+            raise ContractError(f"{source}: translation contract field output_time_index="
+                                f"{self.output_time_index} is outside the window")
+
+
+# --- running the network ---------------------------------------------------------------------------
+class OnnxTranslator:
+    """An ONNX Runtime session of a prosip translation model, with its validated contract."""
+
+    BATCH_WINDOWS = 64
+
+    def __init__(self, model_path: str | Path, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(model_path)
+        if not self.path.is_file():
+            raise InputFileError(self.path, "translation model file not found")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = max(1, int(threads))
+        options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several types for corrupt files
+            problem = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+            raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if TRANSLATION_METADATA_KEY not in meta:
+            hint = " (a pose model? give it as --model)" if "prosip_contract" in meta else ""
+            raise InputFileError(self.path, f"ONNX metadata has no '{TRANSLATION_METADATA_KEY}' entry{hint}")
+        self.contract = TranslationContract.from_json(meta[TRANSLATION_METADATA_KEY], source=str(self.path))
+        self.num_features = num_features(self.contract.input_layout)
+        self._check_graph()
+
+    def _check_graph(self) -> None:
+        c, src = self.contract, str(self.path)
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if c.input_name not in inputs:
+            raise ContractError(f"{src}: translation contract input_name {c.input_name!r} is no graph input")
+        for name, width in ((c.contact_name, 2), (c.velocity_name, 3)):
+            if name not in outputs:
+                raise ContractError(f"{src}: translation contract output {name!r} is not a graph output")
+            shape = outputs[name].shape
+            if len(shape) != 3 or (isinstance(shape[2], int) and shape[2] != width):
+                raise ContractError(f"{src}: graph output {name} has shape {shape}, expected [B, T, {width}]")
+        shape = inputs[c.input_name].shape
+        if len(shape) != 3 or (isinstance(shape[2], int) and shape[2] != self.num_features):
+            raise ContractError(f"{src}: graph input has shape {shape}, expected [batch, time, {self.num_features}]")
+        if isinstance(shape[1], int) and shape[1] != c.window_length:
+            raise ContractError(f"{src}: graph input time dimension {shape[1]} differs from the contract window "
+                                f"{c.window_length}")
+
+    @property
+    def window_length(self) -> int:
+        return self.contract.window_length
+
+    @property
+    def read_index(self) -> int:
+        c = self.contract
+        return c.window_past if c.output_time_index is None else c.output_time_index
+
+    @property
+    def delay(self) -> int:
+        return self.window_length - 1 - self.read_index
+
+    def summary(self) -> dict[str, Any]:
+        c = self.contract
+        return {"path": str(self.path), "graph": c.graph, "input_layout": c.input_layout,
+                "window": [c.window_past, 1, c.window_future], "output_time_index": c.output_time_index}
+
+    def features(self, ori: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        return normalize_imu(ori, acc, self.contract.input_layout, self.contract.acc_scale)
+
+    def run_windows(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Windows [B, L, F] -> contact probabilities (B, 2) and root-frame velocities (B, 3) at the read index."""
+        c = self.contract
+        windows = np.ascontiguousarray(windows, dtype=np.float32)
+        pick = 0 if c.output_time_index is not None else self.read_index
+        contact = np.empty((len(windows), 2), dtype=np.float32)
+        velocity = np.empty((len(windows), 3), dtype=np.float32)
+        for start in range(0, len(windows), self.BATCH_WINDOWS):
+            sl = slice(start, start + self.BATCH_WINDOWS)
+            p, v = self.session.run([c.contact_name, c.velocity_name], {c.input_name: windows[sl]})
+            contact[sl], velocity[sl] = p[:, pick], v[:, pick]
+        return contact, velocity
+
+    def predict_sequence(self, ori: np.ndarray, acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whole sequence (N, 6, 3, 3), (N, 6, 3) -> contact (N, 2) and world velocity (N, 3) m/s, online windows.
+
+        The same windows as the daemon's stream (and as OnnxPoser.predict_reduced): window of frame n is
+        frames n − read_index … n + delay, clamped to the sequence (the first frame repeated at the start,
+        the last at the end).
+        """
+        ori = np.asarray(ori)
+        n = ori.shape[0]
+        if ori.shape[1:] != (NUM_SENSORS, 3, 3) or np.shape(acc) != (n, NUM_SENSORS, 3):
+            raise ValueError(f"expected ori (N, 6, 3, 3) and acc (N, 6, 3), got {ori.shape} and {np.shape(acc)}")
+        feats = self.features(ori, acc)
+        offsets = np.arange(self.window_length) - self.read_index
+        index = np.clip(np.arange(n)[:, None] + offsets[None, :], 0, max(n - 1, 0))
+        contact = np.empty((n, 2), dtype=np.float32)
+        velocity = np.empty((n, 3), dtype=np.float32)
+        block = 4096
+        for start in range(0, n, block):
+            sl = slice(start, start + block)
+            contact[sl], velocity[sl] = self.run_windows(feats[index[sl]])
+        world = np.einsum("nij,nj->ni", np.asarray(ori, dtype=np.float64)[:, ROOT_SENSOR], velocity)
+        return contact, world
+
+    def stream(self) -> TranslationStream:
+        return TranslationStream(self)
+
+
+@dataclass(slots=True)
+class TranslationOutput:
+    contact: np.ndarray  # (2,) probabilities, left then right
+    velocity: np.ndarray  # (3,) m/s in M (rotated out of the pelvis sensor frame)
+
+
+class TranslationStream:
+    """The streaming window of the translation network, in lockstep with prosip.poser.OnlineWindow.
+
+    Same rules: the first push fills the window with copies of the first frame, the first `delay` pushes
+    return None, `flush()` pads with the last frame for the outputs still owed.
+    """
+
+    def __init__(self, translator: OnnxTranslator) -> None:
+        self.translator = translator
+        self.length = translator.window_length
+        self.read_index = translator.read_index
+        self.delay = translator.delay
+        self._feat: deque[np.ndarray] = deque(maxlen=self.length)
+        self._root: deque[np.ndarray] = deque(maxlen=self.length)
+        self.pushed = 0
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        self._feat.clear()
+        self._root.clear()
+        self.pushed = 0
+        self._last = None
+
+    def _append(self, ori: np.ndarray, acc: np.ndarray) -> None:
+        feat = self.translator.features(ori, acc)
+        root = np.asarray(ori, dtype=np.float64)[ROOT_SENSOR]
+        if not self._feat:
+            self._feat.extend([feat] * self.length)
+            self._root.extend([root] * self.length)
+        else:
+            self._feat.append(feat)
+            self._root.append(root)
+        self.pushed += 1
+        self._last = (ori, acc)
+
+    def _infer(self) -> TranslationOutput:
+        contact, velocity = self.translator.run_windows(np.stack(self._feat)[None])
+        root = self._root[self.read_index]
+        return TranslationOutput(contact=contact[0].astype(np.float64), velocity=root @ velocity[0].astype(np.float64))
+
+    def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
+        self._append(ori, acc)
+        return None if self.pushed <= self.delay else self._infer()
+
+    def flush(self) -> list[TranslationOutput]:
+        if self._last is None:
+            return []
+        ori, acc = self._last
+        out = []
+        for _ in range(self.delay):
+            self._append(ori, acc)
+            if self.pushed > self.delay:
+                out.append(self._infer())
+        self._last = None
+        return out
+
+
+# --- fusion ----------------------------------------------------------------------------------------
+class RootFuser:
+    """Contacts + network velocity + pose -> pelvis position in M, one frame at a time (module docstring)."""
+
+    def __init__(self, fps: float = FPS, blend_low: float = BLEND_LOW, blend_high: float = BLEND_HIGH) -> None:
+        if not 0.0 <= blend_low < blend_high <= 1.0:
+            raise ValueError(f"blend thresholds must satisfy 0 <= low < high <= 1, got {blend_low}, {blend_high}")
+        self.fps = float(fps)
+        self.blend_low = blend_low
+        self.blend_high = blend_high
+        self.resets = 0
+        self.distance = 0.0  # horizontal path length since the last reset, metres
+        self.reset()
+        self.resets = 0
+
+    def reset(self) -> None:
+        """Back to the origin: the next frame stands at x = z = 0 with its lowest foot on the floor."""
+        self.position: np.ndarray | None = None
+        self._prev_anchor: np.ndarray | None = None
+        self.distance = 0.0
+        self.resets += 1
+
+    def anchor_weight(self, contact: np.ndarray) -> tuple[int, float]:
+        """The anchor foot (0 left, 1 right) and how much the root follows it (0 … 1)."""
+        foot = int(np.argmax(contact))
+        w = (float(contact[foot]) - self.blend_low) / (self.blend_high - self.blend_low)
+        return foot, min(1.0, max(0.0, w))
+
+    def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """Root-relative joints (24, 3) in M, contact probabilities (2,), velocity (3,) m/s in M -> position (3,)."""
+        joints = np.asarray(joints, dtype=np.float64)
+        soles = sole_heights(joints)
+        anchors = joints[list(ANCHOR_JOINTS)]
+        floor_height = -float(soles.min())  # pelvis height that puts the lower foot on the floor
+        if self.position is None or self._prev_anchor is None:
+            position = np.array([0.0, floor_height, 0.0])
+        else:
+            foot, w = self.anchor_weight(np.asarray(contact, dtype=np.float64))
+            step_net = np.asarray(velocity, dtype=np.float64) / self.fps
+            step_foot = self._prev_anchor[foot] - anchors[foot]
+            position = self.position + w * step_foot + (1.0 - w) * step_net
+            position[1] = w * -float(soles[foot]) + (1.0 - w) * position[1]
+            position[1] = max(position[1], floor_height)
+            self.distance += float(np.hypot(*(position - self.position)[[0, 2]]))
+        self.position = position
+        self._prev_anchor = anchors
+        return position.copy()
+
+
+def fuse_sequence(joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray, fps: float = FPS,
+                  fuser: RootFuser | None = None) -> np.ndarray:
+    """Whole sequence: root-relative joints (N, 24, 3), contact (N, 2), velocity (N, 3) m/s -> positions (N, 3)."""
+    fuser = fuser or RootFuser(fps)
+    return np.stack([fuser.step(j, c, v) for j, c, v in zip(joints, contact, velocity, strict=True)]) \
+        if len(joints) else np.zeros((0, 3))
+
+
+def integrate_velocity(velocity: np.ndarray, start: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """The network velocity alone, integrated from `start` (the "before fusion" reference)."""
+    velocity = np.asarray(velocity, dtype=np.float64)
+    steps = np.concatenate([np.zeros((1, 3)), velocity[1:] / fps]) if len(velocity) else np.zeros((0, 3))
+    return np.asarray(start, dtype=np.float64) + np.cumsum(steps, axis=0)
+
+
+def default_translation_path() -> Path:
+    """The packaged translation model prosip.models/translation.onnx (may be absent)."""
+    from importlib import resources
+
+    return Path(str(resources.files("prosip.models") / "translation.onnx"))

@@ -1,0 +1,321 @@
+"""The translation stage: fusion rules, ground truth, the network's export/contract, training and evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from prosip.errors import ContractError, InputFileError
+from prosip.motion.body import builtin_body
+from prosip.translation import (
+    ANCHOR_JOINTS,
+    OnnxTranslator,
+    RootFuser,
+    TranslationContract,
+    contact_labels,
+    fuse_sequence,
+    root_velocity_targets,
+    sole_heights,
+)
+
+FPS = 60
+
+
+def standing_joints(frames: int) -> np.ndarray:
+    _, joints = builtin_body().forward(np.broadcast_to(np.eye(3), (frames, 24, 3, 3)))
+    return joints.copy()
+
+
+def test_planted_foot_does_not_slide_and_pelvis_height_follows_the_leg():
+    n = 60
+    joints = standing_joints(n)
+    joints[:, [7, 10], 2] -= 0.01 * np.arange(n)[:, None]  # the stance foot goes back under a body moving forward
+    joints[:, [8, 11], 1] += 0.05  # the other foot is lifted
+    bend = 0.0007 * np.arange(n)  # the stance knee bends: the foot comes up towards the pelvis (< the other)
+    joints[:, [7, 10], 1] += bend[:, None]
+    contact = np.tile([0.95, 0.05], (n, 1))
+    velocity = np.tile([5.0, 0.0, 0.0], (n, 1))  # a wrong network velocity: ignored while the foot is planted
+    root = fuse_sequence(joints, contact, velocity, FPS)
+    toe_world = root + joints[:, ANCHOR_JOINTS[0]]
+    assert np.ptp(toe_world, axis=0).max() < 1e-9, "the planted toe stays where it is"
+    np.testing.assert_allclose(np.diff(root[:, 2]), 0.01, atol=1e-9)
+    lowest = (root[:, None, 1] + sole_heights(joints)).min(axis=1)
+    np.testing.assert_allclose(lowest, 0.0, atol=1e-9)  # standing on the floor, however the knee bends
+    assert root[-1, 1] < root[0, 1] - 0.04, "the pelvis comes down with the bent knee"
+
+
+def test_without_contact_the_network_velocity_moves_the_root_but_never_below_the_floor():
+    n = 31
+    joints = standing_joints(n)
+    contact = np.zeros((n, 2))
+    velocity = np.tile([1.2, -3.0, 0.0], (n, 1))  # forwards and (wrongly) down
+    root = fuse_sequence(joints, contact, velocity, FPS)
+    np.testing.assert_allclose(root[-1, 0] - root[0, 0], 1.2 * (n - 1) / FPS, atol=1e-9)
+    lowest = (root[:, None, 1] + sole_heights(joints)).min(axis=1)
+    assert lowest.min() > -1e-9 and np.allclose(lowest, 0.0, atol=1e-9)
+
+
+def test_contact_blend_between_the_thresholds():
+    fuser = RootFuser(FPS)
+    assert fuser.anchor_weight(np.array([0.3, 0.4])) == (1, 0.0)
+    foot, w = fuser.anchor_weight(np.array([0.65, 0.2]))
+    assert foot == 0 and w == pytest.approx(0.5)
+    assert fuser.anchor_weight(np.array([0.1, 0.99])) == (1, 1.0)
+    with pytest.raises(ValueError):
+        RootFuser(FPS, blend_low=0.9, blend_high=0.5)
+
+
+def test_reset_puts_the_body_back_at_the_origin():
+    joints = standing_joints(1)[0]
+    fuser = RootFuser(FPS)
+    for _ in range(30):
+        fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
+    assert fuser.position[2] == pytest.approx(29 * 2.0 / FPS) and fuser.distance == pytest.approx(29 * 2.0 / FPS)
+    fuser.reset()
+    p = fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
+    assert p[0] == 0.0 and p[2] == 0.0 and p[1] == pytest.approx(-sole_heights(joints).min())
+    assert fuser.resets == 1 and fuser.distance == 0.0
+
+
+def test_ground_truth_contact_and_root_velocity():
+    n = 20
+    world = standing_joints(n)
+    world[:, [8, 11], 1] += np.linspace(0.0, 0.3, n)[:, None]  # the right foot rises (fast and high)
+    world[:, [8, 11], 2] += np.linspace(0.0, 0.5, n)[:, None]
+    labels = contact_labels(world, FPS)
+    assert labels[:, 0].all() and not labels[5:, 1].any()
+    trans = np.stack([np.zeros(n), np.zeros(n), np.arange(n) * 0.02], axis=1)  # 1.2 m/s forwards
+    turn = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # pelvis sensor turned 90° about y
+    v = root_velocity_targets(trans, np.broadcast_to(turn, (n, 3, 3)), FPS)
+    np.testing.assert_allclose(v, np.tile([-1.2, 0.0, 0.0], (n, 1)), atol=1e-9)  # R_5ᵀ v
+
+
+def test_contract_round_trip_and_one_line_errors(tmp_path):
+    c = TranslationContract()
+    assert TranslationContract.from_json(c.to_json()).window_length == 26
+    with pytest.raises(ContractError, match="contract_version"):
+        TranslationContract.from_json(c.to_json().replace('"contract_version": 1', '"contract_version": 9'))
+    with pytest.raises(ContractError, match="velocity_output"):
+        TranslationContract.from_json(c.to_json().replace("root_sensor_mps", "world"))
+    with pytest.raises(InputFileError, match="not found"):
+        OnnxTranslator(tmp_path / "missing.onnx")
+
+
+@pytest.fixture(scope="module")
+def tiny_translation_path(tmp_path_factory):
+    from prosip.models.translation import build_tiny_translation_onnx
+
+    path = tmp_path_factory.mktemp("translation") / "tiny_translation.onnx"
+    build_tiny_translation_onnx(path, seed=0)
+    return path
+
+
+def test_pose_model_is_refused_as_translation_model(tiny_model_path):
+    with pytest.raises(InputFileError, match="prosip_translation_contract.*pose model"):
+        OnnxTranslator(tiny_model_path)
+
+
+def test_stream_equals_whole_sequence(tiny_translation_path):
+    from prosip.models.data import generate_sequences
+
+    seq = generate_sequences(1, frames=50, seed=3)[0]
+    translator = OnnxTranslator(tiny_translation_path)
+    contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
+    assert contact.shape == (50, 2) and velocity.shape == (50, 3)
+    assert ((contact > 0) & (contact < 1)).all()
+    stream = translator.stream()
+    outs = [o for o in (stream.push(o, a) for o, a in zip(seq.ori, seq.acc, strict=True)) if o is not None]
+    outs += stream.flush()
+    assert len(outs) == 50
+    np.testing.assert_allclose(np.stack([o.contact for o in outs]), contact, atol=1e-6)
+    np.testing.assert_allclose(np.stack([o.velocity for o in outs]), velocity, atol=1e-6)
+
+
+def walking_cache(path, sequences: int = 6, frames: int = 150):
+    """Generated motions with a root trajectory (1 m/s along the body's heading), as a real cache file."""
+    from prosip.models.data import generate_sequences
+    from prosip.motion.cache import save_cache
+
+    seqs = generate_sequences(sequences, frames=frames, seed=1, subjects=3)
+    for k, s in enumerate(seqs):
+        heading = s.ori[:, 5] @ np.array([0.0, 0.0, 1.0])
+        heading[:, 1] = 0.0
+        s.trans[:] = np.cumsum(heading / FPS, axis=0) + [0.0, 0.95, 0.0]
+        s.meta["split"] = "test" if k == 0 else "train"
+    save_cache(path, seqs)
+    return path
+
+
+def test_training_is_resumable_and_exports(tmp_path):
+    from prosip.models.translation import TrainOptions, load_net, read_checkpoint, train
+
+    cache = walking_cache(tmp_path / "walk.npz")
+    base = dict(cache=str(cache), batch=8, steps=12, eval_every=6, checkpoint_every=3, val_subjects=("s1",))
+    whole = train(TrainOptions(out_dir=str(tmp_path / "whole"), **base), progress=False)
+    assert whole["steps"] == 12 and whole["data"]["val_subjects"] == ["s1"]
+    part = train(TrainOptions(out_dir=str(tmp_path / "part"), stop_after=6, **base), progress=False)
+    assert part["steps"] == 6 and part["stop_reason"] == "stop_after"
+    resumed = train(TrainOptions(out_dir=str(tmp_path / "part"), **base), resume=True, progress=False)
+    assert resumed["steps"] == 12
+    a = read_checkpoint(tmp_path / "whole" / "last.pt")["model_state"]
+    b = read_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
+    for key in a:  # the resumed run drew the same batches and made the same updates
+        np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), atol=1e-5)
+    net, _ = load_net(tmp_path / "whole" / "best.pt")
+    from prosip.models.translation import export_translation
+
+    contract = export_translation(net, tmp_path / "t.onnx", training={"steps": 12})
+    assert OnnxTranslator(tmp_path / "t.onnx").contract.training["steps"] == 12 == contract.training["steps"]
+
+
+def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
+    from prosip.evaluation.translation import main, window_errors
+
+    truth = np.stack([np.arange(200) * 0.01, np.zeros(200), np.zeros(200)], axis=1)
+    still = np.zeros_like(truth)
+    np.testing.assert_allclose(window_errors(still, truth, 60, 15), 0.6, atol=1e-9)  # zero velocity: distance walked
+    np.testing.assert_allclose(window_errors(truth + 3.0, truth, 60, 15), 0.0, atol=1e-9)  # first-frame alignment
+    cache = walking_cache(tmp_path / "walk.npz", sequences=3, frames=700)
+    out = tmp_path / "eval"
+    assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
+                 "--out", str(out)]) == 0
+    import json
+
+    report = json.loads((out / "translation.json").read_text())
+    overall = report["overall"]
+    assert set(overall["window_error_cm"]) == {"fused", "network velocity", "zero velocity", "double integration"}
+    assert overall["window_error_cm"]["zero velocity"]["1s"] == pytest.approx(100.0, rel=0.02)  # 1 m/s
+    assert {"fixed height", "fused", "network velocity", "mocap (truth)"} <= set(overall["floor_cm"])
+    assert overall["floor_cm"]["fused"]["penetration"] < 0.5  # the fusion never puts a foot under the floor
+    assert (out / "translation_topdown.png").stat().st_size > 5000
+    assert "| fused |" in (out / "translation.md").read_text()
+
+
+# --- the daemon runs the stage beside the pose model -------------------------------------------------
+def run_daemon(cfg, reset_after: int | None = None):
+    """The pipeline in-process on a real socket; optionally a reset request after `reset_after` poses."""
+    import threading
+    import time
+
+    import msgpack
+    import zmq
+
+    from prosip.daemon.pipeline import Pipeline
+
+    cfg.endpoint, cfg.sndhwm, cfg.wait_subscriber = "tcp://127.0.0.1:*", 100_000, 10.0
+    pipeline = Pipeline(cfg)
+    if reset_after is not None:  # the request arrives (as from SIGUSR1) just before pose `reset_after` is made
+        publish = pipeline._publish
+
+        def publish_with_reset(*args):
+            if pipeline.seq == reset_after:
+                pipeline.reset_translation()
+            publish(*args)
+
+        pipeline._publish = publish_with_reset
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.RCVHWM, 100_000)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(pipeline.open_sockets().bound_endpoint)
+    thread = threading.Thread(target=pipeline.run, daemon=True)
+    thread.start()
+    poses, statuses = [], []
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            if sub.poll(200):
+                topic, payload = sub.recv_multipart()
+                msg = msgpack.unpackb(payload)
+                (poses if topic == b"pose" else statuses).append(msg)
+            elif not thread.is_alive():
+                break
+    finally:
+        pipeline.stop()
+        thread.join(10)
+        sub.close(linger=0)
+    return poses, statuses, pipeline
+
+
+def mock_config(model, translation=None, **extra):
+    from prosip.daemon.config import DaemonConfig, DeviceConfig
+
+    return DaemonConfig(devices=[DeviceConfig("mock", options={"fast": True, "loop": False})], model=model,
+                        translation=translation, capture_seconds=2.0, **extra)
+
+
+def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, tiny_translation_path):
+    from prosip.drivers.mock import MockDevice
+    from prosip.poser import OnnxPoser
+
+    poses, statuses, pipeline = run_daemon(mock_config(tiny_model_path, tiny_translation_path))
+    truth = MockDevice(fast=True, loop=False).truth
+    start = pipeline._capture_needed
+    assert len(poses) == len(truth.ori) - start
+    assert all(p["v"] == 2 and len(p["trans"]) == 3 and len(p["contact"]) == 2 for p in poses)
+    local = OnnxPoser(tiny_model_path).predict_sequence(truth.ori[start:], truth.acc[start:])
+    _, joints = builtin_body().forward(local)
+    contact, velocity = OnnxTranslator(tiny_translation_path).predict_sequence(truth.ori[start:], truth.acc[start:])
+    expected = fuse_sequence(joints, contact, velocity, FPS)
+    got = np.array([p["trans"] for p in poses])
+    np.testing.assert_allclose(got, expected, atol=2e-4)  # float32 graph, rounded to 0.01 mm on the wire
+    np.testing.assert_allclose([p["contact"] for p in poses], contact, atol=2e-4)
+    assert np.ptp(got[:, [0, 2]], axis=0).max() > 0.01, "the body moves"
+    last = statuses[-1]["translation"]
+    assert last["path"] == str(tiny_translation_path) and last["resets"] == 0
+    np.testing.assert_allclose(last["position"], got[-1], atol=1e-3)
+
+
+def test_reset_request_and_schema_version_1(tiny_model_path, tiny_translation_path):
+    poses, statuses, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path), reset_after=40)
+    trans = np.array([p["trans"] for p in poses])
+    moved = np.hypot(trans[:, 0], trans[:, 2])
+    assert moved[39] > 0.0 and moved[40] == 0.0, "the pose after the request stands at the origin"
+    assert moved[-1] > 0.0, "and moves on from there"
+    assert statuses[-1]["translation"]["resets"] == 1
+    old, _, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path, schema_version=1))
+    assert old and all(p["v"] == 1 and "trans" not in p and "contact" not in p for p in old)
+    none, statuses, pipeline = run_daemon(mock_config(tiny_model_path, None))  # a user model: no stage
+    assert pipeline.translator is None and statuses[-1]["translation"] is None
+    assert all("trans" not in p for p in none)
+
+
+def test_translation_with_another_window_is_refused(tiny_translation_path, tmp_path):
+    from prosip.daemon.pipeline import Pipeline
+    from prosip.models.export import build_tiny_onnx
+
+    other = tmp_path / "other_window.onnx"
+    build_tiny_onnx(other, layout="prosip60", seed=0, graph="full")  # read at index 20 but every step out
+    cfg = mock_config(other, tiny_translation_path)
+    Pipeline(cfg)  # same window and read index: accepted
+    cfg.translation = tmp_path / "missing.onnx"
+    with pytest.raises(InputFileError, match="missing.onnx: translation model file not found"):
+        Pipeline(cfg)
+
+
+def test_sigusr1_resets_the_running_daemon(tiny_model_path, tiny_translation_path):
+    import signal
+    import time
+
+    from clients_support import RealDaemon
+
+    from prosip.clients.posestream import iter_messages, open_subscriber
+
+    with RealDaemon(tiny_model_path, "--translation-model", str(tiny_translation_path),
+                    "--calibrate-on-start") as daemon:
+        import zmq
+
+        sock = open_subscriber(zmq.Context.instance(), daemon.endpoint)
+        sent_at, resets = None, None
+        deadline = time.monotonic() + 30
+        for topic, msg in iter_messages(sock, timeout_s=20):
+            if topic == "pose" and sent_at is None and msg["seq"] >= 30:
+                daemon.proc.send_signal(signal.SIGUSR1)
+                sent_at = msg["seq"]
+            if topic == "status" and sent_at is not None and msg["translation"]["resets"] >= 1:
+                resets = msg["translation"]["resets"]
+                break
+            if time.monotonic() > deadline:
+                break
+        sock.close()
+        log = daemon.stop()
+    assert sent_at is not None and resets == 1, log
