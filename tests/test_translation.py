@@ -150,13 +150,13 @@ def test_training_is_resumable_and_exports(tmp_path):
     from prosip.models.translation import TrainOptions, load_net, read_checkpoint, train
 
     cache = walking_cache(tmp_path / "walk.npz")
-    base = dict(cache=str(cache), batch=8, steps=12, eval_every=6, checkpoint_every=3, val_subjects=("s1",))
+    base = dict(cache=str(cache), batch=8, steps=8, eval_every=4, checkpoint_every=2, val_subjects=("s1",))
     whole = train(TrainOptions(out_dir=str(tmp_path / "whole"), **base), progress=False)
-    assert whole["steps"] == 12 and whole["data"]["val_subjects"] == ["s1"]
-    part = train(TrainOptions(out_dir=str(tmp_path / "part"), stop_after=6, **base), progress=False)
-    assert part["steps"] == 6 and part["stop_reason"] == "stop_after"
+    assert whole["steps"] == 8 and whole["data"]["val_subjects"] == ["s1"]
+    part = train(TrainOptions(out_dir=str(tmp_path / "part"), stop_after=3, **base), progress=False)
+    assert part["steps"] == 3 and part["stop_reason"] == "stop_after"
     resumed = train(TrainOptions(out_dir=str(tmp_path / "part"), **base), resume=True, progress=False)
-    assert resumed["steps"] == 12
+    assert resumed["steps"] == 8
     a = read_checkpoint(tmp_path / "whole" / "last.pt")["model_state"]
     b = read_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
     for key in a:  # the resumed run drew the same batches and made the same updates
@@ -164,8 +164,8 @@ def test_training_is_resumable_and_exports(tmp_path):
     net, _ = load_net(tmp_path / "whole" / "best.pt")
     from prosip.models.translation import export_translation
 
-    contract = export_translation(net, tmp_path / "t.onnx", training={"steps": 12})
-    assert OnnxTranslator(tmp_path / "t.onnx").contract.training["steps"] == 12 == contract.training["steps"]
+    contract = export_translation(net, tmp_path / "t.onnx", training={"steps": 8})
+    assert OnnxTranslator(tmp_path / "t.onnx").contract.training["steps"] == 8 == contract.training["steps"]
 
 
 def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
@@ -319,3 +319,46 @@ def test_sigusr1_resets_the_running_daemon(tiny_model_path, tiny_translation_pat
         sock.close()
         log = daemon.stop()
     assert sent_at is not None and resets == 1, log
+
+
+# --- downstream: VMC and the exports carry the translation -------------------------------------------
+def test_vmc_root_walks_and_hips_keep_the_pelvis_height():
+    from clients_support import pose_message, wave_pose
+
+    from prosip.clients.posestream import decode_pose
+    from prosip.clients.vmc import VmcSender
+
+    frame = decode_pose(pose_message(0, 0.0, wave_pose(0.2), trans=np.array([0.5, 0.91, 2.0])))
+    assert frame.root_pos is not None and frame.contact is None
+    sender = VmcSender("127.0.0.1", 9)  # built, not sent
+    messages = {m.address: m.params for m in sender.bundle(frame, frame.root_pos)}
+    np.testing.assert_allclose(messages["/VMC/Ext/Root/Pos"][1:4], [-0.5, 0.0, 2.0], atol=1e-6)  # Unity x flips
+    bones = [m.params for m in sender.bundle(frame, frame.root_pos) if m.address == "/VMC/Ext/Bone/Pos"]
+    hips = next(p for p in bones if p[0] == "Hips")
+    np.testing.assert_allclose(hips[1:4], [0.0, 0.91, 0.0], atol=1e-6)
+
+
+def test_recording_export_carries_the_root_translation(tmp_path, tiny_model_path, tiny_translation_path):
+    from clients_support import RealDaemon
+
+    from prosip.clients.export_motion import main as export_main
+    from prosip.clients.export_motion import recording_to_clip
+    from prosip.motion.bvh import read_bvh
+
+    recording = tmp_path / "walk.prosiprec"
+    with RealDaemon(tiny_model_path, "--record", str(recording), "--translation-model",
+                    str(tiny_translation_path)) as daemon:
+        from prosip.clients.posestream import capture
+
+        assert capture(daemon.endpoint, tmp_path / "live.posestream", frames=60, idle_timeout_s=30) == 60
+        daemon.stop()
+    out_bvh, out_npz = tmp_path / "walk.bvh", tmp_path / "walk.npz"
+    assert export_main([str(recording), "--model", str(tiny_model_path), "--translation-model",
+                        str(tiny_translation_path), "-o", str(out_bvh), "-o", str(out_npz)]) == 0
+    clip = recording_to_clip(recording, tiny_model_path, None, translation=tiny_translation_path)
+    assert clip.meta["has_trans"] and np.ptp(clip.trans[:, [0, 2]], axis=0).max() > 1e-3, "the root moves"
+    motion = read_bvh(out_bvh)
+    np.testing.assert_allclose(motion.root_pos, clip.trans, atol=1e-4)  # metres, BVH in M
+    with np.load(out_npz) as data:  # AMASS z-up: (x, y, z)_M -> (x, -z, y)
+        np.testing.assert_allclose(data["trans"], clip.trans @ np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0.0]]),
+                                   atol=1e-6)
