@@ -75,7 +75,8 @@ def load_translation(cfg: DaemonConfig, poser: OnnxPoser) -> OnnxTranslator | No
     """The translation stage's model: the configured one, else the packaged one beside the packaged pose model.
 
     None (the daemon streams root-relative poses) when disabled, or when a pose model of the user's own is
-    run without --translation-model. Its window must be the pose model's, so both read the same frame.
+    run without --translation-model. Its future (delay) must be the pose model's, so both output the same
+    frame on every call; it may look further into the past.
     """
     if not cfg.translation_enabled:
         return None
@@ -86,11 +87,10 @@ def load_translation(cfg: DaemonConfig, poser: OnnxPoser) -> OnnxTranslator | No
             return None
         path = packaged
     translator = OnnxTranslator(path, threads=cfg.threads)
-    c, p = translator.contract, poser.contract
-    if (c.window_past, c.window_future, translator.read_index) != (p.window_past, p.window_future, poser.read_index):
-        raise ContractError(f"{path}: translation window {[c.window_past, 1, c.window_future]} (read at "
-                            f"{translator.read_index}) differs from the pose model's "
-                            f"{[p.window_past, 1, p.window_future]} (read at {poser.read_index})")
+    c = translator.contract
+    if translator.delay != poser.delay:
+        raise ContractError(f"{path}: translation model outputs the frame {translator.delay} frames before the newest, "
+                            f"the pose model {poser.delay}: they cannot run in lockstep")
     if abs(c.fps - cfg.fps) > 1e-6:
         raise ContractError(f"{path}: translation model runs at {c.fps} fps but the daemon is configured for "
                             f"{cfg.fps:g} Hz")

@@ -247,7 +247,8 @@ def topdown_plot(results: list[SequenceResult], path: Path, count: int = 4) -> P
 
 
 def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
-        true_pose: bool = False, threads: int = 1) -> tuple[dict[str, Any], list[SequenceResult]]:
+        true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = ()
+        ) -> tuple[dict[str, Any], list[SequenceResult]]:
     from prosip.motion.body import builtin_body
     from prosip.motion.cache import load_sequences
     from prosip.poser import OnnxPoser
@@ -259,9 +260,11 @@ def run(cache: str, split: str = "test", model: str | Path | None = None, pose_m
         from prosip.daemon.pipeline import default_model_path
 
         poser = OnnxPoser(pose_model or default_model_path(), threads=threads)
-    sequences = [s for s in load_sequences(cache, split=split) if np.any(np.abs(s.trans) > 1e-6)]
+    sequences = [s for s in load_sequences(cache, split=split) if np.any(np.abs(s.trans) > 1e-6)
+                 and (not subjects or s.subject in subjects)]
     if not sequences:
-        raise ProsipError(f"{cache}: no sequence of split {split!r} has a root trajectory")
+        chosen = f" of subjects {', '.join(subjects)}" if subjects else ""
+        raise ProsipError(f"{cache}: no sequence of split {split!r}{chosen} has a root trajectory")
     results = []
     for seq in sequences:
         if true_pose:
@@ -290,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     pose.add_argument("--pose-model", type=Path, help="pose ONNX model (default: the packaged one)")
     pose.add_argument("--true-pose", action="store_true", help="fuse with the true pose (isolates this stage)")
     p.add_argument("--out", type=Path, help="folder for translation.md, translation.json and the figure")
+    p.add_argument("--subjects", default="", help="only these subjects (comma-separated), e.g. validation ones")
     p.add_argument("--plot-subject", default=None, help="subject whose walks the top-down figure shows (default: all)")
     p.add_argument("--threads", type=int, default=1)
     return p
@@ -300,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.model is not None and not args.model.is_file():
         raise InputFileError(args.model, "translation model file not found")
-    report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads)
+    subjects = tuple(s for s in args.subjects.split(",") if s)
+    report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects)
     text = markdown(report)
     print(text)
     if args.out is not None:

@@ -63,6 +63,12 @@ class TranslationNetConfig:
     hidden: int = 48
     layers: int = 2
     input_layout: str = LAYOUT
+    #: Past frames in the window (the future is always the pose model's 5, so both read the same frame).
+    window_past: int = skeleton.WINDOW_PAST
+
+    @property
+    def window(self) -> int:
+        return self.window_past + 1 + skeleton.WINDOW_FUTURE
 
     @property
     def input_features(self) -> int:
@@ -266,7 +272,8 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    contract = TranslationContract(input_layout=net.cfg.input_layout, model=net.cfg.to_dict(), training=training or {})
+    contract = TranslationContract(input_layout=net.cfg.input_layout, model=net.cfg.to_dict(), training=training or {},
+                                   window_past=net.cfg.window_past, output_time_index=net.cfg.window_past)
     contract.validate(str(path))
     wrapper = DeployTranslation(net.eval(), contract.output_time_index)
     example = torch.zeros(1, contract.window_length, net.cfg.input_features)
@@ -285,11 +292,12 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     return contract
 
 
-def build_tiny_translation_onnx(path: str | Path, seed: int = 0) -> TranslationContract:
+def build_tiny_translation_onnx(path: str | Path, seed: int = 0, window_past: int = skeleton.WINDOW_PAST
+                                ) -> TranslationContract:
     """A tiny translation network with seeded random weights, exported (pipeline tests)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        net = TranslationNet(TranslationNetConfig(**TINY_CONFIG))
+        net = TranslationNet(TranslationNetConfig(**TINY_CONFIG, window_past=window_past))
     return export_translation(net, path, training={"note": "random weights, not trained", "seed": seed})
 
 
@@ -309,6 +317,7 @@ class TrainOptions:
     stop_after: int | None = None  # steps of this invocation (then resume), like the wall-time cap but exact
     checkpoint_every: int = 250
     eval_every: int = 250
+    window_past: int = skeleton.WINDOW_PAST
     threads: int | None = 1  # measured: one thread is ~10x faster than two on a busy 2-core machine
 
 
@@ -327,10 +336,11 @@ def load_training_data(options: TrainOptions) -> tuple[TranslationExamples, Tran
 
     sequences = load_sequences(options.cache, split="train")
     train_seqs, val_seqs = split_by_subject(sequences, options.val_subjects, options.val_fraction, options.seed)
-    train, val = build_examples(train_seqs), build_examples(val_seqs)
+    window = options.window_past + 1 + skeleton.WINDOW_FUTURE
+    train, val = build_examples(train_seqs, window), build_examples(val_seqs, window)
     if not train.features:
         raise ProsipError(f"{options.cache}: no training sequence has a root trajectory and "
-                          f"{skeleton.WINDOW_LENGTH} frames")
+                          f"{window} frames")
     if not val.features:
         val = train
     summary = {"cache": Path(options.cache).name, "train_sequences": len(train.features), "train_frames": train.frames,
@@ -350,10 +360,11 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     out_dir = Path(options.out_dir)
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     train_data, val_data, data_summary = load_training_data(options)
-    window = skeleton.WINDOW_LENGTH
+    cfg = TranslationNetConfig(window_past=options.window_past)
+    window, index = cfg.window, cfg.window_past
     val_batches = tiled_batches(val_data, window)
     torch.manual_seed(options.seed)
-    net = TranslationNet(TranslationNetConfig())
+    net = TranslationNet(cfg)
     optimizer = torch.optim.AdamW(net.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     trainer: dict[str, Any] = {"step": 0, "best_val": math.inf, "best_step": 0, "elapsed_s": 0.0, "best_metrics": {}}
     if resume and last_path.is_file():
@@ -400,7 +411,7 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
             x, c, v = (torch.from_numpy(a) for a in window_batch(train_data, rng, options.batch, window))
             for group in optimizer.param_groups:
                 group["lr"] = _lr(options, step)
-            loss = translation_loss(net, x, c, v)["loss"]
+            loss = translation_loss(net, x, c, v, index)["loss"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -408,7 +419,7 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
             trainer["step"] = step + 1
             bar.update(1)
             if trainer["step"] % options.eval_every == 0 or trainer["step"] == options.steps:
-                metrics = validate(net, val_batches)
+                metrics = validate(net, val_batches, index)
                 bar.set_postfix(val=f"{metrics['loss']:.4f}", vel=f"{metrics['velocity_rmse_m_s']:.3f}",
                                 acc=f"{metrics['contact_accuracy']:.3f}")
                 if metrics["loss"] < trainer["best_val"]:
@@ -445,6 +456,8 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=TrainOptions.batch)
     p.add_argument("--lr", type=float, default=TrainOptions.lr)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--window-past", type=int, default=skeleton.WINDOW_PAST,
+                   help="past frames the network sees (default 20, as the pose model; the future is always 5)")
     p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
     p.add_argument("--minutes", type=float, default=None, help="wall-time cap of this invocation (resume later)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -452,7 +465,7 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
     args = p.parse_args(argv)
     options = TrainOptions(cache=args.cache, out_dir=args.out, steps=args.steps, batch=args.batch, lr=args.lr,
-                           seed=args.seed, minutes=args.minutes, threads=args.threads,
+                           seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
     result = train(options, resume=args.resume)
     print(f"{args.out}: {result['steps']} steps ({result['stop_reason']}), best step {result['best_step']}: "

@@ -251,7 +251,7 @@ class OnnxTranslator:
         index = np.clip(np.arange(n)[:, None] + offsets[None, :], 0, max(n - 1, 0))
         contact = np.empty((n, 2), dtype=np.float32)
         velocity = np.empty((n, 3), dtype=np.float32)
-        block = 4096
+        block = 1024  # windows gathered at a time (bounded memory)
         for start in range(0, n, block):
             sl = slice(start, start + block)
             contact[sl], velocity[sl] = self.run_windows(feats[index[sl]])

@@ -279,17 +279,45 @@ def test_reset_request_and_schema_version_1(tiny_model_path, tiny_translation_pa
     assert all("trans" not in p for p in none)
 
 
-def test_translation_with_another_window_is_refused(tiny_translation_path, tmp_path):
+def test_longer_past_runs_in_lockstep_and_another_delay_is_refused(tiny_model_path, tmp_path):
     from prosip.daemon.pipeline import Pipeline
-    from prosip.models.export import build_tiny_onnx
+    from prosip.models.data import generate_sequences
+    from prosip.models.translation import build_tiny_translation_onnx
+    from prosip.translation import TRANSLATION_METADATA_KEY
 
-    other = tmp_path / "other_window.onnx"
-    build_tiny_onnx(other, layout="prosip60", seed=0, graph="full")  # read at index 20 but every step out
-    cfg = mock_config(other, tiny_translation_path)
-    Pipeline(cfg)  # same window and read index: accepted
-    cfg.translation = tmp_path / "missing.onnx"
+    longer = tmp_path / "past40.onnx"
+    build_tiny_translation_onnx(longer, window_past=40)
+    translator = OnnxTranslator(longer)
+    assert translator.window_length == 46 and translator.delay == 5
+    seq = generate_sequences(1, frames=70, seed=2)[0]
+    contact, _ = translator.predict_sequence(seq.ori, seq.acc)
+    stream = translator.stream()
+    outs = [o for o in (stream.push(o, a) for o, a in zip(seq.ori, seq.acc, strict=True)) if o is not None]
+    outs += stream.flush()
+    np.testing.assert_allclose(np.stack([o.contact for o in outs]), contact, atol=1e-6)
+    assert Pipeline(mock_config(tiny_model_path, longer)).translator is not None  # same delay: accepted
+    import onnx  # a contract that reads the window's last frame (delay 0) cannot run beside the pose model
+
+    proto = onnx.load(str(longer))
+    entry = next(e for e in proto.metadata_props if e.key == TRANSLATION_METADATA_KEY)
+    entry.value = entry.value.replace('"output_time_index": 40', '"output_time_index": 45')
+    onnx.save(proto, str(tmp_path / "delay0.onnx"))
+    with pytest.raises(ContractError, match="delay0.onnx: .*cannot run in lockstep"):
+        Pipeline(mock_config(tiny_model_path, tmp_path / "delay0.onnx"))
     with pytest.raises(InputFileError, match="missing.onnx: translation model file not found"):
-        Pipeline(cfg)
+        Pipeline(mock_config(tiny_model_path, tmp_path / "missing.onnx"))
+
+
+def test_config_file_keys(tmp_path):
+    from prosip.daemon.config import config_from_dict, validate
+
+    cfg = config_from_dict({"model": {"translation": "walk.onnx"}, "publisher": {"schema_version": 1}})
+    assert str(cfg.translation) == "walk.onnx" and cfg.translation_enabled and cfg.schema_version == 1
+    off = config_from_dict({"model": {"translation": False}})
+    assert off.translation is None and not off.translation_enabled
+    bad = config_from_dict({"publisher": {"schema_version": 3}})
+    with pytest.raises(Exception, match="schema_version must be 1 or 2"):
+        validate(bad)
 
 
 def test_sigusr1_resets_the_running_daemon(tiny_model_path, tiny_translation_path):
