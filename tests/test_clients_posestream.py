@@ -31,7 +31,8 @@ def test_decode_pose_reads_the_schema():
 
 @pytest.mark.parametrize(
     ("change", "field"),
-    [({"v": 2}, "version"), ({"pose": [0.0] * 71}, "'pose'"), ({"joints": "x"}, "'joints'"),
+    [({"v": 3}, "version"), ({"pose": [0.0] * 71}, "'pose'"), ({"contact": [0.5]}, "'contact'"),
+     ({"joints": "x"}, "'joints'"),
      ({"stale": [False] * 5}, "'stale'"), ({"seq": None}, "'seq'"), ({"joints": [float("nan")] * 72}, "NaN")],
 )
 def test_decode_pose_names_the_bad_field(change, field):
