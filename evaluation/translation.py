@@ -1,7 +1,8 @@
 """prosip-eval-translation: how well the translation stage places the body in the room (docs/RESULTS.md).
 
-    prosip-eval-translation --cache cache/cmu.npz [--split test] [--model models/translation.onnx]
-                            [--pose-model models/default.onnx | --true-pose] [--out DIR] [--plot-subject 08]
+    prosip-eval-translation --cache cache/cmu.npz [--split test] [--subjects A,B] [--model models/translation.onnx]
+                            [--pose-model models/default.onnx | --true-pose] [--out DIR] [--figure PNG]
+                            [--plot-subject 08]
 
 For every sequence of the split that has a root trajectory, the pose model (default: the packaged one,
 run online 20/1/5 as the daemon does) gives the root-relative joints and the translation model the
@@ -54,6 +55,8 @@ from prosip.types import ImuSequence
 WINDOWS_S = (1, 2, 5, 10)
 WINDOW_STRIDE_S = 0.25
 MIN_DISTANCE_M = 1.0
+#: "Firmly planted": ground-truth contact frames whose mocap toe moves slower than this (horizontal, m/s).
+FIRM_SPEED_M_S = 0.1
 METHODS = ("fused", "network velocity", "zero velocity", "double integration")
 
 
@@ -79,14 +82,19 @@ def double_integration(acc: np.ndarray, start: np.ndarray, fps: float = FPS) -> 
     return np.asarray(start, dtype=np.float64) + np.cumsum(steps, axis=0)
 
 
+def toe_speeds(root: np.ndarray, joints: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """Horizontal speed (N, 2) of each toe in the world (frame 0: 0)."""
+    toes = np.asarray(root)[:, None] + np.asarray(joints)[:, list(ANCHOR_JOINTS)]
+    speed = np.zeros(toes.shape[:2])
+    speed[1:] = np.linalg.norm(np.diff(toes[..., [0, 2]], axis=0), axis=-1) * fps
+    return speed
+
+
 def skating_speeds(root: np.ndarray, joints: np.ndarray, contact: np.ndarray, fps: float = FPS) -> np.ndarray:
     """Horizontal toe speeds (m/s) of the frames where `contact` (N, 2) says the foot is planted."""
-    toes = np.asarray(root)[:, None] + np.asarray(joints)[:, list(ANCHOR_JOINTS)]
-    speed = np.zeros(contact.shape)
-    speed[1:] = np.linalg.norm(np.diff(toes[..., [0, 2]], axis=0), axis=-1) * fps
     planted = contact.copy()
     planted[0] = False
-    return speed[planted]
+    return toe_speeds(root, joints, fps)[planted]
 
 
 def floor_heights(root: np.ndarray, joints: np.ndarray, contact: np.ndarray) -> np.ndarray:
@@ -136,6 +144,10 @@ def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray,
         if label != "fixed height":
             res.skating[label] = skating_speeds(root, joints, true_contact, fps)
     res.skating["mocap (truth)"] = skating_speeds(truth, true_world - truth[:, None], true_contact, fps)
+    firm = true_contact & (toe_speeds(truth, true_world - truth[:, None], fps) < FIRM_SPEED_M_S)
+    for label in ("fused", "network velocity"):
+        res.skating[f"{label}, firm"] = skating_speeds(positions[label], joints, firm, fps)
+    res.skating["mocap (truth), firm"] = skating_speeds(truth, true_world - truth[:, None], firm, fps)
     res.floor["mocap (truth)"] = floor_heights(truth, true_world - truth[:, None], true_contact)
     predicted = contact > 0.5
     res.contact_counts = np.array([(predicted & true_contact).sum(), (predicted & ~true_contact).sum(),
@@ -196,12 +208,14 @@ def markdown(report: dict[str, Any]) -> str:
             cells.append(f"{_fmt(part['window_error_cm']['fused'][f'{s}s'])} ({_fmt(min(base) if base else None)})")
         lines.append(f"| {subject} | {part['sequences']} | {part['distance_m']} | " + " | ".join(cells)
                      + f" | {_fmt(part['drift_percent']['fused'])} |")
-    lines += ["", "Foot skating while in contact (cm/s) and floor contact (cm):", "",
-              "| root from | skating | float | penetration |", "|---|---|---|---|"]
+    lines += ["", "Foot skating while in contact (horizontal toe speed, cm/s; \"firm\": the contact frames whose mocap "
+              f"toe moves slower than {100 * FIRM_SPEED_M_S:.0f} cm/s) and floor contact (cm):", "",
+              "| root from | skating | skating, firm | float | penetration |", "|---|---|---|---|---|"]
     for k in ("fixed height", "network velocity", "fused", "mocap (truth)"):
-        skate = overall["skating_cm_s"].get(k)
+        skate, firm = overall["skating_cm_s"].get(k), overall["skating_cm_s"].get(f"{k}, firm")
         floor = overall["floor_cm"].get(k, {})
-        lines.append(f"| {k} | {_fmt(skate) if k != 'fixed height' else '—'} | {_fmt(floor.get('float'))} | "
+        lines.append(f"| {k} | {_fmt(skate) if k != 'fixed height' else '—'} | "
+                     f"{_fmt(firm) if k != 'fixed height' else '—'} | {_fmt(floor.get('float'))} | "
                      f"{_fmt(floor.get('penetration'))} |")
     c = overall["contact"]
     lines += ["", f"Contact (probability > 0.5 vs ground truth, both feet pooled): precision {c['precision']}, "
@@ -295,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="folder for translation.md, translation.json and the figure")
     p.add_argument("--subjects", default="", help="only these subjects (comma-separated), e.g. validation ones")
     p.add_argument("--plot-subject", default=None, help="subject whose walks the top-down figure shows (default: all)")
+    p.add_argument("--figure", type=Path, help="where the top-down figure goes (default OUT/translation_topdown.png)")
     p.add_argument("--threads", type=int, default=1)
     return p
 
@@ -313,6 +328,6 @@ def main(argv: list[str] | None = None) -> int:
         (args.out / "translation.md").write_text(text + "\n")
         (args.out / "translation.json").write_text(json.dumps(report, indent=1) + "\n")
         shown = [r for r in results if args.plot_subject is None or r.subject == args.plot_subject] or results
-        topdown_plot(shown, args.out / "translation_topdown.png")
-        print(f"wrote {args.out}/translation.md, translation.json, translation_topdown.png")
+        figure = topdown_plot(shown, args.figure or args.out / "translation_topdown.png")
+        print(f"wrote {args.out}/translation.md, translation.json and {figure}")
     return 0
