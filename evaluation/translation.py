@@ -250,7 +250,7 @@ def topdown_plot(results: list[SequenceResult], path: Path, count: int = 4) -> P
         ax.set_ylim(centre[1] - span, centre[1] + span)
         ax.set_aspect("equal")
         ax.set_title(f"{r.name.split('/')[-1]} ({r.distance_m:.1f} m)", fontsize=9)
-        ax.set_xlabel("x (m, body-left at start)")
+        ax.set_xlabel("x (m)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("z (m)")
     axes[0][0].legend(fontsize=7, loc="best")

@@ -98,7 +98,8 @@ def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float
                       f"stale={sum(msg['stale'])} latency={msg['latency_ms']} ms", flush=True)
             now = time.monotonic()
             if now >= next_line:
-                print(f"  {received} poses received, last seq {last_seq}, max added latency {latency:.2f} ms",
+                where = f", pelvis at {np.round(msg['trans'], 2).tolist()} m" if msg.get("trans") else ""
+                print(f"  {received} poses received, last seq {last_seq}, max added latency {latency:.2f} ms{where}",
                       flush=True)
                 next_line = now + 1.0
     finally:
