@@ -342,6 +342,7 @@ class Pipeline:
             self.window.reset()
             if self.translation is not None:
                 self.translation.reset()
+                self.fuser.restart()
         cal = self.calibration.apply(frame)
         out = self.window.push(cal.ori, cal.acc, cal)
         moved = self.translation.push(cal.ori, cal.acc) if self.translation is not None else None

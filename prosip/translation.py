@@ -347,6 +347,10 @@ class RootFuser:
         self.distance = 0.0
         self.resets += 1
 
+    def restart(self) -> None:
+        """The stream restarted (a clock jump): keep the position, take no step from the old stretch's last frame."""
+        self._prev_anchor = None
+
     def anchor_weight(self, contact: np.ndarray) -> tuple[int, float]:
         """The anchor foot (0 left, 1 right) and how much the root follows it (0 … 1)."""
         foot = int(np.argmax(contact))
@@ -359,8 +363,10 @@ class RootFuser:
         soles = sole_heights(joints)
         anchors = joints[list(ANCHOR_JOINTS)]
         floor_height = -float(soles.min())  # pelvis height that puts the lower foot on the floor
-        if self.position is None or self._prev_anchor is None:
+        if self.position is None:
             position = np.array([0.0, floor_height, 0.0])
+        elif self._prev_anchor is None:  # after restart(): where we were, standing on the floor
+            position = np.array([self.position[0], floor_height, self.position[2]])
         else:
             foot, w = self.anchor_weight(np.asarray(contact, dtype=np.float64))
             step_net = np.asarray(velocity, dtype=np.float64) / self.fps

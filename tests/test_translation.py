@@ -75,6 +75,11 @@ def test_reset_puts_the_body_back_at_the_origin():
     p = fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
     assert p[0] == 0.0 and p[2] == 0.0 and p[1] == pytest.approx(-sole_heights(joints).min())
     assert fuser.resets == 1 and fuser.distance == 0.0
+    for _ in range(10):
+        fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
+    fuser.restart()  # a clock jump: no step from the old stretch, the position is kept
+    q = fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
+    assert q[2] == pytest.approx(10 * 2.0 / FPS)
 
 
 def test_ground_truth_contact_and_root_velocity():
