@@ -46,6 +46,7 @@ from prosip.translation import (
     OnnxTranslator,
     contact_labels,
     default_translation_path,
+    floor_height,
     fuse_sequence,
     integrate_velocity,
     sole_heights,
@@ -121,8 +122,11 @@ class SequenceResult:
 def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
                       body, fps: float = FPS) -> SequenceResult:
     """All metrics of one sequence; `joints` are the root-relative joints of the pose being evaluated."""
-    truth = np.asarray(seq.trans, dtype=np.float64)
+    truth = np.array(seq.trans, dtype=np.float64)
     _, true_world = body.forward(seq.pose, truth)
+    floor = floor_height(true_world)  # ≈ 0 on CMU caches (grounded at import); other data may stand off y = 0
+    truth[:, 1] -= floor
+    true_world[..., 1] -= floor
     true_contact = contact_labels(true_world, fps)
     fused = fuse_sequence(joints, contact, velocity, fps)
     positions = {

@@ -43,6 +43,7 @@ from prosip.translation import (
     TRANSLATION_METADATA_KEY,
     TranslationContract,
     contact_labels,
+    floor_height,
     root_velocity_targets,
 )
 from prosip.types import ImuSequence
@@ -143,6 +144,7 @@ def build_examples(sequences: list[ImuSequence], window: int = skeleton.WINDOW_L
             out.skipped += 1
             continue
         _, world = body.forward(seq.pose, seq.trans)
+        world[..., 1] -= floor_height(world)
         out.features.append(normalize_imu(seq.ori, seq.acc, LAYOUT))
         out.root.append(np.asarray(seq.ori[:, ROOT_SENSOR], dtype=np.float32))
         out.contact.append(contact_labels(world, seq.fps).astype(np.float32))

@@ -58,6 +58,16 @@ def sole_heights(joints: np.ndarray) -> np.ndarray:
     return np.stack([np.minimum(joints[..., a, 1], joints[..., t, 1]) for a, t in FOOT_JOINTS], axis=-1)
 
 
+def floor_height(world_joints: np.ndarray) -> float:
+    """Height of the floor under a mocap sequence: the 5th percentile of its lower foot (as ground_offset).
+
+    CMU caches are already grounded (≈ 0); AMASS and other data may stand a few cm off y = 0 on the
+    built-in body, so the ground truth is measured from this floor, whatever the cache.
+    """
+    lowest = sole_heights(world_joints).min(axis=-1)
+    return float(np.percentile(lowest, 5)) if lowest.size else 0.0
+
+
 def contact_labels(world_joints: np.ndarray, fps: float = FPS, height_m: float = CONTACT_HEIGHT_M,
                    speed_m_s: float = CONTACT_SPEED_M_S) -> np.ndarray:
     """Ground-truth contact (N, 2) bool from world joint positions (N, 24, 3): low and slow feet."""

@@ -59,8 +59,10 @@ const controls = new OrbitControls(camera, renderer.domElement);
 const TARGET = new THREE.Vector3(0, 0.9, 0);
 const VIEWS = { front: [0, 1.15, 3.5], side: [3.5, 1.15, 0], back: [0, 1.15, -3.5] };
 function setView(name) {
-  camera.position.set(...VIEWS[name]);
-  controls.target.copy(TARGET);
+  // around the body where it stands now (it walks over the floor with a translation stage)
+  const at = new THREE.Vector3(followed ? followed[0] : 0, 0, followed ? followed[1] : 0);
+  camera.position.set(...VIEWS[name]).add(at);
+  controls.target.copy(TARGET).add(at);
   controls.update();
 }
 setView("front");
