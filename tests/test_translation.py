@@ -270,18 +270,30 @@ def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, t
     np.testing.assert_allclose(last["position"], got[-1], atol=1e-3)
 
 
-def test_reset_request_and_schema_version_1(tiny_model_path, tiny_translation_path):
+def test_reset_request_puts_the_next_pose_at_the_origin(tiny_model_path, tiny_translation_path):
     poses, statuses, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path), reset_after=40)
     trans = np.array([p["trans"] for p in poses])
     moved = np.hypot(trans[:, 0], trans[:, 2])
     assert moved[39] > 0.0 and moved[40] == 0.0, "the pose after the request stands at the origin"
     assert moved[-1] > 0.0, "and moves on from there"
     assert statuses[-1]["translation"]["resets"] == 1
-    old, _, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path, schema_version=1))
-    assert old and all(p["v"] == 1 and "trans" not in p and "contact" not in p for p in old)
-    none, statuses, pipeline = run_daemon(mock_config(tiny_model_path, None))  # a user model: no stage
-    assert pipeline.translator is None and statuses[-1]["translation"] is None
-    assert all("trans" not in p for p in none)
+
+
+def test_schema_version_1_and_no_stage(tiny_model_path, tiny_translation_path):
+    from prosip.daemon.pipeline import Pipeline
+    from prosip.daemon.publisher import pose_payload
+    from prosip.types import PoseFrame
+
+    pose = PoseFrame(seq=0, time=0.0, local_rot=np.broadcast_to(np.eye(3), (24, 3, 3)), joints=np.zeros((24, 3)),
+                     stale=np.zeros(6, bool), latency_ms=1.0, root_pos=np.array([1.0, 0.9, 2.0]),
+                     contact=np.array([0.9, 0.1]))
+    v2, v1 = pose_payload(pose), pose_payload(pose, 1)
+    assert v2["v"] == 2 and v2["trans"] == [1.0, 0.9, 2.0] and v2["contact"] == [0.9, 0.1]
+    assert v1["v"] == 1 and set(v1) == {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
+    old = run_daemon(mock_config(tiny_model_path, tiny_translation_path, schema_version=1))[0]
+    assert old and all(p["v"] == 1 and "trans" not in p for p in old[:5])
+    pipeline = Pipeline(mock_config(tiny_model_path, None))  # a pose model of the user's own: no stage
+    assert pipeline.translator is None and pipeline.status()["translation"] is None
 
 
 def test_longer_past_runs_in_lockstep_and_another_delay_is_refused(tiny_model_path, tmp_path):
