@@ -21,7 +21,8 @@ Metrics (all positions in M, metres internally, reported in cm):
   the split and per subject;
 * drift per metre travelled: the end-point error of each sequence after first-frame alignment, summed, over
   the summed true path length (horizontal), for sequences that travel at least 1 m;
-* foot skating: horizontal speed (cm/s) of the toe joint while ground truth says the foot is in contact;
+* foot skating: horizontal speed (cm/s) of the toe joint while ground truth says the foot is in contact
+  ("fixed height": the body walking on the spot, as before this stage);
 * floor: the lower foot's lowest point while some foot is in contact — mean float (above y = 0) and mean
   penetration (below), cm; "fixed height" is what prosip did before this stage (the pelvis held at the
   standing height);
@@ -145,12 +146,11 @@ def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray,
     for label, root in (("fused", fused), ("network velocity", positions["network velocity"]),
                         ("fixed height", fixed)):
         res.floor[label] = floor_heights(root, joints, true_contact)
-        if label != "fixed height":
-            res.skating[label] = skating_speeds(root, joints, true_contact, fps)
+        res.skating[label] = skating_speeds(root, joints, true_contact, fps)
     res.skating["mocap (truth)"] = skating_speeds(truth, true_world - truth[:, None], true_contact, fps)
     firm = true_contact & (toe_speeds(truth, true_world - truth[:, None], fps) < FIRM_SPEED_M_S)
-    for label in ("fused", "network velocity"):
-        res.skating[f"{label}, firm"] = skating_speeds(positions[label], joints, firm, fps)
+    for label, root in (("fused", fused), ("network velocity", positions["network velocity"]), ("fixed height", fixed)):
+        res.skating[f"{label}, firm"] = skating_speeds(root, joints, firm, fps)
     res.skating["mocap (truth), firm"] = skating_speeds(truth, true_world - truth[:, None], firm, fps)
     res.floor["mocap (truth)"] = floor_heights(truth, true_world - truth[:, None], true_contact)
     predicted = contact > 0.5
@@ -218,8 +218,7 @@ def markdown(report: dict[str, Any]) -> str:
     for k in ("fixed height", "network velocity", "fused", "mocap (truth)"):
         skate, firm = overall["skating_cm_s"].get(k), overall["skating_cm_s"].get(f"{k}, firm")
         floor = overall["floor_cm"].get(k, {})
-        lines.append(f"| {k} | {_fmt(skate) if k != 'fixed height' else '—'} | "
-                     f"{_fmt(firm) if k != 'fixed height' else '—'} | {_fmt(floor.get('float'))} | "
+        lines.append(f"| {k} | {_fmt(skate)} | {_fmt(firm)} | {_fmt(floor.get('float'))} | "
                      f"{_fmt(floor.get('penetration'))} |")
     c = overall["contact"]
     lines += ["", f"Contact (probability > 0.5 vs ground truth, both feet pooled): precision {c['precision']}, "
