@@ -11,7 +11,8 @@ flushed and closed, the sockets are closed. Whatever the pipeline is doing, a si
 process: if the main loop has not stopped `STOP_GRACE_S` after the first signal (or at a second
 signal) the main thread is interrupted (KeyboardInterrupt: shutdown still closes the recording), and
 `STOP_GRACE_S` after that the process exits at once (`os._exit`, exit code 128 + signal). Records
-reach the kernel as they are written, so even then nothing recorded is lost.
+reach the kernel as they are written, so even then nothing recorded is lost. SIGUSR1 puts the body back at the
+origin (translation stage).
 """
 
 from __future__ import annotations
@@ -81,7 +82,12 @@ def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = Non
         pipeline.stop()
         threading.Thread(target=watchdog, args=(signum,), name="stop-watchdog", daemon=True).start()
 
+    def on_reset(signum, _frame) -> None:
+        pipeline.reset_translation()
+
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if hasattr(signal, "SIGUSR1"):  # the documented reset of the translation stage (docs/PROTOCOL.md)
+        previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, on_reset)
     try:
         pipeline.run()
     finally:

@@ -126,6 +126,9 @@ COMMANDS: dict[str, str] = {
     "prosip-view": "prosip.clients.viewer:main",
     "prosip-vmc": "prosip.clients.vmc:main",
     "prosip-export-motion": "prosip.clients.export_motion:main",
+    "prosip-train-translation": "prosip.models.translation:train_main",
+    "prosip-export-translation": "prosip.models.translation:export_main",
+    "prosip-eval-translation": "prosip.evaluation.translation:main",
 }
 
 prosipd = _launcher("prosipd", COMMANDS["prosipd"])
@@ -142,3 +145,6 @@ keys = _launcher("prosip-keys", COMMANDS["prosip-keys"])
 view = _launcher("prosip-view", COMMANDS["prosip-view"])
 vmc = _launcher("prosip-vmc", COMMANDS["prosip-vmc"])
 export_motion = _launcher("prosip-export-motion", COMMANDS["prosip-export-motion"])
+train_translation = _launcher("prosip-train-translation", COMMANDS["prosip-train-translation"])
+export_translation = _launcher("prosip-export-translation", COMMANDS["prosip-export-translation"])
+eval_translation = _launcher("prosip-eval-translation", COMMANDS["prosip-eval-translation"])
