@@ -376,9 +376,10 @@ def test_vmc_root_walks_and_hips_keep_the_pelvis_height():
     frame = decode_pose(pose_message(0, 0.0, wave_pose(0.2), trans=np.array([0.5, 0.91, 2.0])))
     assert frame.root_pos is not None and frame.contact is None
     sender = VmcSender("127.0.0.1", 9)  # built, not sent
-    messages = {m.address: m.params for m in sender.bundle(frame, frame.root_pos)}
+    contents = [m for bundle in sender.bundles(frame, frame.root_pos) for m in bundle]  # split under the MTU
+    messages = {m.address: m.params for m in contents}
     np.testing.assert_allclose(messages["/VMC/Ext/Root/Pos"][1:4], [-0.5, 0.0, 2.0], atol=1e-6)  # Unity x flips
-    bones = [m.params for m in sender.bundle(frame, frame.root_pos) if m.address == "/VMC/Ext/Bone/Pos"]
+    bones = [m.params for m in contents if m.address == "/VMC/Ext/Bone/Pos"]
     hips = next(p for p in bones if p[0] == "Hips")
     np.testing.assert_allclose(hips[1:4], [0.0, 0.91, 0.0], atol=1e-6)
 
