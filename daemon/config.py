@@ -96,6 +96,8 @@ class DaemonConfig:
     wait_subscriber: float = 0.0  # seconds to wait for a first subscriber before reading devices
     body_height: float | None = None
     exit_at_end: bool = True  # a finite source (replay) ending stops the daemon
+    wait_for_devices: bool = True  # a device path that does not exist is waited for (False: exit 2)
+    skip_frames: bool = True  # behind real time, infer only the newest frame (False: every frame, latency grows)
     source: str = "<command line>"
 
 
@@ -298,6 +300,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-subscriber", type=float, metavar="SECONDS",
                         help="wait up to SECONDS for a first subscriber before reading the devices")
     parser.add_argument("--log-level", choices=LOG_LEVELS, help="logging level (default info)")
+    parser.add_argument("--no-skip", action="store_true",
+                        help="infer every frame even when the machine cannot keep up (latency then grows)")
+    parser.add_argument("--no-wait", action="store_true",
+                        help="exit with an error when a device path does not exist instead of waiting for it")
 
 
 def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = None) -> DaemonConfig:
@@ -317,6 +323,10 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         cfg.calibrate_on_start = True
     if args.allow_remote:
         cfg.allow_remote = True
+    if getattr(args, "no_wait", False):
+        cfg.wait_for_devices = False
+    if getattr(args, "no_skip", False):
+        cfg.skip_frames = False
     cfg.source = str(args.config) if args.config else "command line"
     try:
         validate(cfg)

@@ -1,8 +1,19 @@
 """The daemon's data flow: devices -> assembler -> calibration -> OnnxPoser -> publisher (+ recorder).
 
-Threads: one reader per device (opens it, reads Samples, reopens it with exponential backoff when it
-vanishes) feeding one queue; the main loop does everything else in order, so the pipeline is
-deterministic for a given sample sequence (a replay publishes identical poses every time).
+Threads: one reader per device (prosip.daemon.reader: opens it, reads Samples, reopens it with exponential
+backoff when it vanishes) feeding one queue; the main loop does everything else in order, so the pipeline
+is deterministic for a given sample sequence (a replay publishes identical poses every time).
+
+What the daemon says about its sensors (docs/PROTOCOL.md, `state` in the status topic): poses start only
+once every one of the six body sites has delivered a sample (`waiting for sensors` names the missing
+ones); a site that delivers nothing for `stale_after` seconds while running is logged once and makes the
+state `degraded`, no sample from any site makes it `stalled`. Status rates are measured on the host clock
+between two status messages, so they fall to 0 in an outage.
+
+Real time under load: each pass of the main loop takes everything queued, assembles it, and runs the
+model only for frames that are not already `max_lag` behind real time while a newer frame waits
+(paced sources only; a fast replay is never skipped, it waits for the pipeline instead). A skipped frame
+still enters the window; the next pose carries the count (`skipped`), the status the total.
 """
 
 from __future__ import annotations
@@ -13,7 +24,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -23,17 +34,20 @@ import numpy as np
 from prosip import skeleton
 from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
-from prosip.daemon.config import DaemonConfig, DeviceConfig
+from prosip.daemon.config import DaemonConfig
 from prosip.daemon.publisher import Publisher, pose_payload
-from prosip.drivers.base import Device, EndOfStream, open_device, split_spec
+from prosip.daemon.reader import END as _END
+from prosip.daemon.reader import FAILED as _FAILED
+from prosip.daemon.reader import DeviceReader, missing_path
+from prosip.drivers.base import Device, open_device, split_spec
 from prosip.errors import ContractError, DeviceError, InputFileError, ProsipError
 from prosip.poser import OnnxPoser
-from prosip.types import Frame, PoseFrame, Sample
+from prosip.skeleton import NUM_SENSORS, SENSOR_SITES
+from prosip.types import Frame, PoseFrame, Sample, SampleFlag
 
 log = logging.getLogger("prosip.daemon")
 
 DEFAULT_MODEL_NAME = "default.onnx"
-_END = object()  # queue marker: a finite device delivered its last sample
 #: Reads (sample lists) queued between the device threads and the main loop. Bounded so that a source faster
 #: than the pipeline (a replay --fast, or a pipeline that fell behind) waits instead of growing memory.
 QUEUE_LIMIT = 256
@@ -102,103 +116,32 @@ def heading_hint(device: Device) -> np.ndarray | None:
     return None
 
 
-class DeviceReader(threading.Thread):
-    """Reads one device into the shared queue; a vanished device is reopened with backoff."""
+def paced(device: Device) -> bool:
+    """False for sources that run ahead of real time (mock --fast, replay --fast): never skip their frames."""
+    if getattr(device, "fast", False):
+        return False
+    speed = getattr(device, "speed", None)
+    return not (isinstance(speed, (int, float)) and speed <= 0)
 
-    def __init__(self, index: int, spec: DeviceConfig, device: Device, out: queue.Queue,
-                 stop: threading.Event, backoff_initial: float = 0.25, backoff_max: float = 5.0) -> None:
-        super().__init__(name=f"device-{index}", daemon=True)
-        self.index = index
-        self.spec = spec
-        self.device = device
-        self.out = out
-        self.stop_event = stop
-        self.backoff_initial = backoff_initial
-        self.backoff_max = backoff_max
-        self.connected = False
-        self.ended = False
-        self.opens = 0
-        self.reconnects = 0
-        self.last_error: str | None = None
-        self.samples = 0
-        self.queue_full = 0  # times this reader waited because the main loop was behind
 
-    def _put(self, item: Any) -> None:
-        """Hand a read to the main loop; wait while the queue is full (never grow without bound)."""
-        while not self.stop_event.is_set():
-            try:
-                self.out.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                self.queue_full += 1
+@dataclass(slots=True)
+class FrameTag:
+    """What travels through the window with a frame, for the pose published `delay` frames later."""
 
-    def _open(self) -> bool:
-        try:
-            self.device.open()
-        except (DeviceError, OSError) as exc:
-            self.last_error = str(exc)
-            return False
-        self.opens += 1
-        if self.opens > 1:
-            self.reconnects += 1
-            log.warning("device %s reopened (reconnect %d)", self.spec.spec, self.reconnects)
-        self.connected = True
-        return True
-
-    def run(self) -> None:
-        delay = self.backoff_initial
-        while not self.stop_event.is_set():
-            if not self.connected:
-                if not self._open():
-                    log.warning("device %s unavailable (%s); retrying in %.2g s", self.spec.spec, self.last_error,
-                                delay)
-                    self.stop_event.wait(delay)
-                    delay = min(delay * 2.0, self.backoff_max)
-                    continue
-                delay = self.backoff_initial
-            try:
-                samples = self.device.read(0.05)
-            except EndOfStream as exc:
-                log.info("%s", exc)
-                self.ended = True
-                self.connected = False
-                self._put((self.index, _END))
-                return
-            except (DeviceError, OSError) as exc:
-                self.last_error = str(exc)
-                log.warning("device %s lost: %s", self.spec.spec, exc)
-                self._close()
-                continue
-            except Exception as exc:  # a driver bug must not kill the daemon; treat it as a lost device
-                self.last_error = f"{type(exc).__name__}: {exc}"
-                log.exception("device %s failed", self.spec.spec)
-                self._close()
-                continue
-            if samples:
-                self.samples += len(samples)
-                self._put((self.index, samples))
-        self._close()
-
-    def _close(self) -> None:
-        self.connected = False
-        try:
-            self.device.close()
-        except Exception:  # closing a vanished device may fail in many ways; nothing to do about it
-            log.debug("closing %s failed", self.spec.spec, exc_info=True)
-
-    def status(self) -> dict[str, Any]:
-        try:
-            dev = self.device.status()
-        except Exception as exc:  # status must never break the status topic
-            dev = {"error": str(exc)}
-        return {"spec": self.spec.spec, "connected": self.connected, "ended": self.ended,
-                "reconnects": self.reconnects, "last_error": self.last_error, "samples": self.samples,
-                "queue_full": self.queue_full,
-                "device": dev}
+    index: int
+    time: float
+    stale: np.ndarray  # (6,) bool
+    flags: np.ndarray  # (6,) int: SampleFlag bits of each slot's newest sample (Xsens StatusWord)
 
 
 class Pipeline:
     """Owns the devices, the stages and the sockets; `run()` until `stop()` or the sources end."""
+
+    #: A site silent this long (s) while the others deliver makes the state `degraded` (all silent: `stalled`).
+    stale_after = 0.5
+    #: Missing sites are named this long (s) after the first sample, then every `missing_repeat` s.
+    missing_grace = 1.0
+    missing_repeat = 10.0
 
     def __init__(self, cfg: DaemonConfig, poser: OnnxPoser | None = None) -> None:
         from prosip.motion.body import builtin_body
@@ -208,6 +151,12 @@ class Pipeline:
         self.window = self.poser.online_window()
         self.body = builtin_body(cfg.body_height)
         self.devices = [open_device(d.spec, **d.options) for d in cfg.devices]
+        if not cfg.wait_for_devices:
+            for d, device in zip(cfg.devices, self.devices, strict=True):
+                path = missing_path(device)
+                if path is not None:
+                    raise DeviceError(f"device {d.spec}: {path} does not exist (plug it in; without --no-wait "
+                                      "prosipd waits for it)")
         self.calibration: Calibration | None = None
         self.calibration_source = "none"
         self._load_calibration()
@@ -240,6 +189,24 @@ class Pipeline:
         self._last_arrival = math.nan
         self._started = time.monotonic()
         self.ended = False
+        # sensor presence and freshness (host clock of the main loop)
+        self._counts_seen = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self._slot_seen = np.full(NUM_SENSORS, -math.inf)  # when each slot last delivered
+        self._slot_flags = np.zeros(NUM_SENSORS, dtype=np.int64)  # SampleFlag bits of each slot's newest sample
+        self._flagged = np.zeros((NUM_SENSORS, 2), dtype=np.int64)  # samples filter-invalid / clipped per slot
+        self._first_sample_at: float | None = None
+        self._all_present = False
+        self._missing_told: tuple[float, tuple[int, ...]] | None = None
+        self._stale_slots: set[int] = set()
+        self._stalled_since: float | None = None
+        self._rate_mark = (time.monotonic(), np.zeros(NUM_SENSORS, dtype=np.int64))
+        self._rates: list[float | None] = [None] * NUM_SENSORS
+        # real time under load
+        self.skip_allowed = cfg.skip_frames and all(paced(d) for d in self.devices)
+        self.max_lag = 2.0 / cfg.fps  # s behind real time before a frame with a newer one waiting is skipped
+        self._pending: list[Frame] = []
+        self.skipped = 0
+        self._skipped_since_pose = 0
 
     # --- set-up -----------------------------------------------------------------------------------
     def _load_calibration(self) -> None:
@@ -289,15 +256,44 @@ class Pipeline:
 
     # --- per sample / per frame -------------------------------------------------------------------
     def _on_samples(self, device: int, samples: list[Sample]) -> None:
+        """Record and assemble; the frames completed wait in `_pending` for `_process_pending`."""
         for sample in samples:
+            slot = self.assembler._slot_of(device, sample)
             if self.recorder is not None:
-                slot = self.assembler._slot_of(device, sample)
                 rec = sample if slot < 0 or sample.site == slot else replace(sample, site=slot)
                 self._record(lambda r, s=rec: r.write_sample(s))
-            for frame in self.assembler.add(sample, device):
-                self._on_frame(frame)
+            flags = getattr(sample, "flags", 0)
+            if slot >= 0:
+                self._slot_flags[slot] = flags
+                if flags:
+                    self._flagged[slot] += (bool(flags & SampleFlag.FILTER_INVALID), bool(flags & SampleFlag.CLIPPED))
+            frames = self.assembler.add(sample, device)
+            if frames:
+                self._pending.extend(frames)
+        counts = self.assembler.samples
+        changed = counts != self._counts_seen
+        if changed.any():
+            now = time.monotonic()
+            self._slot_seen[changed] = now
+            self._counts_seen = counts.copy()
+            if self._first_sample_at is None:
+                self._first_sample_at = now
 
-    def _on_frame(self, frame: Frame) -> None:
+    def _process_pending(self) -> None:
+        """Run the frames assembled in this pass; behind real time, infer only the newest (skip the rest)."""
+        frames, self._pending = self._pending, []
+        last = len(frames) - 1
+        for i, frame in enumerate(frames):
+            infer = (i == last or not self.skip_allowed or not math.isfinite(frame.arrival)
+                     or time.monotonic() - frame.arrival <= self.max_lag)
+            self._on_frame(frame, infer)
+
+    def _on_frame(self, frame: Frame, infer: bool = True) -> None:
+        if not self._all_present:
+            self._all_present = bool(np.all(self.assembler.samples > 0))
+            if not self._all_present:
+                return  # a site that never delivered is not a pose (the state names it)
+            log.info("all six sites deliver; %s", "streaming poses" if self.calibration else "calibrating")
         if self.calibration is None:
             self._capture_frame(frame)
             return
@@ -309,14 +305,17 @@ class Pipeline:
             self._flush_window()
             self.window.reset()
         cal = self.calibration.apply(frame)
-        out = self.window.push(cal.ori, cal.acc, cal)
+        tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=self._slot_flags.copy())
+        out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
         self._last_arrival = frame.arrival
         if out is not None:
             self._publish(out, frame.arrival)
+        elif not infer and self.window.pushed > self.window.delay:
+            self.skipped += 1  # this frame's pose was skipped: the pipeline is behind real time
+            self._skipped_since_pose += 1
 
     def _capture_frame(self, frame: Frame) -> None:
-        if self.state != "calibrating":
-            self.state = "calibrating"
+        if not self._capture:
             log.info("no calibration: stand still in a T-pose — capturing %.1f s", self._capture_needed / self.cfg.fps)
         self._capture.append(frame)
         if len(self._capture) < self._capture_needed:
@@ -333,7 +332,6 @@ class Pipeline:
         self.calibration_source = "T-pose at start"
         self.calibration_error = None
         self._ids_checked = True
-        self.state = "running"
         log.info("calibrated from a %d-frame T-pose; streaming poses", len(frames))
         self._record(lambda r: r.write_calibration(cal.to_dict()))
 
@@ -343,6 +341,9 @@ class Pipeline:
         pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
                          latency_ms=0.0)
         payload = pose_payload(pose)
+        payload["sensor_flags"] = tag.flags.tolist()
+        payload["skipped"] = self._skipped_since_pose
+        self._skipped_since_pose = 0
         # Added latency: newest sample's arrival -> this publish call. None when the arrival is not on
         # this host's clock (a fast replay runs on a virtual clock ahead of real time).
         latency = (time.monotonic() - arrival) * 1e3 if math.isfinite(arrival) else -1.0
@@ -354,11 +355,71 @@ class Pipeline:
         self._infer_ms_max = max(self._infer_ms_max, out.infer_ms)
         if payload["latency_ms"] is not None:
             self._latency_ms_max = max(self._latency_ms_max, payload["latency_ms"])
-        if self.state != "running":
-            self.state = "running"
+
+    # --- what the sensors are doing -----------------------------------------------------------------
+    def _check_sensors(self, now: float) -> None:
+        """Name missing sites, log sites going stale or coming back, and set the state accordingly."""
+        if self.state == "ended":
+            return
+        counts = self.assembler.samples
+        if self._first_sample_at is None:
+            self.state = "waiting for data"
+            return
+        if not self._all_present:
+            missing = tuple(int(i) for i in np.flatnonzero(counts == 0))
+            if missing:
+                self.state = "waiting for sensors"
+                told = self._missing_told
+                due = now - self._first_sample_at >= self.missing_grace and (
+                    told is None or told[1] != missing or now - told[0] >= self.missing_repeat)
+                if due:
+                    self._missing_told = (now, missing)
+                    log.warning("waiting for sensors: no data from %s (%d of %d sites deliver); poses start when "
+                                "all six do", ", ".join(SENSOR_SITES[i] for i in missing), NUM_SENSORS - len(missing),
+                                NUM_SENSORS)
+                return
+        ages = now - self._slot_seen
+        stale = {int(i) for i in np.flatnonzero(ages > self.stale_after)}
+        if len(stale) == NUM_SENSORS:
+            if self._stalled_since is None:
+                self._stalled_since = now - float(ages.min())
+                log.warning("stalled: no sample from any sensor for %.1f s", float(ages.min()))
+            self.state = "stalled"
+            return
+        if self._stalled_since is not None:
+            log.warning("data again after a %.1f s stall", now - self._stalled_since)
+            self._stalled_since = None
+        ids = self.assembler.sensor_ids()
+        for slot in sorted(stale - self._stale_slots):
+            log.warning("sensor %s (%s) stale: no sample for %.1f s", SENSOR_SITES[slot], ids[slot], ages[slot])
+        for slot in sorted(self._stale_slots - stale):
+            log.info("sensor %s (%s) delivers again", SENSOR_SITES[slot], ids[slot])
+        self._stale_slots = stale
+        if self.calibration is None:
+            self.state = "calibrating"
+        else:
+            self.state = "degraded" if stale else "running"
+
+    def _sensor_status(self, sensors: list[dict[str, Any]], now: float) -> list[dict[str, Any]]:
+        """The assembler's per-sensor status with host-clock rates (they decay in an outage) and ages."""
+        mark_time, mark_counts = self._rate_mark
+        if now - mark_time >= 0.2:
+            counts = self.assembler.samples.copy()
+            self._rates = [round(float(c) / (now - mark_time), 1) for c in counts - mark_counts]
+            self._rate_mark = (now, counts)
+        for slot, entry in enumerate(sensors):
+            entry["device_rate_hz"] = entry.get("rate_hz")  # from device timestamps: what the sensor is set to
+            entry["rate_hz"] = self._rates[slot] if self.assembler.samples[slot] else None
+            seen = self._slot_seen[slot]
+            entry["age_s"] = round(now - seen, 3) if math.isfinite(seen) else None
+            entry["stale"] = slot in self._stale_slots or self.state == "stalled"
+            entry["filter_invalid"] = int(self._flagged[slot, 0])
+            entry["clipped"] = int(self._flagged[slot, 1])
+        return sensors
 
     # --- status -----------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
+        now = time.monotonic()
         asm = self.assembler.status()
         cal: dict[str, Any]
         if self.calibration is not None:
@@ -373,9 +434,12 @@ class Pipeline:
             "t": time.monotonic(),
             "uptime_s": round(time.monotonic() - self._started, 3),
             "state": self.state,
+            "missing": [SENSOR_SITES[i] for i in range(NUM_SENSORS) if not self.assembler.samples[i]],
+            "stale_sites": [SENSOR_SITES[i] for i in sorted(self._stale_slots)],
             "frames": asm["frames"],
             "poses": self.seq,
-            "sensors": asm["sensors"],
+            "skipped": self.skipped,
+            "sensors": self._sensor_status(asm["sensors"], now),
             "assembler": {k: asm[k] for k in ("unmapped", "resyncs", "clock")},
             "devices": [r.status() for r in self.readers],
             "model": self.poser.summary(),
@@ -410,41 +474,48 @@ class Pipeline:
                 self._start_recording()
             if cfg.wait_subscriber > 0 and not publisher.wait_for_subscriber(cfg.wait_subscriber):
                 log.warning("no subscriber after %.1f s; starting anyway", cfg.wait_subscriber)
-            self.state = "running" if self.calibration is not None else "waiting for data"
+            self.state = "waiting for data"
             for reader in self.readers:
                 reader.start()
             self._loop()
         finally:
             self.shutdown()
 
+    def _take(self, timeout: float) -> list[tuple[int, Any]]:
+        """Everything queued now (waiting up to `timeout` for the first item); bounded by the queue size."""
+        try:
+            items = [self.queue.get(timeout=timeout)]
+        except queue.Empty:
+            return []
+        for _ in range(QUEUE_LIMIT):
+            try:
+                items.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return items
+
     def _loop(self) -> None:
         finite_left = len(self.readers)
         next_status = time.monotonic()
-        held = None  # an end marker taken while draining, handled on the next pass (never re-queued: bounded)
         while not self.stop_event.is_set():
-            try:
-                (device, samples), held = held or self.queue.get(timeout=0.05), None
-            except queue.Empty:
-                samples = None
-            if samples is _END:
-                finite_left -= 1
-                if finite_left == 0 and self.cfg.exit_at_end:
-                    self._flush_window()
-                    self.ended = True
-                    self.state = "ended"
-                    break
-            elif samples:
-                self._on_samples(device, samples)
-                while time.monotonic() < next_status:  # drain what else is queued, keep status on time
-                    try:
-                        device, samples = self.queue.get_nowait()
-                    except queue.Empty:
-                        break
-                    if samples is _END:
-                        held = (device, samples)
-                        break
+            ended = False
+            for device, samples in self._take(0.05):
+                if samples is _END:
+                    finite_left -= 1
+                    ended = finite_left == 0 and self.cfg.exit_at_end
+                elif samples is _FAILED:
+                    reader = self.readers[device]
+                    raise DeviceError(f"device {reader.spec.spec}: reader stopped ({reader.failed})")
+                elif samples:
                     self._on_samples(device, samples)
+            self._process_pending()
+            if ended:
+                self._flush_window()
+                self.ended = True
+                self.state = "ended"
+                break
             now = time.monotonic()
+            self._check_sensors(now)
             if now >= next_status:
                 self.publisher.publish_status(self.status())
                 next_status = now + self.cfg.status_interval

@@ -11,6 +11,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any
 
+from prosip.drivers.diagnosis import ByteWatch
 from prosip.errors import DeviceError
 from prosip.types import Sample
 
@@ -97,6 +98,11 @@ class Device(ABC):
     def status(self) -> dict[str, Any]:
         return {"name": self.name}
 
+    def diagnose(self, now: float) -> str | None:
+        """A one-line warning about the input when something is wrong with it (wrong baud or protocol,
+        an unusable output configuration), None otherwise; the reader thread logs it."""
+        return None
+
     def __enter__(self) -> Device:
         self.open()
         return self
@@ -113,6 +119,7 @@ class StreamDevice(Device):
     protocol: Protocol
     name: str = ""
     _open: bool = field(default=False, init=False)
+    watch: ByteWatch = field(default_factory=ByteWatch, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.name:
@@ -129,15 +136,29 @@ class StreamDevice(Device):
         data = self.transport.read(timeout)
         if not data:
             return []
-        return self.protocol.feed(data, time.monotonic())
+        samples = self.protocol.feed(data, time.monotonic())
+        self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
+        return samples
 
     def close(self) -> None:
         if self._open:
             self.transport.close()
             self._open = False
 
+    def diagnose(self, now: float) -> str | None:
+        """Bytes but no valid frame for a second: what they look like and the spec that would read them
+        (prosip.drivers.diagnosis); else what the protocol itself has to say (e.g. unusable outputs)."""
+        message = self.watch.diagnose(self, now)
+        if message is None:
+            extra = getattr(self.protocol, "diagnosis", None)
+            message = extra() if callable(extra) else None
+        return message
+
     def status(self) -> dict[str, Any]:
-        return {"name": self.name, **self.protocol.stats.as_dict()}
+        info = {"name": self.name, **self.protocol.stats.as_dict()}
+        if self.watch.message:
+            info["problem"] = self.watch.message
+        return info
 
 
 # --- device specs ---------------------------------------------------------------------------------

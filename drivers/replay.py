@@ -99,6 +99,7 @@ class ReplayDevice(Device):
             sensor_id=sample.sensor_id, site=sample.site, device_time=sample.device_time,
             host_time=self._t0 + elapsed * scale, quat=sample.quat, acc=sample.acc,
             acc_frame=sample.acc_frame, acc_includes_gravity=sample.acc_includes_gravity, gyro=sample.gyro,
+            flags=getattr(sample, "flags", 0),
         )  # fmt: skip
 
     def _peek(self) -> Sample | None:

@@ -99,7 +99,9 @@ def split_serial_address(address: str, default_baud: int | str) -> tuple[str, in
         return path, "auto"
     if not baud.isdigit() or int(baud) <= 0:
         raise DeviceError(f"serial address {address!r}: baud rate {baud!r} is not a positive integer or 'auto'")
-    return path, int(baud)
+    from prosip.drivers.transports import check_baudrate
+
+    return path, check_baudrate(int(baud), address)
 
 
 def serial_transport(path: str, baud: int) -> Transport:
@@ -131,12 +133,14 @@ class SensorStreamDevice(StreamDevice):
         if not data:
             return []
         samples = self.protocol.feed(data, time.monotonic())
+        self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
         if self.transport.message_oriented:
             for _ in range(self.max_messages_per_read - 1):
                 data = self.transport.read(0.0)
                 if not data:
                     break
                 samples.extend(self.protocol.feed(data, time.monotonic()))
+                self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
         return samples
 
     def open(self) -> None:

@@ -15,6 +15,17 @@ from prosip.drivers.base import Transport
 from prosip.errors import DeviceError
 
 DEFAULT_BAUDRATE = 115200
+#: Baud rates a serial port can be asked for: 50 (the slowest POSIX rate) to 12 Mbaud (FTDI FT232H, the
+#: fastest USB-serial bridge in use); anything else is a typing mistake, refused before the port is opened.
+MIN_BAUDRATE, MAX_BAUDRATE = 50, 12_000_000
+
+
+def check_baudrate(baud: int, address: str) -> int:
+    """The baud rate, or a one-line DeviceError naming the address when it is outside what a UART can do."""
+    if not MIN_BAUDRATE <= baud <= MAX_BAUDRATE:
+        raise DeviceError(f"serial address {address!r}: baud rate {baud} is out of range "
+                          f"{MIN_BAUDRATE}..{MAX_BAUDRATE:,} (typical: 9600, 115200, 921600)")
+    return baud
 
 
 def parse_serial_address(address: str, default_baudrate: int = DEFAULT_BAUDRATE) -> tuple[str, int]:
@@ -26,7 +37,7 @@ def parse_serial_address(address: str, default_baudrate: int = DEFAULT_BAUDRATE)
         raise DeviceError(f"serial address {address!r}: baud rate {baud!r} is not a positive integer")
     if not port:
         raise DeviceError(f"serial address {address!r}: no port before '@'")
-    return port, int(baud)
+    return port, check_baudrate(int(baud), address)
 
 
 def parse_usb_address(address: str) -> tuple[int, int, str | None]:
@@ -50,7 +61,7 @@ class SerialTransport(Transport):
     ) -> None:
         super().__init__(address)
         self.port_name, parsed_baud = parse_serial_address(address)
-        self.baudrate = baudrate or parsed_baud
+        self.baudrate = check_baudrate(int(baudrate), address) if baudrate else parsed_baud
         self.exclusive = exclusive
         self.read_size = read_size
         self._serial = None

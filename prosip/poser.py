@@ -316,10 +316,13 @@ class OnlineWindow:
         local = reduced_to_full_local(reduced, self._root[k])
         return WindowOutput(local_rot=local, tag=self._tags[k % self.length], infer_ms=infer_ms)
 
-    def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None) -> WindowOutput | None:
-        """Append one calibrated frame (6, 3, 3), (6, 3); the pose for the frame `delay` pushes ago."""
+    def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None, infer: bool = True) -> WindowOutput | None:
+        """Append one calibrated frame (6, 3, 3), (6, 3); the pose for the frame `delay` pushes ago.
+
+        infer=False only appends (the daemon skipping a frame it has no time for): None is returned.
+        """
         self._append(ori, acc, tag)
-        if self.pushed <= self.delay:
+        if self.pushed <= self.delay or not infer:
             return None
         return self._infer()
 

@@ -10,7 +10,7 @@ sensor's own quaternion R_IS (sensor frame S -> the sensor's world frame I), w-f
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import StrEnum
+from enum import IntFlag, StrEnum
 
 import numpy as np
 
@@ -22,6 +22,13 @@ class AccFrame(StrEnum):
 
     SENSOR = "sensor"  # body frame S (raw accelerometer)
     WORLD = "world"  # the sensor's world frame I (e.g. Xsens free acceleration)
+
+
+class SampleFlag(IntFlag):
+    """What the sensor itself says about a reading (Xsens StatusWord); 0 = nothing to report."""
+
+    FILTER_INVALID = 1  # the orientation filter says its output is not valid (StatusWord bit 1 clear)
+    CLIPPED = 2  # an accelerometer or gyroscope axis clipped (StatusWord bits 8-13 or 19)
 
 
 @dataclass(frozen=True, slots=True)
@@ -42,6 +49,7 @@ class Sample:
     acc_frame: AccFrame = AccFrame.SENSOR
     acc_includes_gravity: bool = True
     gyro: np.ndarray | None = None  # (3,) rad/s, sensor frame
+    flags: int = 0  # SampleFlag bits: the sensor's own quality report (0 when it has none)
 
 
 @dataclass(slots=True)

@@ -23,7 +23,7 @@ from prosip.drivers.hub import HubReading, encode_frame
 from prosip.drivers.mock import MockDevice
 from prosip.recording import read_recording
 
-POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
+POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms", "sensor_flags", "skipped"}
 
 
 def free_endpoint() -> str:

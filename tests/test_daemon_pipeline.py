@@ -18,7 +18,7 @@ from prosip.poser import OnnxPoser
 from prosip.recording import read_recording
 from prosip.rotations import axis_angle_to_matrix, geodesic_angle
 
-POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms"}
+POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms", "sensor_flags", "skipped"}
 
 
 def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0,
@@ -191,7 +191,8 @@ def test_hub_protocol_over_usb_bulk(tiny_model_path):
         fake.push(encode_frame(k, round(k * 1e6 / 60), [HubReading(quat[s], acc[s]) for s in range(6)]))
     heading = ",".join(repr(float(v)) for v in mock.truth.R_SB[5][:, 2])
     cfg = DaemonConfig(devices=[DeviceConfig("hub-usb:1209:0001", options={"backend": FakeUsbBackend(fake)})],
-                       model=tiny_model_path, heading_axis=heading)
+                       model=tiny_model_path, heading_axis=heading,
+                       skip_frames=False)  # 5 s of frames arrive at once: infer them all, none skipped
     poses, statuses, pipeline = run_pipeline(cfg, timeout=30, want=300 - 120 - 5)
     assert [p["seq"] for p in poses] == list(range(300 - 120 - 5))
     assert np.degrees(geodesic_angle(pipeline.calibration.r_sb, mock.truth.R_SB)).max() < 0.01

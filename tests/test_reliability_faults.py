@@ -316,10 +316,11 @@ def test_unplugged_device_is_reopened_with_backoff_and_reported(tmp_path: Path, 
         hub.close()
     assert proc.returncode == 0, stderr
     assert "Traceback" not in stderr
-    assert re.search(r"device .* lost", stderr) and re.search(r"unavailable .* retrying in", stderr)
+    assert re.search(r"device .* lost", stderr)
+    # the vanished path is waited for with one line (hot-plug), and its return is noticed
+    assert len(re.findall(r"does not exist; waiting for it to be plugged in", stderr)) == 1
+    assert re.search(r"serial-by-id-hub appeared", stderr)
     assert "reopened (reconnect 1)" in stderr
-    delays = [float(d) for d in re.findall(r"retrying in ([0-9.]+) s", stderr)]
-    assert len(delays) >= 2 and delays == sorted(delays) and delays[1] > delays[0]  # exponential backoff
     assert collector.gaps() == 0  # the stream's seq has no holes: poses simply paused while unplugged
 
 
