@@ -505,7 +505,7 @@ class Pipeline:
                     ended = finite_left == 0 and self.cfg.exit_at_end
                 elif samples is _FAILED:
                     reader = self.readers[device]
-                    raise DeviceError(f"device {reader.spec.spec}: reader stopped ({reader.failed})")
+                    raise DeviceError(f"device {reader.spec.spec}: {reader.failed}")
                 elif samples:
                     self._on_samples(device, samples)
             self._process_pending()

@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Any
 
-from prosip.drivers.base import Device, EndOfStream
+from prosip.drivers.base import Device, DeviceRefused, EndOfStream
 from prosip.errors import DeviceError
 
 log = logging.getLogger("prosip.daemon")
@@ -111,6 +111,8 @@ class DeviceReader(threading.Thread):
             self.waiting_for = None
         try:
             self.device.open()
+        except DeviceRefused:
+            raise  # not the device the spec names: never retried
         except Exception as exc:  # noqa: BLE001 - whatever the driver raises, the daemon keeps running
             self._fail("cannot be opened", exc)
             self._close()
@@ -126,8 +128,10 @@ class DeviceReader(threading.Thread):
         try:
             self._run()
         except BaseException as exc:  # noqa: BLE001 - the thread must say why it ends, whatever happened
-            self.failed = f"{type(exc).__name__}: {exc}"
-            log.error("device %s: reader stopped: %s", self.spec.spec, self.failed, exc_info=exc)
+            refused = isinstance(exc, DeviceRefused)
+            self.failed = str(exc) if refused else f"{type(exc).__name__}: {exc}"
+            self.last_error = self.failed
+            log.error("device %s: reader stopped: %s", self.spec.spec, self.failed, exc_info=None if refused else exc)
             self.connected = False
             self._put((self.index, FAILED))
         finally:
@@ -155,6 +159,8 @@ class DeviceReader(threading.Thread):
                 self.connected = False
                 self._put((self.index, END))
                 return
+            except DeviceRefused:
+                raise
             except Exception as exc:  # noqa: BLE001 - lost device or driver bug: count, log, reopen
                 self._fail("lost", exc)
                 self._close()

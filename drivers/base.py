@@ -20,6 +20,10 @@ class EndOfStream(DeviceError):
     """A finite source (a replay, a mock without looping) has delivered its last sample: stop, do not reopen."""
 
 
+class DeviceRefused(DeviceError):
+    """The device is not what the spec says (a foreign HID device): do not read it, do not retry it."""
+
+
 @dataclass
 class ProtocolStats:
     """Counters every protocol keeps; they appear in the daemon's `status` topic."""

@@ -156,6 +156,7 @@ class HubProtocol(Protocol):
         self._last_seq: int | None = None
         self._last_t_us: int | None = None
         self._device_us = 0  # unwrapped device time, microseconds
+        self._last_host: float | None = None  # host arrival of the last frame (bridges hub reboots)
 
     def feed(self, data: bytes, host_time: float) -> list[Sample]:
         self._buffer += data
@@ -214,7 +215,7 @@ class HubProtocol(Protocol):
         if len(body) != _HEADER.size + slots * record.size:
             return self._reject(chunk, "framing_errors")
         self.stats.frames += 1
-        device_time = self._unwrap(seq, t_us)
+        device_time = self._unwrap(seq, t_us, host_time)
         samples = []
         for slot in range(slots):
             if not mask & (1 << slot):
@@ -254,8 +255,13 @@ class HubProtocol(Protocol):
             return False
         return gyro is None or np.max(np.abs(gyro)) <= GYRO_LIMIT
 
-    def _unwrap(self, seq: int, t_us: int) -> float:
-        """Unwrapped device seconds from the u32 µs clock; counts sequence gaps and clock resets."""
+    def _unwrap(self, seq: int, t_us: int, host_time: float | None = None) -> float:
+        """Unwrapped device seconds from the u32 µs clock; counts sequence gaps and clock resets.
+
+        A clock that goes backwards is a hub that restarted: the time it was away (host clock between the
+        last frame before and the first after) is added, so the stream's time keeps wall-clock continuity
+        across the reboot instead of carrying on as if the outage never happened (docs/PROTOCOL.md).
+        """
         if self._last_seq is not None:
             gap = (seq - self._last_seq - 1) & 0xFFFF
             if gap < 0x8000:  # a large "gap" is a repeat or reorder, not 60000 lost frames
@@ -263,13 +269,17 @@ class HubProtocol(Protocol):
         self._last_seq = seq
         if self._last_t_us is not None:
             delta = (t_us - self._last_t_us) & 0xFFFFFFFF
-            if delta >= 0x80000000:  # went backwards: the hub restarted; keep host-side time monotonic
+            if delta >= 0x80000000:  # went backwards: the hub restarted; bridge the outage on the host clock
                 self.stats.clock_resets += 1
-                delta = 0
+                away = 0.0
+                if host_time is not None and self._last_host is not None:
+                    away = max(host_time - self._last_host, 0.0)
+                delta = max(1, round(away * 1e6))
             self._device_us += delta
         else:
             self._device_us = t_us
         self._last_t_us = t_us
+        self._last_host = host_time
         return self._device_us * 1e-6
 
     def status(self) -> dict[str, Any]:

@@ -15,17 +15,26 @@ Frames and sign conventions:
   quaternion (`a_to_lin_a` in SlimeVR-Tracker-nRF `src/sensor/sensor.c`) — in the tracker's device
   frame, m/s² -> AccFrame.SENSOR, acc_includes_gravity=False.
 * Device clock: none in the HID records; samples are stamped with their host arrival time.
+
+Foreign devices are refused, not parsed: hidapi opens any HID device, and the reports of a game pad
+(a DualShock 4's 64-byte report 0x01) pass for a few "tracker" records. The spec's VID:PID must be the
+receiver's or a tracker's (a hidraw path is looked up in hid.enumerate()), and the first
+`PROBATION_REPORTS` reports must all be well-formed SlimeVR reports (64 bytes, known record types,
+plausible quaternions, zero padding in registrations); otherwise the device is refused with one line
+naming it (`DeviceRefused`: the daemon stops with that error). `any_device=true` skips the id check.
 """
 
 from __future__ import annotations
 
 import math
 import struct
+import time
 from typing import Any
 
 import numpy as np
 
-from prosip.drivers.base import Protocol
+from prosip.drivers.base import DeviceRefused, Protocol
+from prosip.drivers.diagnosis import describe_bytes
 from prosip.drivers.sensor_common import (
     SensorStreamDevice,
     implausible,
@@ -36,6 +45,9 @@ from prosip.errors import DeviceError
 from prosip.types import AccFrame, Sample
 
 RECEIVER_VID, RECEIVER_PID, TRACKER_PID = 0x1209, 0x7690, 0x7692
+KNOWN_IDS = ((RECEIVER_VID, RECEIVER_PID), (RECEIVER_VID, TRACKER_PID))
+#: Reports that must all be well-formed before a device's data is taken as SlimeVR data.
+PROBATION_REPORTS = 8
 REPORT_SIZE = 64
 RECORD_SIZE = 16
 INFO, FULL, PACKED, STATUS, FULL_MAG, RUNTIME, BUTTON, BUTTON_PACKED, REGISTER = 0, 1, 2, 3, 4, 5, 6, 7, 255
@@ -209,10 +221,86 @@ class SlimeVrHidProtocol(Protocol):
         }
 
 
+def hid_ids_for_path(path: str) -> tuple[int, int] | None:
+    """(VID, PID) of a hidraw path from hidapi's enumeration, None when hidapi cannot tell."""
+    try:
+        import hid
+
+        for entry in hid.enumerate():
+            entry_path = entry.get("path", b"")
+            entry_path = entry_path.decode(errors="replace") if isinstance(entry_path, bytes) else str(entry_path)
+            if entry_path == path:
+                return int(entry.get("vendor_id", 0)), int(entry.get("product_id", 0))
+    except Exception:  # noqa: BLE001 - no hidapi or no backend: the report check still applies
+        return None
+    return None
+
+
+def refuse_ids(what: str, vid: int, pid: int) -> None:
+    if (vid, pid) not in KNOWN_IDS:
+        from prosip.drivers.discovery import guess_protocol
+
+        _, note = guess_protocol(vid, pid)
+        known = " or ".join(f"{v:04x}:{p:04x}" for v, p in KNOWN_IDS)
+        raise DeviceRefused(f"{what}: HID device {vid:04x}:{pid:04x}{f' ({note})' if note else ''} is not a SlimeVR "
+                            f"receiver or tracker ({known}); refusing it (any_device=true reads it anyway)")
+
+
+class SlimeVrHidDevice(SensorStreamDevice):
+    """The HID stream device with the foreign-device checks (ids at open, report format on probation)."""
+
+    def __init__(self, *args: Any, any_device: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.any_device = any_device
+        self.accepted = False
+        self._probation = 0
+        self._held: list[Sample] = []
+
+    def open(self) -> None:
+        transport = self.transport
+        path = getattr(transport, "path", None)
+        if path and not self.any_device:
+            ids = hid_ids_for_path(path)
+            if ids is not None:
+                refuse_ids(self.name, *ids)
+        super().open()
+
+    def read(self, timeout: float) -> list[Sample]:
+        if self.accepted:
+            return super().read(timeout)
+        stats = self.protocol.stats
+        samples: list[Sample] = []
+        data = self.transport.read(timeout)
+        while data:
+            before = (stats.framing_errors, stats.rejected_values)
+            padding_ok = self._registrations_padded(data)
+            got = self.protocol.feed(data, time.monotonic())
+            if (stats.framing_errors, stats.rejected_values) != before or not padding_ok:
+                raise DeviceRefused(f"{self.name}: report {self._probation + 1} is not a SlimeVR receiver report "
+                                    f"({len(data)} bytes: {describe_bytes(bytes(data), 16)}); refusing this device")
+            self._held.extend(got)
+            self._probation += 1
+            if self._probation >= PROBATION_REPORTS:
+                self.accepted = True
+                samples, self._held = self._held, []
+                return samples + super().read(0.0)
+            data = self.transport.read(0.0)
+        return samples
+
+    @staticmethod
+    def _registrations_padded(data: bytes) -> bool:
+        report = bytes(data)
+        if len(report) == REPORT_SIZE + 1 and report[0] == 0:
+            report = report[1:]
+        return all(report[k + 8 : k + RECORD_SIZE] == bytes(RECORD_SIZE - 8) for k in range(0, len(report), RECORD_SIZE)
+                   if report[k] == REGISTER)
+
+
 def open_slimevr_hid(address: str, **options: Any) -> SensorStreamDevice:
     """Spec `slimevr-hid:1209:7690` (VID:PID[,serial] in hex, or a /dev/hidrawN path; empty = 1209:7690).
 
-    Options: trackers ({id-or-address: site} or "0=left_forearm,1=right_forearm,…"; unmapped trackers
+    Options: any_device (read a device whose VID:PID is not SlimeVR's),
+    trackers ({id-or-address: site} or "0=left_forearm,1=right_forearm,…"; unmapped trackers
     keep site None and can be mapped by sensor id "slimevr:<id>"), prefix (sensor-id prefix; default
     "slimevr", or "slimevr-<serial>" when the spec names a serial), device (an injected hidapi device).
     """
@@ -225,6 +313,10 @@ def open_slimevr_hid(address: str, **options: Any) -> SensorStreamDevice:
     # Two receivers give tracker ids 0.. each: a serial number in the spec keeps the sensor ids apart.
     prefix = str(options.pop("prefix", None) or (f"slimevr-{serial}" if serial else "slimevr"))
     hid_device = options.pop("device", None)
+    any_device = bool(options.pop("any_device", False))
     reject_unknown_options(what, options)
     transport = HidTransport(address, device=hid_device, report_size=REPORT_SIZE)
-    return SensorStreamDevice(transport=transport, protocol=SlimeVrHidProtocol(trackers, prefix), name=what)
+    if transport.path is None and not any_device:
+        refuse_ids(what, transport.vid, transport.pid)
+    return SlimeVrHidDevice(transport=transport, protocol=SlimeVrHidProtocol(trackers, prefix), name=what,
+                            any_device=any_device)

@@ -10,6 +10,11 @@ Frames and sign conventions (stated for the calibration stage):
   yaw, pitch, roll (R = Rz·Ry·Rx); the quaternion packet is read as Q0..Q3 = w, x, y, z (unverified).
 * Acceleration: specific force in the sensor frame, gravity included (a still, level sensor reads
   +1 g on z) -> AccFrame.SENSOR, acc_includes_gravity=True.
+* Scaling: acceleration raw/32768 · 16 g and rate of turn raw/32768 · 2000 °/s, always — the datasheet's
+  conversion and the vendor SDK's (WitStandardProtocol `wit_protocol_resolver.py` scales by 16 and 2000
+  whatever ACCRANGE/GYRORANGE say: the module reports in its full-scale units). The former options
+  `acc_range_g` / `gyro_range_dps`, which scaled by the configured range instead, disagreed with the vendor
+  and are refused unless they name the fixed scale (16, 2000).
 * Device clock: only the optional 0x50 chip-time packet (RSW bit 0); without it samples are stamped
   with their host arrival time, samples that arrive in one read back-dated by the sample period.
 """
@@ -60,8 +65,8 @@ BAUD_CODES = {4800: 0x01, 9600: 0x02, 19200: 0x03, 38400: 0x04, 57600: 0x05, 115
               460800: 0x08, 921600: 0x09}  # fmt: skip
 #: Probe order for baud detection: the two factory defaults first.
 PROBE_BAUDS = (115200, 9600, 230400, 460800, 921600, 57600, 38400, 19200, 4800)
-ACC_RANGES_G = (2, 4, 8, 16)  # ACCRANGE codes 0..3
-GYRO_RANGES_DPS = (250, 500, 1000, 2000)  # GYRORANGE codes 0..3
+ACC_FULL_SCALE_G = 16  # the output's scale whatever ACCRANGE is set to (datasheet, vendor SDK)
+GYRO_FULL_SCALE_DPS = 2000  # likewise for GYRORANGE
 
 
 def checksum(frame_head: bytes) -> int:
@@ -112,10 +117,14 @@ class WitMotionProtocol(Protocol):
         orientation: str = "auto",
     ) -> None:
         super().__init__()
-        if acc_range_g not in ACC_RANGES_G:
-            raise DeviceError(f"witmotion {sensor_id}: acc_range_g {acc_range_g} not one of {ACC_RANGES_G}")
-        if gyro_range_dps not in GYRO_RANGES_DPS:
-            raise DeviceError(f"witmotion {sensor_id}: gyro_range_dps {gyro_range_dps} not one of {GYRO_RANGES_DPS}")
+        if acc_range_g != ACC_FULL_SCALE_G:
+            raise DeviceError(f"witmotion {sensor_id}: acc_range_g={acc_range_g} is not supported: the module's "
+                              f"acceleration output is always scaled to ±{ACC_FULL_SCALE_G} g (datasheet, vendor SDK), "
+                              "whatever its range register says; leave the option out")
+        if gyro_range_dps != GYRO_FULL_SCALE_DPS:
+            raise DeviceError(f"witmotion {sensor_id}: gyro_range_dps={gyro_range_dps} is not supported: the "
+                              f"module's rate-of-turn output is always scaled to ±{GYRO_FULL_SCALE_DPS} °/s "
+                              "(datasheet, vendor SDK); leave the option out")
         if orientation not in ("auto", "quaternion", "angle"):
             raise DeviceError(f"witmotion {sensor_id}: orientation must be auto, quaternion or angle")
         self.sensor_id = sensor_id
@@ -375,7 +384,7 @@ def detect_baud(
 def open_witmotion(address: str, **options: Any) -> WitMotionDevice:
     """Spec `witmotion:/dev/ttyUSB3@115200` (or `@auto` to detect the baud; default 9600).
 
-    Options: site, sensor_id, acc_range_g (16), gyro_range_dps (2000), orientation (auto|quaternion|
+    Options: site, sensor_id, orientation (auto|quaternion|
     angle), configure (False), outputs, rate_hz (100), set_baud (new baud written to the device),
     save (True), command_gap (0.1 s).
     """

@@ -15,6 +15,11 @@ Frames and sign conventions:
   AccFrame.SENSOR, acc_includes_gravity=True. With `free_acceleration=True`: XDI 0x4030, gravity
   removed, in frame L -> AccFrame.WORLD, acc_includes_gravity=False.
 * Device clock: SampleTimeFine (u32, 10 kHz on MTi, wraps at 2**32), else PacketCounter (u16) · period.
+* Quality: the StatusWord (XDI 0xE020, requested with every message) goes into `Sample.flags`: bit 1
+  clear (orientation filter not valid) -> SampleFlag.FILTER_INVALID, any accelerometer/gyroscope clipping
+  bit (8-13) or the clipping indication (19) -> SampleFlag.CLIPPED.
+* A device streaming outputs the driver cannot use (Euler angles, a rotation matrix, a quaternion with no
+  acceleration) is named in one warning (`diagnosis`), not left silent.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ from prosip.drivers.sensor_common import (
 )
 from prosip.errors import DeviceError
 from prosip.rotations import matrix_to_quat, quat_multiply
-from prosip.types import AccFrame, Sample
+from prosip.types import AccFrame, Sample, SampleFlag
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +70,25 @@ ERROR_NAMES = {
 # Data identifiers (type part, XDI & 0xFFF0).
 PACKET_COUNTER, SAMPLE_TIME_FINE, QUATERNION = 0x1020, 0x1060, 0x2010
 ACCELERATION, FREE_ACCELERATION, RATE_OF_TURN, STATUS_WORD = 0x4020, 0x4030, 0x8020, 0xE020
+ROTATION_MATRIX, EULER_ANGLES = 0x2020, 0x2030
+STATUS_FILTER_VALID = 1 << 1
+STATUS_CLIPPING = 0b111111 << 8 | 1 << 19  # accelerometer x/y/z, gyroscope x/y/z clipping; clipping indication
+#: Output items by name, for the line that says what an MTi sends that the driver cannot use.
+ITEM_NAMES = {QUATERNION: "Quaternion", ROTATION_MATRIX: "RotationMatrix", EULER_ANGLES: "EulerAngles",
+              ACCELERATION: "Acceleration", FREE_ACCELERATION: "FreeAcceleration", RATE_OF_TURN: "RateOfTurn",
+              STATUS_WORD: "StatusWord", PACKET_COUNTER: "PacketCounter", SAMPLE_TIME_FINE: "SampleTimeFine"}
+#: Measurement messages without a usable sample before the output configuration is named as the problem.
+UNUSABLE_AFTER = 10
+
+
+def status_flags(status: int) -> int:
+    """StatusWord -> SampleFlag bits."""
+    flags = 0
+    if not status & STATUS_FILTER_VALID:
+        flags |= SampleFlag.FILTER_INVALID
+    if status & STATUS_CLIPPING:
+        flags |= SampleFlag.CLIPPED
+    return flags
 EVERY_MESSAGE = 0xFFFF  # output rate meaning "with every message"
 SAMPLE_TIME_FINE_HZ = 10_000.0
 
@@ -219,6 +243,7 @@ def output_configuration(rate_hz: int, free_acceleration: bool, precision: int) 
         (QUATERNION | precision, rate_hz),  # coordinate bits 0 = ENU
         (acc | precision, rate_hz),
         (RATE_OF_TURN | precision, rate_hz),
+        (STATUS_WORD, EVERY_MESSAGE),
     ]
 
 
@@ -270,6 +295,10 @@ class XsensProtocol(Protocol):
         self.device_errors: list[str] = []
         self.accepted_configuration: list[tuple[int, int]] = []
         self._last_device_time = -np.inf
+        self.flagged = {"filter_invalid": 0, "clipped": 0}  # samples the StatusWord marked
+        self.unusable_messages = 0  # measurement messages in a row without quaternion + acceleration
+        self._unusable_items: set[int] = set()
+        self._unusable_told = False
 
     # --- start-up exchange -----------------------------------------------------------------------
     def start(self, transport: Transport) -> None:
@@ -327,7 +356,8 @@ class XsensProtocol(Protocol):
     def decode_mtdata2(self, payload: bytes, host_time: float) -> Sample | None:
         self.stats.frames += 1
         quat = acc = gyro = None
-        counter = sample_time = None
+        counter = sample_time = status = None
+        kinds: set[int] = set()
         pos, end = 0, len(payload)
         while pos < end:
             if end - pos < 3:
@@ -340,10 +370,13 @@ class XsensProtocol(Protocol):
                 self.stats.framing_errors += 1
                 return None
             kind, precision, coords = xdi & 0xFFF0, xdi & 0x0003, xdi & 0x000C
+            kinds.add(kind)
             if kind == PACKET_COUNTER and size == 2:
                 (counter,) = struct.unpack(">H", data)
             elif kind == SAMPLE_TIME_FINE and size == 4:
                 (sample_time,) = struct.unpack(">I", data)
+            elif kind == STATUS_WORD and size == 4:
+                (status,) = struct.unpack(">I", data)
             elif kind == QUATERNION:
                 values = self._values(data, precision, 4)
                 if values is not None:
@@ -360,12 +393,21 @@ class XsensProtocol(Protocol):
                 values = self._values(data, precision, 3)
                 if values is not None:
                     gyro = np.array(values)
-            # Any other item (status word, temperature, …) is skipped by its SIZE.
-        if quat is None or acc is None:
-            return None  # e.g. counters-only messages when rates differ; not an error
+            # Any other item (temperature, …) is skipped by its SIZE.
+        if quat is None or acc is None:  # counters-only messages when rates differ are normal; a run of them is not
+            self.unusable_messages += 1
+            self._unusable_items |= kinds
+            return None
+        self.unusable_messages = 0
+        self._unusable_items.clear()
         if implausible(quat, acc, gyro, quat_tolerance=0.01) is not None:
             self.stats.rejected_values += 1
             return None
+        flags = status_flags(status) if status is not None else 0
+        if flags & SampleFlag.FILTER_INVALID:
+            self.flagged["filter_invalid"] += 1
+        if flags & SampleFlag.CLIPPED:
+            self.flagged["clipped"] += 1
         return Sample(
             sensor_id=self.sensor_id,
             site=self.site,
@@ -376,7 +418,22 @@ class XsensProtocol(Protocol):
             acc_frame=self.acc_frame,
             acc_includes_gravity=self.acc_includes_gravity,
             gyro=gyro,
+            flags=flags,
         )
+
+    def diagnosis(self) -> str | None:
+        """One line, once, when the MTi keeps sending measurements the driver cannot turn into samples."""
+        if self._unusable_told or self.unusable_messages < UNUSABLE_AFTER:
+            return None
+        self._unusable_told = True
+        sent = sorted(self._unusable_items)
+        names = ", ".join(f"{ITEM_NAMES.get(k, 'item')} 0x{k:04X}" for k in sent) or "no data items"
+        acc = FREE_ACCELERATION if self.free_acceleration else ACCELERATION
+        lacking = [f"{ITEM_NAMES[k]} 0x{k:04X}" for k in (QUATERNION, acc) if k not in self._unusable_items]
+        fix = ("let prosipd configure it (drop configure=false)" if not self.configure
+               else "check the output configuration in MT Manager")
+        return (f"xsens {self.sensor_id}: {self.unusable_messages} measurement messages without a usable sample: the "
+                f"MTi sends {names} but not {' and '.join(lacking)}, which the driver needs; {fix}")
 
     def _values(self, data: bytes, precision: int, count: int) -> list[float] | None:
         values = decode_values(data, precision, count)
@@ -401,7 +458,8 @@ class XsensProtocol(Protocol):
         return t
 
     def status_extra(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"missed_samples": self.missed_samples}
+        info: dict[str, Any] = {"missed_samples": self.missed_samples, **self.flagged,
+                                "unusable_messages": self.unusable_messages}
         if self.device_errors:
             info["device_errors"] = list(self.device_errors)
         return info

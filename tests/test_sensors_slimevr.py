@@ -146,5 +146,5 @@ def test_hid_driver_end_to_end_with_fake_hidapi_device() -> None:
 
 def test_hid_open_failure_is_one_line() -> None:
     with pytest.raises(DeviceError, match="cannot open") as info:
-        open_device("slimevr-hid:1209:7777", device=FakeHidDevice([])).open()
+        open_device("slimevr-hid:1209:7692", device=FakeHidDevice([])).open()
     assert "\n" not in str(info.value)

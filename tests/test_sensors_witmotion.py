@@ -58,16 +58,24 @@ def test_checksum_covers_header_and_type() -> None:
     assert proto.stats.frames == 0 and proto.stats.checksum_errors == 1
 
 
-@pytest.mark.parametrize(("acc_range", "gyro_range"), [(2, 250), (16, 2000), (8, 1000)])
-def test_scaling_follows_configured_ranges(acc_range: int, gyro_range: int) -> None:
-    proto = witmotion.WitMotionProtocol(acc_range_g=acc_range, gyro_range_dps=gyro_range)
+def test_scaling_is_the_vendor_sdk_full_scale() -> None:
+    """a = raw/32768 · 16 g and w = raw/32768 · 2000 °/s (datasheet, WitStandardProtocol's resolver)."""
+    proto = witmotion.WitMotionProtocol()
     stream = witmotion.build_frame(witmotion.ACC, (16384, -8192, 32767, 0))
     stream += witmotion.build_frame(witmotion.GYRO, (16384, 0, -32768, 0))
     stream += witmotion.build_frame(witmotion.QUATERNION, (32767, 0, 0, 0))
     (sample,) = proto.feed(stream, 0.0)
     g = 9.80665
-    assert np.allclose(sample.acc, np.array([0.5, -0.25, 32767 / 32768]) * acc_range * g)
-    assert np.allclose(sample.gyro, np.radians([0.5 * gyro_range, 0, -gyro_range]))
+    assert np.allclose(sample.acc, np.array([0.5, -0.25, 32767 / 32768]) * 16 * g)
+    assert np.allclose(sample.gyro, np.radians([1000, 0, -2000]))
+
+
+@pytest.mark.parametrize("option", [{"acc_range_g": 2}, {"acc_range_g": 8}, {"gyro_range_dps": 250}])
+def test_range_options_that_disagree_with_the_vendor_scale_are_refused(option: dict) -> None:
+    with pytest.raises(DeviceError, match="always scaled") as info:
+        open_device("witmotion:/dev/ttyUSB3", **option)
+    assert "\n" not in str(info.value)
+    open_device("witmotion:/dev/ttyUSB3", acc_range_g=16, gyro_range_dps=2000)  # the fixed scale is accepted
 
 
 def test_every_split_point_gives_the_same_samples() -> None:

@@ -194,7 +194,7 @@ def test_pty_startup_exchange_and_stream() -> None:
                                 xsens.GO_TO_MEASUREMENT]  # fmt: skip
         kinds = [xdi & 0xFFF0 for xdi, _ in sim.config]
         assert kinds == [xsens.PACKET_COUNTER, xsens.SAMPLE_TIME_FINE, xsens.QUATERNION, xsens.ACCELERATION,
-                         xsens.RATE_OF_TURN]  # fmt: skip
+                         xsens.RATE_OF_TURN, xsens.STATUS_WORD]  # fmt: skip
         assert len(samples) >= 40
         assert all(s.site == 5 for s in samples)
         # every decoded sample is the simulator's truth for its packet; StatusWord/Temperature skipped
