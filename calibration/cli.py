@@ -38,11 +38,17 @@ from prosip.types import Frame
 class FrameSource:
     """Devices -> readers -> assembler, as in the daemon; `capture(n)` collects the next n frames."""
 
-    def __init__(self, devices: list[DeviceConfig], fps: float = FPS) -> None:
-        from prosip.daemon.pipeline import DeviceReader
+    def __init__(self, devices: list[DeviceConfig], fps: float = FPS, wait: bool = True) -> None:
+        from prosip.daemon.reader import DeviceReader, missing_path
         from prosip.drivers.base import open_device
 
         self.devices = [open_device(d.spec, **d.options) for d in devices]
+        if not wait:
+            for d, device in zip(devices, self.devices, strict=True):
+                path = missing_path(device)
+                if path is not None:
+                    raise ProsipError(f"device {d.spec}: {path} does not exist (plug it in; without --no-wait "
+                                      "prosip-calibrate waits for it)")
         device_sites = {i: d.site for i, d in enumerate(devices) if d.site is not None}
         sensor_sites = {k: v for d in devices for k, v in d.sensor_sites.items()}
         clock = "device" if len(devices) == 1 else "aligned"
@@ -59,8 +65,11 @@ class FrameSource:
             device, samples = self.queue.get(timeout=timeout)
         except queue.Empty:
             return []
-        if not isinstance(samples, list):  # a finite source ended
-            raise ProsipError(f"device {self.readers[device].spec.spec} ended before the capture was complete")
+        if not isinstance(samples, list):  # a finite source ended, or its reader stopped on an error
+            reader = self.readers[device]
+            if reader.failed:
+                raise ProsipError(f"device {reader.spec.spec}: {reader.failed}")
+            raise ProsipError(f"device {reader.spec.spec} ended before the capture was complete")
         frames: list[Frame] = []
         for sample in samples:
             frames += self.assembler.add(sample, device)
@@ -89,6 +98,8 @@ class FrameSource:
                     take = new[: n - len(frames)]
                     frames += take
                     bar.update(len(take))
+                elif any(r.waiting_for for r in self.readers):
+                    last = time.monotonic()  # a device not plugged in yet: its reader says so, we wait
                 elif time.monotonic() - last > timeout:
                     raise ProsipError(f"no data from the devices for {timeout:.0f} s "
                                       f"({', '.join(r.spec.spec for r in self.readers)})")
@@ -129,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--countdown", type=int, default=3, help="countdown before each capture (seconds)")
     parser.add_argument("--no-acc-offset", action="store_true", help="do not subtract the T-pose acceleration")
     parser.add_argument("--non-interactive", action="store_true", help="no prompts or countdowns (scripts, tests)")
+    parser.add_argument("--no-wait", action="store_true",
+                        help="exit with an error when a device path does not exist instead of waiting for it")
     parser.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
@@ -150,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ProsipError(str(exc)) from None
     interactive = not args.non_interactive
     n = max(1, round(args.seconds * FPS))
-    source = FrameSource(devices)
+    source = FrameSource(devices, wait=not args.no_wait)
     try:
         from prosip.daemon.pipeline import heading_hint
 

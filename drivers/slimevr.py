@@ -268,17 +268,15 @@ class SlimeVrHidDevice(SensorStreamDevice):
     def read(self, timeout: float) -> list[Sample]:
         if self.accepted:
             return super().read(timeout)
-        stats = self.protocol.stats
         samples: list[Sample] = []
         data = self.transport.read(timeout)
         while data:
-            before = (stats.framing_errors, stats.rejected_values)
-            padding_ok = self._registrations_padded(data)
-            got = self.protocol.feed(data, time.monotonic())
-            if (stats.framing_errors, stats.rejected_values) != before or not padding_ok:
+            probe = SlimeVrHidProtocol()  # checked on a scratch parser: a foreign report leaves no trace
+            probe.feed(data, 0.0)
+            if probe.stats.framing_errors or probe.stats.rejected_values or not self._registrations_padded(data):
                 raise DeviceRefused(f"{self.name}: report {self._probation + 1} is not a SlimeVR receiver report "
                                     f"({len(data)} bytes: {describe_bytes(bytes(data), 16)}); refusing this device")
-            self._held.extend(got)
+            self._held.extend(self.protocol.feed(data, time.monotonic()))
             self._probation += 1
             if self._probation >= PROBATION_REPORTS:
                 self.accepted = True
