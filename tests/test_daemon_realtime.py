@@ -1,0 +1,107 @@
+"""Real time under load: a model slower than the frame rate, a subscriber that never reads.
+
+The daemon must drop work, not fall behind: when inference cannot keep up it runs the newest frame
+and counts (and marks) the frames it skipped, so the added latency stays bounded; a slow subscriber
+never slows the publisher. The injected slow inference sleeps in place of ONNX Runtime's call: the
+CPU starvation a busy machine causes, made deterministic.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import truth_support
+import zmq
+from truth_support import LivePipeline, mock_calibration
+
+from prosip.daemon.config import DaemonConfig, DeviceConfig
+from prosip.daemon.pipeline import Pipeline
+from prosip.drivers import base
+
+
+class SlowSession:
+    """An ONNX Runtime session whose every call takes at least `seconds` (a starved CPU)."""
+
+    def __init__(self, session, seconds: float) -> None:
+        self.session = session
+        self.seconds = seconds
+        self.calls = 0
+
+    def run(self, *args, **kwargs):
+        self.calls += 1
+        time.sleep(self.seconds)
+        return self.session.run(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.session, name)
+
+
+@pytest.fixture
+def gated(monkeypatch):
+    monkeypatch.setitem(base.DEVICE_FACTORIES, "gated", "truth_support:open_gated")
+    truth_support.GATED.clear()
+    yield truth_support.GATED
+
+
+def _config(model, tmp_path, **overrides) -> DaemonConfig:
+    cal = tmp_path / "cal.json"
+    mock_calibration(cal)
+    return DaemonConfig(devices=[DeviceConfig("gated")], model=model, calibration=cal, **overrides)
+
+
+def _stream_with_slow_inference(cfg: DaemonConfig, seconds: float) -> tuple[list[dict], dict, Pipeline]:
+    pipeline = Pipeline(cfg)
+    pipeline.poser.session = SlowSession(pipeline.poser.session, 0.045)  # 45 ms per pose, 16.7 ms per frame
+    with LivePipeline(cfg, pipeline) as live:
+        assert live.wait_for(lambda lp: len(lp.poses) > 5, 10.0)
+        time.sleep(seconds)
+        poses, status = list(live.poses), live.status()
+    assert not live.errors
+    return poses, status, pipeline
+
+
+def test_slow_inference_skips_to_the_newest_frame_and_latency_stays_bounded(tiny_model_path, tmp_path,
+                                                                           gated) -> None:
+    poses, status, pipeline = _stream_with_slow_inference(_config(tiny_model_path, tmp_path), 3.0)
+    latency = np.array([p["latency_ms"] for p in poses[5:]])
+    assert np.percentile(latency, 95) < 200, np.percentile(latency, 95)  # a few inference times, not seconds
+    assert latency[-20:].max() < 250  # and it does not grow
+    skipped = np.array([p["skipped"] for p in poses])
+    assert status["skipped"] >= 60 and skipped.sum() <= pipeline.skipped and skipped.max() >= 1  # marked
+    seqs = [p["seq"] for p in poses]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # seq counts published poses: no gaps
+    assert status["frames"] >= status["poses"] + status["skipped"] - 10
+
+
+def test_without_skipping_the_same_load_falls_behind(tiny_model_path, tmp_path, gated) -> None:
+    """The baseline of the test above: inferring every frame, latency grows with the backlog."""
+    poses, status, _ = _stream_with_slow_inference(_config(tiny_model_path, tmp_path, skip_frames=False), 3.0)
+    assert status["skipped"] == 0 and all(p["skipped"] == 0 for p in poses)
+    assert poses[-1]["latency_ms"] > 1000  # over a second behind after three seconds
+
+
+def test_a_subscriber_that_never_reads_does_not_slow_the_publisher(tiny_model_path, tmp_path, gated) -> None:
+    cfg = _config(tiny_model_path, tmp_path, sndhwm=10)
+    with LivePipeline(cfg) as live:
+        stuck = live.ctx.socket(zmq.SUB)  # subscribes, then never calls recv
+        stuck.setsockopt(zmq.RCVHWM, 1)
+        stuck.setsockopt(zmq.RCVBUF, 4096)
+        stuck.setsockopt(zmq.SUBSCRIBE, b"")
+        stuck.connect(live.endpoint)
+        try:
+            assert live.wait_for(lambda lp: len(lp.poses) > 10, 10.0)
+            start, t0 = len(live.poses), time.monotonic()
+            time.sleep(3.0)
+            rate = (len(live.poses) - start) / (time.monotonic() - t0)
+            latency = np.array([p["latency_ms"] for p in live.poses[start:]])
+            subscribers = live.status()["publisher"]["subscriptions"]
+        finally:
+            stuck.close(linger=0)
+    assert subscribers == 2
+    assert 50 < rate < 70, rate  # the reading subscriber still gets the 60 Hz stream
+    assert np.percentile(latency, 95) < 50, np.percentile(latency, 95)
+    seqs = [p["seq"] for p in live.poses]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # and loses nothing
+    assert not live.errors
