@@ -35,7 +35,7 @@ from prosip import skeleton
 from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
 from prosip.daemon.config import DaemonConfig
-from prosip.daemon.publisher import Publisher, pose_payload
+from prosip.daemon.publisher import Publisher, pose_payload, pose_payload_from_graph
 from prosip.daemon.reader import END as _END
 from prosip.daemon.reader import FAILED as _FAILED
 from prosip.daemon.reader import DeviceReader, missing_path
@@ -150,6 +150,7 @@ class Pipeline:
         self.poser = poser or load_model(cfg)
         self.window = self.poser.online_window()
         self.body = builtin_body(cfg.body_height)
+        self.window.set_body(self.body.bone_offsets)
         self.devices = [open_device(d.spec, **d.options) for d in cfg.devices]
         if not cfg.wait_for_devices:
             for d, device in zip(cfg.devices, self.devices, strict=True):
@@ -337,10 +338,13 @@ class Pipeline:
 
     def _publish(self, out, arrival: float) -> None:
         tag = out.tag
-        _, joints = self.body.forward(out.local_rot)
-        pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
-                         latency_ms=0.0)
-        payload = pose_payload(pose)
+        if out.axis_angle is not None:  # the graph did the local rotations, forward kinematics and axis-angle
+            payload = pose_payload_from_graph(self.seq, tag.time, out.axis_angle, out.joints, tag.stale)
+        else:  # an older model: the same in numpy
+            _, joints = self.body.forward(out.local_rot)
+            pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
+                             latency_ms=0.0)
+            payload = pose_payload(pose)
         payload["sensor_flags"] = tag.flags.tolist()
         payload["skipped"] = self._skipped_since_pose
         self._skipped_since_pose = 0

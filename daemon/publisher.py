@@ -70,6 +70,13 @@ def pose_payload(pose: PoseFrame) -> dict[str, Any]:
     }
 
 
+def pose_payload_from_graph(seq: int, t: float, axis_angle: np.ndarray, joints: np.ndarray,
+                            stale: np.ndarray) -> dict[str, Any]:
+    """The same `pose` message body from the graph's own outputs (axis-angle and joints computed in ONNX)."""
+    return {"v": SCHEMA_VERSION, "seq": int(seq), "t": float(t), "pose": axis_angle.tolist(),
+            "joints": joints.tolist(), "stale": stale.tolist(), "latency_ms": None}
+
+
 class Publisher:
     """Binds the endpoint and sends pose/status messages without ever blocking."""
 

@@ -12,6 +12,16 @@ exactly the same function (float32, to rounding) with less work, which docs/PERF
   * time-major tensors throughout (one transpose at the input), no initial-state or shape
     plumbing (ONNX LSTM's optional inputs are left out: zeros), 6D decoding in ~20 plain ops.
 
+With `pose_outputs=True` (the default since the daemon's CPU budget of issue 14) the graph also does
+what the daemon did per frame in numpy: from the reduced rotations and the pelvis sensor's orientation
+(input ``root_rot`` [batch, 3, 3]) the 24 SMPL local rotations (``local_rot``, conventions §5: ignored
+joints identity), their axis-angle vectors (``pose`` [batch, 72], angle in [0, π]) and the root-relative
+joint positions (``joints`` [batch, 72]) by forward kinematics over ``bone_offsets`` [24, 3] (the body
+model's, so the body height stays a daemon setting). ONNX Runtime runs every node whatever is fetched, so
+callers that want only ``reduced_rot`` (the evaluator) feed identity roots (`OnnxPoser.feeds`). Forward
+kinematics is one matrix product: each joint's position is the sum of the rotated bone vectors on its path
+from the root.
+
 `quantize_int8` then applies ONNX Runtime's dynamic int8 quantisation (weights int8 per tensor,
 activations quantised at run time; MLAS's VNNI kernels), which docs/PERFORMANCE.md checks for
 accuracy against the float32 torch model.
@@ -51,6 +61,7 @@ class _GraphBuilder:
         self.nodes: list[onnx.NodeProto] = []
         self.initializers: list[onnx.TensorProto] = []
         self.count = 0
+        self.prefix = ""  # prepended to generated node names ("post." for the pose post-processing)
 
     def const(self, name: str, array: np.ndarray) -> str:
         self.initializers.append(numpy_helper.from_array(np.asarray(array), name))
@@ -58,7 +69,7 @@ class _GraphBuilder:
 
     def op(self, op_type: str, inputs: list[str], outputs: int = 1, name: str | None = None, **attrs):
         self.count += 1
-        base = name or f"{op_type}_{self.count}"
+        base = name or f"{self.prefix}{op_type}_{self.count}"
         outs = [f"{base}:{k}" for k in range(outputs)]
         self.nodes.append(helper.make_node(op_type, inputs, outs, name=base, **attrs))
         return outs[0] if outputs == 1 else outs
@@ -134,10 +145,120 @@ def _sixd_to_matrix(g: _GraphBuilder, d6: str, output: str) -> None:
     g.nodes.append(helper.make_node("Transpose", [columns], [output], perm=[0, 1, 2, 4, 3], name="sixd.rows"))
 
 
+#: Tensor names of the pose post-processing (recorded in the contract's `pose_outputs`).
+POSE_TENSORS = {"root_input": "root_rot", "offsets_input": "bone_offsets", "local_rot": "local_rot",
+                "axis_angle": "pose", "joints": "joints"}
+
+
+def _pose_outputs(g: _GraphBuilder, reduced: str, names: dict[str, str]) -> tuple[list, list]:
+    """reduced [B, 1, 15, 3, 3] + root_rot [B, 3, 3] -> local_rot [B, 24, 3, 3], pose [B, 72], joints [B, 72].
+
+    Returns the extra graph inputs and outputs.
+    """
+    g.prefix = "post."  # every node below is named post.*: int8 quantisation leaves them in float32
+    n = skeleton.NUM_JOINTS
+    parents = skeleton.PARENTS
+    reduced_joints = list(skeleton.REDUCED_JOINTS)
+    ignored = set(skeleton.IGNORED_JOINTS) - {0}
+    # final global rotation of each joint = one of [R, R·G_1 … R·G_15]: its own, or its nearest estimated ancestor's
+    source = np.zeros(n, np.int64)
+    for j in range(1, n):
+        source[j] = reduced_joints.index(j) + 1 if j in reduced_joints else source[parents[j]]
+    root, offsets = names["root_input"], names["offsets_input"]
+    r4 = g.op("Unsqueeze", [root, g.const("post.axis1", np.array([1], np.int64))], name="post.root")  # [B,1,3,3]
+    red = g.op("Reshape", [reduced, g.const("post.red_shape", np.array([-1, 15, 3, 3], np.int64))])
+    estimated = g.op("Concat", [r4, g.op("MatMul", [r4, red], name="post.global")], axis=1)  # [B, 16, 3, 3]
+    glob = g.op("Gather", [estimated, g.const("post.source", source)], axis=1, name="post.glob24")  # [B, 24, 3, 3]
+    par = g.op("Gather", [glob, g.const("post.parents", np.array(parents[1:], np.int64))], axis=1)  # [B, 23, 3, 3]
+    par_t = g.op("Transpose", [par], perm=[0, 1, 3, 2])
+    child = g.op("Gather", [glob, g.const("post.children", np.arange(1, n, dtype=np.int64))], axis=1)
+    rel = g.op("MatMul", [par_t, child], name="post.local")  # [B, 23, 3, 3]
+    keep = np.array([0.0 if j in ignored else 1.0 for j in range(1, n)], np.float32).reshape(1, n - 1, 1, 1)
+    eye = (np.eye(3, dtype=np.float32)[None, None] * (1.0 - keep)).astype(np.float32)
+    rel = g.op("Add", [g.op("Mul", [rel, g.const("post.keep", keep)]), g.const("post.eye", eye)])  # ignored: exact I
+    g.nodes.append(helper.make_node("Concat", [r4, rel], [names["local_rot"]], axis=1, name="post.local_rot"))
+    local = names["local_rot"]
+    # forward kinematics: joint j = Σ over bones a on the path root -> j of (global of a's parent) · offset_a
+    bone_rows = g.op("Slice", [offsets, g.const("post.b0", np.array([1], np.int64)),
+                               g.const("post.b1", np.array([n], np.int64)),
+                               g.const("post.b2", np.array([0], np.int64))])
+    bones = g.op("Unsqueeze", [bone_rows, g.const("post.axis_last", np.array([-1], np.int64))])  # [23, 3, 1]
+    vectors = g.op("MatMul", [par, bones], name="post.bones")  # [B, 23, 3, 1]
+    vectors = g.op("Reshape", [vectors, g.const("post.vec_shape", np.array([-1, n - 1, 3], np.int64))])
+    paths = np.zeros((n, n - 1), np.float32)
+    for j in range(1, n):
+        a = j
+        while a > 0:
+            paths[j, a - 1] = 1.0
+            a = parents[a]
+    joints = g.op("MatMul", [g.const("post.paths", paths), vectors], name="post.fk")  # [B, 24, 3]
+    g.nodes.append(helper.make_node("Reshape", [joints, g.const("post.flat", np.array([-1, 3 * n], np.int64))],
+                                    [names["joints"]], name="post.joints"))
+    # axis-angle: Shepperd's four candidate quaternions (each 4·q_k·q) as one linear map of the 9 entries
+    weights = np.zeros((9, 16), np.float32)
+    bias = np.zeros(16, np.float32)
+    m = {(i, j): 3 * i + j for i in range(3) for j in range(3)}
+    table = [
+        [(1, [(0, 0, 1), (1, 1, 1), (2, 2, 1)]), (0, [(2, 1, 1), (1, 2, -1)]), (0, [(0, 2, 1), (2, 0, -1)]),
+         (0, [(1, 0, 1), (0, 1, -1)])],
+        [(0, [(2, 1, 1), (1, 2, -1)]), (1, [(0, 0, 1), (1, 1, -1), (2, 2, -1)]), (0, [(0, 1, 1), (1, 0, 1)]),
+         (0, [(0, 2, 1), (2, 0, 1)])],
+        [(0, [(0, 2, 1), (2, 0, -1)]), (0, [(0, 1, 1), (1, 0, 1)]), (1, [(1, 1, 1), (0, 0, -1), (2, 2, -1)]),
+         (0, [(1, 2, 1), (2, 1, 1)])],
+        [(0, [(1, 0, 1), (0, 1, -1)]), (0, [(0, 2, 1), (2, 0, 1)]), (0, [(1, 2, 1), (2, 1, 1)]),
+         (1, [(2, 2, 1), (0, 0, -1), (1, 1, -1)])],
+    ]  # (candidate, component): constant, [(row, column, sign)] — the rows of prosip.rotations.matrix_to_quat
+    for c, row in enumerate(table):
+        for k, (const, terms) in enumerate(row):
+            bias[4 * c + k] = const
+            for i, j, sign in terms:
+                weights[m[(i, j)], 4 * c + k] += sign
+    flat9 = g.op("Reshape", [local, g.const("post.m9", np.array([-1, n, 9], np.int64))])
+    cand = g.op("Add", [g.op("MatMul", [flat9, g.const("post.qw", weights)]), g.const("post.qb", bias)])
+    diag = g.op("Gather", [cand, g.const("post.diag", np.array([0, 5, 10, 15], np.int64))], axis=2)  # [B, 24, 4]
+    choice = g.op("ArgMax", [diag], axis=2, keepdims=0)
+    onehot = g.op("OneHot", [choice, g.const("post.depth", np.array(4, np.int64)),
+                             g.const("post.onoff", np.array([0.0, 1.0], np.float32))], axis=-1)  # [B, 24, 4]
+    cand4 = g.op("Reshape", [cand, g.const("post.c44", np.array([-1, n, 4, 4], np.int64))])
+    picked = g.op("Unsqueeze", [onehot, g.const("post.axis3", np.array([3], np.int64))])  # [B, 24, 4, 1]
+    q = g.op("ReduceSum", [g.op("Mul", [cand4, picked]), g.const("post.axis2", np.array([2], np.int64))],
+             keepdims=0)  # [B, 24, 4]
+    w = g.op("Gather", [q, g.const("post.w", np.array([0], np.int64))], axis=2)  # [B, 24, 1]
+    vec = g.op("Gather", [q, g.const("post.xyz", np.array([1, 2, 3], np.int64))], axis=2)  # [B, 24, 3]
+    zero = g.const("post.zero", np.array(0.0, np.float32))
+    sign = g.op("Where", [g.op("Less", [w, zero]), g.const("post.minus", np.array(-1.0, np.float32)),
+                          g.const("post.plus", np.array(1.0, np.float32))])
+    w = g.op("Mul", [w, sign])
+    vec = g.op("Mul", [vec, sign])  # w >= 0; the common factor 4·|q_k| cancels in the angle and the axis
+    s = g.op("ReduceL2", [vec, g.const("post.axis_q", np.array([2], np.int64))], keepdims=1)  # [B, 24, 1]
+    tiny = g.const("post.tiny", np.array(1e-30, np.float32))
+    half_pi = g.const("post.half_pi", np.array(np.pi / 2, np.float32))
+    # atan2(s, w) for s, w >= 0, from atan of a ratio <= 1 on either side of the diagonal
+    direct = g.op("Atan", [g.op("Div", [s, g.op("Max", [w, tiny])])])
+    mirrored = g.op("Sub", [half_pi, g.op("Atan", [g.op("Div", [w, g.op("Max", [s, tiny])])])])
+    half_angle = g.op("Where", [g.op("GreaterOrEqual", [w, s]), direct, mirrored])
+    norm = g.op("Sqrt", [g.op("Add", [g.op("Mul", [w, w]), g.op("Mul", [s, s])])])  # 4·|q_k| · |q|
+    small = g.op("Less", [s, g.op("Mul", [norm, g.const("post.small", np.array(1e-7, np.float32))])])
+    two = g.const("post.two", np.array(2.0, np.float32))
+    scale = g.op("Where", [small, g.op("Div", [two, g.op("Max", [norm, tiny])]),
+                           g.op("Div", [g.op("Mul", [two, half_angle]), g.op("Max", [s, tiny])])])
+    g.nodes.append(helper.make_node("Reshape", [g.op("Mul", [vec, scale]), g.const("post.flat_aa",
+                                                                                   np.array([-1, 3 * n], np.int64))],
+                                    [names["axis_angle"]], name="post.pose"))
+    inputs = [helper.make_tensor_value_info(root, TensorProto.FLOAT, ["batch", 3, 3]),
+              helper.make_tensor_value_info(offsets, TensorProto.FLOAT, [n, 3])]
+    outputs = [helper.make_tensor_value_info(names["local_rot"], TensorProto.FLOAT, ["batch", n, 3, 3]),
+               helper.make_tensor_value_info(names["axis_angle"], TensorProto.FLOAT, ["batch", 3 * n]),
+               helper.make_tensor_value_info(names["joints"], TensorProto.FLOAT, ["batch", 3 * n])]
+    return inputs, outputs
+
+
 def build_deploy_graph(model: ProSIP, input_name: str = "imu", output_name: str = "reduced_rot",
                        index: int = skeleton.WINDOW_PAST,
-                       window: int = skeleton.WINDOW_PAST + 1 + skeleton.WINDOW_FUTURE) -> onnx.ModelProto:
-    """The float32 deploy graph of `model`: input [batch, window, F], output [batch, 1, 15, 3, 3] at `index`."""
+                       window: int = skeleton.WINDOW_PAST + 1 + skeleton.WINDOW_FUTURE,
+                       pose_outputs: bool = True) -> onnx.ModelProto:
+    """The float32 deploy graph of `model`: input [batch, window, F], output [batch, 1, 15, 3, 3] at `index`,
+    and with `pose_outputs` the daemon's post-processing (POSE_TENSORS)."""
     model = model.eval()
     cfg = model.cfg
     feats = cfg.input_features
@@ -178,12 +299,13 @@ def build_deploy_graph(model: ProSIP, input_name: str = "imu", output_name: str 
         features = g.op("Concat", [forward_h, backward_h], axis=2, name="decoder.step_features")  # [1, B, 2H]
         d6 = g.residual_stack(features, decoder.mlp, "decoder.mlp")
     _sixd_to_matrix(g, d6, output_name)
-    graph = helper.make_graph(
-        g.nodes, "prosip_deploy_window",
-        [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["batch", window, feats])],
-        [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, ["batch", 1, NUM_OUTPUT_JOINTS, 3, 3])],
-        g.initializers,
-    )
+    inputs = [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["batch", window, feats])]
+    outputs = [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, ["batch", 1, NUM_OUTPUT_JOINTS, 3, 3])]
+    if pose_outputs:
+        extra_in, extra_out = _pose_outputs(g, output_name, POSE_TENSORS)
+        inputs += extra_in
+        outputs += extra_out
+    graph = helper.make_graph(g.nodes, "prosip_deploy_window", inputs, outputs, g.initializers)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="prosip-export")
     proto.ir_version = 8
     onnx.checker.check_model(proto)
@@ -201,8 +323,10 @@ def quantize_int8(proto: onnx.ModelProto) -> onnx.ModelProto:
         onnx.save(proto, str(src))
         root.setLevel(logging.ERROR)  # its "consider pre-processing" advice is for image models' shape inference
         try:
+            # the pose post-processing (post.*) stays float32: its constants are exact 0/±1 maps, not weights
+            post = [node.name for node in proto.graph.node if node.name.startswith("post.")]
             quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8,
-                             op_types_to_quantize=["MatMul", "LSTM"])
+                             op_types_to_quantize=["MatMul", "LSTM"], nodes_to_exclude=post)
         finally:
             root.setLevel(level)
         return onnx.load(str(dst))

@@ -7,6 +7,11 @@ Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference 
     log-variance, no posterior), the decoder's last BiLSTM layer only towards frame 20 from each side,
     and the decoder MLP + 6D decoding at one time step.
 
+The node-by-node deploy graph also carries what the daemon did per frame in numpy (the contract's
+``pose_outputs``): SMPL local rotations, their axis-angle vectors and the joint positions by forward
+kinematics, from an extra input with the pelvis orientation and one with the bone offsets
+(prosip.models.deploy_graph; ``--no-pose-outputs`` writes the graph without them).
+
 The deploy graph is written node by node (``--exporter nodes``, the default for it; see
 prosip.models.deploy_graph): the same function as `DeployGraph` with the prior's μ head folded into the
 decoder's first layer, float32 by default, optionally int8 (``--precision int8``, ONNX Runtime dynamic
@@ -116,7 +121,8 @@ class DeployGraph(nn.Module):
 
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,
-                  exporter: str = "torchscript", precision: str = "fp32") -> ModelContract:
+                  exporter: str = "torchscript", precision: str = "fp32",
+                  pose_outputs: dict[str, str] | None = None) -> ModelContract:
     model_info = {**cfg.to_dict(), "output_representation": "6d_gram_schmidt", "exporter": exporter,
                   "opset": OPSET, "precision": precision}
     return ModelContract(
@@ -127,6 +133,7 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         window_future=skeleton.WINDOW_FUTURE,
         output_time_index=skeleton.WINDOW_PAST if graph == "deploy" else None,
         graph=GRAPHS[graph] + ("_int8" if precision == "int8" else ""),
+        pose_outputs=dict(pose_outputs) if pose_outputs else None,
         model=model_info,
         training=dict(training or {}),
     )
@@ -152,10 +159,12 @@ def _torch_export(wrapper: nn.Module, path: Path, contract: ModelContract, expor
 
 
 def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training: dict[str, Any] | None = None,
-                exporter: str | None = None, precision: str = "fp32") -> ModelContract:
+                exporter: str | None = None, precision: str = "fp32", pose_outputs: bool = True) -> ModelContract:
     """Export `model` to `path` with its contract in the metadata; returns the contract written.
 
     exporter None: "nodes" (prosip.models.deploy_graph) for the deploy graph, "torchscript" for the full one.
+    pose_outputs: the nodes exporter's graph also computes local rotations, axis-angle and joint positions
+    (what the daemon publishes); False writes the graph as before (the benchmark's baseline).
     """
     import onnx
 
@@ -173,7 +182,12 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    contract = make_contract(model.cfg, graph, training, exporter, precision)
+    tensors = None
+    if exporter == "nodes" and pose_outputs:
+        from prosip.models.deploy_graph import POSE_TENSORS
+
+        tensors = POSE_TENSORS  # the node-by-node deploy graph carries the daemon's post-processing
+    contract = make_contract(model.cfg, graph, training, exporter, precision, tensors)
     contract.validate(str(path))
     model = model.eval()
     window = contract.window_length
@@ -181,7 +195,7 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         from prosip.models.deploy_graph import build_deploy_graph
 
         proto = build_deploy_graph(model, contract.input_name, contract.output_name, contract.output_time_index,
-                                   window)
+                                   window, pose_outputs=tensors is not None)
     else:
         _torch_export(DeployGraph(model) if graph == "deploy" else FullGraph(model), path, contract, exporter,
                       graph, model.cfg.input_features)
@@ -228,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
                         help=f"deploy default {DEFAULT_DEPLOY_PRECISION}; int8 is ONNX Runtime dynamic quantisation "
                              "(docs/PERFORMANCE.md)")
+    parser.add_argument("--no-pose-outputs", action="store_true",
+                        help="deploy graph without the pose post-processing (local rotations, axis-angle, joints)")
     parser.add_argument("--weights", type=Path, metavar="PT",
                         help="also write the model's weights alone (no optimiser state) as a checkpoint, e.g. "
                              "models/default.pt beside models/default.onnx, for prosip-eval, prosip-bench and "
@@ -238,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph == "deploy" else "fp32")
         contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
-                               training=checkpoint_training_summary(state, args.checkpoint))
+                               training=checkpoint_training_summary(state, args.checkpoint),
+                               pose_outputs=not args.no_pose_outputs)
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
     if args.weights is not None:
@@ -254,5 +271,6 @@ def main(argv: list[str] | None = None) -> int:
     out_time = "time" if index is None else f"1 (window index {index})"
     print(f"wrote {args.output}: graph={contract.graph}, layout={contract.input_layout}, "
           f"input {contract.input_name}[batch, {'26' if args.graph == 'deploy' else 'time'}, "
-          f"{model.cfg.input_features}], output {contract.output_name}[batch, {out_time}, 15, 3, 3]")
+          f"{model.cfg.input_features}], output {contract.output_name}[batch, {out_time}, 15, 3, 3]"
+          + (", pose outputs local_rot/pose/joints (inputs root_rot, bone_offsets)" if contract.pose_outputs else ""))
     return 0

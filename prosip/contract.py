@@ -39,6 +39,11 @@ class ModelContract:
     output_time_index: int | None = None
     #: Which graph this is, e.g. "prior_mean_decoder" (full sequence) or "deploy_window" (current frame only).
     graph: str = "prior_mean_decoder"
+    #: None, or the tensor names of the pose post-processing inside the graph (deploy graphs since issue 14):
+    #: inputs root_input [B, 3, 3] (pelvis sensor orientation of the output frame) and offsets_input [24, 3]
+    #: (bone offsets), both with defaults in the graph; outputs local_rot [B, 24, 3, 3], axis_angle [B, 72],
+    #: joints [B, 72] (root-relative, metres). Without it the consumer does this in numpy.
+    pose_outputs: dict[str, str] | None = None
     model: dict[str, Any] = field(default_factory=dict)  # architecture hyper-parameters
     training: dict[str, Any] = field(default_factory=dict)  # data, steps, validation loss, date, …
     contract_version: int = CONTRACT_VERSION
@@ -85,6 +90,11 @@ class ModelContract:
             raise ContractError(f"{source}: contract field output_convention={self.output_convention!r} is unknown")
         if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
             raise ContractError(f"{source}: contract fields fps/window_past/window_future are out of range")
+        keys = {"root_input", "offsets_input", "local_rot", "axis_angle", "joints"}
+        if self.pose_outputs is not None and (not isinstance(self.pose_outputs, dict)
+                                              or set(self.pose_outputs) != keys
+                                              or not all(isinstance(v, str) for v in self.pose_outputs.values())):
+            raise ContractError(f"{source}: contract field pose_outputs must name {', '.join(sorted(keys))}")
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
             raise ContractError(
                 f"{source}: contract field output_time_index={self.output_time_index} is outside the window"

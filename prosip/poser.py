@@ -58,6 +58,7 @@ class OnnxPoser:
             problem = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
             raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None
         self._batch_session = None  # one-thread session for parallel batches, made when first needed
+        self._default_offsets: np.ndarray | None = None
         meta = self.session.get_modelmeta().custom_metadata_map
         if METADATA_KEY not in meta:
             raise InputFileError(self.path, f"ONNX metadata has no '{METADATA_KEY}' entry (not a prosip export?)")
@@ -101,6 +102,13 @@ class OnnxPoser:
             raise ContractError(f"{src}: graph output {c.output_name} has shape {out_shape}, expected [B, T, 15, 3, 3]")
         if c.output_time_index is not None and not _dim_is(out_shape[1], 1):
             raise ContractError(f"{src}: contract output_time_index is set but the graph outputs {out_shape[1]} steps")
+        if c.pose_outputs is not None:
+            post = c.pose_outputs
+            missing = [post[k] for k in ("root_input", "offsets_input") if post[k] not in inputs]
+            missing += [post[k] for k in ("local_rot", "axis_angle", "joints") if post[k] not in outputs]
+            if missing:
+                raise ContractError(f"{src}: contract pose_outputs names tensors the graph lacks "
+                                    f"({', '.join(missing)})")
         self._fixed_time = in_shape[1] if isinstance(in_shape[1], int) else None
         if self._fixed_time is not None and self._fixed_time != c.window_length:
             raise ContractError(
@@ -146,10 +154,32 @@ class OnnxPoser:
         """Calibrated readings (…, 6, 3, 3), (…, 6, 3) -> network input (…, F) as the contract says."""
         return normalize_imu(ori, acc, self.contract.input_layout, self.contract.acc_scale)
 
+    def feeds(self, windows: np.ndarray, root: np.ndarray | None = None,
+              offsets: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The graph's inputs for windows [B, T, F]: with pose outputs in the graph also the output frames'
+        pelvis orientations [B, 3, 3] (identity when not given) and the bone offsets (the built-in body)."""
+        feeds = {self.contract.input_name: windows}
+        names = self.contract.pose_outputs
+        if names is not None:
+            if root is None:
+                root = np.broadcast_to(np.eye(3, dtype=np.float32), (windows.shape[0], 3, 3))
+            if offsets is None:
+                offsets = self.default_offsets()
+            feeds[names["root_input"]] = np.ascontiguousarray(root, dtype=np.float32)
+            feeds[names["offsets_input"]] = np.ascontiguousarray(offsets, dtype=np.float32)
+        return feeds
+
+    def default_offsets(self) -> np.ndarray:
+        if self._default_offsets is None:
+            from prosip.motion.body import builtin_body
+
+            self._default_offsets = builtin_body().bone_offsets.astype(np.float32)
+        return self._default_offsets
+
     def run(self, windows: np.ndarray) -> np.ndarray:
         """Raw graph call: input [B, T, F] float32 -> reduced rotations [B, out_T, 15, 3, 3] float32."""
         windows = np.ascontiguousarray(windows, dtype=np.float32)
-        return self.session.run([self.contract.output_name], {self.contract.input_name: windows})[0]
+        return self.session.run([self.contract.output_name], self.feeds(windows))[0]
 
     def run_windows(self, windows: np.ndarray, batch_size: int = BATCH_WINDOWS) -> np.ndarray:
         """Windows [B, L, F] -> the reduced rotations at the read index [B, 15, 3, 3].
@@ -160,7 +190,7 @@ class OnnxPoser:
         windows = np.ascontiguousarray(windows, dtype=np.float32)
         out = np.empty((windows.shape[0], NUM_REDUCED, 3, 3), dtype=np.float32)
         pick = 0 if self.contract.output_time_index is not None else self.read_index
-        names, feed = [self.contract.output_name], self.contract.input_name
+        names = [self.contract.output_name]
         starts = range(0, windows.shape[0], batch_size)
         parallel = self.threads > 1 and len(starts) > 1
         if parallel and self._batch_session is None:
@@ -169,7 +199,7 @@ class OnnxPoser:
 
         def run_batch(start: int) -> None:
             batch = windows[start : start + batch_size]
-            out[start : start + batch_size] = session.run(names, {feed: batch})[0][:, pick]
+            out[start : start + batch_size] = session.run(names, self.feeds(batch))[0][:, pick]
 
         if not parallel:
             for start in starts:
@@ -219,9 +249,11 @@ class OnnxPoser:
 class WindowOutput:
     """One pose from the streaming window: for the frame pushed `delay` calls ago."""
 
-    local_rot: np.ndarray  # (24, 3, 3) float64, SMPL local rotations, root = that frame's R_5
+    local_rot: np.ndarray  # (24, 3, 3) SMPL local rotations, root = that frame's R_5 (float32 from the graph)
     tag: Any  # what was pushed with that frame (e.g. its CalibratedFrame)
     infer_ms: float  # time spent in the ONNX Runtime call
+    axis_angle: np.ndarray | None = None  # (72,) float32 from the graph's pose outputs (None: compute in numpy)
+    joints: np.ndarray | None = None  # (72,) float32 root-relative joint positions (m), likewise
 
 
 class OnlineWindow:
@@ -258,6 +290,16 @@ class OnlineWindow:
         self._pick = 0 if c.output_time_index is not None else self.read_index
         self._input_name = c.input_name
         self._output_names = [c.output_name]
+        self._post = c.pose_outputs  # the graph converts to local rotations, axis-angle and joints itself
+        self._root32 = np.empty((1, 3, 3), dtype=np.float32)
+        self.offsets: np.ndarray | None = None  # bone offsets fed to the graph (set_body; default: built-in)
+        if self._post is not None:
+            self._output_names += [self._post["local_rot"], self._post["axis_angle"], self._post["joints"]]
+            self.offsets = poser.default_offsets()
+
+    def set_body(self, bone_offsets: np.ndarray) -> None:
+        """The skeleton whose joint positions the graph computes ((24, 3) bone offsets, metres)."""
+        self.offsets = np.ascontiguousarray(bone_offsets, dtype=np.float32)
 
     def reset(self) -> None:
         self._slot = -1
@@ -309,12 +351,21 @@ class OnlineWindow:
 
         start = self._slot + 1  # window (oldest … newest) = slots start … start + L − 1
         window = self._feat[start : start + self.length][None]
+        k = start + self.read_index
+        tag = self._tags[k % self.length]
+        if self._post is not None:
+            self._root32[0] = self._root[k]
+            feeds = {self._input_name: window, self._post["root_input"]: self._root32,
+                     self._post["offsets_input"]: self.offsets}
+            t0 = time.perf_counter()
+            _, local, pose, joints = self.poser.session.run(self._output_names, feeds)
+            infer_ms = (time.perf_counter() - t0) * 1e3
+            return WindowOutput(local_rot=local[0], tag=tag, infer_ms=infer_ms, axis_angle=pose[0], joints=joints[0])
         t0 = time.perf_counter()
         reduced = self.poser.session.run(self._output_names, {self._input_name: window})[0][0, self._pick]
         infer_ms = (time.perf_counter() - t0) * 1e3
-        k = start + self.read_index
         local = reduced_to_full_local(reduced, self._root[k])
-        return WindowOutput(local_rot=local, tag=self._tags[k % self.length], infer_ms=infer_ms)
+        return WindowOutput(local_rot=local, tag=tag, infer_ms=infer_ms)
 
     def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None, infer: bool = True) -> WindowOutput | None:
         """Append one calibrated frame (6, 3, 3), (6, 3); the pose for the frame `delay` pushes ago.

@@ -26,7 +26,11 @@ def one_torch_thread():
 
 def run_onnx(path: Path, x: np.ndarray) -> np.ndarray:
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return session.run(None, {"imu": x})[0]
+    feeds = {"imu": x}
+    if any(i.name == "root_rot" for i in session.get_inputs()):  # deploy graphs with pose outputs
+        feeds |= {"root_rot": np.broadcast_to(np.eye(3, dtype=np.float32), (len(x), 3, 3)).copy(),
+                  "bone_offsets": np.zeros((24, 3), np.float32)}
+    return session.run(None, feeds)[0]
 
 
 @pytest.fixture(scope="module")
