@@ -35,9 +35,18 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
             timing = data["inference"][name][threads]
             assert timing["n"] == 20 and 0 < timing["p50"] <= timing["p99"]
     assert set(data["inference"]["speedup_threads_1"]) == set(VARIANTS)
-    daemon = data["daemon"]
-    assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
-    assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0
+    for key in ("daemon", "daemon_numpy_post"):  # graph post-processing, and the numpy baseline
+        daemon = data[key]
+        assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
+        assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0
+        assert daemon["daemon_cpu_fraction_of_a_core"] > 0
+    stages = data["stages"]
+    for label in ("graph", "numpy"):
+        costs = stages[label]["stages"]
+        assert set(costs) == {"assemble", "calibrate", "features", "inference", "post_processing", "publish"}
+        assert all(v["cpu_ms_per_frame"] >= 0 and v["n"] > 0 for v in costs.values())
+        assert stages[label]["cpu_ms_per_frame"] > 0
+    assert stages["post_processing_speedup"] > 0 and "1b. daemon main thread" in printed
     assert data["throughput"]["threads_1"]["frames"] == data["throughput"]["threads_2"]["frames"] > 0
     accuracy = data["accuracy"]
     # the float32 graphs compute the torch model's function: the same errors to rounding

@@ -54,6 +54,8 @@ VARIANTS = {
     "deploy_int8": "deploy graph, int8 dynamic quantisation (prosip-export --graph deploy --precision int8)",
 }
 DAEMON_VARIANT = "deploy_fp32"
+#: The same deploy graph without the pose outputs (the daemon then converts in numpy): the CPU baseline.
+NUMPY_POST = "deploy_fp32_numpy_post"
 HEADLINE_BASE = "full"
 
 
@@ -128,6 +130,8 @@ def export_variants(model, folder: Path, checkpoint: Path | None) -> dict[str, P
     export_onnx(model, paths["deploy_traced"], graph="deploy", exporter="torchscript", training=training)
     export_onnx(model, paths["deploy_fp32"], graph="deploy", precision="fp32", training=training)
     export_onnx(model, paths["deploy_int8"], graph="deploy", precision="int8", training=training)
+    paths[NUMPY_POST] = folder / f"{NUMPY_POST}.onnx"  # the daemon's graph before issue 14: post-processing in numpy
+    export_onnx(model, paths[NUMPY_POST], graph="deploy", precision="fp32", training=training, pose_outputs=False)
     if checkpoint is None:
         checkpoint = folder / "reference.pt"
         save_checkpoint(checkpoint, model)
@@ -174,15 +178,16 @@ def bench_inference(paths: dict[str, Path], windows: np.ndarray, iterations: int
     per_round = max(1, iterations // rounds)
     for r in range(rounds):
         for key, poser in sessions.items():
-            run, names, feed = poser.session.run, [poser.contract.output_name], poser.contract.input_name
+            run, names = poser.session.run, [poser.contract.output_name]
+            feeds = [poser.feeds(w[None]) for w in windows]  # + root and bone offsets for pose-output graphs
             if r == 0:
                 for k in range(warmup):
-                    run(names, {feed: windows[k % len(windows)][None]})
+                    run(names, feeds[k % len(windows)])
             cpu0, wall0 = time.process_time(), time.perf_counter()
             for k in range(per_round):
-                window = windows[(r * per_round + k) % len(windows)][None]
+                feed = feeds[(r * per_round + k) % len(windows)]
                 c0, t0 = time.process_time(), time.perf_counter()
-                run(names, {feed: window})
+                run(names, feed)
                 times[key].append(time.perf_counter() - t0)
                 cpu_times[key].append(time.process_time() - c0)
             cpu[key] += time.process_time() - cpu0
@@ -229,20 +234,146 @@ def bench_session_options(path: Path, windows: np.ndarray, iterations: int) -> d
         "opt_all_2threads_no_spinning": session(level.ORT_ENABLE_ALL, 2, spinning=False),
         "opt_all_parallel_mode_2threads": session(level.ORT_ENABLE_ALL, 2, spinning=False, parallel=True),
     }
+    from prosip.poser import OnnxPoser
+
+    feeds = [OnnxPoser(path).feeds(w[None]) for w in windows]
     out = {}
     for name, sess in cases.items():
-        feed = sess.get_inputs()[0].name
         for k in range(20):
-            sess.run(None, {feed: windows[k % len(windows)][None]})
+            sess.run(None, feeds[k % len(windows)])
         times = np.empty(iterations)
         cpu0 = time.process_time()
         for k in range(iterations):
             t0 = time.perf_counter()
-            sess.run(None, {feed: windows[k % len(windows)][None]})
+            sess.run(None, feeds[k % len(windows)])
             times[k] = time.perf_counter() - t0
         out[name] = {**percentiles(times * 1e3),
                      "cpu_ms_per_frame": round((time.process_time() - cpu0) / iterations * 1e3, 4)}
     return out
+
+
+# --- 1b. the daemon's stages, per frame ---------------------------------------------------------------------
+STAGES = ("assemble", "calibrate", "features", "inference", "post_processing", "publish")
+
+
+def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
+    """What the daemon's main thread spends per frame in each stage, in-process, on the mock's 60 Hz stream.
+
+    The same code the pipeline runs, stage by stage, timed with this thread's CPU clock (time.thread_time:
+    the work, not the time other processes held the core) and the wall clock: assemble (six Samples ->
+    Frame), calibrate (Frame -> CalibratedFrame), features (the window's ring buffer), inference (the ONNX
+    Runtime call), post-processing (local rotations, forward kinematics, axis-angle: inside the graph for
+    `model` — its share of the call is in `inference` then, only unpacking is left — in numpy for
+    `baseline`, the same network exported without pose outputs) and publish (payload, msgpack, a ZeroMQ
+    send to a connected subscriber). Reader threads (serial read, byte parsing) come on top: the daemon
+    section measures the whole process.
+    """
+    from prosip.drivers.mock import MockDevice
+
+    mock = MockDevice(seed=0, fast=True, loop=True)
+    sample_lists = [mock.read(0.0) for _ in range(frames + 40)]
+    results: dict[str, Any] = {"frames": frames}
+    for label, path in (("graph", model), ("numpy", baseline)):
+        results[label] = _stage_costs(path, label == "graph", sample_lists, mock.truth)
+    graph, numpy_ = results["graph"], results["numpy"]
+    results["post_processing_speedup"] = round(numpy_["stages"]["post_processing"]["cpu_ms_per_frame"]
+                                               / max(graph["stages"]["post_processing"]["cpu_ms_per_frame"], 1e-6), 2)
+    results["inference_plus_post_speedup"] = round(
+        (numpy_["stages"]["inference"]["cpu_ms_per_frame"] + numpy_["stages"]["post_processing"]["cpu_ms_per_frame"])
+        / max(graph["stages"]["inference"]["cpu_ms_per_frame"] + graph["stages"]["post_processing"]
+              ["cpu_ms_per_frame"], 1e-6), 2)
+    results["main_thread_speedup"] = round(numpy_["cpu_ms_per_frame"] / max(graph["cpu_ms_per_frame"], 1e-6), 2)
+    return results
+
+
+def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[str, Any]:
+    import zmq
+
+    from prosip.calibration.tpose import Calibration
+    from prosip.daemon.assembler import FrameAssembler
+    from prosip.daemon.publisher import Publisher, pose_payload_from_graph
+    from prosip.features import reduced_to_full_local
+    from prosip.motion.body import builtin_body
+    from prosip.poser import OnnxPoser
+    from prosip.rotations import matrix_to_axis_angle
+
+    cal = Calibration(r_mi=np.broadcast_to(truth.R_MI, (6, 3, 3)), r_sb=truth.R_SB, acc_offset=np.zeros((6, 3)),
+                      sensor_ids=[f"mock:{i}" for i in range(6)])
+    body = builtin_body()
+    poser = OnnxPoser(path)
+    post_names = poser.contract.pose_outputs
+    if in_graph != (post_names is not None):
+        raise ProsipError(f"{path}: pose outputs {'missing' if in_graph else 'present'} in the graph")
+    names = [poser.contract.output_name] + ([post_names[k] for k in ("local_rot", "axis_angle", "joints")]
+                                            if post_names else [])
+    window = poser.online_window()
+    window.set_body(body.bone_offsets)
+    assembler = FrameAssembler()
+    ctx = zmq.Context.instance()
+    endpoint = f"inproc://prosip-bench-stages-{int(in_graph)}"
+    publisher = Publisher(endpoint, sndhwm=100_000, context=ctx)
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(endpoint)
+    time.sleep(0.05)
+    cpu: dict[str, list[int]] = {k: [] for k in STAGES}
+    wall: dict[str, list[int]] = {k: [] for k in STAGES}
+
+    def timed(stage: str, fn, *args):
+        c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
+        out = fn(*args)
+        cpu[stage].append(time.thread_time_ns() - c0)
+        wall[stage].append(time.perf_counter_ns() - t0)
+        return out
+
+    def assemble(samples):
+        out = []
+        for sample in samples:
+            out += assembler.add(sample)
+        return out
+
+    def numpy_post(outs, root):
+        local = reduced_to_full_local(outs[0][0, 0], root)
+        _, joints = body.forward(local)
+        return matrix_to_axis_angle(local).reshape(72), joints.reshape(72)
+
+    def publish(result, tag, seq):
+        payload = pose_payload_from_graph(seq, tag.time, result[0], result[1], tag.stale)
+        payload["latency_ms"] = 0.0
+        return publisher.publish_payload(payload)
+
+    seq = 0
+    for k, samples in enumerate(sample_lists):
+        if k == 40:  # warm-up done: the first frames fill the window and the caches
+            for v in (*cpu.values(), *wall.values()):
+                v.clear()
+        for frame in timed("assemble", assemble, samples):
+            c = timed("calibrate", cal.apply, frame)
+            timed("features", window.push, c.ori, c.acc, c, False)
+            if window.pushed <= window.delay:
+                continue
+            start = window._slot + 1
+            index = start + window.read_index
+            feeds = poser.feeds(window._feat[start : start + window.length][None], window._root[index][None],
+                                window.offsets)
+            outs = timed("inference", poser.session.run, names, feeds)
+            if in_graph:
+                result = timed("post_processing", lambda o: (o[2][0], o[3][0]), outs)
+            else:
+                result = timed("post_processing", numpy_post, outs, window._root[index])
+            timed("publish", publish, result, window._tags[index % window.length], seq)
+            seq += 1
+            with contextlib.suppress(zmq.Again):
+                while True:
+                    sub.recv_multipart(zmq.NOBLOCK)
+    sub.close(linger=0)
+    publisher.close()
+    frames = max(1, len(cpu["calibrate"]))  # assembly is timed per read, the others per frame
+    stages = {stage: {"cpu_ms_per_frame": round(float(np.sum(cpu[stage]) / 1e6 / frames), 4),
+                      **percentiles(np.asarray(wall[stage]) / 1e6)} for stage in STAGES}
+    total = sum(v["cpu_ms_per_frame"] for v in stages.values())
+    return {"model": str(path), "stages": stages, "cpu_ms_per_frame": round(total, 4),
+            "fraction_of_a_core_at_60hz": round(total * skeleton.FPS / 1e3, 4)}
 
 
 # --- 2 + 4. the daemon --------------------------------------------------------------------------------
@@ -265,13 +396,36 @@ def _proc_status(pid: int) -> dict[str, float]:
     return out
 
 
-def _calibrate_over_pty(port: str, heading: str, out: Path) -> None:
-    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step)."""
+def _calibrate_over_pty(port: str, heading: str, out: Path, master: int, slave: int) -> None:
+    """prosip-calibrate against the hub pty while the mock stands in its T-pose (the user's first step).
+
+    The mock starts (in its T-pose) only once prosip-calibrate holds the port: on a busy machine its start-up
+    can take longer than the T-pose lasts.
+    """
+    from prosip.tools.hub_sim import mock_frames, start_background
+
     cmd = [sys.executable, "-m", "prosip.calibration.cli", "--device", port, "--out", str(out), "--non-interactive",
            "--seconds", "1", "--heading-axis", heading]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    if done.returncode != 0 or not out.is_file():
-        raise ProsipError(f"prosip-calibrate over {port} failed: {done.stderr.strip().splitlines()[-1:]}")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = None
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and not _holds_file(proc.pid, port) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        termios.tcflush(slave, termios.TCIFLUSH)
+        writer = GatedWriter(master)
+        writer.open.set()
+        sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if sim is not None:
+            sim.stop.set()
+            sim.thread.join(timeout=2)  # type: ignore[attr-defined]
+    if proc.returncode != 0 or not out.is_file():
+        raise ProsipError(f"prosip-calibrate over {port} failed: {stderr.strip().splitlines()[-1:]}")
 
 
 class GatedWriter:
@@ -324,11 +478,9 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
     with tempfile.TemporaryDirectory(prefix="prosip-bench-") as tmp:
         try:
             calibration = Path(tmp) / "calibration.json"
+            _calibrate_over_pty(port, heading, calibration, master, slave)
             writer = GatedWriter(master)
-            writer.open.set()
             sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
-            _calibrate_over_pty(port, heading, calibration)
-            writer.open.clear()
             endpoint = _free_endpoint()
             config = Path(tmp) / "prosipd.toml"
             config.write_text("[publisher]\nstatus_interval = 1.0\n")
@@ -481,10 +633,25 @@ def table(results: dict[str, Any]) -> str:
                      for k, w in (("p50", 13), ("p99", 7), ("cpu_p50", 7), ("cpu_p99", 7))]
             lines.append(f"   {name:15s} {' '.join(cells[:4])}   {' '.join(cells[4:])}   "
                          f"{inf['speedup_threads_1'][name]['p50']:9.2f}")
-    d = results.get("daemon")
-    if d:
+    st = results.get("stages")
+    if st:
+        lines += ["", f"1b. daemon main thread per frame, CPU ms ({st['frames']} frames of the mock at 60 Hz, "
+                      "in-process)",
+                  f"   {'stage':16s} {'graph post':>10s} {'numpy post':>10s}"]
+        for stage in STAGES:
+            lines.append(f"   {stage:16s} {st['graph']['stages'][stage]['cpu_ms_per_frame']:10.4f} "
+                         f"{st['numpy']['stages'][stage]['cpu_ms_per_frame']:10.4f}")
+        lines.append(f"   {'all':16s} {st['graph']['cpu_ms_per_frame']:10.4f} {st['numpy']['cpu_ms_per_frame']:10.4f}"
+                     f"   (= {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % / "
+                     f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % of a core at 60 Hz; inference + post "
+                     f"{st['inference_plus_post_speedup']:.2f}x)")
+    for key, label in (("daemon", "graph post-processing"), ("daemon_numpy_post", "numpy post-processing")):
+        d = results.get(key)
+        if not d:
+            continue
         lat = d["added_latency_ms"]
-        lines += ["", f"2. end-to-end added latency at 60 Hz over a pty ({d['poses']} poses): p50 {lat['p50']:.3f} ms, "
+        lines += ["", f"2. [{label}] end-to-end added latency at 60 Hz over a pty ({d['poses']} poses): "
+                      f"p50 {lat['p50']:.3f} ms, "
                   f"p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms; look-ahead {d['lookahead_ms']} ms (inherent)",
                   f"   frames not read in a backlog ({d['added_latency_ms_frames_not_in_a_backlog']['n']}): p50 "
                   f"{d['added_latency_ms_frames_not_in_a_backlog']['p50']:.3f} ms, p99 "
@@ -492,7 +659,7 @@ def table(results: dict[str, Any]) -> str:
                   f"{d['backlog_bursts']} backlog bursts, simulator stalls > 50 ms: {d['simulator_stalls_over_50ms']}",
                   f"4. daemon RSS after {d['rss_after_s']:g} s: {d['rss_mb']} MB (peak {d['rss_peak_mb']} MB); "
                   f"start -> first pose {d['start_to_first_pose_s']:.3f} s; daemon CPU "
-                  f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core"]
+                  f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core (target <= 10 %)"]
     t = results.get("throughput")
     if t:
         lines += ["", f"3. prosip-eval throughput ({t['threads_1']['frames']} frames): "
@@ -536,10 +703,22 @@ def markdown(results: dict[str, Any]) -> str:
         out += ["| daemon graph, session options | p50 | p99 | CPU ms/frame |", "|---|---:|---:|---:|"]
         out += [f"| {k} | {v['p50']:.3f} | {v['p99']:.3f} | {v['cpu_ms_per_frame']:.3f} |" for k, v in opts.items()]
         out.append("")
-    d = results.get("daemon")
-    if d:
+    st = results.get("stages")
+    if st:
+        out += ["| daemon main thread, CPU ms per frame | graph post-processing | numpy post-processing |",
+                "|---|---:|---:|"]
+        out += [f"| {stage.replace('_', '-')} | {st['graph']['stages'][stage]['cpu_ms_per_frame']:.4f} | "
+                f"{st['numpy']['stages'][stage]['cpu_ms_per_frame']:.4f} |" for stage in STAGES]
+        out += [f"| all | {st['graph']['cpu_ms_per_frame']:.4f} | {st['numpy']['cpu_ms_per_frame']:.4f} |",
+                f"| = share of a core at 60 Hz | {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % | "
+                f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % |", ""]
+    for key in ("daemon", "daemon_numpy_post"):
+        d = results.get(key)
+        if not d:
+            continue
         a, b = d["added_latency_ms"], d["added_latency_ms_frames_not_in_a_backlog"]
-        out += ["| daemon (hub at 60 Hz over a pty) | value |", "|---|---:|",
+        title = "graph post-processing" if key == "daemon" else "numpy post-processing (baseline)"
+        out += [f"| daemon (hub at 60 Hz over a pty), {title} | value |", "|---|---:|",
                 f"| poses | {d['poses']} |",
                 f"| added latency p50 / p99 / max, all poses | {a['p50']:.3f} / {a['p99']:.3f} / {a['max']:.3f} ms |",
                 f"| added latency p50 / p99, frames not in a backlog ({b['n']}) | {b['p50']:.3f} / {b['p99']:.3f} ms |",
@@ -600,10 +779,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, help="daemon streaming time (default 60)")
     p.add_argument("--rss-after", type=float, help="seconds after start to read the daemon's RSS (default 60)")
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N test sequences")
-    p.add_argument("--skip", default="", help="comma list of sections to skip: inference,options,daemon,eval")
+    p.add_argument("--skip", default="",
+                   help="comma list of sections to skip: inference,options,stages,daemon,baseline,eval (baseline: "
+                        "the daemon run with numpy post-processing)")
     args = p.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"inference", "options", "daemon", "eval"}
+    unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "eval"}
     if unknown:
         raise ProsipError(f"--skip: unknown section(s) {', '.join(sorted(unknown))}")
     iterations = args.iterations or (50 if args.tiny else 2000)
@@ -637,9 +818,15 @@ def main(argv: list[str] | None = None) -> int:
         if "options" not in skip:
             print("   session options ...", file=sys.stderr, flush=True)
             results["session_options"] = bench_session_options(paths[DAEMON_VARIANT], windows, iterations // 2)
+        if "stages" not in skip:
+            print("   daemon stages ...", file=sys.stderr, flush=True)
+            results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 300 if args.tiny else 3000)
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
+            if "baseline" not in skip:
+                print("     and with numpy post-processing (the baseline) ...", file=sys.stderr, flush=True)
+                results["daemon_numpy_post"] = bench_daemon(paths[NUMPY_POST], seconds, rss_after)
         if "eval" not in skip:
             print("3/5. prosip-eval ...", file=sys.stderr, flush=True)
             results["cache"] = str(cache)
