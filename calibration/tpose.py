@@ -123,18 +123,26 @@ class Calibration:
         if not self.created:
             self.created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         self._offset = self.acc_offset if self.apply_acc_offset else np.zeros_like(self.acc_offset)
+        self._gravity_minus_offset = GRAVITY_M - self._offset  # every sensor reporting specific force
 
     # --- applying -----------------------------------------------------------------------------
     def calibrate_arrays(self, quat: np.ndarray, acc: np.ndarray, acc_world: np.ndarray,
                          acc_gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raw (…, 6, 4) quaternions R_IS and (…, 6, 3) accelerations -> R_MB (…, 6, 3, 3), a_M (…, 6, 3)."""
         r_is = quat_to_matrix(quat)
-        ori = self.r_mi @ r_is @ self.r_sb
+        r_ms = self.r_mi @ r_is  # sensor frame -> M: the orientation's first half and the acceleration's rotation
+        ori = r_ms @ self.r_sb
         acc = np.asarray(acc, dtype=np.float64)
-        acc_i = np.where(np.asarray(acc_world)[..., None], acc, (r_is @ acc[..., None])[..., 0])
-        acc_m = (self.r_mi @ acc_i[..., None])[..., 0]
-        acc_m = acc_m + np.where(np.asarray(acc_gravity)[..., None], GRAVITY_M, 0.0) - self._offset
-        return ori, acc_m
+        acc_world = np.asarray(acc_world)
+        if acc_world.any():  # world-frame accelerations (Xsens free acceleration) need R_MI only
+            acc_m = np.where(acc_world[..., None], (self.r_mi @ acc[..., None])[..., 0],
+                             (r_ms @ acc[..., None])[..., 0])
+        else:
+            acc_m = (r_ms @ acc[..., None])[..., 0]
+        acc_gravity = np.asarray(acc_gravity)
+        if acc_gravity.all():
+            return ori, acc_m + self._gravity_minus_offset
+        return ori, acc_m + np.where(acc_gravity[..., None], GRAVITY_M, 0.0) - self._offset
 
     def apply(self, frame: Frame) -> CalibratedFrame:
         ori, acc = self.calibrate_arrays(frame.quat, frame.acc, frame.acc_world, frame.acc_gravity)

@@ -500,7 +500,7 @@ class Pipeline:
 
     def _loop(self) -> None:
         finite_left = len(self.readers)
-        next_status = time.monotonic()
+        next_status = next_check = time.monotonic()
         while not self.stop_event.is_set():
             ended = False
             for device, samples in self._take(0.05):
@@ -519,7 +519,9 @@ class Pipeline:
                 self.state = "ended"
                 break
             now = time.monotonic()
-            self._check_sensors(now)
+            if now >= next_check:  # 20 times a second is plenty to tell a stale site or a stall
+                self._check_sensors(now)
+                next_check = now + 0.05
             if now >= next_status:
                 self.publisher.publish_status(self.status())
                 next_status = now + self.cfg.status_interval

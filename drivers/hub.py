@@ -43,6 +43,7 @@ QUAT_NORM_TOLERANCE = 0.1  # | |q| - 1 | above this is not a unit quaternion
 ACC_LIMIT = 160.0  # m/s² per axis (≈ 16 g, the largest common accelerometer range)
 GYRO_LIMIT = 70.0  # rad/s per axis (≈ 4000 °/s)
 
+_I16_SCALES = np.array([QUAT_SCALE] * 4 + [ACC_SCALE] * 3 + [GYRO_SCALE] * 3)
 _HEADER = struct.Struct("<BBHIBBBB")  # version, type, seq, t_us, slot_count, valid_mask, format, flags
 _CRC = struct.Struct("<I")
 _MAX_FRAME = _HEADER.size + MAX_SLOTS * 40 + _CRC.size
@@ -151,6 +152,7 @@ class HubProtocol(Protocol):
         super().__init__()
         self.stats = HubStats()
         self.sensor_prefix = sensor_prefix
+        self._sensor_ids = [f"{sensor_prefix}:{slot}" for slot in range(MAX_SLOTS)]
         self.last_text = ""
         self._buffer = bytearray()
         self._last_seq: int | None = None
@@ -216,30 +218,36 @@ class HubProtocol(Protocol):
             return self._reject(chunk, "framing_errors")
         self.stats.frames += 1
         device_time = self._unwrap(seq, t_us, host_time)
+        # every slot's record at once (one array, vectorised checks), then one Sample per valid slot
+        n = len(record.format) - 1
+        values = np.frombuffer(body, dtype="<f4" if fmt == FORMAT_F32 else "<i2", count=slots * n,
+                               offset=_HEADER.size).reshape(slots, n).astype(np.float64)
+        if fmt == FORMAT_I16:
+            values /= _I16_SCALES[:n]
+        quat, acc = values[:, :4], values[:, 4:7]
+        gyro = values[:, 7:10] if has_gyro else None
+        with np.errstate(invalid="ignore", over="ignore"):
+            norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
+            ok = np.isfinite(values).all(axis=1) & (np.abs(norm - 1.0) <= QUAT_NORM_TOLERANCE)
+            ok &= np.abs(acc).max(axis=1) <= ACC_LIMIT
+            if gyro is not None:
+                ok &= np.abs(gyro).max(axis=1) <= GYRO_LIMIT
+        present = np.array([bool(mask & (1 << slot)) for slot in range(slots)])
+        self.stats.rejected_values += int(np.count_nonzero(present & ~ok))
+        unit = quat / np.where(ok, norm, 1.0)[:, None]
         samples = []
-        for slot in range(slots):
-            if not mask & (1 << slot):
-                continue
-            values = np.array(record.unpack_from(body, _HEADER.size + slot * record.size), dtype=np.float64)
-            if fmt == FORMAT_I16:
-                values[:4] /= QUAT_SCALE
-                values[4:7] /= ACC_SCALE
-                values[7:] /= GYRO_SCALE
-            quat, acc, gyro = values[:4], values[4:7], (values[7:10] if has_gyro else None)
-            if not self._plausible(quat, acc, gyro):
-                self.stats.rejected_values += 1
-                continue
+        for slot in np.flatnonzero(present & ok).tolist():
             samples.append(
                 Sample(
-                    sensor_id=f"{self.sensor_prefix}:{slot}",
+                    sensor_id=self._sensor_ids[slot],
                     site=slot if slot < NUM_SENSORS else None,
                     device_time=device_time,
                     host_time=host_time,
-                    quat=quat / np.linalg.norm(quat),
-                    acc=acc,
+                    quat=unit[slot],
+                    acc=acc[slot],
                     acc_frame=AccFrame.SENSOR,
                     acc_includes_gravity=True,
-                    gyro=gyro,
+                    gyro=None if gyro is None else gyro[slot],
                 )
             )
         return samples

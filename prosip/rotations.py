@@ -38,18 +38,36 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return q
 
 
+def _quat_products_to_matrix() -> np.ndarray:
+    """(16, 9): the rotation matrix of q as a linear map of the products q_a·q_b (row 4a + b), |q| = 1."""
+    w, x, y, z = range(4)
+    entries = [
+        [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)], [(x, y, 2), (w, z, -2)], [(x, z, 2), (w, y, 2)],
+        [(x, y, 2), (w, z, 2)], [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)], [(y, z, 2), (w, x, -2)],
+        [(x, z, 2), (w, y, -2)], [(y, z, 2), (w, x, 2)], [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)],
+    ]  # fmt: skip
+    table = np.zeros((16, 9))
+    for column, terms in enumerate(entries):
+        for a, b, c in terms:
+            table[4 * a + b, column] += c
+    return table
+
+
+_QUAT_PRODUCTS_TO_MATRIX = _quat_products_to_matrix()
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix (normalises first)."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
-    m = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )  # fmt: skip
-    return m.reshape(*m.shape[:-1], 3, 3)
+    """Quaternion (w, x, y, z) -> 3x3 rotation matrix (normalised on the way).
+
+    The matrix entries are quadratic forms of q: one outer product and one matrix product, divided by
+    |q|² (the normalisation), instead of ~30 element-wise operations (the daemon converts six per frame).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    batch = q.shape[:-1]
+    flat = q.reshape(-1, 4)
+    products = (flat[:, :, None] * flat[:, None, :]).reshape(-1, 16)
+    norm2 = np.maximum(products[:, [0, 5, 10, 15]].sum(axis=1, keepdims=True), _EPS * _EPS)
+    return (products @ _QUAT_PRODUCTS_TO_MATRIX / norm2).reshape(*batch, 3, 3)
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
