@@ -485,6 +485,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             config = Path(tmp) / "prosipd.toml"
             config.write_text("[publisher]\nstatus_interval = 1.0\n")
             sub.setsockopt(zmq.SUBSCRIBE, b"pose")
+            sub.setsockopt(zmq.SUBSCRIBE, b"status")
             sub.setsockopt(zmq.RCVHWM, 1_000_000)
             sub.connect(endpoint)
             termios.tcflush(slave, termios.TCIFLUSH)
@@ -494,6 +495,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             started = time.monotonic()
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             latencies, received, first_pose, rss, cpu_marks, port_open = [], [], None, None, [], None
+            last_status: dict[str, Any] = {}
             deadline = started + max(seconds, rss_after) + 0.5
             while time.monotonic() < deadline:
                 if port_open is None and _holds_file(proc.pid, port):
@@ -503,9 +505,12 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
                 if proc.poll() is not None:
                     raise ProsipError(f"prosipd exited with {proc.returncode}: {proc.stderr.read().strip()[-300:]}")
                 if sub.poll(5 if port_open is None else 50):
-                    _, payload = sub.recv_multipart()
+                    topic, payload = sub.recv_multipart()
                     now = time.monotonic()
                     msg = msgpack.unpackb(payload)
+                    if topic == b"status":
+                        last_status = msg
+                        continue
                     if first_pose is None:
                         first_pose = now - started
                         cpu_marks.append((now, _proc_status(proc.pid).get("cpu_s", 0.0)))
@@ -564,6 +569,9 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
         "slowest_poses": [{"at_s": round(received[i], 3), "latency_ms": latencies[i]}
                           for i in sorted(np.argsort(latencies)[-10:])] if latencies else [],
         "daemon_cpu_fraction_of_a_core": round(daemon_cpu, 4) if daemon_cpu is not None else None,
+        "frames_assembled": last_status.get("frames"),
+        "frames_skipped": last_status.get("skipped"),  # poses skipped to stay real-time (a starved machine)
+        "daemon_cpu_ms_per_pose": round((cpu_marks[-1][1] - cpu_marks[0][1]) * 1e3 / max(1, len(latencies)), 4),
     }
 
 
@@ -659,7 +667,9 @@ def table(results: dict[str, Any]) -> str:
                   f"{d['backlog_bursts']} backlog bursts, simulator stalls > 50 ms: {d['simulator_stalls_over_50ms']}",
                   f"4. daemon RSS after {d['rss_after_s']:g} s: {d['rss_mb']} MB (peak {d['rss_peak_mb']} MB); "
                   f"start -> first pose {d['start_to_first_pose_s']:.3f} s; daemon CPU "
-                  f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core (target <= 10 %)"]
+                  f"{100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core (target <= 10 %), "
+                  f"{d.get('daemon_cpu_ms_per_pose')} ms per pose; frames skipped {d.get('frames_skipped')} of "
+                  f"{d.get('frames_assembled')}"]
     t = results.get("throughput")
     if t:
         lines += ["", f"3. prosip-eval throughput ({t['threads_1']['frames']} frames): "
@@ -728,6 +738,9 @@ def markdown(results: dict[str, Any]) -> str:
                 f"| RSS after {d['rss_after_s']:g} s (peak) | {d['rss_mb']} MB ({d['rss_peak_mb']} MB) |",
                 f"| start -> port open / first pose | {d['start_to_port_open_s']} s / {d['start_to_first_pose_s']} s |",
                 f"| daemon CPU while streaming | {100 * (d['daemon_cpu_fraction_of_a_core'] or 0):.1f} % of a core |",
+                f"| daemon CPU per published pose | {d.get('daemon_cpu_ms_per_pose')} ms |",
+                f"| frames skipped to stay real-time (of those assembled) | {d.get('frames_skipped')} "
+                f"({d.get('frames_assembled')}) |",
                 ""]
     t = results.get("throughput")
     if t:
