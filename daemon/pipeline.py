@@ -405,17 +405,24 @@ class Pipeline:
             self.state = "degraded" if stale else "running"
 
     def _sensor_status(self, sensors: list[dict[str, Any]], now: float) -> list[dict[str, Any]]:
-        """The assembler's per-sensor status with host-clock rates (they decay in an outage) and ages."""
+        """The assembler's per-sensor status with rates that decay in an outage, and ages.
+
+        `rate_hz` is the device-timestamp rate while samples arrive, and the host-clock arrival rate once a
+        site has been silent for `stale_after / 2` (so it falls to 0 in an outage instead of freezing)."""
         mark_time, mark_counts = self._rate_mark
         if now - mark_time >= 0.2:
             counts = self.assembler.samples.copy()
             self._rates = [round(float(c) / (now - mark_time), 1) for c in counts - mark_counts]
             self._rate_mark = (now, counts)
         for slot, entry in enumerate(sensors):
-            entry["device_rate_hz"] = entry.get("rate_hz")  # from device timestamps: what the sensor is set to
-            entry["rate_hz"] = self._rates[slot] if self.assembler.samples[slot] else None
+            device_rate = entry.get("rate_hz")  # smoothed from device timestamps: steady while data flow
+            arrival_rate = self._rates[slot] if self.assembler.samples[slot] else None
             seen = self._slot_seen[slot]
-            entry["age_s"] = round(now - seen, 3) if math.isfinite(seen) else None
+            age = now - seen if math.isfinite(seen) else None
+            flowing = age is not None and age < self.stale_after / 2
+            entry["rate_hz"] = device_rate if flowing and device_rate is not None else arrival_rate
+            entry["arrival_rate_hz"] = arrival_rate  # samples arrived per second since the previous status
+            entry["age_s"] = round(age, 3) if age is not None else None
             entry["stale"] = slot in self._stale_slots or self.state == "stalled"
             entry["filter_invalid"] = int(self._flagged[slot, 0])
             entry["clipped"] = int(self._flagged[slot, 1])
