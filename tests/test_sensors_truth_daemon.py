@@ -41,9 +41,10 @@ def test_missing_sites_are_named_and_no_pose_is_published_until_all_six_deliver(
                                                                                gated, caplog) -> None:
     caplog.set_level(logging.INFO, logger="prosip.daemon")
     cfg = gated_config(tiny_model_path, tmp_path)
-    with LivePipeline(cfg) as live:
-        mock = gated[0]
-        mock.muted = {1, 2, 3, 4, 5}  # only the left forearm is connected
+    live = LivePipeline(cfg)
+    mock = gated[0]
+    mock.muted = {1, 2, 3, 4, 5}  # only the left forearm is connected, from the start
+    with live:
         assert live.wait_for(lambda lp: "waiting for sensors: no data" in caplog.text, 3.0), caplog.text
         assert live.wait_for(lambda lp: lp.status().get("state") == "waiting for sensors", 1.0)
         status = live.status()
@@ -209,8 +210,9 @@ def test_absurd_baud_rate_exits_2_in_one_line(tiny_model_path) -> None:
 
 def test_status_rates_are_none_for_sites_that_never_delivered(tiny_model_path, tmp_path, gated) -> None:
     cfg = gated_config(tiny_model_path, tmp_path)
-    with LivePipeline(cfg) as live:
-        gated[0].muted = {3}
+    live = LivePipeline(cfg)
+    gated[0].muted = {3}
+    with live:
         assert live.wait_for(lambda lp: lp.status().get("state") == "waiting for sensors", 3.0)
         assert live.wait_for(lambda lp: lp.status()["sensors"][0]["rate_hz"], 1.0)
         sensors = live.status()["sensors"]
