@@ -267,6 +267,10 @@ def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
     `baseline`, the same network exported without pose outputs) and publish (payload, msgpack, a ZeroMQ
     send to a connected subscriber). Reader threads (serial read, byte parsing) come on top: the daemon
     section measures the whole process.
+
+    The frames are paced at 60 Hz (the thread sleeps until the next frame is due, as the daemon waits for
+    its data): a call after 16 ms of sleep runs on cold caches and costs measured 1.7x the same call in a
+    tight loop, so an unpaced loop would understate the daemon's cost.
     """
     from prosip.drivers.mock import MockDevice
 
@@ -343,8 +347,13 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
         return publisher.publish_payload(payload)
 
     seq = 0
+    due = time.monotonic()
     for k, samples in enumerate(sample_lists):
-        if k == 40:  # warm-up done: the first frames fill the window and the caches
+        due += 1.0 / skeleton.FPS
+        pause = due - time.monotonic()
+        if pause > 0:
+            time.sleep(pause)
+        if k == 40:  # warm-up done: the first frames fill the window
             for v in (*cpu.values(), *wall.values()):
                 v.clear()
         for frame in timed("assemble", assemble, samples):
@@ -643,7 +652,7 @@ def table(results: dict[str, Any]) -> str:
                          f"{inf['speedup_threads_1'][name]['p50']:9.2f}")
     st = results.get("stages")
     if st:
-        lines += ["", f"1b. daemon main thread per frame, CPU ms ({st['frames']} frames of the mock at 60 Hz, "
+        lines += ["", f"1b. daemon main thread per frame, CPU ms ({st['frames']} frames of the mock paced at 60 Hz, "
                       "in-process)",
                   f"   {'stage':16s} {'graph post':>10s} {'numpy post':>10s}"]
         for stage in STAGES:
@@ -833,7 +842,7 @@ def main(argv: list[str] | None = None) -> int:
             results["session_options"] = bench_session_options(paths[DAEMON_VARIANT], windows, iterations // 2)
         if "stages" not in skip:
             print("   daemon stages ...", file=sys.stderr, flush=True)
-            results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 300 if args.tiny else 3000)
+            results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 120 if args.tiny else 1800)
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
