@@ -77,6 +77,18 @@ def pose_payload(pose: PoseFrame, version: int = SCHEMA_VERSION) -> dict[str, An
     return payload
 
 
+def pose_payload_from_graph(seq: int, t: float, axis_angle: np.ndarray, joints: np.ndarray,
+                            stale: np.ndarray, version: int = SCHEMA_VERSION, root_pos: np.ndarray | None = None,
+                            contact: np.ndarray | None = None) -> dict[str, Any]:
+    """The same `pose` message body from the graph's own outputs (axis-angle and joints computed in ONNX)."""
+    payload = {"v": version, "seq": int(seq), "t": float(t), "pose": axis_angle.tolist(),
+               "joints": joints.tolist(), "stale": stale.tolist(), "latency_ms": None}
+    if version >= 2 and root_pos is not None:
+        payload["trans"] = [round(float(v), 5) for v in root_pos]
+        payload["contact"] = [round(float(v), 4) for v in (contact if contact is not None else (0.0, 0.0))]
+    return payload
+
+
 class Publisher:
     """Binds the endpoint and sends pose/status messages without ever blocking."""
 
