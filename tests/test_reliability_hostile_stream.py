@@ -143,10 +143,12 @@ def test_a_non_finite_pose_is_never_published_and_is_counted(tmp_path: Path, tin
     pipeline, collector = _tiny_pipeline(rec, tiny_model_path)
     push = pipeline.window.push
 
-    def poisoned(ori, acc, tag=None):  # a model (or a calibration) that lets NaN through every 10th frame
-        out = push(ori, acc, tag)
+    def poisoned(ori, acc, tag=None, **options):  # a model (or a calibration) that lets NaN through every 10th frame
+        out = push(ori, acc, tag, **options)
         if out is not None and out.tag.index % 10 == 0:
             out.local_rot[3] = np.nan
+            if out.axis_angle is not None:  # a model with its post-processing in the graph
+                out.axis_angle[9] = np.nan
         return out
 
     pipeline.window.push = poisoned
