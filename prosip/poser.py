@@ -36,7 +36,31 @@ def _dim_is(dim: Any, value: int) -> bool:
     return not isinstance(dim, int) or dim == value
 
 
-class OnnxPoser:
+class SlidingWindowModel:
+    """What a model that reads one output per 20/1/5 window says about its timing (its contract's fields).
+
+    Shared by the pose model and the translation stage (prosip.translation), which run in lockstep.
+    """
+
+    contract: Any  # has window_past, window_future, window_length and output_time_index
+
+    @property
+    def window_length(self) -> int:
+        return self.contract.window_length
+
+    @property
+    def read_index(self) -> int:
+        """Window index the output is read at: the graph's output_time_index, else window_past (20)."""
+        c = self.contract
+        return c.window_past if c.output_time_index is None else c.output_time_index
+
+    @property
+    def delay(self) -> int:
+        """Frames between the newest input and the frame being output (5 for 20/1/5)."""
+        return self.window_length - 1 - self.read_index
+
+
+class OnnxPoser(SlidingWindowModel):
     """An ONNX Runtime session of a prosip-exported model, with its validated contract.
 
     `threads` sets ONNX Runtime's intra-op thread count (inter-op is 1: the graphs are sequential) for
@@ -114,21 +138,6 @@ class OnnxPoser:
             raise ContractError(
                 f"{src}: graph input time dimension is {self._fixed_time}, contract window is {c.window_length}"
             )
-
-    @property
-    def window_length(self) -> int:
-        return self.contract.window_length
-
-    @property
-    def read_index(self) -> int:
-        """Window index the pose is read at: the graph's output_time_index, else window_past (20)."""
-        c = self.contract
-        return c.window_past if c.output_time_index is None else c.output_time_index
-
-    @property
-    def delay(self) -> int:
-        """Frames between the newest input and the frame being output (5 for 20/1/5)."""
-        return self.window_length - 1 - self.read_index
 
     @property
     def full_sequence(self) -> bool:

@@ -33,6 +33,7 @@ import numpy as np
 from prosip import skeleton
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, normalize_imu, num_features
+from prosip.poser import SlidingWindowModel
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
 TRANSLATION_CONTRACT_VERSION = 1
@@ -164,7 +165,7 @@ class TranslationContract:
 
 
 # --- running the network ---------------------------------------------------------------------------
-class OnnxTranslator:
+class OnnxTranslator(SlidingWindowModel):
     """An ONNX Runtime session of a prosip translation model, with its validated contract."""
 
     BATCH_WINDOWS = 64
@@ -210,19 +211,6 @@ class OnnxTranslator:
         if isinstance(shape[1], int) and shape[1] != c.window_length:
             raise ContractError(f"{src}: graph input time dimension {shape[1]} differs from the contract window "
                                 f"{c.window_length}")
-
-    @property
-    def window_length(self) -> int:
-        return self.contract.window_length
-
-    @property
-    def read_index(self) -> int:
-        c = self.contract
-        return c.window_past if c.output_time_index is None else c.output_time_index
-
-    @property
-    def delay(self) -> int:
-        return self.window_length - 1 - self.read_index
 
     def summary(self) -> dict[str, Any]:
         c = self.contract
