@@ -20,6 +20,29 @@ CONTRACT_VERSION = 1
 METADATA_KEY = "prosip_contract"
 
 
+def contract_fields(text: str, source: str, what: str, version: int, known: set[str]) -> dict[str, Any]:
+    """The fields of a contract's JSON text, checked for syntax, depth, version and unknown names.
+
+    Shared by the pose model's contract and the translation stage's (prosip.translation); `what` names
+    the kind in every message ("contract", "translation contract").
+    """
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ContractError(f"{source}: {what} is not valid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise ContractError(f"{source}: {what} JSON is nested too deeply") from None
+    if not isinstance(data, dict):
+        raise ContractError(f"{source}: {what} is not a JSON object")
+    found = data.get("contract_version")
+    if found != version:
+        raise ContractError(f"{source}: {what}_version {found!r} is not supported (expected {version})")
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ContractError(f"{source}: unknown {what} field(s) {', '.join(unknown)}")
+    return data
+
+
 @dataclass
 class ModelContract:
     input_layout: str = DEFAULT_LAYOUT
@@ -58,24 +81,7 @@ class ModelContract:
 
     @classmethod
     def from_json(cls, text: str, source: str = "model") -> ModelContract:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ContractError(f"{source}: contract is not valid JSON ({exc.msg})") from None
-        except RecursionError:
-            raise ContractError(f"{source}: contract JSON is nested too deeply") from None
-        if not isinstance(data, dict):
-            raise ContractError(f"{source}: contract is not a JSON object")
-        version = data.get("contract_version")
-        if version != CONTRACT_VERSION:
-            raise ContractError(
-                f"{source}: contract_version {version!r} is not supported (expected {CONTRACT_VERSION})"
-            )
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ContractError(f"{source}: unknown contract field(s) {', '.join(unknown)}")
-        contract = cls(**data)
+        contract = cls(**contract_fields(text, source, "contract", CONTRACT_VERSION, set(cls.__dataclass_fields__)))
         contract.validate(source)
         return contract
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from prosip import skeleton
+from prosip.contract import contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, normalize_imu, num_features
 from prosip.poser import SlidingWindowModel
@@ -129,20 +130,8 @@ class TranslationContract:
 
     @classmethod
     def from_json(cls, text: str, source: str = "model") -> TranslationContract:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ContractError(f"{source}: translation contract is not valid JSON ({exc.msg})") from None
-        if not isinstance(data, dict):
-            raise ContractError(f"{source}: translation contract is not a JSON object")
-        version = data.get("contract_version")
-        if version != TRANSLATION_CONTRACT_VERSION:
-            raise ContractError(f"{source}: translation contract_version {version!r} is not supported "
-                                f"(expected {TRANSLATION_CONTRACT_VERSION})")
-        unknown = sorted(set(data) - set(cls.__dataclass_fields__))
-        if unknown:
-            raise ContractError(f"{source}: unknown translation contract field(s) {', '.join(unknown)}")
-        contract = cls(**data)
+        contract = cls(**contract_fields(text, source, "translation contract", TRANSLATION_CONTRACT_VERSION,
+                                         set(cls.__dataclass_fields__)))
         contract.validate(source)
         return contract
 
