@@ -39,8 +39,12 @@ def save_checkpoint(path: str | Path, model: ProSIP, **extra: Any) -> None:
     os.replace(tmp, path)
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint dict (weights_only=True), with one-line errors for missing or foreign files."""
+def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT, version: int = CHECKPOINT_VERSION,
+                    kind: str = "prosip") -> dict[str, Any]:
+    """Load a checkpoint dict (weights_only=True), with one-line errors for missing or foreign files.
+
+    `fmt`/`version`/`kind` let other networks' checkpoints (the translation stage's) share the checks.
+    """
     path = Path(path)
     if not path.is_file():
         raise InputFileError(path, "checkpoint file not found")
@@ -48,9 +52,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises pickle, zip and runtime errors for damaged files
         raise InputFileError(path, f"not a readable checkpoint ({str(exc).splitlines()[0][:160]})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise InputFileError(path, f"not a prosip checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
-    if state.get("format_version") != CHECKPOINT_VERSION:
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise InputFileError(path, f"not a {kind} checkpoint (no format={fmt!r} entry)")
+    if state.get("format_version") != version:
         raise InputFileError(path, f"checkpoint format_version {state.get('format_version')!r} is not supported")
     return state
 

@@ -242,18 +242,9 @@ def save_checkpoint(path: Path, net: TranslationNet, **extra: Any) -> None:
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(path, "checkpoint file not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises pickle, zip and runtime errors for damaged files
-        raise InputFileError(path, f"not a readable checkpoint ({str(exc).splitlines()[0][:160]})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise InputFileError(path, f"not a translation checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
-    if state.get("format_version") != CHECKPOINT_VERSION:
-        raise InputFileError(path, f"checkpoint format_version {state.get('format_version')!r} is not supported")
-    return state
+    from prosip.models.checkpoint import read_checkpoint as read_any
+
+    return read_any(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, kind="translation")
 
 
 def load_net(path: Path) -> tuple[TranslationNet, dict[str, Any]]:
