@@ -35,7 +35,7 @@ from torch.nn import functional
 
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
 from prosip.models.rotations import sixd_to_matrix
-from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS
+from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
 POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
@@ -61,6 +61,12 @@ class ModelConfig:
     #: objective). The paper trains the decoder only on posterior samples and aligns the prior by KL;
     #: the added term trains exactly what inference runs (Sohn et al. 2015's hybrid CVAE/GSNN objective).
     lambda_prior_rec: float = 0.0
+    #: Weights of two terms on what the daemon actually runs: every 26-frame sub-window of a training window
+    #: decoded from its prior mean and read at index 20 only (the online protocol), giving consecutive online
+    #: poses. `lambda_online` weighs their reconstruction error, `lambda_online_velocity` the error of their
+    #: frame-to-frame change against the true one (the stream's jitter: docs/RESULTS.md, "Online training").
+    lambda_online: float = 0.0
+    lambda_online_velocity: float = 0.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -69,6 +75,9 @@ class ModelConfig:
             raise ValueError(f"model field prior={self.prior!r} must be 'learned' or 'fixed'")
         if self.input_layout not in LAYOUTS:
             raise ValueError(f"model field input_layout={self.input_layout!r} must be one of {', '.join(LAYOUTS)}")
+        for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl"):
+            if float(getattr(self, name)) < 0:
+                raise ValueError(f"model field {name}={getattr(self, name)!r} must be >= 0")
         for name in ("width", "lstm_hidden", "lstm_layers", "latent", "mlp_layers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"model field {name}={getattr(self, name)!r} must be a positive integer")
@@ -209,6 +218,14 @@ def reconstruction_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tens
     return (pred - target).pow(2).flatten(-3).sum(dim=-1).mean()
 
 
+def online_windows(x: torch.Tensor) -> torch.Tensor:
+    """(B, T, F) -> (B · (T - 25), 26, F): every online window inside x, consecutive ones of a row together."""
+    if x.shape[1] < WINDOW_LENGTH:
+        raise ValueError(f"online terms need training windows of at least {WINDOW_LENGTH} frames, got {x.shape[1]}")
+    windows = x.unfold(1, WINDOW_LENGTH, 1)  # (B, T - 25, F, 26)
+    return windows.permute(0, 1, 3, 2).reshape(-1, WINDOW_LENGTH, x.shape[-1])
+
+
 class ProSIP(nn.Module):
     """ProSIP (arch="prosip") or the plain BiLSTM regressor baseline (arch="regressor").
 
@@ -273,12 +290,41 @@ class ProSIP(nn.Module):
             out.append(self.decode(x, mu + std * eps))
         return torch.stack(out)
 
+    def online(self, x: torch.Tensor) -> torch.Tensor:
+        """The poses the online protocol outputs for frames 20 … T-6 of x (B, T, F): (B, T - 25, 15, 3, 3)."""
+        steps = x.shape[1] - WINDOW_LENGTH + 1
+        poses = self(online_windows(x))[:, WINDOW_PAST]
+        return poses.reshape(x.shape[0], steps, *poses.shape[1:])
+
+    def online_terms(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Reconstruction and velocity error of the online poses (empty when both weights are 0)."""
+        if self.cfg.lambda_online <= 0 and self.cfg.lambda_online_velocity <= 0:
+            return {}
+        pred = self.online(x)
+        target = y[:, WINDOW_PAST : WINDOW_PAST + pred.shape[1]]
+        terms = {"online_rec": reconstruction_error(pred, target)}
+        if pred.shape[1] > 1:
+            terms["online_vel"] = reconstruction_error(pred.diff(dim=1), target.diff(dim=1))
+        return terms
+
+    def _with_online(self, x: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
+                     terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        online = self.online_terms(x, y)
+        if online:
+            total = total + self.cfg.lambda_online * online["online_rec"]
+            if "online_vel" in online:
+                total = total + self.cfg.lambda_online_velocity * online["online_vel"]
+        return {"total": total, **terms, **online}
+
     # --- training objective (Eq. 4-7) -------------------------------------------------------------
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec). Noise: torch's global RNG."""
+        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec, + the online terms).
+
+        Noise: torch's global RNG.
+        """
         if not self.has_latent:
             rec = reconstruction_error(self.decode(x, None), y)
-            return {"total": rec, "rec": rec}
+            return self._with_online(x, y, rec, {"rec": rec})
         mu_q, logvar_q = self.posterior(x, y)
         mu_p, logvar_p = self.prior(x)
         z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)  # reparameterisation trick
@@ -290,4 +336,4 @@ class ProSIP(nn.Module):
         if self.cfg.lambda_prior_rec > 0:
             terms["prior_rec"] = reconstruction_error(self.decode(x, mu_p), y)
             total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
-        return {"total": total, **terms}
+        return self._with_online(x, y, total, terms)

@@ -44,6 +44,7 @@ from prosip.models.checkpoint import read_checkpoint, save_checkpoint
 from prosip.models.data import DEFAULT_WINDOW, MixedBatches, WindowSource, generate_sequences, split_by_subject
 from prosip.models.network import ModelConfig, ProSIP, reconstruction_error
 from prosip.models.rotations import geodesic_angle
+from prosip.skeleton import WINDOW_LENGTH, WINDOW_PAST
 from prosip.types import ImuSequence
 
 
@@ -82,6 +83,9 @@ class OptimConfig:
     patience: int = 20  # validations without improvement before stopping
     out_dir: str = "runs/prosip"
     device: str = "cpu"  # "cpu" (bit-for-bit deterministic), "cuda" or "auto" (cuda when available)
+    #: The validation figure that picks best.pt and drives early stopping: "val_loss" (every frame of the
+    #: validation windows) or "val_online_loss" (only what the online protocol outputs: index 20 of 26).
+    select_on: str = "val_loss"
 
 
 @dataclass
@@ -144,7 +148,11 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
               ("train.lr_schedule (constant or cosine)", train.lr_schedule in ("constant", "cosine")),
               ("train.lr_schedule = cosine needs train.max_steps",
                train.lr_schedule == "constant" or train.max_steps > 0),
-              ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1)]
+              ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1),
+              ("train.select_on (val_loss or val_online_loss)", train.select_on in ("val_loss", "val_online_loss")),
+              (f"data.window (the online terms and val_online_loss need >= {WINDOW_LENGTH} frames)",
+               data_cfg.window >= WINDOW_LENGTH or (train.select_on == "val_loss" and model.lambda_online <= 0
+                                                     and model.lambda_online_velocity <= 0))]
     for name, ok in checks:
         if not ok:
             raise InputFileError(path, f"field {name} is out of range")
@@ -228,22 +236,40 @@ class Objective(nn.Module):
 @torch.no_grad()
 def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: int = 256,
              device: torch.device | str = "cpu") -> dict[str, float]:
-    """Inference-path loss (decoded from the prior mean) and mean joint angle error over the reduced joints."""
+    """Inference-path loss (decoded from the prior mean) and mean joint angle error over the reduced joints.
+
+    With windows of at least 26 frames also the same for the online poses (index 20 of every 26-frame
+    sub-window, `ProSIP.online`) and the error of their frame-to-frame change (`val_online_vel`).
+    """
     model.eval()
-    total_rec, total_angle, count = 0.0, 0.0, 0
+    sums: dict[str, float] = {}
+    count = 0
     per_source = max(1, max_windows // len(val))
+    online_chunk = max(1, chunk // 8)
     for source in val:
         xs, ys = source.tiled_windows(per_source)
-        for start in range(0, len(xs), chunk):
-            x = torch.from_numpy(xs[start : start + chunk]).to(device)
-            y = torch.from_numpy(ys[start : start + chunk]).to(device)
+        step = online_chunk if xs.shape[1] >= WINDOW_LENGTH else chunk
+        for start in range(0, len(xs), step):
+            x = torch.from_numpy(xs[start : start + step]).to(device)
+            y = torch.from_numpy(ys[start : start + step]).to(device)
             pred = model(x)
             n = len(x)
-            total_rec += float(reconstruction_error(pred, y)) * n
-            total_angle += float(geodesic_angle(pred.double(), y.double()).mean()) * n
+            found = {"val_loss": reconstruction_error(pred, y), "val_angle": geodesic_angle(pred.double(), y.double())}
+            if x.shape[1] >= WINDOW_LENGTH:
+                online = model.online(x)
+                target = y[:, WINDOW_PAST : WINDOW_PAST + online.shape[1]]
+                found["val_online_loss"] = reconstruction_error(online, target)
+                found["val_online_angle"] = geodesic_angle(online.double(), target.double())
+                if online.shape[1] > 1:
+                    found["val_online_vel"] = reconstruction_error(online.diff(dim=1), target.diff(dim=1))
+            for k, v in found.items():
+                sums[k] = sums.get(k, 0.0) + float(v.mean()) * n
             count += n
     model.train()
-    return {"val_loss": total_rec / count, "val_angle_deg": math.degrees(total_angle / count)}
+    result = {k: v / count for k, v in sums.items()}
+    for k in [k for k in result if k.endswith("_angle")]:
+        result[f"{k}_deg"] = math.degrees(result.pop(k))
+    return result
 
 
 def _device(name: str) -> torch.device:
@@ -385,9 +411,9 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
             stop = torch.tensor([0.0], device=device)
             if is_main:
                 result = validate(model, data.val, cfg.data.val_max_windows, device=device)
-                improved = result["val_loss"] < trainer["best_val"]
+                improved = result[t.select_on] < trainer["best_val"]
                 if improved:
-                    trainer.update(best_val=result["val_loss"], best_step=trainer["step"], evals_since_best=0,
+                    trainer.update(best_val=result[t.select_on], best_step=trainer["step"], evals_since_best=0,
                                    best_val_angle_deg=result["val_angle_deg"])
                 else:
                     trainer["evals_since_best"] = int(trainer["evals_since_best"]) + 1

@@ -155,3 +155,31 @@ def test_inference_path_reconstruction_term() -> None:
     paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
     assert torch.allclose(terms["total"], paper + 0.5 * expected, atol=1e-4)
     assert "prior_rec" not in ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8)).loss(x, y)
+
+
+def test_online_terms_train_what_the_daemon_runs() -> None:
+    """The online poses are index 20 of each 26-frame sub-window, decoded from the prior mean; their error
+    and the error of their frame-to-frame change join the total with their weights."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_online=0.5,
+                      lambda_online_velocity=2.0)
+    model = ProSIP(cfg)
+    x, y = torch.randn(2, 29, cfg.input_features), torch.randn(2, 29, 15, 3, 3)
+    online = model.online(x)
+    assert online.shape == (2, 4, 15, 3, 3)
+    for step in range(4):  # the same as running each online window on its own
+        alone = model(x[1:, step : step + 26])[:, 20]
+        assert torch.allclose(online[1, step], alone[0], atol=1e-5)
+    torch.manual_seed(1)
+    terms = model.loss(x, y)
+    target = y[:, 20:24]
+    assert torch.allclose(terms["online_rec"], reconstruction_error(online, target), atol=1e-5)
+    assert torch.allclose(terms["online_vel"], reconstruction_error(online.diff(dim=1), target.diff(dim=1)),
+                          atol=1e-5)
+    paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
+    assert torch.allclose(terms["total"], paper + 0.5 * terms["online_rec"] + 2.0 * terms["online_vel"], atol=1e-4)
+    assert "online_rec" not in ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8)).loss(x, y)
+    with pytest.raises(ValueError, match="at least 26 frames"):
+        model.online(x[:, :20])
+    with pytest.raises(ValueError, match="lambda_online_velocity"):
+        ModelConfig(lambda_online_velocity=-1.0)

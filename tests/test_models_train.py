@@ -3,6 +3,7 @@ and the prosip-train / prosip-export command lines end to end."""
 
 from __future__ import annotations
 
+import csv
 import os
 import subprocess
 import sys
@@ -91,6 +92,18 @@ def test_tiny_training_lowers_the_loss(tmp_path: Path) -> None:
     assert state["input_layout"] == "prosip60" and state["config"]["model"]["latent"] == 16
 
 
+def test_online_terms_are_logged_and_pick_the_best_checkpoint(tmp_path: Path) -> None:
+    data = tomllib.loads(TINY_TOML.read_text())
+    data["model"].update(lambda_online=1.0, lambda_online_velocity=10.0)
+    data["train"].update(out_dir=str(tmp_path), max_steps=6, eval_every=3, select_on="val_online_loss")
+    summary = train(parse_config(data, TINY_TOML), progress=False)
+    rows = list(csv.DictReader((tmp_path / "log.csv").open()))
+    assert {"train_online_rec", "train_online_vel", "val_online_loss", "val_online_vel",
+            "val_online_angle_deg"} <= set(rows[0])
+    best = min(float(r["val_online_loss"]) for r in rows)
+    assert summary["best_val_loss"] == pytest.approx(best)
+
+
 def test_training_is_deterministic_and_resumes_exactly(tmp_path: Path) -> None:
     train(tiny_config(tmp_path / "a", max_steps=8, eval_every=4), progress=False)
     train(tiny_config(tmp_path / "b", max_steps=4, eval_every=4), progress=False)
@@ -176,6 +189,10 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
             '[data]\nval_subjects = "01"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "train.device (cpu, cuda or auto)": '[train]\ndevice = "tpu"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "bad generated table": '[[data.sources]]\nname="g"\ngenerated={ frams = 3 }\n',
+        "train.select_on (val_loss or val_online_loss)":
+            '[train]\nselect_on = "jae"\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "data.window (the online terms":
+            '[model]\nlambda_online = 1.0\n[data]\nwindow = 20\n[[data.sources]]\nname="x"\ngenerated={}\n',
     }
     for expected, text in cases.items():
         bad.write_text(text)
