@@ -35,11 +35,14 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
             timing = data["inference"][name][threads]
             assert timing["n"] == 20 and 0 < timing["p50"] <= timing["p99"]
     assert set(data["inference"]["speedup_threads_1"]) == set(VARIANTS)
-    for key in ("daemon", "daemon_numpy_post"):  # graph post-processing, and the numpy baseline
+    # graph post-processing, the numpy baseline, and prosipd's default with the packaged translation stage
+    for key in ("daemon", "daemon_numpy_post", "daemon_translation"):
         daemon = data[key]
         assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
         assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0
         assert daemon["daemon_cpu_fraction_of_a_core"] > 0
+    assert data["daemon"]["poses_with_root_position"] == 0  # --model alone: no translation stage
+    assert data["daemon_translation"]["poses_with_root_position"] == data["daemon_translation"]["poses"]
     stages = data["stages"]
     for label in ("graph", "numpy"):
         costs = stages[label]["stages"]

@@ -46,6 +46,7 @@ import numpy as np
 from prosip import skeleton
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.translation import default_translation_path
 
 #: Graph variants, in table order; "deploy_fp32" is what prosip-export writes for the daemon by default.
 VARIANTS = {
@@ -58,6 +59,9 @@ DAEMON_VARIANT = "deploy_fp32"
 #: The same deploy graph without the pose outputs (the daemon then converts in numpy): the CPU baseline.
 NUMPY_POST = "deploy_fp32_numpy_post"
 HEADLINE_BASE = "full"
+#: The daemon runs of section 2 (results key -> what differs).
+DAEMON_RUNS = {"daemon": "graph post-processing", "daemon_numpy_post": "numpy post-processing (baseline)",
+               "daemon_translation": "graph post-processing + the packaged translation stage (prosipd's default)"}
 
 
 # --- machine ------------------------------------------------------------------------------------------
@@ -475,8 +479,13 @@ def _holds_file(pid: int, path: str) -> bool:
 DAEMON_START_LIMIT_S = 120.0
 
 
-def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1) -> dict[str, Any]:
-    """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc."""
+def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1,
+                 translation: Path | None = None) -> dict[str, Any]:
+    """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc.
+
+    `translation`: also run that translation stage, as prosipd does with its packaged models (a daemon
+    given its pose model by --model runs none unless told).
+    """
     import msgpack
     import zmq
 
@@ -506,9 +515,12 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             cmd = [sys.executable, "-m", "prosip.daemon.main", "--device", port, "--model", str(model),
                    "--calibration", str(calibration), "--endpoint", endpoint, "--config", str(config),
                    "--threads", str(threads), "--log-level", "warning"]
+            if translation is not None:
+                cmd += ["--translation-model", str(translation)]
             started = time.monotonic()
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             latencies, received, first_pose, rss, cpu_marks, port_open = [], [], None, None, [], None
+            with_root = 0  # poses that carry a root position (the translation stage ran)
             last_status: dict[str, Any] = {}
             deadline = started + max(seconds, rss_after) + 0.5
             # `seconds` of streaming from the first pose on: a loaded machine may take seconds to start prosipd
@@ -530,6 +542,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
                         first_pose = now - started
                         deadline = max(deadline, now + seconds)
                         cpu_marks.append((now, _proc_status(proc.pid).get("cpu_s", 0.0)))
+                    with_root += "trans" in msg
                     if msg.get("latency_ms") is not None:
                         latencies.append(float(msg["latency_ms"]))
                         received.append(now - started)
@@ -571,6 +584,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
         "threads": threads,
         "seconds": seconds,
         "poses": len(latencies),
+        "poses_with_root_position": with_root,
         "added_latency_ms": percentiles(latencies),
         "added_latency_ms_frames_not_in_a_backlog": percentiles(lat[~backlog]),
         "backlog_poses": int(backlog.sum()),
@@ -669,7 +683,7 @@ def table(results: dict[str, Any]) -> str:
                      f"   (= {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % / "
                      f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % of a core at 60 Hz; inference + post "
                      f"{st['inference_plus_post_speedup']:.2f}x)")
-    for key, label in (("daemon", "graph post-processing"), ("daemon_numpy_post", "numpy post-processing")):
+    for key, label in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
             continue
@@ -738,12 +752,11 @@ def markdown(results: dict[str, Any]) -> str:
         out += [f"| all | {st['graph']['cpu_ms_per_frame']:.4f} | {st['numpy']['cpu_ms_per_frame']:.4f} |",
                 f"| = share of a core at 60 Hz | {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % | "
                 f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % |", ""]
-    for key in ("daemon", "daemon_numpy_post"):
+    for key, title in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
             continue
         a, b = d["added_latency_ms"], d["added_latency_ms_frames_not_in_a_backlog"]
-        title = "graph post-processing" if key == "daemon" else "numpy post-processing (baseline)"
         out += [f"| daemon (hub at 60 Hz over a pty), {title} | value |", "|---|---:|",
                 f"| poses | {d['poses']} |",
                 f"| added latency p50 / p99 / max, all poses | {a['p50']:.3f} / {a['p99']:.3f} / {a['max']:.3f} ms |",
@@ -823,11 +836,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rss-after", type=float, help="seconds after start to read the daemon's RSS (default 60)")
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N test sequences")
     p.add_argument("--skip", default="",
-                   help="comma list of sections to skip: inference,options,stages,daemon,baseline,eval (baseline: "
-                        "the daemon run with numpy post-processing)")
+                   help="comma list of sections to skip: inference,options,stages,daemon,baseline,translation,eval "
+                        "(baseline: the daemon run with numpy post-processing; translation: the one with the "
+                        "packaged translation stage)")
     args = p.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "eval"}
+    unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "translation", "eval"}
     if unknown:
         raise ProsipError(f"--skip: unknown section(s) {', '.join(sorted(unknown))}")
     iterations = args.iterations or (50 if args.tiny else 2000)
@@ -870,6 +884,12 @@ def main(argv: list[str] | None = None) -> int:
             if "baseline" not in skip:
                 print("     and with numpy post-processing (the baseline) ...", file=sys.stderr, flush=True)
                 results["daemon_numpy_post"] = bench_daemon(paths[NUMPY_POST], seconds, rss_after)
+            translation = default_translation_path()
+            if "translation" not in skip and translation.is_file():
+                print("     and with the packaged translation stage (prosipd's default) ...", file=sys.stderr,
+                      flush=True)
+                results["daemon_translation"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after,
+                                                             translation=translation)
         if "eval" not in skip:
             print("3/5. prosip-eval ...", file=sys.stderr, flush=True)
             results["cache"] = str(cache)
