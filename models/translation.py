@@ -298,7 +298,7 @@ def build_tiny_translation_onnx(path: str | Path, seed: int = 0, window_past: in
 # --- training --------------------------------------------------------------------------------------
 @dataclass
 class TrainOptions:
-    cache: str
+    cache: str | tuple[str, ...]  # one prepared cache, or several (their train splits pooled)
     out_dir: str
     steps: int = 10000
     batch: int = 128
@@ -313,6 +313,13 @@ class TrainOptions:
     eval_every: int = 250
     window_past: int = skeleton.WINDOW_PAST
     threads: int | None = 1  # measured: one thread is ~10x faster than two on a busy 2-core machine
+    #: Validation from this split of every cache (e.g. "val", prosip-prepare's per-dataset split) instead
+    #: of `val_subjects` / `val_fraction` of the train split.
+    val_split: str | None = None
+
+    @property
+    def caches(self) -> tuple[str, ...]:
+        return (self.cache,) if isinstance(self.cache, str) else tuple(self.cache)
 
 
 def _lr(options: TrainOptions, step: int) -> float:
@@ -324,22 +331,32 @@ def _lr(options: TrainOptions, step: int) -> float:
 
 
 def load_training_data(options: TrainOptions) -> tuple[TranslationExamples, TranslationExamples, dict[str, Any]]:
-    """Train split of the cache, divided by subject into training and validation examples."""
+    """Train splits of the caches, pooled; validation from each cache's `val_split`, else held-out subjects."""
     from prosip.models.data import split_by_subject
     from prosip.motion.cache import load_sequences
 
-    sequences = load_sequences(options.cache, split="train")
-    train_seqs, val_seqs = split_by_subject(sequences, options.val_subjects, options.val_fraction, options.seed)
     window = options.window_past + 1 + skeleton.WINDOW_FUTURE
+    train_seqs, val_seqs, per_cache = [], [], {}
+    for cache in options.caches:
+        sequences = load_sequences(cache, split="train")
+        if options.val_split is not None:
+            train_part, val_part = sequences, load_sequences(cache, split=options.val_split)
+        else:
+            train_part, val_part = split_by_subject(sequences, options.val_subjects, options.val_fraction,
+                                                    options.seed)
+        train_seqs += train_part
+        val_seqs += val_part
+        per_cache[Path(cache).name] = {"train_sequences": len(train_part), "val_sequences": len(val_part)}
     train, val = build_examples(train_seqs, window), build_examples(val_seqs, window)
     if not train.features:
-        raise ProsipError(f"{options.cache}: no training sequence has a root trajectory and "
+        raise ProsipError(f"{', '.join(options.caches)}: no training sequence has a root trajectory and "
                           f"{window} frames")
     if not val.features:
         val = train
-    summary = {"cache": Path(options.cache).name, "train_sequences": len(train.features), "train_frames": train.frames,
+    summary = {"cache": ", ".join(Path(c).name for c in options.caches), "per_cache": per_cache,
+               "train_sequences": len(train.features), "train_frames": train.frames,
                "val_sequences": len(val.features), "val_frames": val.frames,
-               "val_subjects": sorted({s.subject for s in val_seqs}),
+               "val_split": options.val_split, "val_subjects": sorted({s.subject for s in val_seqs}),
                "skipped_no_trajectory_or_short": train.skipped + val.skipped}
     return train, val, summary
 
@@ -445,7 +462,7 @@ def train_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-train-translation",
                                 description="Train the foot-contact + root-velocity network on a prepared cache.")
     add_version_argument(p)
-    p.add_argument("cache", help="prepared cache (prosip-prepare); its train split is used")
+    p.add_argument("cache", nargs="+", help="prepared cache(s) (prosip-prepare); their train splits are pooled")
     p.add_argument("-o", "--out", default="runs/translation", help="run folder (checkpoints, log.jsonl)")
     p.add_argument("--steps", type=int, default=TrainOptions.steps)
     p.add_argument("--batch", type=int, default=TrainOptions.batch)
@@ -454,12 +471,14 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--window-past", type=int, default=skeleton.WINDOW_PAST,
                    help="past frames the network sees (default 20, as the pose model; the future is always 5)")
     p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
+    p.add_argument("--val-split", default=None,
+                   help="validate on this split of every cache instead (e.g. val: prosip-prepare's per-dataset split)")
     p.add_argument("--minutes", type=float, default=None, help="wall-time cap of this invocation (resume later)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
     args = p.parse_args(argv)
-    options = TrainOptions(cache=args.cache, out_dir=args.out, steps=args.steps, batch=args.batch, lr=args.lr,
+    options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, steps=args.steps, batch=args.batch, lr=args.lr,
                            seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
     result = train(options, resume=args.resume)

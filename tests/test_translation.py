@@ -173,6 +173,24 @@ def test_training_is_resumable_and_exports(tmp_path):
     assert OnnxTranslator(tmp_path / "t.onnx").contract.training["steps"] == 8 == contract.training["steps"]
 
 
+def test_training_pools_caches_and_validates_on_their_val_splits(tmp_path):
+    from prosip.models.translation import TrainOptions, train
+
+    first, second = walking_cache(tmp_path / "a.npz"), walking_cache(tmp_path / "b.npz", sequences=4)
+    for path in (first, second):  # give each cache a validation split, as prosip-prepare does per dataset
+        from prosip.motion.cache import load_sequences, save_cache
+
+        seqs = load_sequences(path)
+        seqs[-1].meta["split"] = "val"
+        save_cache(path, seqs)
+    summary = train(TrainOptions(cache=(str(first), str(second)), out_dir=str(tmp_path / "run"), batch=8, steps=2,
+                                 eval_every=2, val_split="val"), progress=False)
+    data = summary["data"]
+    assert data["per_cache"] == {"a.npz": {"train_sequences": 4, "val_sequences": 1},
+                                 "b.npz": {"train_sequences": 2, "val_sequences": 1}}
+    assert data["train_sequences"] == 6 and data["val_sequences"] == 2 and data["val_split"] == "val"
+
+
 def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
     from prosip.evaluation.translation import main, window_errors
 
