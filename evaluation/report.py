@@ -163,6 +163,11 @@ def markdown_tables(evaluations: list[ModelEvaluation]) -> str:
         pooled = ev.pooled()
         out.append("| " + " | ".join([ev.label, str(ev.count()), str(ev.frames())]
                                      + [_cell(pooled, k) for k in METRICS]) + " |")
+    truth = first.pooled().get("jitter_true")
+    if truth is not None and np.isfinite(truth[0]):
+        out += ["", f"Jitter of the ground truth itself (the mocap through the same forward kinematics): "
+                    f"{_cell({'j': truth}, 'j')} {JITTER_UNIT}. A prediction's jitter reads against it: below it "
+                    "is smoothing real motion away, above it is noise."]
     out += ["", "**Per subject**", ""] + _header(True)
     for ev in evaluations:
         for subj, m in ev.per_subject().items():

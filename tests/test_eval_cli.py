@@ -42,6 +42,9 @@ def test_table_json_and_figures(tiny_model_path, tiny_cache, tmp_path, capsys):
     assert set(first["per_subject"]) == {"s0", "s1"}
     assert "vpe" not in first["pooled"] and first["vpe"].startswith("skipped")
     assert first["pooled"]["jae"]["mean"] > 0 and first["units"]["jitter"] == "10² m/s³"
+    truth = first["pooled"]["jitter_true"]["mean"]  # the mocap's own jitter, printed beside the models'
+    assert truth > 0 and f"Jitter of the ground truth itself (the mocap through the same forward kinematics): " \
+        f"{truth:.2f}" in stdout
     # the same file under two labels: identical numbers
     assert data["models"][1]["pooled"]["jae"] == first["pooled"]["jae"]
     for name in ("error_histogram", "per_joint_error", "error_over_time", "skeletons"):

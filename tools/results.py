@@ -87,7 +87,8 @@ def run(models: list[tuple[str, str]], out: Path, jobs: int, data_dir: Path = DA
                 "evaluation": name, "label": model["label"], "reference": model.get("reference", False),
                 "sequences": pooled["sequences"], "minutes": pooled["frames"] / 3600.0,
                 "sip": pooled["sip"]["mean"], "jae": pooled["jae"]["mean"], "jpe": pooled["jpe"]["mean"],
-                "jitter": pooled["jitter"]["mean"], **{f"group:{k}": v for k, v in model["joint_groups_deg"].items()},
+                "jitter": pooled["jitter"]["mean"], "jitter_true": pooled["jitter_true"]["mean"],
+                **{f"group:{k}": v for k, v in model["joint_groups_deg"].items()},
                 "static_max": max((max(v.values()) for v in static.values()), default=None),
             })
     return rows
@@ -95,13 +96,14 @@ def run(models: list[tuple[str, str]], out: Path, jobs: int, data_dir: Path = DA
 
 def summary_table(rows: list[dict]) -> str:
     lines = ["| evaluation | model | seqs | min | SIP (deg) | JAE (deg) | JPE (cm) | jitter (10² m/s³) | "
-             "sensored bones (deg) | other reduced (deg) | worst static-pose joint (deg) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "mocap's own jitter | sensored bones (deg) | other reduced (deg) | worst static-pose joint (deg) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         label = f"*{r['label']}*" if r["reference"] else r["label"]
         static = f"{r['static_max']:.1f}" if r["static_max"] is not None else ""
         lines.append(f"| {r['evaluation']} | {label} | {r['sequences']} | {r['minutes']:.1f} | {r['sip']:.2f} | "
-                     f"{r['jae']:.2f} | {r['jpe']:.2f} | {r['jitter']:.2f} | {r['group:sensored bones']:.2f} | "
+                     f"{r['jae']:.2f} | {r['jpe']:.2f} | {r['jitter']:.2f} | {r['jitter_true']:.2f} | "
+                     f"{r['group:sensored bones']:.2f} | "
                      f"{r['group:other reduced joints']:.2f} | {static} |")
     return "\n".join(lines) + "\n"
 
