@@ -181,6 +181,25 @@ def window_batch(data: TranslationExamples, rng: np.random.Generator, count: int
     return x, c, v
 
 
+def merged(parts: list[TranslationExamples]) -> TranslationExamples:
+    out = TranslationExamples([], [], [], [], [])
+    for part in parts:
+        for name in ("features", "root", "contact", "velocity", "names"):
+            getattr(out, name).extend(getattr(part, name))
+        out.skipped += part.skipped
+    return out
+
+
+def mixed_window_batch(parts: list[TranslationExamples], weights: tuple[float, ...], rng: np.random.Generator,
+                       count: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`count` windows drawn from the datasets at a fixed ratio (as the pose model's batches), not by size."""
+    from prosip.models.data import split_counts
+
+    drawn = [window_batch(part, rng, n, window) for part, n in zip(parts, split_counts(count, weights), strict=True)
+             if n > 0]
+    return tuple(np.concatenate([d[k] for d in drawn]) for k in range(3))  # type: ignore[return-value]
+
+
 def tiled_batches(data: TranslationExamples, window: int, max_windows: int = 4096):
     """Deterministic validation windows: non-overlapping, evenly thinned to at most `max_windows`."""
     pairs = [(i, s) for i, f in enumerate(data.features) for s in range(0, len(f) - window + 1, window)]
@@ -316,6 +335,8 @@ class TrainOptions:
     #: Validation from this split of every cache (e.g. "val", prosip-prepare's per-dataset split) instead
     #: of `val_subjects` / `val_fraction` of the train split.
     val_split: str | None = None
+    #: Share of each cache in every batch (one per cache; None: windows drawn in proportion to each cache's size).
+    weights: tuple[float, ...] | None = None
 
     @property
     def caches(self) -> tuple[str, ...]:
@@ -330,13 +351,15 @@ def _lr(options: TrainOptions, step: int) -> float:
     return options.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
 
 
-def load_training_data(options: TrainOptions) -> tuple[TranslationExamples, TranslationExamples, dict[str, Any]]:
-    """Train splits of the caches, pooled; validation from each cache's `val_split`, else held-out subjects."""
+def load_training_data(options: TrainOptions) -> tuple[list[TranslationExamples], TranslationExamples, dict[str, Any]]:
+    """Train examples per cache; validation (pooled) from each cache's `val_split`, else held-out subjects."""
     from prosip.models.data import split_by_subject
     from prosip.motion.cache import load_sequences
 
     window = options.window_past + 1 + skeleton.WINDOW_FUTURE
-    train_seqs, val_seqs, per_cache = [], [], {}
+    if options.weights is not None and len(options.weights) != len(options.caches):
+        raise ProsipError(f"{len(options.weights)} weights for {len(options.caches)} caches: give one per cache")
+    train_parts, val_seqs, per_cache = [], [], {}
     for cache in options.caches:
         sequences = load_sequences(cache, split="train")
         if options.val_split is not None:
@@ -344,21 +367,22 @@ def load_training_data(options: TrainOptions) -> tuple[TranslationExamples, Tran
         else:
             train_part, val_part = split_by_subject(sequences, options.val_subjects, options.val_fraction,
                                                     options.seed)
-        train_seqs += train_part
+        examples = build_examples(train_part, window)
+        if not examples.features:
+            raise ProsipError(f"{cache}: no training sequence has a root trajectory and {window} frames")
+        train_parts.append(examples)
         val_seqs += val_part
         per_cache[Path(cache).name] = {"train_sequences": len(train_part), "val_sequences": len(val_part)}
-    train, val = build_examples(train_seqs, window), build_examples(val_seqs, window)
-    if not train.features:
-        raise ProsipError(f"{', '.join(options.caches)}: no training sequence has a root trajectory and "
-                          f"{window} frames")
+    train, val = merged(train_parts), build_examples(val_seqs, window)
     if not val.features:
         val = train
     summary = {"cache": ", ".join(Path(c).name for c in options.caches), "per_cache": per_cache,
                "train_sequences": len(train.features), "train_frames": train.frames,
                "val_sequences": len(val.features), "val_frames": val.frames,
-               "val_split": options.val_split, "val_subjects": sorted({s.subject for s in val_seqs}),
+               "val_split": options.val_split, "weights": list(options.weights) if options.weights else None,
+               "val_subjects": sorted({s.subject for s in val_seqs}),
                "skipped_no_trajectory_or_short": train.skipped + val.skipped}
-    return train, val, summary
+    return train_parts, val, summary
 
 
 def train(options: TrainOptions, resume: bool = False, progress: bool = True) -> dict[str, Any]:
@@ -370,7 +394,8 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     torch.use_deterministic_algorithms(True)
     out_dir = Path(options.out_dir)
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
-    train_data, val_data, data_summary = load_training_data(options)
+    train_parts, val_data, data_summary = load_training_data(options)
+    train_data = merged(train_parts)
     cfg = TranslationNetConfig(window_past=options.window_past)
     window, index = cfg.window, cfg.window_past
     val_batches = tiled_batches(val_data, window)
@@ -419,7 +444,11 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
                 reason = "stop_after"
                 break
             rng = np.random.default_rng([options.seed, step])
-            x, c, v = (torch.from_numpy(a) for a in window_batch(train_data, rng, options.batch, window))
+            if options.weights is None:
+                arrays = window_batch(train_data, rng, options.batch, window)
+            else:
+                arrays = mixed_window_batch(train_parts, options.weights, rng, options.batch, window)
+            x, c, v = (torch.from_numpy(a) for a in arrays)
             for group in optimizer.param_groups:
                 group["lr"] = _lr(options, step)
             loss = translation_loss(net, x, c, v, index)["loss"]
@@ -473,12 +502,22 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
     p.add_argument("--val-split", default=None,
                    help="validate on this split of every cache instead (e.g. val: prosip-prepare's per-dataset split)")
+    p.add_argument("--weights", default=None,
+                   help="comma-separated share of each cache in every batch, e.g. 0.45,0.25,0.15,0.15 "
+                        "(default: in proportion to their sizes)")
     p.add_argument("--minutes", type=float, default=None, help="wall-time cap of this invocation (resume later)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
     args = p.parse_args(argv)
-    options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, steps=args.steps, batch=args.batch, lr=args.lr,
+    weights = None
+    if args.weights is not None:
+        try:
+            weights = tuple(float(w) for w in args.weights.split(","))
+        except ValueError:
+            raise ProsipError(f"--weights {args.weights!r}: expected comma-separated numbers") from None
+    options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, weights=weights,
+                           steps=args.steps, batch=args.batch, lr=args.lr,
                            seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
     result = train(options, resume=args.resume)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prosip.errors import ContractError, InputFileError
+from prosip.errors import ContractError, InputFileError, ProsipError
 from prosip.motion.body import builtin_body
 from prosip.translation import (
     ANCHOR_JOINTS,
@@ -184,11 +184,28 @@ def test_training_pools_caches_and_validates_on_their_val_splits(tmp_path):
         seqs[-1].meta["split"] = "val"
         save_cache(path, seqs)
     summary = train(TrainOptions(cache=(str(first), str(second)), out_dir=str(tmp_path / "run"), batch=8, steps=2,
-                                 eval_every=2, val_split="val"), progress=False)
+                                 eval_every=2, val_split="val", weights=(0.7, 0.3)), progress=False)
     data = summary["data"]
+    assert data["weights"] == [0.7, 0.3]
     assert data["per_cache"] == {"a.npz": {"train_sequences": 4, "val_sequences": 1},
                                  "b.npz": {"train_sequences": 2, "val_sequences": 1}}
     assert data["train_sequences"] == 6 and data["val_sequences"] == 2 and data["val_split"] == "val"
+
+
+def test_batches_mix_the_caches_at_the_given_ratio_not_by_size():
+    from prosip.models.translation import TranslationExamples, mixed_window_batch
+
+    def part(value: float, frames: int) -> TranslationExamples:
+        return TranslationExamples([np.full((frames, 72), value, np.float32)], [np.tile(np.eye(3), (frames, 1, 1))],
+                                   [np.zeros((frames, 2), np.float32)], [np.zeros((frames, 3), np.float32)], ["x"])
+
+    big, small = part(1.0, 5000), part(2.0, 40)  # 125 times the frames, a quarter of the batch
+    x, c, v = mixed_window_batch([big, small], (0.75, 0.25), np.random.default_rng(0), 16, 26)
+    assert x.shape == (16, 26, 72) and c.shape == (16, 26, 2) and v.shape == (16, 26, 3)
+    origin = x[:, 0, 0]  # the first feature is not the turned R_5 block
+    assert (origin == 1.0).sum() == 12 and (origin == 2.0).sum() == 4
+    with pytest.raises(ProsipError, match="non-negative"):
+        mixed_window_batch([big, small], (-1.0, 1.0), np.random.default_rng(0), 16, 26)
 
 
 def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
