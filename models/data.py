@@ -21,8 +21,9 @@ import numpy as np
 import torch
 
 from prosip.errors import ProsipError
-from prosip.features import DEFAULT_LAYOUT, normalize_imu, pose_targets
+from prosip.features import ACC_SCALE, DEFAULT_LAYOUT, normalize_imu, pose_targets
 from prosip.features import local_to_global as chain_local_to_global
+from prosip.models.rotations import axis_angle_to_matrix as torch_axis_angle_to_matrix
 from prosip.rotations import axis_angle_to_matrix
 from prosip.skeleton import FPS, NUM_JOINTS, SENSOR_JOINTS
 from prosip.types import ImuSequence
@@ -176,3 +177,31 @@ def generate_sequences(num_sequences: int = 8, frames: int = 240, seed: int = 0,
             subject=f"s{k % subjects}", source=source,
         ))
     return out
+
+
+def perturb_sensors(x: torch.Tensor, rotation_std_rad: float, acc_std: float,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+    """Fresh sensor errors for normalised ``prosip60`` windows (B, T, 60), drawn anew every batch.
+
+    The prepared caches hold one draw of the sensor error model per sequence, which a network can learn by
+    heart over many epochs. Here each window gets its own mounting rotation E_i per sensor (per-axis normal,
+    `rotation_std_rad`, constant over the window, as a strap that sits differently): with the pelvis sensor's
+    E_5 the root-relative orientation becomes E_5ᵀ R̃_i E_i and the relative acceleration E_5ᵀ ã_i; then white
+    noise of `acc_std` (m/s², before the ACC_SCALE normalisation) is added to every acceleration value.
+    The targets are untouched: a strap's error does not move the body.
+    """
+    if x.shape[-1] != 60:
+        raise ValueError(f"perturb_sensors needs prosip60 inputs (60 features), got {x.shape[-1]}")
+    batch, frames = x.shape[:2]
+    per_sensor = x.reshape(batch, frames, 5, 12)
+    ori = per_sensor[..., :9].reshape(batch, frames, 5, 3, 3)
+    acc = per_sensor[..., 9:]  # rows (R_5ᵀ (a_i − a_5))ᵀ / ACC_SCALE
+    if rotation_std_rad > 0:
+        axis_angle = torch.randn(batch, 6, 3, generator=generator, dtype=x.dtype) * rotation_std_rad
+        mount = torch_axis_angle_to_matrix(axis_angle)  # (B, 6, 3, 3)
+        root = mount[:, None, 5:6]  # E_5, (B, 1, 1, 3, 3)
+        ori = root.transpose(-1, -2) @ ori @ mount[:, None, :5]
+        acc = (acc.unsqueeze(-2) @ root).squeeze(-2)  # row form of E_5ᵀ ã
+    if acc_std > 0:
+        acc = acc + torch.randn(acc.shape, generator=generator, dtype=x.dtype) * (acc_std / ACC_SCALE)
+    return torch.cat([ori.reshape(batch, frames, 5, 9), acc], dim=-1).reshape(batch, frames, 60)

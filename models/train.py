@@ -41,7 +41,14 @@ from torch import nn
 from prosip.cli import add_version_argument, progress_bar
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.models.checkpoint import read_checkpoint, save_checkpoint
-from prosip.models.data import DEFAULT_WINDOW, MixedBatches, WindowSource, generate_sequences, split_by_subject
+from prosip.models.data import (
+    DEFAULT_WINDOW,
+    MixedBatches,
+    WindowSource,
+    generate_sequences,
+    perturb_sensors,
+    split_by_subject,
+)
 from prosip.models.network import ModelConfig, ProSIP, reconstruction_error
 from prosip.models.rotations import geodesic_angle
 from prosip.skeleton import WINDOW_LENGTH, WINDOW_PAST
@@ -65,6 +72,10 @@ class DataConfig:
     val_fraction: float = 0.1
     val_subjects: list[str] = field(default_factory=list)
     val_max_windows: int = 2048
+    #: Fresh sensor errors on every training batch (prosip.models.data.perturb_sensors): per-axis std of a
+    #: per-window mounting rotation of each sensor (degrees) and white acceleration noise (m/s²); 0: off.
+    augment_rotation_deg: float = 0.0
+    augment_acc_std: float = 0.0
 
 
 @dataclass
@@ -149,6 +160,10 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
               ("train.lr_schedule = cosine needs train.max_steps",
                train.lr_schedule == "constant" or train.max_steps > 0),
               ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1),
+              ("data.augment_rotation_deg / augment_acc_std (>= 0, prosip60 inputs only)",
+               data_cfg.augment_rotation_deg >= 0 and data_cfg.augment_acc_std >= 0
+               and (model.input_layout == "prosip60"
+                    or data_cfg.augment_rotation_deg == 0 == data_cfg.augment_acc_std)),
               ("train.select_on (val_loss or val_online_loss)", train.select_on in ("val_loss", "val_online_loss")),
               (f"data.window (the online terms and val_online_loss need >= {WINDOW_LENGTH} frames)",
                data_cfg.window >= WINDOW_LENGTH or (train.select_on == "val_loss" and model.lambda_online <= 0
@@ -376,6 +391,7 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         save_checkpoint(out_dir / name, model, config=cfg.to_dict(), optimizer_state=optimizer.state_dict(),
                         trainer=dict(trainer), summary=make_summary(reason))
 
+    augment = cfg.data.augment_rotation_deg > 0 or cfg.data.augment_acc_std > 0
     model.train()
     while True:
         step = int(trainer["step"])
@@ -394,6 +410,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         x, y = batches.batch(step)
         x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
         torch.manual_seed(_seed_for(t.seed, rank, step))
+        if augment:
+            x = perturb_sensors(x, math.radians(cfg.data.augment_rotation_deg), cfg.data.augment_acc_std)
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(t, step)
         terms = objective(x, y)

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from prosip.contract import read_onnx_contract
+from prosip.errors import InputFileError
 from prosip.models.checkpoint import load_checkpoint, read_checkpoint
 from prosip.models.data import MixedBatches, WindowSource, generate_sequences, split_by_subject, split_counts
 from prosip.models.export import main as export_main
@@ -243,3 +244,39 @@ def test_cosine_learning_rate_schedule_is_a_function_of_the_step() -> None:
     assert learning_rate(t, 1000) == pytest.approx(1e-4) and learning_rate(t, 5000) == pytest.approx(1e-4)
     assert all(learning_rate(t, k) >= learning_rate(t, k + 1) for k in range(0, 1000, 50))
     assert learning_rate(OptimConfig(lr=2e-3), 700) == 2e-3  # constant by default
+
+
+def test_fresh_sensor_errors_are_a_mounting_rotation_of_each_sensor() -> None:
+    """perturb_sensors on normalised windows = normalize_imu of the same readings with every sensor turned by
+    its own E_i (the strap sitting differently), and acceleration noise of the asked size."""
+    from prosip.features import ACC_SCALE, normalize_imu
+    from prosip.models.data import perturb_sensors
+    from prosip.models.rotations import axis_angle_to_matrix
+
+    seq = generate_sequences(1, frames=40, seed=3)[0]
+    ori, acc = np.asarray(seq.ori, np.float64), np.asarray(seq.acc, np.float64)
+    x = torch.from_numpy(normalize_imu(ori, acc, "prosip60").astype(np.float32))[None]
+    assert torch.equal(perturb_sensors(x, 0.0, 0.0), x)
+    std = np.radians(5.0)
+    out = perturb_sensors(x, std, 0.0, torch.Generator().manual_seed(7))
+    mount = axis_angle_to_matrix(torch.randn(1, 6, 3, generator=torch.Generator().manual_seed(7)) * std)[0]
+    expected = normalize_imu(ori @ mount.double().numpy()[None], acc, "prosip60")
+    np.testing.assert_allclose(out[0].numpy(), expected, atol=1e-5)
+    rot = out[0].reshape(40, 5, 12)[..., :9].reshape(40, 5, 3, 3)
+    np.testing.assert_allclose((rot @ rot.transpose(-1, -2)).numpy(), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
+    noisy = perturb_sensors(x.expand(64, -1, -1), 0.0, 0.5, torch.Generator().manual_seed(1))
+    delta = (noisy - x).reshape(64, 40, 5, 12)
+    assert torch.count_nonzero(delta[..., :9]) == 0  # orientations untouched
+    assert float(delta[..., 9:].std()) * ACC_SCALE == pytest.approx(0.5, rel=0.05)
+    with pytest.raises(ValueError, match="prosip60"):
+        perturb_sensors(torch.zeros(1, 4, 72), 0.1, 0.0)
+
+
+def test_augmented_training_runs_and_refuses_other_layouts(tmp_path: Path) -> None:
+    data = tomllib.loads(TINY_TOML.read_text())
+    data["data"].update(augment_rotation_deg=3.0, augment_acc_std=0.2)
+    data["train"].update(out_dir=str(tmp_path), max_steps=4, eval_every=2)
+    assert train(parse_config(data, TINY_TOML), progress=False)["steps"] == 4
+    data["model"]["input_layout"] = "transpose72"
+    with pytest.raises(InputFileError, match="augment_rotation_deg"):
+        parse_config(data, TINY_TOML)
