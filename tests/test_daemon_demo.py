@@ -34,7 +34,7 @@ def test_demo_prints_streamed_poses(tiny_model_path, capsys):
 def test_shipped_model_draws_the_demo_opening_tpose_as_a_tpose():
     """The demo recording opens with a still T-pose: the shipped model must draw it as one."""
     import numpy as np
-    from test_daemon_pipeline import run_pipeline
+    from pipeline_support import run_pipeline
 
     from prosip.daemon.config import DaemonConfig, DeviceConfig
     from prosip.rotations import axis_angle_to_matrix, geodesic_angle

@@ -2,70 +2,18 @@
 
 from __future__ import annotations
 
-import threading
-import time
-
-import msgpack
 import numpy as np
 import pytest
-import zmq
+from pipeline_support import mock_config, run_pipeline
 
 from prosip.calibration.tpose import Calibration
 from prosip.daemon.config import DaemonConfig, DeviceConfig
-from prosip.daemon.pipeline import Pipeline
 from prosip.drivers.mock import MockDevice
 from prosip.poser import OnnxPoser
 from prosip.recording import read_recording
 from prosip.rotations import axis_angle_to_matrix, geodesic_angle
 
 POSE_KEYS = {"v", "seq", "t", "pose", "joints", "stale", "latency_ms", "sensor_flags", "skipped"}
-
-
-def run_pipeline(cfg: DaemonConfig, timeout: float = 60.0,
-                 want: int | None = None) -> tuple[list[dict], list[dict], Pipeline]:
-    """Run the pipeline until its finite source ends (or `want` poses came); return the payloads."""
-    cfg.endpoint = "tcp://127.0.0.1:*"
-    cfg.sndhwm = 100_000
-    cfg.wait_subscriber = 10.0
-    pipeline = Pipeline(cfg)
-    endpoint = pipeline.open_sockets().bound_endpoint
-    ctx = zmq.Context.instance()
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.RCVHWM, 100_000)
-    sub.setsockopt(zmq.SUBSCRIBE, b"")
-    sub.connect(endpoint)
-    errors: list[BaseException] = []
-
-    def target() -> None:
-        try:
-            pipeline.run()
-        except BaseException as exc:  # surfaced in the test below
-            errors.append(exc)
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    poses, statuses = [], []
-    deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline and (want is None or len(poses) < want):
-            if sub.poll(200):
-                topic, payload = sub.recv_multipart()
-                msg = msgpack.unpackb(payload)
-                (poses if topic == b"pose" else statuses).append(msg)
-            elif not thread.is_alive():
-                break
-    finally:
-        pipeline.stop()
-        thread.join(10)
-        sub.close(linger=0)
-    if errors:
-        raise errors[0]
-    return poses, statuses, pipeline
-
-
-def mock_config(model, **options) -> DaemonConfig:
-    return DaemonConfig(devices=[DeviceConfig("mock", options={"fast": True, "loop": False, **options})],
-                        model=model, capture_seconds=2.0)
 
 
 def test_published_pose_equals_offline_poser(tiny_model_path):
@@ -96,7 +44,7 @@ def test_published_pose_equals_offline_poser(tiny_model_path):
 
 def test_record_then_replay_twice_is_identical(tiny_model_path, tmp_path):
     rec_path = tmp_path / "session.prosiprec"
-    cfg = mock_config(tiny_model_path, analytic=True)
+    cfg = mock_config(tiny_model_path, device_options={"analytic": True})
     cfg.record = rec_path
     live, _, _ = run_pipeline(cfg)
     rec = read_recording(rec_path)
@@ -130,7 +78,7 @@ def test_bad_calibration_for_other_sensors_is_refused(tiny_model_path, tmp_path)
                       sensor_ids=[f"other:{i}" for i in range(6)])
     path = tmp_path / "cal.json"
     cal.save(path)
-    cfg = mock_config(tiny_model_path, analytic=True)
+    cfg = mock_config(tiny_model_path, device_options={"analytic": True})
     cfg.calibration = path
     with pytest.raises(ContractError, match="cal.json: slot 0 .*other:0"):
         run_pipeline(cfg)

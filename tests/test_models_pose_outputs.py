@@ -84,7 +84,7 @@ def test_awkward_local_rotations_alone() -> None:
 def test_old_models_without_pose_outputs_still_serve_the_daemon(tmp_path) -> None:
     """A model exported before the pose outputs (or with --no-pose-outputs): numpy does the same work."""
     import torch
-    from test_daemon_pipeline import mock_config, run_pipeline
+    from pipeline_support import mock_config, run_pipeline
 
     from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
     from prosip.models.network import ModelConfig, ProSIP
@@ -99,7 +99,7 @@ def test_old_models_without_pose_outputs_still_serve_the_daemon(tmp_path) -> Non
     assert OnnxPoser(without).contract.pose_outputs is None
     runs = {}
     for name, path in (("graph", with_post), ("numpy", without)):
-        cfg: DaemonConfig = mock_config(path, analytic=True)
+        cfg: DaemonConfig = mock_config(path, device_options={"analytic": True})
         poses, _, _ = run_pipeline(cfg)
         runs[name] = poses
     assert len(runs["graph"]) == len(runs["numpy"]) > 100

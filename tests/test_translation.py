@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pipeline_support import mock_config, run_pipeline
 
 from prosip.errors import ContractError, InputFileError, ProsipError
 from prosip.motion.body import builtin_body
@@ -234,17 +235,7 @@ def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
 # --- the daemon runs the stage beside the pose model -------------------------------------------------
 def run_daemon(cfg, reset_after: int | None = None):
     """The pipeline in-process on a real socket; optionally a reset request after `reset_after` poses."""
-    import threading
-    import time
-
-    import msgpack
-    import zmq
-
-    from prosip.daemon.pipeline import Pipeline
-
-    cfg.endpoint, cfg.sndhwm, cfg.wait_subscriber = "tcp://127.0.0.1:*", 100_000, 10.0
-    pipeline = Pipeline(cfg)
-    if reset_after is not None:  # the request arrives (as from SIGUSR1) just before pose `reset_after` is made
+    def hook_reset(pipeline) -> None:  # the request arrives (as from SIGUSR1) just before pose `reset_after`
         publish = pipeline._publish
 
         def publish_with_reset(*args):
@@ -253,34 +244,8 @@ def run_daemon(cfg, reset_after: int | None = None):
             publish(*args)
 
         pipeline._publish = publish_with_reset
-    sub = zmq.Context.instance().socket(zmq.SUB)
-    sub.setsockopt(zmq.RCVHWM, 100_000)
-    sub.setsockopt(zmq.SUBSCRIBE, b"")
-    sub.connect(pipeline.open_sockets().bound_endpoint)
-    thread = threading.Thread(target=pipeline.run, daemon=True)
-    thread.start()
-    poses, statuses = [], []
-    deadline = time.monotonic() + 60
-    try:
-        while time.monotonic() < deadline:
-            if sub.poll(200):
-                topic, payload = sub.recv_multipart()
-                msg = msgpack.unpackb(payload)
-                (poses if topic == b"pose" else statuses).append(msg)
-            elif not thread.is_alive():
-                break
-    finally:
-        pipeline.stop()
-        thread.join(10)
-        sub.close(linger=0)
-    return poses, statuses, pipeline
 
-
-def mock_config(model, translation=None, **extra):
-    from prosip.daemon.config import DaemonConfig, DeviceConfig
-
-    return DaemonConfig(devices=[DeviceConfig("mock", options={"fast": True, "loop": False})], model=model,
-                        translation=translation, capture_seconds=2.0, **extra)
+    return run_pipeline(cfg, prepare=hook_reset if reset_after is not None else None)
 
 
 def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, tiny_translation_path):
