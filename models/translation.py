@@ -39,6 +39,7 @@ from prosip import skeleton
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import normalize_imu, num_features
+from prosip.models.export import checkpoint_training_summary
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     TRANSLATION_METADATA_KEY,
@@ -479,13 +480,6 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     return summary(reason)
 
 
-def _training_note(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
-    note = dict(state.get("summary") or {})
-    note["checkpoint"] = checkpoint.name
-    note["exported"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-    return note
-
-
 @cli_entry("prosip-train-translation")
 def train_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prosip-train-translation",
@@ -526,7 +520,7 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.export is not None:
         best = Path(args.out) / "best.pt"
         net, state = load_net(best)
-        export_translation(net, args.export, training=_training_note(state, best))
+        export_translation(net, args.export, training=checkpoint_training_summary(state, best))
         print(f"wrote {args.export}")
     return 0
 
@@ -541,7 +535,7 @@ def export_main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     net, state = load_net(args.checkpoint)
     try:
-        contract = export_translation(net, args.output, training=_training_note(state, args.checkpoint))
+        contract = export_translation(net, args.output, training=checkpoint_training_summary(state, args.checkpoint))
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
     print(f"wrote {args.output}: {contract.graph}, input {contract.input_name}[batch, {contract.window_length}, "
