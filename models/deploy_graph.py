@@ -39,7 +39,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from prosip import skeleton
-from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack
+from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack, smoothing_weights
 
 OPSET = 18
 
@@ -121,12 +121,11 @@ class _GraphBuilder:
         return self.op("Slice", [x, starts, ends, axes], name=name)
 
 
-def _sixd_to_matrix(g: _GraphBuilder, d6: str, output: str) -> None:
-    """[1, B, 15·6] -> [B, 1, 15, 3, 3] by Gram-Schmidt, as prosip.models.rotations.sixd_to_matrix."""
-    pairs = g.op("Reshape", [d6, g.const("sixd.shape", np.array([-1, 1, NUM_OUTPUT_JOINTS, 2, 3], np.int64))])
-    a, b = g.op("Split", [pairs], outputs=2, axis=3, num_outputs=2)  # columns 0 and 1: [B, 1, 15, 1, 3]
-    axis = g.const("sixd.axis", np.array([4], np.int64))
-    eps = g.const("sixd.eps", np.array(1e-12, np.float32))
+def _gram_schmidt(g: _GraphBuilder, pairs: str, output: str, prefix: str) -> None:
+    """[B, 1, J, 2, 3] column pairs -> [B, 1, J, 3, 3] rotations, as prosip.models.rotations.sixd_to_matrix."""
+    a, b = g.op("Split", [pairs], outputs=2, axis=3, num_outputs=2)  # columns 0 and 1: [B, 1, J, 1, 3]
+    axis = g.const(f"{prefix}.axis", np.array([4], np.int64))
+    eps = g.const(f"{prefix}.eps", np.array(1e-12, np.float32))
 
     def normalize(v: str) -> str:
         return g.op("Div", [v, g.op("Max", [g.op("ReduceL2", [v, axis], keepdims=1), eps])])
@@ -134,27 +133,37 @@ def _sixd_to_matrix(g: _GraphBuilder, d6: str, output: str) -> None:
     c0 = normalize(a)
     along = g.op("ReduceSum", [g.op("Mul", [c0, b]), axis], keepdims=1)
     c1 = normalize(g.op("Sub", [b, g.op("Mul", [along, c0])]))
-    yzx = g.const("sixd.yzx", np.array([1, 2, 0], np.int64))
-    zxy = g.const("sixd.zxy", np.array([2, 0, 1], np.int64))
+    yzx = g.const(f"{prefix}.yzx", np.array([1, 2, 0], np.int64))
+    zxy = g.const(f"{prefix}.zxy", np.array([2, 0, 1], np.int64))
 
     def pick(v: str, order: str) -> str:
         return g.op("Gather", [v, order], axis=4)
 
     c2 = g.op("Sub", [g.op("Mul", [pick(c0, yzx), pick(c1, zxy)]), g.op("Mul", [pick(c0, zxy), pick(c1, yzx)])])
-    columns = g.op("Concat", [c0, c1, c2], axis=3)  # [B, 1, 15, column, row]
-    g.nodes.append(helper.make_node("Transpose", [columns], [output], perm=[0, 1, 2, 4, 3], name="sixd.rows"))
+    columns = g.op("Concat", [c0, c1, c2], axis=3)  # [B, 1, J, column, row]
+    g.nodes.append(helper.make_node("Transpose", [columns], [output], perm=[0, 1, 2, 4, 3], name=f"{prefix}.rows"))
 
 
-def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout: str, index: int) -> None:
+def _sixd_to_matrix(g: _GraphBuilder, d6: str, output: str) -> None:
+    """[1, B, 15·6] -> [B, 1, 15, 3, 3] by Gram-Schmidt, as prosip.models.rotations.sixd_to_matrix."""
+    pairs = g.op("Reshape", [d6, g.const("sixd.shape", np.array([-1, 1, NUM_OUTPUT_JOINTS, 2, 3], np.int64))])
+    _gram_schmidt(g, pairs, output, "sixd")
+
+
+def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout: str, index: int,
+                       smoothing: int = 0) -> None:
     """Sensored bones = R̃_i · ΔR_i, as prosip.models.network.PoseDecoder.head with anchor_sensors.
 
     x: the time-major input [T, B, F]; delta: [B, 1, 15, 3, 3]. The five R̃_i are read from the input
-    at the output's window index, multiplied onto their corrections, and a Gather over the
-    concatenation [delta (15) | anchored (5)] puts each back in its output slot.
+    at the output's window index (with `smoothing` = k: the triangular filter over frames index-k …
+    index+k, back onto SO(3) by Gram-Schmidt, as network.smooth_orientations), multiplied onto their
+    corrections, and a Gather over the concatenation [delta (15) | anchored (5)] puts each back in its
+    output slot.
     """
-    step = g.time_slice(x, index, index + 1, "anchor.step")  # [1, B, F]
+    k = smoothing
+    step = g.time_slice(x, index - k, index + k + 1, "anchor.step")  # [2k + 1, B, F]
     if layout == "prosip60":
-        per_sensor = g.op("Reshape", [step, g.const("anchor.per_sensor", np.array([1, -1, 5, 12], np.int64))])
+        per_sensor = g.op("Reshape", [step, g.const("anchor.per_sensor", np.array([0, -1, 5, 12], np.int64))])
         starts, ends = np.array([0], np.int64), np.array([9], np.int64)
         flat = g.op("Slice", [per_sensor, g.const("anchor.s0", starts), g.const("anchor.s1", ends),
                               g.const("anchor.s2", np.array([3], np.int64))], name="anchor.orientations")
@@ -162,8 +171,20 @@ def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout
         flat = g.op("Slice", [step, g.const("anchor.s0", np.array([18], np.int64)),
                               g.const("anchor.s1", np.array([63], np.int64)),
                               g.const("anchor.s2", np.array([2], np.int64))], name="anchor.orientations")
-    sensors = g.op("Reshape", [flat, g.const("anchor.shape", np.array([1, -1, 5, 3, 3], np.int64))])
-    sensors = g.op("Transpose", [sensors], perm=[1, 0, 2, 3, 4], name="anchor.batch_major")  # [B, 1, 5, 3, 3]
+    if k:
+        weights = _np(smoothing_weights(k)).reshape(-1, 1, 1, 1, 1)
+        per_sensor_step = g.op("Reshape", [flat, g.const("anchor.steps", np.array([2 * k + 1, -1, 5, 3, 3], np.int64))])
+        mean = g.op("ReduceSum", [g.op("Mul", [per_sensor_step, g.const("anchor.weights", weights)]),
+                                  g.const("anchor.time_axis", np.array([0], np.int64))], keepdims=1)  # [1, B, 5, 3, 3]
+        columns = g.op("Transpose", [mean], perm=[1, 0, 2, 4, 3], name="anchor.columns")  # [B, 1, 5, col, row]
+        pairs = g.op("Slice", [columns, g.const("anchor.c0", np.array([0], np.int64)),
+                               g.const("anchor.c1", np.array([2], np.int64)),
+                               g.const("anchor.c2", np.array([3], np.int64))], name="anchor.pairs")
+        sensors = "anchor.smoothed"
+        _gram_schmidt(g, pairs, sensors, "anchor.gs")  # [B, 1, 5, 3, 3]
+    else:
+        sensors = g.op("Reshape", [flat, g.const("anchor.shape", np.array([1, -1, 5, 3, 3], np.int64))])
+        sensors = g.op("Transpose", [sensors], perm=[1, 0, 2, 3, 4], name="anchor.batch_major")  # [B, 1, 5, 3, 3]
     picked = g.op("Gather", [delta, g.const("anchor.slots", np.array(ANCHORED_OUTPUTS, np.int64))], axis=2)
     anchored = g.op("MatMul", [sensors, picked], name="anchor.matmul")
     both = g.op("Concat", [delta, anchored], axis=2, name="anchor.concat")  # [B, 1, 20, 3, 3]
@@ -330,7 +351,7 @@ def build_deploy_graph(model: ProSIP, input_name: str = "imu", output_name: str 
     if cfg.anchor_sensors:
         bias = _np(decoder.anchor_bias).reshape(-1)
         _sixd_to_matrix(g, g.op("Add", [d6, g.const("anchor.bias", bias)], name="anchor.identity"), "anchor.delta")
-        _anchor_on_sensors(g, x, "anchor.delta", output_name, cfg.input_layout, index)
+        _anchor_on_sensors(g, x, "anchor.delta", output_name, cfg.input_layout, index, int(cfg.anchor_smoothing))
     else:
         _sixd_to_matrix(g, d6, output_name)
     inputs = [helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["batch", window, feats])]

@@ -118,7 +118,7 @@ class DeployGraph(nn.Module):
         k = self.index
         forward = self.last_forward(h[:, : k + 1])[0][:, k : k + 1]
         backward = self.last_backward(torch.flip(h[:, k:], dims=[1]))[0][:, -1:]
-        return m.decoder.head(torch.cat([forward, backward], dim=-1), imu[:, k : k + 1])
+        return m.decoder.head(torch.cat([forward, backward], dim=-1), imu, index=k)
 
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,

@@ -34,7 +34,7 @@ from torch import nn
 from torch.nn import functional
 
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
-from prosip.models.rotations import sixd_to_matrix
+from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
 from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
@@ -57,6 +57,11 @@ class ModelConfig:
     #: Sensored bones (forearms, lower legs, head) are output as their measured root-relative
     #: orientation times a predicted correction instead of from scratch (docs/RESULTS.md, "Sensor anchoring").
     anchor_sensors: bool = False
+    #: Half-width k of the centred, triangular time filter (weights k+1-|d|, d = -k…k) the sensored bones'
+    #: anchor orientations pass through before the correction (0: the raw reading of the frame). The
+    #: sensors' frame-to-frame noise otherwise reaches the output as it is (docs/RESULTS.md, "Jitter").
+    #: The online window holds 5 future frames, so k <= 5.
+    anchor_smoothing: int = 0
     #: Weight of a reconstruction term through the inference path, decode(X, μ_φ(X)) vs Y (0: the paper's
     #: objective). The paper trains the decoder only on posterior samples and aligns the prior by KL;
     #: the added term trains exactly what inference runs (Sohn et al. 2015's hybrid CVAE/GSNN objective).
@@ -83,6 +88,9 @@ class ModelConfig:
                 raise ValueError(f"model field {name}={getattr(self, name)!r} must be a positive integer")
         if self.encoder_blocks < 0:
             raise ValueError(f"model field encoder_blocks={self.encoder_blocks!r} must be >= 0")
+        if not 0 <= int(self.anchor_smoothing) <= 5:
+            raise ValueError(f"model field anchor_smoothing={self.anchor_smoothing!r} must be 0 … 5 "
+                             "(the window's future)")
         if self.mlp_layers < 2:
             raise ValueError(f"model field mlp_layers={self.mlp_layers!r} must be >= 2")
 
@@ -165,6 +173,23 @@ def sensor_orientations(x: torch.Tensor, layout: str) -> torch.Tensor:
     return x[..., 18 : 18 + 45].reshape(*x.shape[:-1], 5, 3, 3)  # transpose72: 18 accelerations first
 
 
+def smoothing_weights(k: int) -> torch.Tensor:
+    """The triangular time filter of `anchor_smoothing` = k: (2k + 1,) weights summing to 1."""
+    w = torch.tensor([k + 1.0 - abs(d) for d in range(-k, k + 1)])
+    return w / w.sum()
+
+
+def smooth_orientations(rot: torch.Tensor, k: int) -> torch.Tensor:
+    """Rotations (B, T, S, 3, 3) filtered along T (edges: the first/last frame repeated), back onto SO(3)."""
+    if k == 0:
+        return rot
+    padded = torch.cat([rot[:, :1].expand(-1, k, -1, -1, -1), rot, rot[:, -1:].expand(-1, k, -1, -1, -1)], dim=1)
+    w = smoothing_weights(k).to(rot)
+    frames = rot.shape[1]
+    mean = sum(w[j] * padded[:, j : j + frames] for j in range(2 * k + 1))
+    return sixd_to_matrix(matrix_to_sixd(mean))
+
+
 class PoseDecoder(nn.Module):
     """E_θ -> BiLSTM M_θ -> residual MLP F_θ -> 15 rotation matrices.
 
@@ -178,6 +203,7 @@ class PoseDecoder(nn.Module):
         self.body = SequenceEncoder(in_features, cfg)
         self.mlp = ResidualStack(2 * cfg.lstm_hidden, cfg.width, cfg.mlp_layers - 2, NUM_OUTPUT_JOINTS * 6)
         self.anchor = cfg.anchor_sensors
+        self.anchor_smoothing = int(cfg.anchor_smoothing)
         self.layout = cfg.input_layout
         if self.anchor:
             bias = torch.zeros(NUM_OUTPUT_JOINTS, 6)
@@ -187,8 +213,11 @@ class PoseDecoder(nn.Module):
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x)
 
-    def head(self, features: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
-        """Temporal features (…, 2H) -> rotations (…, 15, 3, 3); `x` (the input) for sensor anchoring."""
+    def head(self, features: torch.Tensor, x: torch.Tensor | None = None, index: int | None = None) -> torch.Tensor:
+        """Temporal features (…, 2H) -> rotations (…, 15, 3, 3); `x` (the input) for sensor anchoring.
+
+        `index`: the features are those of window frame `index` of `x` alone (the per-frame deploy graph).
+        """
         d6 = self.mlp(features)
         d6 = d6.reshape(*d6.shape[:-1], NUM_OUTPUT_JOINTS, 6)
         if not self.anchor:
@@ -196,7 +225,12 @@ class PoseDecoder(nn.Module):
         if x is None:
             raise ValueError("a sensor-anchored decoder needs the IMU input")
         rot = sixd_to_matrix(d6 + self.anchor_bias)
-        anchored = sensor_orientations(x, self.layout) @ rot[..., list(ANCHORED_OUTPUTS), :, :]
+        sensors = sensor_orientations(x, self.layout)
+        if self.anchor_smoothing:
+            sensors = smooth_orientations(sensors, self.anchor_smoothing)
+        if index is not None:
+            sensors = sensors[:, index : index + 1]
+        anchored = sensors @ rot[..., list(ANCHORED_OUTPUTS), :, :]
         parts = list(rot.unbind(-3))
         for slot, out in enumerate(ANCHORED_OUTPUTS):
             parts[out] = anchored[..., slot, :, :]

@@ -108,15 +108,29 @@ def test_tiny_model_fixture_is_a_deploy_model(tiny_model_path: Path) -> None:
 
 @pytest.mark.parametrize("switch", [{"prior": "fixed"}, {"arch": "regressor"}, {"input_layout": "transpose72"},
                                     {"anchor_sensors": True},
-                                    {"anchor_sensors": True, "input_layout": "transpose72"}])
+                                    {"anchor_sensors": True, "input_layout": "transpose72"},
+                                    {"anchor_sensors": True, "anchor_smoothing": 2},
+                                    {"anchor_sensors": True, "anchor_smoothing": 5, "input_layout": "transpose72"}])
 def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
     torch.manual_seed(0)
     model = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, **switch)).eval()
     x = np.random.default_rng(0).normal(size=(2, 26, model.cfg.input_features)).astype(np.float32)
-    contract = export_onnx(model, tmp_path / "m.onnx", graph="deploy")
-    got = run_onnx(tmp_path / "m.onnx", x)
+    if model.cfg.anchor_sensors:  # proper rotations where the sensors' orientations sit (the filter averages them)
+        from prosip.models.network import sensor_orientations
+        from prosip.rotations import random_rotations
+
+        rots = random_rotations(2 * 26 * 5, np.random.default_rng(1)).astype(np.float32).reshape(2, 26, 5, 9)
+        if model.cfg.input_layout == "prosip60":
+            x.reshape(2, 26, 5, 12)[..., :9] = rots
+        else:
+            x[..., 18:63] = rots.reshape(2, 26, 45)
+        assert np.allclose(sensor_orientations(torch.from_numpy(x), model.cfg.input_layout).numpy().reshape(rots.shape),
+                           rots)
     expected = model(torch.from_numpy(x)).detach().numpy()[:, 20:21]
-    assert np.abs(got - expected).max() < 1e-4
+    for exporter in ("nodes", "torchscript"):  # the node-by-node deploy graph and the traced one
+        contract = export_onnx(model, tmp_path / "m.onnx", graph="deploy", exporter=exporter)
+        got = run_onnx(tmp_path / "m.onnx", x)
+        assert np.abs(got - expected).max() < 1e-4, exporter
     assert {k: contract.model[k] for k in switch} == switch
 
 

@@ -183,3 +183,30 @@ def test_online_terms_train_what_the_daemon_runs() -> None:
         model.online(x[:, :20])
     with pytest.raises(ValueError, match="lambda_online_velocity"):
         ModelConfig(lambda_online_velocity=-1.0)
+
+
+def test_anchor_smoothing_filters_the_sensor_noise_and_keeps_rotations() -> None:
+    """A still bone seen through white orientation noise: the filtered anchor moves less from frame to frame,
+    stays a rotation, and a noiseless constant reading passes unchanged (k = 0: the raw reading)."""
+    from prosip.models.network import smooth_orientations, smoothing_weights
+    from prosip.models.rotations import axis_angle_to_matrix
+
+    assert torch.allclose(smoothing_weights(2), torch.tensor([1.0, 2.0, 3.0, 2.0, 1.0]) / 9.0)
+    torch.manual_seed(0)
+    base = axis_angle_to_matrix(torch.tensor([0.3, -0.5, 0.2]))
+    noise = axis_angle_to_matrix(torch.randn(1, 60, 5, 3) * 0.01)  # ≈ 0.6° per axis, every frame anew
+    noisy = base @ noise
+    smooth = smooth_orientations(noisy, 2)
+    assert smooth_orientations(noisy, 0) is noisy
+    eye = torch.eye(3).expand_as(smooth)
+    assert torch.allclose(smooth @ smooth.transpose(-1, -2), eye, atol=1e-5)
+    assert torch.allclose(torch.linalg.det(smooth), torch.ones(1, 60, 5), atol=1e-5)
+
+    def step(r: torch.Tensor) -> float:
+        return float((r[:, 1:] - r[:, :-1]).norm(dim=(-1, -2)).mean())
+
+    assert step(smooth) < 0.5 * step(noisy)
+    still = base.expand(1, 10, 5, 3, 3)
+    assert torch.allclose(smooth_orientations(still, 2), still, atol=1e-6)
+    with pytest.raises(ValueError, match="anchor_smoothing"):
+        ModelConfig(anchor_smoothing=6)
