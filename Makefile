@@ -8,7 +8,7 @@ TORCH_PIN := torch==2.13.0
 # with folders … of the same name"): nothing in pyproject.toml removes it, so the install hides that one message.
 EDITABLE_QUIET := PYTHONWARNINGS='ignore:Editable installation:UserWarning'
 
-.PHONY: run test lint bench soak fuzz venv clean caches model commercial-model results
+.PHONY: run test lint bench soak fuzz venv clean caches model commercial-model translation-model results
 
 venv: $(STAMP)
 
@@ -40,6 +40,7 @@ fuzz: $(STAMP)
 
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
+V2 := 460e910
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
@@ -55,8 +56,13 @@ runs/v1/default_v1.pt runs/v1/default_v1.onnx:
 	git show $(V1):models/default.pt > runs/v1/default_v1.pt
 	git show $(V1):models/default.onnx > runs/v1/default_v1.onnx
 
+runs/v2/default_v2.onnx:
+	mkdir -p runs/v2
+	git show $(V2):models/default.onnx > runs/v2/default_v2.onnx
+
 # Fine-tunes the previous default (v1) on all four datasets in two stages (models/configs/default_stage1.toml,
-# then default.toml); resumable: run it again after a stop.
+# then default.toml) and exports it with the sensored bones' anchor filtered over five frames (v3 = v2's
+# weights + --anchor-smoothing 2, docs/RESULTS.md); resumable: run it again after a stop.
 model: $(CACHES) runs/v1/default_v1.pt
 	if [ -f runs/default_stage1/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --resume --threads 1;\
@@ -66,18 +72,26 @@ model: $(CACHES) runs/v1/default_v1.pt
 	  $(BIN)/prosip-train --config models/configs/default.toml --resume --threads 1; \
 	else \
 	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/default_stage1/best.pt --threads 1; fi
-	$(BIN)/prosip-export runs/default/best.pt -o models/default.onnx --weights models/default.pt
+	$(BIN)/prosip-export runs/default/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	if [ -f runs/commercial/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/commercial.toml --resume --threads 1; \
 	else $(BIN)/prosip-train --config models/configs/commercial.toml --threads 1; fi
-	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx
+	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx --anchor-smoothing 2
+
+# The translation stage's network (models/translation.onnx, docs/TRANSLATION.md) on the commercially usable
+# sources (CMU, HDM05, ReActIdle), validated on their own validation splits; resumable.
+translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
+	$(BIN)/prosip-train-translation cache/cmu.npz cache/hdm05.npz cache/reactidle.npz --val-split val \
+	  --weights 0.6,0.2,0.2 -o runs/translation --steps 6000 --threads 1 $(if $(wildcard runs/translation/last.pt),--resume) \
+	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx
-	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model v1=runs/v1/default_v1.onnx \
+results: $(STAMP) runs/v1/default_v1.onnx runs/v2/default_v2.onnx
+	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model v2=runs/v2/default_v2.onnx \
+	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results
 
 clean:

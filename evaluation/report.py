@@ -166,8 +166,8 @@ def markdown_tables(evaluations: list[ModelEvaluation]) -> str:
     truth = first.pooled().get("jitter_true")
     if truth is not None and np.isfinite(truth[0]):
         out += ["", f"Jitter of the ground truth itself (the mocap through the same forward kinematics): "
-                    f"{_cell({'j': truth}, 'j')} {JITTER_UNIT}. A prediction's jitter reads against it: below it "
-                    "is smoothing real motion away, above it is noise."]
+                    f"{_cell({'j': truth}, 'j')} {JITTER_UNIT}: a prediction's jitter reads against it (far above "
+                    "it, the model adds noise)."]
     out += ["", "**Per subject**", ""] + _header(True)
     for ev in evaluations:
         for subj, m in ev.per_subject().items():

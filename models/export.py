@@ -224,6 +224,16 @@ def build_tiny_onnx(path: str | Path, layout: str = "prosip60", seed: int = 0, g
     return export_onnx(model, path, graph=graph, training=training)
 
 
+def set_anchor_smoothing(model: ProSIP, k: int, source: Path) -> None:
+    """Change the anchor's time filter of a trained model (it has no weights, so no retraining is needed)."""
+    if not model.cfg.anchor_sensors:
+        raise InputFileError(source, "--anchor-smoothing needs a sensor-anchored model (anchor_sensors = true)")
+    if not 0 <= k <= 5:
+        raise ProsipError(f"--anchor-smoothing {k}: must be 0 … 5 (the online window's future frames)")
+    model.cfg.anchor_smoothing = k
+    model.decoder.anchor_smoothing = k
+
+
 def checkpoint_training_summary(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
     summary = dict(state.get("summary") or {})
     summary["checkpoint"] = checkpoint.name
@@ -250,21 +260,28 @@ def main(argv: list[str] | None = None) -> int:
                         help="also write the model's weights alone (no optimiser state) as a checkpoint, e.g. "
                              "models/default.pt beside models/default.onnx, for prosip-eval, prosip-bench and "
                              "fine-tuning")
+    parser.add_argument("--anchor-smoothing", type=int, metavar="K",
+                        help="anchor the sensored bones on their orientation filtered over frames t-K … t+K "
+                             "(model field anchor_smoothing, 0-5; a fixed filter with no weights of its own, "
+                             "docs/RESULTS.md \"Jitter\"); default: the checkpoint's")
     args = parser.parse_args(argv)
     state = read_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(args.checkpoint)
+    summary = checkpoint_training_summary(state, args.checkpoint)
+    if args.anchor_smoothing is not None:
+        set_anchor_smoothing(model, args.anchor_smoothing, args.checkpoint)
+        summary["anchor_smoothing_set_at_export"] = args.anchor_smoothing
+        state.setdefault("config", {}).setdefault("model", {})["anchor_smoothing"] = args.anchor_smoothing
     try:
         precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph == "deploy" else "fp32")
         contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
-                               training=checkpoint_training_summary(state, args.checkpoint),
-                               pose_outputs=not args.no_pose_outputs)
+                               training=summary, pose_outputs=not args.no_pose_outputs)
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
     if args.weights is not None:
         try:
             kept = ("step", "frames", "elapsed_s", "best_val", "best_step", "best_val_angle_deg")
-            save_checkpoint(args.weights, model, config=state.get("config", {}),
-                            summary=checkpoint_training_summary(state, args.checkpoint),
+            save_checkpoint(args.weights, model, config=state.get("config", {}), summary=summary,
                             trainer={k: v for k, v in (state.get("trainer") or {}).items() if k in kept})
         except OSError as exc:
             raise InputFileError(args.weights, f"cannot write ({exc.strerror})") from None
