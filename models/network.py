@@ -35,6 +35,7 @@ from torch.nn import functional
 
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
 from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
+from prosip.rotations import triangular_weights
 from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
@@ -175,8 +176,7 @@ def sensor_orientations(x: torch.Tensor, layout: str) -> torch.Tensor:
 
 def smoothing_weights(k: int) -> torch.Tensor:
     """The triangular time filter of `anchor_smoothing` = k: (2k + 1,) weights summing to 1."""
-    w = torch.tensor([k + 1.0 - abs(d) for d in range(-k, k + 1)])
-    return w / w.sum()
+    return torch.from_numpy(triangular_weights(k)).float()
 
 
 def smooth_orientations(rot: torch.Tensor, k: int) -> torch.Tensor:

@@ -26,6 +26,7 @@ import numpy as np
 from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import ContractError, InputFileError
 from prosip.features import normalize_imu, num_features, reduced_to_full_local
+from prosip.rotations import matrix_to_sixd, sixd_to_matrix, smooth_rotations, triangular_weights
 from prosip.skeleton import NUM_SENSORS, ROOT_SENSOR
 
 NUM_REDUCED = 15
@@ -244,11 +245,22 @@ class OnnxPoser(SlidingWindowModel):
             out[start : start + block] = self.run_windows(feats[index[start : start + block]], batch_size)
         return out
 
+    @property
+    def anchor_smoothing(self) -> int:
+        """Half-width of the time filter on the sensored bones' anchors (contract model field; 0: none)."""
+        return int(self.contract.model.get("anchor_smoothing", 0) or 0)
+
     def predict_sequence(self, ori: np.ndarray, acc: np.ndarray, online: bool = True,
                          batch_size: int = BATCH_WINDOWS) -> np.ndarray:
-        """Whole sequence -> 24 SMPL local rotations (N, 24, 3, 3); root = the pelvis sensor's R_5."""
+        """Whole sequence -> 24 SMPL local rotations (N, 24, 3, 3); root = the pelvis sensor's R_5.
+
+        With a model whose anchors are filtered (`anchor_smoothing` k) the root is R_5 through the same filter,
+        so that root x root-relative bone stays the filtered bone in the world (the pelvis sensor's own noise
+        would otherwise reach every limb).
+        """
         reduced = self.predict_reduced(ori, acc, online=online, batch_size=batch_size)
-        return reduced_to_full_local(reduced, np.asarray(ori, dtype=np.float64)[:, ROOT_SENSOR])
+        root = smooth_rotations(np.asarray(ori, dtype=np.float64)[:, ROOT_SENSOR], self.anchor_smoothing)
+        return reduced_to_full_local(reduced, root)
 
     def online_window(self) -> OnlineWindow:
         return OnlineWindow(self)
@@ -297,6 +309,10 @@ class OnlineWindow:
         self._rel_acc = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
         self._root_acc = np.empty(3, dtype=np.float32)
         self._pick = 0 if c.output_time_index is not None else self.read_index
+        self._smooth = poser.anchor_smoothing
+        if not self._smooth <= min(self.read_index, self.length - 1 - self.read_index):
+            raise ContractError(f"{poser.path}: anchor_smoothing {self._smooth} reaches outside the window")
+        self._smooth_weights = triangular_weights(self._smooth)
         self._input_name = c.input_name
         self._output_names = [c.output_name]
         self._post = c.pose_outputs  # the graph converts to local rotations, axis-angle and joints itself
@@ -362,8 +378,12 @@ class OnlineWindow:
         window = self._feat[start : start + self.length][None]
         k = start + self.read_index
         tag = self._tags[k % self.length]
+        root = self._root[k]
+        if self._smooth:  # the pelvis orientation through the anchors' filter (OnnxPoser.predict_sequence)
+            near = self._root[k - self._smooth : k + self._smooth + 1]
+            root = sixd_to_matrix(matrix_to_sixd(np.einsum("j,jab->ab", self._smooth_weights, near)))
         if self._post is not None:
-            self._root32[0] = self._root[k]
+            self._root32[0] = root
             feeds = {self._input_name: window, self._post["root_input"]: self._root32,
                      self._post["offsets_input"]: self.offsets}
             t0 = time.perf_counter()
@@ -373,7 +393,7 @@ class OnlineWindow:
         t0 = time.perf_counter()
         reduced = self.poser.session.run(self._output_names, {self._input_name: window})[0][0, self._pick]
         infer_ms = (time.perf_counter() - t0) * 1e3
-        local = reduced_to_full_local(reduced, self._root[k])
+        local = reduced_to_full_local(reduced, root)
         return WindowOutput(local_rot=local, tag=tag, infer_ms=infer_ms)
 
     def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None, infer: bool = True) -> WindowOutput | None:

@@ -144,6 +144,24 @@ def matrix_to_sixd(r: np.ndarray) -> np.ndarray:
     return np.concatenate([r[..., :, 0], r[..., :, 1]], axis=-1)
 
 
+def triangular_weights(k: int) -> np.ndarray:
+    """The centred time filter of half-width k: weights k+1-|d| for d = -k … k, summing to 1."""
+    w = np.array([k + 1.0 - abs(d) for d in range(-k, k + 1)])
+    return w / w.sum()
+
+
+def smooth_rotations(rot: np.ndarray, k: int) -> np.ndarray:
+    """Rotations (N, …, 3, 3) filtered along axis 0 with `triangular_weights(k)` (edges: first/last repeated),
+    back onto SO(3) by Gram-Schmidt of the first two columns (as the network's anchor filter)."""
+    rot = np.asarray(rot, dtype=np.float64)
+    if k == 0 or len(rot) == 0:
+        return rot
+    n = len(rot)
+    index = np.clip(np.arange(n)[:, None] + np.arange(-k, k + 1)[None, :], 0, n - 1)  # (N, 2k + 1)
+    mean = np.einsum("j,nj...->n...", triangular_weights(k), rot[index])
+    return sixd_to_matrix(matrix_to_sixd(mean))
+
+
 def project_to_so3(m: np.ndarray) -> np.ndarray:
     """Nearest rotation (Frobenius) to an arbitrary 3x3 matrix, via SVD with det = +1."""
     m = np.asarray(m, dtype=np.float64)

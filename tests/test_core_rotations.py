@@ -80,3 +80,24 @@ def test_euler_order_is_intrinsic():
     assert np.allclose(r.euler_to_matrix(a, "YXZ"), r.rot_y(a[0]) @ r.rot_x(a[1]) @ r.rot_z(a[2]), atol=1e-6)
     with pytest.raises(ValueError):
         r.euler_to_matrix(a, "ZY")
+
+
+def test_smooth_rotations_filters_noise_keeps_a_still_pose_and_stays_on_so3():
+    from prosip.rotations import smooth_rotations, triangular_weights
+
+    np.testing.assert_allclose(triangular_weights(2), np.array([1, 2, 3, 2, 1]) / 9)
+    rng = np.random.default_rng(0)
+    base = r.axis_angle_to_matrix(np.array([0.4, -0.2, 0.9]))
+    noisy = base @ r.axis_angle_to_matrix(rng.normal(scale=0.01, size=(50, 3)))
+    smooth = smooth_rotations(noisy, 2)
+    assert smooth.shape == noisy.shape and np.array_equal(smooth_rotations(noisy, 0), noisy)
+    np.testing.assert_allclose(smooth @ np.swapaxes(smooth, -1, -2), np.broadcast_to(np.eye(3), smooth.shape),
+                               atol=1e-9)
+    step = lambda r: np.linalg.norm(np.diff(r, axis=0), axis=(-1, -2)).mean()  # noqa: E731
+    assert step(smooth) < 0.5 * step(noisy)
+    np.testing.assert_allclose(smooth_rotations(np.repeat(base[None], 7, axis=0), 2), np.repeat(base[None], 7, 0),
+                               atol=1e-12)
+    # frame n sees frames n-2 … n+2, the first/last repeated at the edges (as the online window's padding)
+    manual = np.einsum("j,jab->ab", triangular_weights(2), noisy[[0, 0, 0, 1, 2]])
+    np.testing.assert_allclose(smooth[0] @ smooth[0].T, np.eye(3), atol=1e-9)
+    assert np.allclose(smooth[0][:, 0], manual[:, 0] / np.linalg.norm(manual[:, 0]))

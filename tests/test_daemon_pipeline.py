@@ -42,6 +42,28 @@ def test_published_pose_equals_offline_poser(tiny_model_path):
     assert last["devices"][0]["ended"] and last["publisher"]["dropped"] == 0
 
 
+def test_filtered_anchors_stream_the_offline_poses_root_included(tmp_path):
+    """A model whose anchors are filtered over t-2 … t+2 filters the pelvis orientation (the published root)
+    the same way; the daemon's stream equals OnnxPoser.predict_sequence, edges included."""
+    from prosip.models.export import build_tiny_onnx
+    from prosip.rotations import smooth_rotations
+
+    path = tmp_path / "smooth.onnx"
+    build_tiny_onnx(path, anchor_sensors=True, anchor_smoothing=2)
+    poser = OnnxPoser(path)
+    assert poser.anchor_smoothing == 2
+    poses, _, pipeline = run_pipeline(mock_config(path))
+    truth = MockDevice(fast=True, loop=False).truth
+    start = pipeline._capture_needed
+    expected = poser.predict_sequence(truth.ori[start:], truth.acc[start:])
+    got = axis_angle_to_matrix(np.array([p["pose"] for p in poses]).reshape(-1, 24, 3))
+    assert len(got) == len(expected) and np.degrees(geodesic_angle(got, expected)).max() < 0.01
+    root = smooth_rotations(truth.ori[start:, 5].astype(np.float64), 2)
+    assert np.degrees(geodesic_angle(expected[:, 0], root)).max() < 1e-3
+    raw = truth.ori[start:, 5].astype(np.float64)
+    assert np.degrees(geodesic_angle(expected[:, 0], raw)).max() > 1e-3  # filtered, not the raw pelvis
+
+
 def test_record_then_replay_twice_is_identical(tiny_model_path, tmp_path):
     rec_path = tmp_path / "session.prosiprec"
     cfg = mock_config(tiny_model_path, device_options={"analytic": True})
