@@ -337,7 +337,11 @@ def _write_models(tmp: Path, tiny: Path) -> dict[str, Path]:
     graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g",
                               [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
-    onnx.save(helper.make_model(graph), files["foreign"])
+    # stamped with the exporter's opset and IR version: a newer onnx package's defaults can be ahead of what the
+    # installed ONNX Runtime loads, and this file must be a loadable model that is not a prosip export
+    foreign = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    foreign.ir_version = 8
+    onnx.save(foreign, files["foreign"])
     files["fps"] = tmp / "fps100.onnx"
     model = onnx.load(tiny)
     for prop in model.metadata_props:
