@@ -151,3 +151,30 @@ def test_export_cli_writes_fp32_deploy_and_weights_only_checkpoint(model: ProSIP
     x = torch.randn(1, 26, model.cfg.input_features, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
         torch.testing.assert_close(reloaded(x), model(x), rtol=1e-4, atol=1e-5)  # a reloaded graph may fuse ops
+
+
+def test_export_sets_the_anchor_filter_without_training(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--anchor-smoothing K re-exports a sensor-anchored checkpoint with the filter (weights and file agree);
+    a model without anchors or a K outside the window's future is refused in one line."""
+    from prosip.models.checkpoint import load_checkpoint, save_checkpoint
+    from prosip.models.export import main
+
+    torch.manual_seed(0)
+    anchored = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, anchor_sensors=True)).eval()
+    save_checkpoint(tmp_path / "a.pt", anchored)
+    assert main([str(tmp_path / "a.pt"), "-o", str(tmp_path / "a.onnx"), "--weights", str(tmp_path / "w.pt"),
+                 "--anchor-smoothing", "2"]) == 0
+    contract = read_onnx_contract(tmp_path / "a.onnx")
+    assert contract.model["anchor_smoothing"] == 2 and contract.training["anchor_smoothing_set_at_export"] == 2
+    model, _ = load_checkpoint(tmp_path / "w.pt")
+    assert model.cfg.anchor_smoothing == 2
+    x = np.random.default_rng(0).normal(size=(1, 26, model.cfg.input_features)).astype(np.float32)
+    x.reshape(1, 26, 5, 12)[..., :9] = np.eye(3, dtype=np.float32).reshape(9)  # proper (identity) orientations
+    expected = model(torch.from_numpy(x)).detach().numpy()[:, 20:21]
+    assert np.abs(run_onnx(tmp_path / "a.onnx", x) - expected).max() < 1e-4
+    save_checkpoint(tmp_path / "plain.pt", ProSIP(ModelConfig(**TINY_MODEL_CONFIG)))
+    for path, k, message in ((tmp_path / "plain.pt", "2", "needs a sensor-anchored model"),
+                             (tmp_path / "a.pt", "6", "must be 0 … 5")):
+        assert main([str(path), "-o", str(tmp_path / "x.onnx"), "--anchor-smoothing", k]) != 0
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and message in err, err

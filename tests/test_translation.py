@@ -449,3 +449,19 @@ def test_viewer_walks_the_body_over_the_floor_in_chromium(tmp_path):
     assert contact is not None and len(contact) == 2 and ("●" in text and "○" in text), text
     assert root_text.endswith(" m") and root_text != "–"
     assert body_pixels(shot).sum() > 2000, "the camera follows the walking body: it is still in view"
+
+
+def test_training_options_give_one_line_errors(tmp_path, capsys):
+    from prosip.models.translation import train_main
+
+    cache = walking_cache(tmp_path / "walk.npz", sequences=3)
+    cases = {
+        ("--weights", "a,b"): "--weights 'a,b': expected comma-separated numbers",
+        ("--weights", "1"): "1 weights for 2 caches: give one per cache",
+        ("--weights=-1,1",): "must be non-negative",
+        ("--val-split", "val"): "no sequences in split 'val'",
+    }
+    for extra, expected in cases.items():
+        code = train_main([str(cache), str(cache), "-o", str(tmp_path / "run"), "--steps", "1", *extra])
+        err = capsys.readouterr().err
+        assert code != 0 and len(err.strip().splitlines()) == 1 and expected in err, (extra, err)
