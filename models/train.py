@@ -504,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
                              "step 0, fresh early stopping")
     parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (overrides config)")
     parser.add_argument("--max-minutes", type=float, help="stop cleanly after this wall time (overrides config)")
+    parser.add_argument("--seed", type=int, help="seed of the weights and batches (overrides train.seed)")
     parser.add_argument("--threads", type=int, help="torch CPU threads per process")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -514,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg.train.max_steps = args.max_steps
     if args.max_minutes is not None:
         cfg.train.max_minutes = args.max_minutes
+    if args.seed is not None:
+        cfg.train.seed = args.seed
     if args.threads:
         torch.set_num_threads(args.threads)
     resume = None

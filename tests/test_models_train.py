@@ -175,6 +175,13 @@ def test_train_and_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]
         assert contract.training["steps"] == 10 and contract.training["checkpoint"] == "best.pt"
         assert contract.output_time_index == (20 if graph == "deploy" else None)
     assert "wrote" in capsys.readouterr().out
+    # --seed overrides train.seed: another seed, other weights
+    assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "seed3"), "--max-steps", "1",
+                       "--no-progress", "--seed", "3"]) == 0
+    other = read_checkpoint(tmp_path / "seed3" / "last.pt")
+    assert other["config"]["train"]["seed"] == 3
+    first = read_checkpoint(tmp_path / "run" / "last.pt")["model_state"]
+    assert any(not torch.equal(first[k], other["model_state"][k]) for k in first)
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
