@@ -140,8 +140,10 @@ def test_reader_exceptions_are_logged_counted_and_the_device_retried(tiny_model_
     cfg = gated_config(tiny_model_path, tmp_path)
     cfg.devices = [DeviceConfig("exploding")]
     with LivePipeline(cfg) as live:
+        # the second error (the lost read) is followed by a reopen after the back-off: wait for that too
         assert live.wait_for(lambda lp: lp.status() and lp.status()["devices"][0]["errors"] == 2
-                             and len(lp.poses) > 30, 10.0), live.status().get("devices")
+                             and lp.status()["devices"][0]["connected"] and len(lp.poses) > 30, 10.0), \
+            live.status().get("devices")
         device = live.status()["devices"][0]
         assert device["connected"] and device["reconnects"] == 1 and "RuntimeError: driver bug" in device["last_error"]
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
