@@ -40,7 +40,7 @@ fuzz: $(STAMP)
 
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
-V2 := 460e910
+V2 := 695c7f6
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
