@@ -39,7 +39,8 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from prosip import skeleton
-from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack, smoothing_weights
+from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack
+from prosip.rotations import triangular_weights
 
 OPSET = 18
 
@@ -172,7 +173,7 @@ def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout
                               g.const("anchor.s1", np.array([63], np.int64)),
                               g.const("anchor.s2", np.array([2], np.int64))], name="anchor.orientations")
     if k:
-        weights = _np(smoothing_weights(k)).reshape(-1, 1, 1, 1, 1)
+        weights = triangular_weights(k).astype(np.float32).reshape(-1, 1, 1, 1, 1)
         per_sensor_step = g.op("Reshape", [flat, g.const("anchor.steps", np.array([2 * k + 1, -1, 5, 3, 3], np.int64))])
         mean = g.op("ReduceSum", [g.op("Mul", [per_sensor_step, g.const("anchor.weights", weights)]),
                                   g.const("anchor.time_axis", np.array([0], np.int64))], keepdims=1)  # [1, B, 5, 3, 3]

@@ -250,11 +250,12 @@ class Objective(nn.Module):
 
 @torch.no_grad()
 def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: int = 256,
-             device: torch.device | str = "cpu") -> dict[str, float]:
+             device: torch.device | str = "cpu", online: bool = False) -> dict[str, float]:
     """Inference-path loss (decoded from the prior mean) and mean joint angle error over the reduced joints.
 
-    With windows of at least 26 frames also the same for the online poses (index 20 of every 26-frame
-    sub-window, `ProSIP.online`) and the error of their frame-to-frame change (`val_online_vel`).
+    With `online` (and windows of at least 26 frames) also the same for the online poses (index 20 of every
+    26-frame sub-window, `ProSIP.online`, six times the work) and the error of their frame-to-frame change
+    (`val_online_vel`).
     """
     model.eval()
     sums: dict[str, float] = {}
@@ -263,20 +264,21 @@ def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: in
     online_chunk = max(1, chunk // 8)
     for source in val:
         xs, ys = source.tiled_windows(per_source)
-        step = online_chunk if xs.shape[1] >= WINDOW_LENGTH else chunk
+        with_online = online and xs.shape[1] >= WINDOW_LENGTH
+        step = online_chunk if with_online else chunk
         for start in range(0, len(xs), step):
             x = torch.from_numpy(xs[start : start + step]).to(device)
             y = torch.from_numpy(ys[start : start + step]).to(device)
             pred = model(x)
             n = len(x)
             found = {"val_loss": reconstruction_error(pred, y), "val_angle": geodesic_angle(pred.double(), y.double())}
-            if x.shape[1] >= WINDOW_LENGTH:
-                online = model.online(x)
-                target = y[:, WINDOW_PAST : WINDOW_PAST + online.shape[1]]
-                found["val_online_loss"] = reconstruction_error(online, target)
-                found["val_online_angle"] = geodesic_angle(online.double(), target.double())
-                if online.shape[1] > 1:
-                    found["val_online_vel"] = reconstruction_error(online.diff(dim=1), target.diff(dim=1))
+            if with_online:
+                poses = model.online(x)
+                target = y[:, WINDOW_PAST : WINDOW_PAST + poses.shape[1]]
+                found["val_online_loss"] = reconstruction_error(poses, target)
+                found["val_online_angle"] = geodesic_angle(poses.double(), target.double())
+                if poses.shape[1] > 1:
+                    found["val_online_vel"] = reconstruction_error(poses.diff(dim=1), target.diff(dim=1))
             for k, v in found.items():
                 sums[k] = sums.get(k, 0.0) + float(v.mean()) * n
             count += n
@@ -392,6 +394,9 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
                         trainer=dict(trainer), summary=make_summary(reason))
 
     augment = cfg.data.augment_rotation_deg > 0 or cfg.data.augment_acc_std > 0
+    # the online validation figures cost six forward passes a window: only for runs that train or select on them
+    online_metrics = (t.select_on == "val_online_loss" or cfg.model.lambda_online > 0
+                      or cfg.model.lambda_online_velocity > 0)
     model.train()
     while True:
         step = int(trainer["step"])
@@ -428,7 +433,7 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         if trainer["step"] % t.eval_every == 0:
             stop = torch.tensor([0.0], device=device)
             if is_main:
-                result = validate(model, data.val, cfg.data.val_max_windows, device=device)
+                result = validate(model, data.val, cfg.data.val_max_windows, device=device, online=online_metrics)
                 improved = result[t.select_on] < trainer["best_val"]
                 if improved:
                     trainer.update(best_val=result[t.select_on], best_step=trainer["step"], evals_since_best=0,
