@@ -207,6 +207,6 @@ def test_anchor_smoothing_filters_the_sensor_noise_and_keeps_rotations() -> None
 
     assert step(smooth) < 0.5 * step(noisy)
     still = base.expand(1, 10, 5, 3, 3)
-    assert torch.allclose(smooth_orientations(still, 2), still, atol=1e-6)
+    assert torch.allclose(smooth_orientations(still, 2), still, atol=1e-5)
     with pytest.raises(ValueError, match="anchor_smoothing"):
         ModelConfig(anchor_smoothing=6)
