@@ -97,6 +97,7 @@ class DaemonConfig:
     model: Path | None = None  # None: the packaged default model
     translation: Path | None = None  # None: the packaged translation model, with the packaged pose model only
     translation_enabled: bool = True  # false: no translation stage (poses stay root-relative, no `trans`)
+    foot_lock: bool = True  # with the translation stage: pin feet in contact by bending the legs (FootLock)
     schema_version: int = 2  # pose messages as schema version 1 (no translation keys) for old subscribers
     threads: int = 1
     expect_layout: str | None = None
@@ -207,7 +208,8 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
     if "body_height" in top:
         cfg.body_height = float(_typed(top, "body_height", (int, float), "top level"))
     if "model" in top:
-        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window", "translation"}, "[model]")
+        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window", "translation", "foot_lock"},
+                        "[model]")
         if "path" in t:
             cfg.model = Path(_typed(t, "path", str, "model"))
         if "translation" in t:  # a translation model file, or false for none
@@ -215,6 +217,8 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             if value is True:
                 raise ConfigError("model.translation: expected a file name or false, got true")
             cfg.translation, cfg.translation_enabled = (Path(value), True) if value else (None, False)
+        if "foot_lock" in t:
+            cfg.foot_lock = _typed(t, "foot_lock", bool, "model")
         if "threads" in t:
             cfg.threads = _typed(t, "threads", int, "model")
         if "input_layout" in t:
@@ -399,6 +403,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the packaged pose model)")
     parser.add_argument("--no-translation", action="store_true",
                         help="no translation stage: root-relative poses only, no trans/contact in pose messages")
+    parser.add_argument("--no-foot-lock", action="store_true",
+                        help="with the translation stage: leave the legs as the pose model gives them (feet in "
+                             "contact may slide) instead of pinning planted feet")
     parser.add_argument("--schema-version", type=int, choices=(1, 2),
                         help="pose message schema (default 2; 1 for subscribers that accept only version 1)")
     parser.add_argument("--calibration", type=Path, help="calibration JSON made by prosip-calibrate")
@@ -447,6 +454,8 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         cfg.translation_enabled = True
     if getattr(args, "no_translation", False):
         cfg.translation, cfg.translation_enabled = None, False
+    if getattr(args, "no_foot_lock", False):
+        cfg.foot_lock = False
     if args.allow_remote:
         cfg.allow_remote = True
     if getattr(args, "no_wait", False):

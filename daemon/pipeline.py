@@ -42,8 +42,9 @@ from prosip.daemon.reader import DeviceReader, missing_path
 from prosip.drivers.base import Device, open_device, split_spec
 from prosip.errors import ContractError, DeviceError, InputFileError, ProsipError
 from prosip.poser import OnnxPoser
+from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import NUM_SENSORS, SENSOR_SITES
-from prosip.translation import OnnxTranslator, RootFuser, default_translation_path
+from prosip.translation import FootLock, OnnxTranslator, RootFuser, default_translation_path
 from prosip.types import Frame, PoseFrame, Sample, SampleFlag
 
 log = logging.getLogger("prosip.daemon")
@@ -179,6 +180,8 @@ class Pipeline:
         self.translator = load_translation(cfg, self.poser)
         self.translation = self.translator.stream() if self.translator is not None else None
         self.fuser = RootFuser(cfg.fps)
+        self.foot_lock = FootLock(cfg.fps) if cfg.foot_lock else None
+        self.foot_locked_poses = 0  # poses whose legs the foot lock bent
         self._reset_requested = False
         self.body = builtin_body(cfg.body_height)
         self.window.set_body(self.body.bone_offsets)
@@ -356,6 +359,8 @@ class Pipeline:
             if self.translation is not None:
                 self.translation.reset()
                 self.fuser.restart()
+                if self.foot_lock is not None:
+                    self.foot_lock.reset()
         cal = self.calibration.apply(frame)
         tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=self._slot_flags.copy())
         out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
@@ -414,14 +419,26 @@ class Pipeline:
             if self._reset_requested:
                 self._reset_requested = False
                 self.fuser.reset()
+                if self.foot_lock is not None:
+                    self.foot_lock.reset()
                 log.info("translation reset: the body is back at the origin")
             root_pos = self.fuser.step(joints, moved.contact, moved.velocity)
             contact = moved.contact
+        local_rot, axis_angle, joints_out = out.local_rot, out.axis_angle, out.joints
+        if self.foot_lock is not None and root_pos is not None:
+            local_rot, joints, changed = self.foot_lock.step(local_rot, joints, root_pos, contact)
+            if changed:
+                self.foot_locked_poses += 1
+                joints_out = joints.reshape(-1)
+                if graph:  # only the bent joints' axis-angle vectors change
+                    axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
+                    axis_angle[changed] = matrix_to_axis_angle(local_rot[changed])
+                    axis_angle = axis_angle.reshape(-1)
         if graph:
-            payload = pose_payload_from_graph(self.seq, tag.time, out.axis_angle, out.joints, tag.stale,
+            payload = pose_payload_from_graph(self.seq, tag.time, axis_angle, joints_out, tag.stale,
                                               self.cfg.schema_version, root_pos, contact)
         else:
-            pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=out.local_rot, joints=joints, stale=tag.stale,
+            pose = PoseFrame(seq=self.seq, time=tag.time, local_rot=local_rot, joints=joints, stale=tag.stale,
                              latency_ms=0.0, root_pos=root_pos, contact=contact)
             payload = pose_payload(pose, self.cfg.schema_version)
         payload["sensor_flags"] = tag.flags.tolist()
@@ -549,7 +566,9 @@ class Pipeline:
         position = self.fuser.position
         return {**self.translator.summary(), "position": None if position is None else [round(float(v), 4)
                                                                                           for v in position],
-                "distance_m": round(self.fuser.distance, 3), "resets": self.fuser.resets}
+                "distance_m": round(self.fuser.distance, 3), "resets": self.fuser.resets,
+                "foot_lock": self.foot_lock is not None, "foot_locked_poses": self.foot_locked_poses,
+                "feet_pinned": [pin is not None for pin in self.foot_lock.pins] if self.foot_lock else None}
 
     # --- running ----------------------------------------------------------------------------------
     def stop(self) -> None:

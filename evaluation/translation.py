@@ -6,9 +6,11 @@
 
 For every sequence of the split that has a root trajectory, the pose model (default: the packaged one,
 run online 20/1/5 as the daemon does) gives the root-relative joints and the translation model the
-contacts and the velocity; `prosip.translation.fuse_sequence` fuses them. Compared on the same frames:
+contacts and the velocity; `prosip.translation.fuse_sequence` fuses them and `lock_feet_sequence` pins the
+feet in contact (the daemon's default; it bends the legs, not the root). Compared on the same frames:
 
-* fused: the translation stage as the daemon runs it;
+* fused: the translation stage as the daemon runs it (root positions; skating and floor with and without
+  the foot lock);
 * network velocity: the network's velocity integrated alone (the stage "before fusion");
 * zero velocity: the body stays where it started;
 * double integration: the pelvis sensor's free acceleration integrated twice from rest (v0 = 0 at the
@@ -27,7 +29,9 @@ Metrics (all positions in M, metres internally, reported in cm):
   penetration (below), cm; "fixed height" is what prosip did before this stage (the pelvis held at the
   standing height);
 * contact precision / recall of the predicted probability > 0.5 against the height-and-speed ground truth
-  (prosip.translation.contact_labels).
+  (prosip.translation.contact_labels);
+* what the foot lock costs the pose: the legs' global angular error (hips, knees, ankles, deg) and the mean
+  joint position error (all 24 joints, root-relative, cm) against the true pose, before and after the lock.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ from prosip.translation import (
     floor_height,
     fuse_sequence,
     integrate_velocity,
+    lock_feet_sequence,
     sole_heights,
 )
 from prosip.types import ImuSequence
@@ -61,6 +66,9 @@ MIN_DISTANCE_M = 1.0
 #: "Firmly planted": ground-truth contact frames whose mocap toe moves slower than this (horizontal, m/s).
 FIRM_SPEED_M_S = 0.1
 METHODS = ("fused", "network velocity", "zero velocity", "double integration")
+#: The joints whose rotation the foot lock changes: hips, knees, ankles.
+LEG_JOINTS = (1, 2, 4, 5, 7, 8)
+FOOT_LOCK = "fused + foot lock"
 
 
 def window_errors(pred: np.ndarray, true: np.ndarray, length: int, stride: int) -> np.ndarray:
@@ -119,11 +127,19 @@ class SequenceResult:
     skating: dict[str, np.ndarray] = field(default_factory=dict)
     floor: dict[str, np.ndarray] = field(default_factory=dict)
     contact_counts: np.ndarray = field(default_factory=lambda: np.zeros(3))  # tp, fp, fn
+    #: "pose" / "foot lock" -> per-frame leg angle errors (deg, N x 6) and joint position errors (m, N x 24)
+    leg_error_deg: dict[str, np.ndarray] = field(default_factory=dict)
+    joint_error_m: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
+def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
                       body, fps: float = FPS) -> SequenceResult:
-    """All metrics of one sequence; `joints` are the root-relative joints of the pose being evaluated."""
+    """All metrics of one sequence; `local_rot` (N, 24, 3, 3) is the pose being evaluated."""
+    from prosip.features import local_to_global
+    from prosip.rotations import geodesic_angle
+
+    local_rot = np.asarray(local_rot, dtype=np.float64)
+    _, joints = body.forward(local_rot)
     truth = np.array(seq.trans, dtype=np.float64)
     _, true_world = body.forward(seq.pose, truth)
     floor = floor_height(true_world)  # ≈ 0 on CMU caches (grounded at import); other data may stand off y = 0
@@ -131,6 +147,7 @@ def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray,
     true_world[..., 1] -= floor
     true_contact = contact_labels(true_world, fps)
     fused = fuse_sequence(joints, contact, velocity, fps)
+    locked_rot, locked = lock_feet_sequence(local_rot, joints, fused, contact, fps)
     positions = {
         "fused": fused,
         "network velocity": integrate_velocity(velocity, fused[0], fps),
@@ -148,12 +165,20 @@ def evaluate_sequence(seq: ImuSequence, joints: np.ndarray, contact: np.ndarray,
                         ("fixed height", fixed)):
         res.floor[label] = floor_heights(root, joints, true_contact)
         res.skating[label] = skating_speeds(root, joints, true_contact, fps)
+    res.floor[FOOT_LOCK] = floor_heights(fused, locked, true_contact)
+    res.skating[FOOT_LOCK] = skating_speeds(fused, locked, true_contact, fps)
     res.skating["mocap (truth)"] = skating_speeds(truth, true_world - truth[:, None], true_contact, fps)
     firm = true_contact & (toe_speeds(truth, true_world - truth[:, None], fps) < FIRM_SPEED_M_S)
     for label, root in (("fused", fused), ("network velocity", positions["network velocity"]), ("fixed height", fixed)):
         res.skating[f"{label}, firm"] = skating_speeds(root, joints, firm, fps)
+    res.skating[f"{FOOT_LOCK}, firm"] = skating_speeds(fused, locked, firm, fps)
     res.skating["mocap (truth), firm"] = skating_speeds(truth, true_world - truth[:, None], firm, fps)
     res.floor["mocap (truth)"] = floor_heights(truth, true_world - truth[:, None], true_contact)
+    true_global = local_to_global(np.asarray(seq.pose, dtype=np.float64))[:, list(LEG_JOINTS)]
+    _, true_joints = body.forward(np.asarray(seq.pose, dtype=np.float64))
+    for label, rot, pos in (("pose", local_rot, joints), ("foot lock", locked_rot, locked)):
+        res.leg_error_deg[label] = np.degrees(geodesic_angle(local_to_global(rot)[:, list(LEG_JOINTS)], true_global))
+        res.joint_error_m[label] = np.linalg.norm(pos - true_joints, axis=-1)
     predicted = contact > 0.5
     res.contact_counts = np.array([(predicted & true_contact).sum(), (predicted & ~true_contact).sum(),
                                    (~predicted & true_contact).sum()], dtype=float)
@@ -180,10 +205,19 @@ def summarise(results: list[SequenceResult]) -> dict[str, Any]:
         out["floor_cm"][k] = {"float": round(100 * float(np.maximum(h, 0).mean()), 2) if h.size else None,
                               "penetration": round(100 * float(np.maximum(-h, 0).mean()), 2) if h.size else None,
                               "mean_abs": round(100 * float(np.abs(h).mean()), 2) if h.size else None}
+    out["foot_lock_cost"] = {
+        label: {"leg_angle_deg": _mean([r.leg_error_deg[label] for r in results]),
+                "joint_position_cm": _mean_cm([r.joint_error_m[label] for r in results])}
+        for label in ("pose", "foot lock")} if results else {}
     tp, fp, fn = np.sum([r.contact_counts for r in results], axis=0) if results else (0, 0, 0)
     out["contact"] = {"precision": round(float(tp / (tp + fp)), 3) if tp + fp else None,
                       "recall": round(float(tp / (tp + fn)), 3) if tp + fn else None}
     return out
+
+
+def _mean(parts: list[np.ndarray]) -> float | None:
+    values = np.concatenate([np.asarray(p, dtype=np.float64).ravel() for p in parts]) if parts else np.zeros(0)
+    return round(float(values.mean()), 2) if values.size else None
 
 
 def _mean_cm(parts: list[np.ndarray]) -> float | None:
@@ -216,11 +250,17 @@ def markdown(report: dict[str, Any]) -> str:
     lines += ["", "Foot skating while in contact (horizontal toe speed, cm/s; \"firm\": the contact frames whose mocap "
               f"toe moves slower than {100 * FIRM_SPEED_M_S:.0f} cm/s) and floor contact (cm):", "",
               "| root from | skating | skating, firm | float | penetration |", "|---|---|---|---|---|"]
-    for k in ("fixed height", "network velocity", "fused", "mocap (truth)"):
+    for k in ("fixed height", "network velocity", "fused", FOOT_LOCK, "mocap (truth)"):
         skate, firm = overall["skating_cm_s"].get(k), overall["skating_cm_s"].get(f"{k}, firm")
         floor = overall["floor_cm"].get(k, {})
         lines.append(f"| {k} | {_fmt(skate)} | {_fmt(firm)} | {_fmt(floor.get('float'))} | "
                      f"{_fmt(floor.get('penetration'))} |")
+    cost = overall.get("foot_lock_cost", {})
+    if cost:
+        before, after = cost["pose"], cost["foot lock"]
+        lines += ["", "What the foot lock costs the pose (against the true pose): legs' global angular error (hips, "
+                      f"knees, ankles) {_fmt(before['leg_angle_deg'])} → {_fmt(after['leg_angle_deg'])}°, mean joint "
+                      f"position error {_fmt(before['joint_position_cm'])} → {_fmt(after['joint_position_cm'])} cm."]
     c = overall["contact"]
     lines += ["", f"Contact (probability > 0.5 vs ground truth, both feet pooled): precision {c['precision']}, "
                   f"recall {c['recall']}."]
@@ -289,9 +329,8 @@ def run(cache: str, split: str = "test", model: str | Path | None = None, pose_m
             local = np.asarray(seq.pose, dtype=np.float64)
         else:
             local = poser.predict_sequence(seq.ori, seq.acc, online=True)
-        _, joints = body.forward(local)
         contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
-        results.append(evaluate_sequence(seq, joints, contact, velocity, body, seq.fps))
+        results.append(evaluate_sequence(seq, local, contact, velocity, body, seq.fps))
     report: dict[str, Any] = {
         "cache": Path(cache).name, "split": split, "translation_model": str(translator.path),
         "pose": "truth" if true_pose else str(poser.path), "overall": summarise(results),

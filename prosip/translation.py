@@ -23,6 +23,7 @@ body touches y = 0 (prosip.clients.posestream.standing_pelvis_height, prosip.mot
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -51,6 +52,17 @@ CONTACT_SPEED_M_S = 0.5
 #: Contact probability below which the network velocity alone moves the root, and above which the anchor alone.
 BLEND_LOW = 0.5
 BLEND_HIGH = 0.8
+#: Per leg (left, right): hip, knee, ankle and toe joints, the chain the foot lock bends.
+LEG_CHAINS: tuple[tuple[int, int, int, int], ...] = ((1, 4, 7, 10), (2, 5, 8, 11))
+#: The foot lock pins a foot whose contact probability reaches LOCK_ON, and lets it go below LOCK_OFF: the
+#: highest pair that kept skating below 5 cm/s on both the CMU and the HDM05 validation splits (0.8/0.5 and
+#: 0.6/0.4 did not on CMU; docs/RESULTS.md, "Translation").
+LOCK_ON = 0.5
+LOCK_OFF = 0.3
+#: A pinned foot is never held further than this from where the pose puts it (the pin is dragged along).
+LOCK_MAX_OFFSET_M = 0.15
+#: After a foot is let go, what is left of its correction fades with this time constant (no pop).
+LOCK_FADE_S = 0.1
 
 
 # --- geometry shared by training, fusion and evaluation ----------------------------------------------
@@ -367,12 +379,141 @@ class RootFuser:
         return position.copy()
 
 
+class FootLock:
+    """Pins a foot in contact where it stands, by bending its leg: the feet of a double support do not slide.
+
+    The root fusion keeps one foot still (the anchor); the other foot of a double support moves with the
+    pose model's errors of the legs' relative motion (most of the remaining foot skating, docs/RESULTS.md).
+    Each foot whose contact probability reaches LOCK_ON is pinned at its world position; while it stays in
+    contact (above LOCK_OFF) its toe is brought back to the pin by two-bone inverse kinematics of the hip
+    and knee (the ankle keeps its global orientation, so the whole foot moves rigidly). The pin follows
+    the pose when it is more than LOCK_MAX_OFFSET_M away; after the foot is let go the correction fades
+    (LOCK_FADE_S), so the foot never jumps. Only hips, knees and ankles change, and only while a correction
+    is applied.
+    """
+
+    def __init__(self, fps: float = FPS, on: float = LOCK_ON, off: float = LOCK_OFF,
+                 max_offset_m: float = LOCK_MAX_OFFSET_M, fade_s: float = LOCK_FADE_S) -> None:
+        if not 0.0 <= off <= on <= 1.0:
+            raise ValueError(f"foot lock thresholds must satisfy 0 <= off <= on <= 1, got {off}, {on}")
+        self.on, self.off, self.max_offset = on, off, max_offset_m
+        self.decay = float(np.exp(-1.0 / (fade_s * fps))) if fade_s > 0 else 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the pins (a reset of the root or a restarted stream: the old positions mean nothing)."""
+        self.pins: list[np.ndarray | None] = [None, None]
+        self.fade = [np.zeros(3), np.zeros(3)]
+
+    def offsets(self, toes_world: np.ndarray, contact: np.ndarray) -> list[np.ndarray]:
+        """World toe positions (2, 3) and contact (2,) -> the correction (3,) of each foot; updates the pins."""
+        out = []
+        for foot in range(2):
+            toe, pin = toes_world[foot], self.pins[foot]
+            if pin is None and contact[foot] >= self.on:  # pin the foot where it is drawn now
+                pin = self.pins[foot] = toe + self.fade[foot]
+                self.fade[foot] = np.zeros(3)
+            if pin is not None:
+                offset = pin - toe
+                distance = float(np.linalg.norm(offset))
+                if distance > self.max_offset:  # drag the pin along: never hold a foot far from the pose
+                    offset *= self.max_offset / distance
+                    self.pins[foot] = toe + offset
+                if contact[foot] < self.off:  # let go; the correction fades from here
+                    self.pins[foot] = None
+                    self.fade[foot] = offset
+                out.append(offset)
+            else:
+                self.fade[foot] = self.fade[foot] * self.decay
+                out.append(self.fade[foot])
+        return out
+
+    def step(self, local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Local rotations (24, 3, 3), root-relative joints (24, 3), root position (3,), contact (2,) ->
+        the corrected local rotations and joints (copies when changed) and the joints whose rotation changed."""
+        toes = np.asarray(joints, dtype=np.float64)[list(ANCHOR_JOINTS)] + np.asarray(root, dtype=np.float64)
+        offsets = self.offsets(toes, np.asarray(contact, dtype=np.float64))
+        changed: list[int] = []
+        for chain, offset in zip(LEG_CHAINS, offsets, strict=True):
+            if float(offset @ offset) < 1e-8:  # under 0.1 mm: nothing to do
+                continue
+            if not changed:
+                local_rot = np.array(local_rot, dtype=np.float64)
+                joints = np.array(joints, dtype=np.float64)
+            _reach(local_rot, joints, chain, offset)
+            changed += list(chain[:3])
+        return local_rot, joints, changed
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross for two 3-vectors at a tenth of its cost (the foot lock runs on the daemon's hot path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _rotation(axis: np.ndarray, sin: float, cos: float) -> np.ndarray:
+    """Rodrigues: the rotation about the unit `axis` by the angle with this sine and cosine."""
+    x, y, z = axis
+    cross = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return cos * np.eye(3) + sin * cross + (1.0 - cos) * np.outer(axis, axis)
+
+
+def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: np.ndarray) -> None:
+    """Two-bone IK in place: bend the knee and swing the hip so the ankle (and the foot) moves by `offset`."""
+    hip, knee, ankle, toe = chain
+    g_pelvis = local_rot[0]
+    g_hip = g_pelvis @ local_rot[hip]
+    g_knee = g_hip @ local_rot[knee]
+    g_ankle = g_knee @ local_rot[ankle]
+    h, k, a = joints[hip], joints[knee], joints[ankle]
+    target = a + offset
+    thigh, shin = h - k, a - k
+    la, lb = math.sqrt(thigh @ thigh), math.sqrt(shin @ shin)
+    to_target = target - h
+    reach = min(max(math.sqrt(to_target @ to_target), abs(la - lb) + 1e-6), (la + lb) * (1.0 - 1e-6))
+    now = math.acos(min(1.0, max(-1.0, (thigh @ shin) / (la * lb))))  # the knee's inner angle
+    wanted = math.acos(min(1.0, max(-1.0, (la * la + lb * lb - reach * reach) / (2.0 * la * lb))))
+    axis = _cross(thigh, shin)
+    norm = math.sqrt(axis @ axis)
+    if norm < 1e-6 * la * lb:  # a straight leg: bend about the knee's own axis, the way a knee bends
+        axis, norm = -g_knee[:, 0], 1.0
+    bend = _rotation(axis / norm, math.sin(wanted - now), math.cos(wanted - now))
+    ankle_bent = k + bend @ shin
+    # the swing at the hip: the smallest rotation from where the bent leg points to the target
+    u, v = ankle_bent - h, to_target
+    u_len, v_len = math.sqrt(u @ u), math.sqrt(v @ v)
+    axis = _cross(u, v)
+    sin = math.sqrt(axis @ axis) / (u_len * v_len)
+    swing = _rotation(axis / (sin * u_len * v_len), sin, (u @ v) / (u_len * v_len)) if sin > 1e-9 else np.eye(3)
+    g_hip_new = swing @ g_hip
+    g_knee_new = swing @ bend @ g_knee
+    local_rot[hip] = g_pelvis.T @ g_hip_new
+    local_rot[knee] = g_hip_new.T @ g_knee_new
+    local_rot[ankle] = g_knee_new.T @ g_ankle
+    new_ankle = h + swing @ u
+    joints[toe] = new_ankle + (joints[toe] - a)
+    joints[knee] = h + swing @ (k - h)
+    joints[ankle] = new_ankle
+
+
 def fuse_sequence(joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray, fps: float = FPS,
                   fuser: RootFuser | None = None) -> np.ndarray:
     """Whole sequence: root-relative joints (N, 24, 3), contact (N, 2), velocity (N, 3) m/s -> positions (N, 3)."""
     fuser = fuser or RootFuser(fps)
     return np.stack([fuser.step(j, c, v) for j, c, v in zip(joints, contact, velocity, strict=True)]) \
         if len(joints) else np.zeros((0, 3))
+
+
+def lock_feet_sequence(local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray,
+                       fps: float = FPS, lock: FootLock | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Whole sequence through `FootLock`: local rotations (N, 24, 3, 3), root-relative joints (N, 24, 3), root
+    positions (N, 3) and contact (N, 2) -> the corrected local rotations and joints."""
+    lock = lock or FootLock(fps)
+    local_out = np.array(local_rot, dtype=np.float64)
+    joints_out = np.array(joints, dtype=np.float64)
+    for i in range(len(joints_out)):
+        local_out[i], joints_out[i], _ = lock.step(local_out[i], joints_out[i], root[i], contact[i])
+    return local_out, joints_out
 
 
 def integrate_velocity(velocity: np.ndarray, start: np.ndarray, fps: float = FPS) -> np.ndarray:

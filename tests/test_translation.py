@@ -10,11 +10,16 @@ from prosip.errors import ContractError, InputFileError, ProsipError
 from prosip.motion.body import builtin_body
 from prosip.translation import (
     ANCHOR_JOINTS,
+    LEG_CHAINS,
+    LOCK_FADE_S,
+    LOCK_MAX_OFFSET_M,
+    FootLock,
     OnnxTranslator,
     RootFuser,
     TranslationContract,
     contact_labels,
     fuse_sequence,
+    lock_feet_sequence,
     root_velocity_targets,
     sole_heights,
 )
@@ -81,6 +86,74 @@ def test_reset_puts_the_body_back_at_the_origin():
     fuser.restart()  # a clock jump: no step from the old stretch, the position is kept
     q = fuser.step(joints, np.zeros(2), np.array([0.0, 0.0, 2.0]))
     assert q[2] == pytest.approx(10 * 2.0 / FPS)
+
+
+def sliding_double_support(frames: int, swing_deg_per_frame: float = 0.2):
+    """Both feet on the floor, the pose's right hip swinging forward: its foot slides in the pose's own frame."""
+    from prosip.rotations import rot_x
+
+    local = np.broadcast_to(np.eye(3), (frames, 24, 3, 3)).copy()
+    swing = np.radians(swing_deg_per_frame * np.arange(frames))
+    local[:, 2] = rot_x(-swing)  # the right hip flexes ...
+    local[:, 8] = rot_x(swing)  # ... and the ankle keeps the foot flat
+    _, joints = builtin_body().forward(local)
+    contact = np.tile([0.97, 0.9], (frames, 1))  # the left foot anchors the root, the right one is also planted
+    return local, joints, contact
+
+
+def test_foot_lock_pins_the_second_foot_of_a_double_support():
+    from prosip.features import local_to_global
+
+    n = 40
+    local, joints, contact = sliding_double_support(n)
+    root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
+    right_toe = root + joints[:, ANCHOR_JOINTS[1]]
+    assert np.linalg.norm(right_toe[-1] - right_toe[0]) > 0.05, "without the lock the right foot slides"
+    locked_rot, locked = lock_feet_sequence(local, joints, root, contact, FPS)
+    pinned = root + locked[:, ANCHOR_JOINTS[1]]
+    np.testing.assert_allclose(pinned, np.repeat(pinned[:1], n, axis=0), atol=1e-6)
+    # the corrected rotations and joints are one pose: forward kinematics of the one gives the other
+    _, again = builtin_body().forward(locked_rot)
+    np.testing.assert_allclose(again, locked, atol=1e-6)
+    # only the right leg changed, and its foot kept its global orientation (the ankle rotation compensates)
+    untouched = [j for j in range(24) if j not in LEG_CHAINS[1][:3]]
+    np.testing.assert_allclose(locked_rot[:, untouched], local[:, untouched], atol=1e-12)
+    g_before, g_after = local_to_global(local), local_to_global(locked_rot)
+    np.testing.assert_allclose(g_after[:, [8, 11]], g_before[:, [8, 11]], atol=1e-6)
+    assert not np.allclose(g_after[-1, 2], g_before[-1, 2]), "the hip was bent to hold the foot"
+
+
+def test_foot_lock_lets_go_without_a_jump_and_the_correction_fades():
+    n, lifted = 60, 30
+    local, joints, contact = sliding_double_support(n)
+    contact[lifted:, 1] = 0.05  # the right foot leaves the floor
+    root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
+    _, locked = lock_feet_sequence(local, joints, root, contact, FPS)
+    correction = np.linalg.norm(locked[:, ANCHOR_JOINTS[1]] - joints[:, ANCHOR_JOINTS[1]], axis=-1)
+    assert correction[lifted - 1] > 0.02, "held while planted"
+    decay = np.exp(-1.0 / (LOCK_FADE_S * FPS))
+    np.testing.assert_allclose(correction[lifted + 1:lifted + 10] / correction[lifted:lifted + 9], decay, rtol=1e-3)
+    toe_world = root + locked[:, ANCHOR_JOINTS[1]]
+    pose_step = np.linalg.norm(np.diff(root + joints[:, ANCHOR_JOINTS[1]], axis=0), axis=-1).max()
+    largest_step = np.linalg.norm(np.diff(toe_world, axis=0), axis=-1).max()
+    assert largest_step <= pose_step + (1 - decay) * correction.max() + 1e-6, "it catches up, never pops"
+
+
+def test_foot_lock_never_holds_a_foot_far_from_the_pose_and_resets():
+    n = 90
+    local, joints, contact = sliding_double_support(n, swing_deg_per_frame=1.0)  # a long slide: 1° a frame
+    root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
+    lock = FootLock(FPS)
+    _, locked = lock_feet_sequence(local, joints, root, contact, FPS, lock=lock)
+    correction = np.linalg.norm(locked[:, ANCHOR_JOINTS[1]] - joints[:, ANCHOR_JOINTS[1]], axis=-1)
+    assert correction.max() <= LOCK_MAX_OFFSET_M + 1e-6 and correction[-1] > 0.5 * LOCK_MAX_OFFSET_M
+    assert lock.pins[1] is not None
+    lock.reset()
+    assert lock.pins == [None, None]
+    _, joints_out, changed = lock.step(local[-1], joints[-1], root[-1], contact[-1])
+    assert changed == [] and np.array_equal(joints_out, joints[-1]), "after a reset the first pose is left as it is"
+    with pytest.raises(ValueError, match="thresholds"):
+        FootLock(FPS, on=0.3, off=0.5)
 
 
 def test_ground_truth_contact_and_root_velocity():
@@ -230,6 +303,12 @@ def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
     assert overall["floor_cm"]["fused"]["penetration"] < 0.5  # the fusion never puts a foot under the floor
     assert (out / "translation_topdown.png").stat().st_size > 5000
     assert "| fused |" in (out / "translation.md").read_text()
+    assert "| fused + foot lock |" in (out / "translation.md").read_text()
+    lock = overall["floor_cm"]["fused + foot lock"]
+    assert lock["penetration"] < 0.5 and overall["skating_cm_s"]["fused + foot lock"] is not None
+    cost = overall["foot_lock_cost"]
+    assert cost["pose"]["leg_angle_deg"] == pytest.approx(0.0, abs=1e-3), "the true pose has no leg error"
+    assert cost["foot lock"]["leg_angle_deg"] >= 0.0 and cost["foot lock"]["joint_position_cm"] >= 0.0
 
 
 # --- the daemon runs the stage beside the pose model -------------------------------------------------
@@ -264,6 +343,14 @@ def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, t
     got = np.array([p["trans"] for p in poses])
     np.testing.assert_allclose(got, expected, atol=2e-4)  # float32 graph, rounded to 0.01 mm on the wire
     np.testing.assert_allclose([p["contact"] for p in poses], contact, atol=2e-4)
+    # the legs as the offline foot lock bends them (joints and axis-angle of the message agree with it)
+    from prosip.rotations import matrix_to_axis_angle
+
+    locked_rot, locked = lock_feet_sequence(local, joints, expected, contact, FPS)
+    np.testing.assert_allclose([p["joints"] for p in poses], locked.reshape(len(poses), -1), atol=2e-4)
+    published = np.array([p["pose"] for p in poses]).reshape(-1, 24, 3)
+    np.testing.assert_allclose(published, matrix_to_axis_angle(locked_rot), atol=2e-4)
+    assert statuses[-1]["translation"]["foot_lock"] is True
     assert np.ptp(got[:, [0, 2]], axis=0).max() > 0.01, "the body moves"
     last = statuses[-1]["translation"]
     assert last["path"] == str(tiny_translation_path) and last["resets"] == 0
@@ -335,6 +422,27 @@ def test_config_file_keys(tmp_path):
     bad = config_from_dict({"publisher": {"schema_version": 3}})
     with pytest.raises(Exception, match="schema_version must be 1 or 2"):
         validate(bad)
+    assert config_from_dict({}).foot_lock and not config_from_dict({"model": {"foot_lock": False}}).foot_lock
+    with pytest.raises(Exception, match="model.foot_lock: expected bool"):
+        config_from_dict({"model": {"foot_lock": "no"}})
+
+
+def test_no_foot_lock_publishes_the_legs_as_the_pose_model_gives_them(tiny_model_path, tiny_translation_path):
+    import argparse
+
+    from prosip.daemon.config import add_arguments, build_config
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert not build_config(parser.parse_args(["--no-foot-lock"]), devices=mock_config(None).devices).foot_lock
+    locked, locked_status, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path))
+    free, free_status, _ = run_daemon(mock_config(tiny_model_path, tiny_translation_path, foot_lock=False))
+    np.testing.assert_allclose([p["trans"] for p in free], [p["trans"] for p in locked], atol=1e-6)
+    bent = locked_status[-1]["translation"]["foot_locked_poses"]
+    off = free_status[-1]["translation"]
+    assert off["foot_lock"] is False and off["foot_locked_poses"] == 0
+    differ = sum(not np.allclose(a["joints"], b["joints"], atol=1e-6) for a, b in zip(locked, free, strict=True))
+    assert bent > 0 and differ == bent, "exactly the poses the lock bent differ"
 
 
 def test_sigusr1_resets_the_running_daemon(tiny_model_path, tiny_translation_path):
