@@ -79,7 +79,7 @@ def _plausible(sample: Sample) -> bool:
 class _SlotHistory:
     """The last few samples of one slot, preallocated."""
 
-    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id")
+    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id", "last_t")
 
     def __init__(self) -> None:
         self.t = np.full(_HISTORY, -np.inf)
@@ -92,19 +92,18 @@ class _SlotHistory:
         self.acc_world = False
         self.acc_gravity = True
         self.sensor_id: str | None = None
+        self.last_t = -math.inf  # time of the newest sample (a float: read for every slot on every sample)
 
     def clear(self) -> None:
         self.t[:] = -np.inf
         self.count = 0
         self.head = -1
-
-    @property
-    def last_t(self) -> float:
-        return float(self.t[self.head]) if self.count else -math.inf
+        self.last_t = -math.inf
 
     def push(self, t: float, sample: Sample) -> None:
         self.head = (self.head + 1) % _HISTORY
         self.t[self.head] = t
+        self.last_t = float(t)
         self.quat[self.head] = sample.quat
         self.acc[self.head] = sample.acc
         self.arrival[self.head] = sample.host_time

@@ -381,7 +381,7 @@ class OnlineWindow:
         root = self._root[k]
         if self._smooth:  # the pelvis orientation through the anchors' filter (OnnxPoser.predict_sequence)
             near = self._root[k - self._smooth : k + self._smooth + 1]
-            root = sixd_to_matrix(matrix_to_sixd(np.einsum("j,jab->ab", self._smooth_weights, near)))
+            root = sixd_to_matrix(matrix_to_sixd((self._smooth_weights[:, None, None] * near).sum(axis=0)))
         if self._post is not None:
             self._root32[0] = root
             feeds = {self._input_name: window, self._post["root_input"]: self._root32,

@@ -132,11 +132,19 @@ def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     """6D (first two columns, column 0 then column 1) -> rotation matrix by Gram-Schmidt."""
     d6 = np.asarray(d6, dtype=np.float64)
     a, b = d6[..., 0:3], d6[..., 3:6]
-    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), _EPS)
+    c0 = a / np.maximum(np.sqrt(np.sum(a * a, axis=-1, keepdims=True)), _EPS)
     b = b - np.sum(c0 * b, axis=-1, keepdims=True) * c0
-    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), _EPS)
-    c2 = np.cross(c0, c1)
-    return np.stack([c0, c1, c2], axis=-1)
+    c1 = b / np.maximum(np.sqrt(np.sum(b * b, axis=-1, keepdims=True)), _EPS)
+    out = np.empty(d6.shape[:-1] + (3, 3))
+    out[..., :, 0] = c0
+    out[..., :, 1] = c1
+    # c0 x c1 written out: np.cross and np.stack cost more than the rest together for one matrix (the
+    # daemon filters the root this way every frame)
+    (x0, y0, z0), (x1, y1, z1) = np.moveaxis(c0, -1, 0), np.moveaxis(c1, -1, 0)
+    out[..., 0, 2] = y0 * z1 - z0 * y1
+    out[..., 1, 2] = z0 * x1 - x0 * z1
+    out[..., 2, 2] = x0 * y1 - y0 * x1
+    return out
 
 
 def matrix_to_sixd(r: np.ndarray) -> np.ndarray:
