@@ -50,6 +50,89 @@ def normalize_imu(ori: np.ndarray, acc: np.ndarray, layout: str = DEFAULT_LAYOUT
     return np.concatenate([accs, oris], axis=-1).astype(np.float32, copy=False)
 
 
+class FeatureRing:
+    """The last `length` frames of network input on a preallocated ring (no per-frame allocation).
+
+    Every frame is written twice (slots s and s + length), so the window oldest … newest is always one
+    contiguous slice (`window()`), ready for ONNX Runtime without a copy; the pelvis orientation and a tag
+    of each frame are kept beside it. The first push fills the whole window with copies of that frame.
+    Both streaming windows of the daemon (the pose model's and the translation model's) run on it.
+    """
+
+    def __init__(self, length: int, layout: str = DEFAULT_LAYOUT, acc_scale: float = ACC_SCALE) -> None:
+        self.length = length
+        self.layout = layout
+        self._scale = np.float32(acc_scale)
+        self.features = np.zeros((2 * length, num_features(layout)), dtype=np.float32)
+        self.roots = np.zeros((2 * length, 3, 3), dtype=np.float64)
+        self.tags: list = [None] * length
+        self.slot = -1  # ring slot of the newest frame
+        self._ori32 = np.empty((6, 3, 3), dtype=np.float32)
+        self._acc32 = np.empty((6, 3), dtype=np.float32)
+        self._rel_ori = np.empty((ROOT_SENSOR, 3, 3), dtype=np.float32)
+        self._diff = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
+        self._rel_acc = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
+        self._root_acc = np.empty(3, dtype=np.float32)
+
+    def clear(self) -> None:
+        self.slot = -1
+        self.tags = [None] * self.length
+
+    @property
+    def start(self) -> int:
+        """Ring index of the window's oldest frame (its frame k is at start + k)."""
+        return self.slot + 1
+
+    def window(self) -> np.ndarray:
+        """(1, length, F) float32, oldest first: a view, valid until the next push."""
+        return self.features[self.start : self.start + self.length][None]
+
+    def root(self, k: int) -> np.ndarray:
+        """The pelvis orientation (3, 3) of window frame k."""
+        return self.roots[self.start + k]
+
+    def tag(self, k: int):
+        return self.tags[(self.start + k) % self.length]
+
+    def push(self, ori: np.ndarray, acc: np.ndarray, tag=None) -> None:
+        """Append one calibrated frame (6, 3, 3), (6, 3)."""
+        length = self.length
+        if self.slot < 0:  # first frame: the whole window is copies of it
+            self._write(self.features[0], ori, acc)
+            self.features[:] = self.features[0]
+            self.roots[:] = ori[ROOT_SENSOR]
+            self.tags = [tag] * length
+            self.slot = length - 1
+        else:
+            s = (self.slot + 1) % length
+            self._write(self.features[s], ori, acc)
+            self.features[s + length] = self.features[s]
+            self.roots[s] = self.roots[s + length] = ori[ROOT_SENSOR]
+            self.tags[s] = tag
+            self.slot = s
+
+    def _write(self, row: np.ndarray, ori: np.ndarray, acc: np.ndarray) -> None:
+        """normalize_imu for one frame, written into `row` in place (the same formulas)."""
+        np.copyto(self._ori32, ori, casting="same_kind")
+        np.copyto(self._acc32, acc, casting="same_kind")
+        root = self._ori32[ROOT_SENSOR]
+        np.matmul(root.T, self._ori32[:ROOT_SENSOR], out=self._rel_ori)  # R_5ᵀ R_i
+        np.subtract(self._acc32[:ROOT_SENSOR], self._acc32[ROOT_SENSOR], out=self._diff)
+        np.matmul(self._diff, root, out=self._rel_acc)  # rows (R_5ᵀ (a_i − a_5))ᵀ
+        np.divide(self._rel_acc, self._scale, out=self._rel_acc)
+        if self.layout == "prosip60":
+            per_sensor = row.reshape(ROOT_SENSOR, 12)
+            per_sensor[:, :9] = self._rel_ori.reshape(ROOT_SENSOR, 9)
+            per_sensor[:, 9:] = self._rel_acc
+        else:  # transpose72
+            np.matmul(self._acc32[ROOT_SENSOR], root, out=self._root_acc)
+            np.divide(self._root_acc, self._scale, out=self._root_acc)
+            row[:15] = self._rel_acc.reshape(15)
+            row[15:18] = self._root_acc
+            row[18:63] = self._rel_ori.reshape(45)
+            row[63:72] = root.reshape(9)
+
+
 def reduced_to_full_local(reduced: np.ndarray, root: np.ndarray) -> np.ndarray:
     """15 root-relative global rotations (…, 15, 3, 3) + root orientation (…, 3, 3) -> (…, 24, 3, 3) local.
 

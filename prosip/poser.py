@@ -25,7 +25,7 @@ import numpy as np
 
 from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import ContractError, InputFileError
-from prosip.features import normalize_imu, num_features, reduced_to_full_local
+from prosip.features import FeatureRing, normalize_imu, num_features, reduced_to_full_local
 from prosip.rotations import matrix_to_sixd, sixd_to_matrix, smooth_rotations, triangular_weights
 from prosip.skeleton import NUM_SENSORS, ROOT_SENSOR
 
@@ -278,7 +278,7 @@ class WindowOutput:
 
 
 class OnlineWindow:
-    """The streaming 20/1/5 window on a preallocated ring buffer (no per-frame feature allocation).
+    """The streaming 20/1/5 window of the pose model, on a `FeatureRing` (no per-frame feature allocation).
 
     `push(ori, acc, tag)` appends one calibrated frame. The very first push fills the window with
     copies of that frame; while fewer than `delay` further frames have arrived the output would be
@@ -292,22 +292,9 @@ class OnlineWindow:
         self.length = poser.window_length
         self.read_index = poser.read_index
         self.delay = poser.delay
-        self._layout = c.input_layout
-        self._inv_scale = np.float32(1.0 / c.acc_scale)
-        self._scale = np.float32(c.acc_scale)
-        # Each frame is written twice (slot s and s + L) so the window is always one contiguous slice.
-        self._feat = np.zeros((2 * self.length, poser.num_features), dtype=np.float32)
-        self._root = np.zeros((2 * self.length, 3, 3), dtype=np.float64)
-        self._tags: list[Any] = [None] * self.length
-        self._slot = -1
+        self.ring = FeatureRing(self.length, c.input_layout, c.acc_scale)
         self.pushed = 0
         self._last: tuple[np.ndarray, np.ndarray, Any] | None = None
-        self._ori32 = np.empty((NUM_SENSORS, 3, 3), dtype=np.float32)
-        self._acc32 = np.empty((NUM_SENSORS, 3), dtype=np.float32)
-        self._rel_ori = np.empty((ROOT_SENSOR, 3, 3), dtype=np.float32)
-        self._diff = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
-        self._rel_acc = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
-        self._root_acc = np.empty(3, dtype=np.float32)
         self._pick = 0 if c.output_time_index is not None else self.read_index
         self._smooth = poser.anchor_smoothing
         if not self._smooth <= min(self.read_index, self.length - 1 - self.read_index):
@@ -327,60 +314,25 @@ class OnlineWindow:
         self.offsets = np.ascontiguousarray(bone_offsets, dtype=np.float32)
 
     def reset(self) -> None:
-        self._slot = -1
+        self.ring.clear()
         self.pushed = 0
         self._last = None
-        self._tags = [None] * self.length
-
-    def _write_features(self, row: np.ndarray, ori: np.ndarray, acc: np.ndarray) -> None:
-        """normalize_imu for one frame, written into `row` in place (same formulas, conventions §4)."""
-        np.copyto(self._ori32, ori, casting="same_kind")
-        np.copyto(self._acc32, acc, casting="same_kind")
-        root = self._ori32[ROOT_SENSOR]
-        np.matmul(root.T, self._ori32[:ROOT_SENSOR], out=self._rel_ori)  # R_5ᵀ R_i
-        np.subtract(self._acc32[:ROOT_SENSOR], self._acc32[ROOT_SENSOR], out=self._diff)
-        np.matmul(self._diff, root, out=self._rel_acc)  # rows (R_5ᵀ (a_i − a_5))ᵀ
-        np.divide(self._rel_acc, self._scale, out=self._rel_acc)
-        if self._layout == "prosip60":
-            per_sensor = row.reshape(ROOT_SENSOR, 12)
-            per_sensor[:, :9] = self._rel_ori.reshape(ROOT_SENSOR, 9)
-            per_sensor[:, 9:] = self._rel_acc
-        else:  # transpose72
-            np.matmul(self._acc32[ROOT_SENSOR], root, out=self._root_acc)
-            np.divide(self._root_acc, self._scale, out=self._root_acc)
-            row[:15] = self._rel_acc.reshape(15)
-            row[15:18] = self._root_acc
-            row[18:63] = self._rel_ori.reshape(45)
-            row[63:72] = root.reshape(9)
 
     def _append(self, ori: np.ndarray, acc: np.ndarray, tag: Any) -> None:
-        length = self.length
-        if self._slot < 0:  # first frame: the whole window is copies of it
-            self._write_features(self._feat[0], ori, acc)
-            self._feat[:] = self._feat[0]
-            self._root[:] = ori[ROOT_SENSOR]
-            self._tags = [tag] * length
-            self._slot = length - 1
-        else:
-            s = (self._slot + 1) % length
-            self._write_features(self._feat[s], ori, acc)
-            self._feat[s + length] = self._feat[s]
-            self._root[s] = self._root[s + length] = ori[ROOT_SENSOR]
-            self._tags[s] = tag
-            self._slot = s
+        self.ring.push(ori, acc, tag)
         self.pushed += 1
         self._last = (ori, acc, tag)
 
     def _infer(self) -> WindowOutput:
         import time
 
-        start = self._slot + 1  # window (oldest … newest) = slots start … start + L − 1
-        window = self._feat[start : start + self.length][None]
-        k = start + self.read_index
-        tag = self._tags[k % self.length]
-        root = self._root[k]
+        ring = self.ring
+        window = ring.window()
+        k = ring.start + self.read_index
+        tag = ring.tag(self.read_index)
+        root = ring.roots[k]
         if self._smooth:  # the pelvis orientation through the anchors' filter (OnnxPoser.predict_sequence)
-            near = self._root[k - self._smooth : k + self._smooth + 1]
+            near = ring.roots[k - self._smooth : k + self._smooth + 1]
             root = sixd_to_matrix(matrix_to_sixd((self._smooth_weights[:, None, None] * near).sum(axis=0)))
         if self._post is not None:
             self._root32[0] = root

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ import numpy as np
 from prosip import skeleton
 from prosip.contract import contract_fields
 from prosip.errors import ContractError, InputFileError
-from prosip.features import ACC_SCALE, LAYOUTS, normalize_imu, num_features
+from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import SlidingWindowModel
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
@@ -279,32 +278,24 @@ class TranslationStream:
         self.length = translator.window_length
         self.read_index = translator.read_index
         self.delay = translator.delay
-        self._feat: deque[np.ndarray] = deque(maxlen=self.length)
-        self._root: deque[np.ndarray] = deque(maxlen=self.length)
+        c = translator.contract
+        self.ring = FeatureRing(self.length, c.input_layout, c.acc_scale)
         self.pushed = 0
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def reset(self) -> None:
-        self._feat.clear()
-        self._root.clear()
+        self.ring.clear()
         self.pushed = 0
         self._last = None
 
     def _append(self, ori: np.ndarray, acc: np.ndarray) -> None:
-        feat = self.translator.features(ori, acc)
-        root = np.asarray(ori, dtype=np.float64)[ROOT_SENSOR]
-        if not self._feat:
-            self._feat.extend([feat] * self.length)
-            self._root.extend([root] * self.length)
-        else:
-            self._feat.append(feat)
-            self._root.append(root)
+        self.ring.push(ori, acc)
         self.pushed += 1
         self._last = (ori, acc)
 
     def _infer(self) -> TranslationOutput:
-        contact, velocity = self.translator.run_windows(np.stack(self._feat)[None])
-        root = self._root[self.read_index]
+        contact, velocity = self.translator.run_windows(self.ring.window())
+        root = self.ring.root(self.read_index)
         return TranslationOutput(contact=contact[0].astype(np.float64), velocity=root @ velocity[0].astype(np.float64))
 
     def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
@@ -446,16 +437,38 @@ class FootLock:
         return local_rot, joints, changed
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross for two 3-vectors at a tenth of its cost (the foot lock runs on the daemon's hot path)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+# Three-vectors as tuples of floats: the foot lock runs on the daemon's hot path, where one numpy call on a
+# 3-vector costs more than the arithmetic (the IK below takes a third of the time it takes in numpy).
+Vec = tuple[float, float, float]
 
 
-def _rotation(axis: np.ndarray, sin: float, cos: float) -> np.ndarray:
+def _sub(a: Vec, b: Vec) -> Vec:
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2]
+
+
+def _add(a: Vec, b: Vec) -> Vec:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2]
+
+
+def _dot(a: Vec, b: Vec) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
+def _apply(m: np.ndarray | tuple, v: Vec) -> Vec:
+    return tuple(r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in m)  # type: ignore[return-value]
+
+
+def _rotation(axis: Vec, sin: float, cos: float) -> tuple[Vec, Vec, Vec]:
     """Rodrigues: the rotation about the unit `axis` by the angle with this sine and cosine."""
     x, y, z = axis
-    cross = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return cos * np.eye(3) + sin * cross + (1.0 - cos) * np.outer(axis, axis)
+    t = 1.0 - cos
+    return ((cos + t * x * x, t * x * y - sin * z, t * x * z + sin * y),
+            (t * x * y + sin * z, cos + t * y * y, t * y * z - sin * x),
+            (t * x * z - sin * y, t * y * z + sin * x, cos + t * z * z))
 
 
 def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: np.ndarray) -> None:
@@ -465,34 +478,34 @@ def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int
     g_hip = g_pelvis @ local_rot[hip]
     g_knee = g_hip @ local_rot[knee]
     g_ankle = g_knee @ local_rot[ankle]
-    h, k, a = joints[hip], joints[knee], joints[ankle]
-    target = a + offset
-    thigh, shin = h - k, a - k
-    la, lb = math.sqrt(thigh @ thigh), math.sqrt(shin @ shin)
-    to_target = target - h
-    reach = min(max(math.sqrt(to_target @ to_target), abs(la - lb) + 1e-6), (la + lb) * (1.0 - 1e-6))
-    now = math.acos(min(1.0, max(-1.0, (thigh @ shin) / (la * lb))))  # the knee's inner angle
+    h, k, a, t = (tuple(joints[j].tolist()) for j in (hip, knee, ankle, toe))
+    target = _add(a, tuple(offset.tolist()))
+    thigh, shin, to_target = _sub(h, k), _sub(a, k), _sub(target, h)
+    la, lb = math.sqrt(_dot(thigh, thigh)), math.sqrt(_dot(shin, shin))
+    reach = min(max(math.sqrt(_dot(to_target, to_target)), abs(la - lb) + 1e-6), (la + lb) * (1.0 - 1e-6))
+    now = math.acos(min(1.0, max(-1.0, _dot(thigh, shin) / (la * lb))))  # the knee's inner angle
     wanted = math.acos(min(1.0, max(-1.0, (la * la + lb * lb - reach * reach) / (2.0 * la * lb))))
     axis = _cross(thigh, shin)
-    norm = math.sqrt(axis @ axis)
+    norm = math.sqrt(_dot(axis, axis))
     if norm < 1e-6 * la * lb:  # a straight leg: bend about the knee's own axis, the way a knee bends
-        axis, norm = -g_knee[:, 0], 1.0
-    bend = _rotation(axis / norm, math.sin(wanted - now), math.cos(wanted - now))
-    ankle_bent = k + bend @ shin
+        axis, norm = tuple((-g_knee[:, 0]).tolist()), 1.0
+    bend = _rotation((axis[0] / norm, axis[1] / norm, axis[2] / norm), math.sin(wanted - now), math.cos(wanted - now))
     # the swing at the hip: the smallest rotation from where the bent leg points to the target
-    u, v = ankle_bent - h, to_target
-    u_len, v_len = math.sqrt(u @ u), math.sqrt(v @ v)
-    axis = _cross(u, v)
-    sin = math.sqrt(axis @ axis) / (u_len * v_len)
-    swing = _rotation(axis / (sin * u_len * v_len), sin, (u @ v) / (u_len * v_len)) if sin > 1e-9 else np.eye(3)
-    g_hip_new = swing @ g_hip
-    g_knee_new = swing @ bend @ g_knee
+    leg = _sub(_add(k, _apply(bend, shin)), h)
+    lengths = math.sqrt(_dot(leg, leg) * _dot(to_target, to_target))
+    axis = _cross(leg, to_target)
+    sin = math.sqrt(_dot(axis, axis))
+    swing = _rotation((axis[0] / sin, axis[1] / sin, axis[2] / sin), sin / lengths, _dot(leg, to_target) / lengths) \
+        if sin > 1e-9 * lengths else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    swing_m = np.array(swing)
+    g_hip_new = swing_m @ g_hip
+    g_knee_new = swing_m @ np.array(bend) @ g_knee
     local_rot[hip] = g_pelvis.T @ g_hip_new
     local_rot[knee] = g_hip_new.T @ g_knee_new
     local_rot[ankle] = g_knee_new.T @ g_ankle
-    new_ankle = h + swing @ u
-    joints[toe] = new_ankle + (joints[toe] - a)
-    joints[knee] = h + swing @ (k - h)
+    new_ankle = _add(h, _apply(swing, leg))
+    joints[toe] = _add(new_ankle, _sub(t, a))
+    joints[knee] = _add(h, _apply(swing, _sub(k, h)))
     joints[ankle] = new_ankle
 
 

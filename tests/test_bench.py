@@ -46,7 +46,10 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
     stages = data["stages"]
     for label in ("graph", "numpy"):
         costs = stages[label]["stages"]
-        assert set(costs) == {"assemble", "calibrate", "features", "inference", "post_processing", "publish"}
+        # with the packaged translation stage (as prosipd runs by default) its call and the fusion are stages too
+        assert set(costs) == {"assemble", "calibrate", "features", "inference", "post_processing", "translation",
+                              "fusion", "publish"}
+        assert stages["translation_model"] is not None
         assert all(v["cpu_ms_per_frame"] >= 0 and v["n"] > 0 for v in costs.values())
         assert stages[label]["cpu_ms_per_frame"] > 0
     assert stages["post_processing_speedup"] > 0 and "1b. daemon main thread" in printed

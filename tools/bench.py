@@ -258,10 +258,10 @@ def bench_session_options(path: Path, windows: np.ndarray, iterations: int) -> d
 
 
 # --- 1b. the daemon's stages, per frame ---------------------------------------------------------------------
-STAGES = ("assemble", "calibrate", "features", "inference", "post_processing", "publish")
+STAGES = ("assemble", "calibrate", "features", "inference", "post_processing", "translation", "fusion", "publish")
 
 
-def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
+def bench_stages(model: Path, baseline: Path, frames: int, translation: Path | None = None) -> dict[str, Any]:
     """What the daemon's main thread spends per frame in each stage, in-process, on the mock's 60 Hz stream.
 
     The same code the pipeline runs, stage by stage, timed with this thread's CPU clock (time.thread_time:
@@ -269,9 +269,11 @@ def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
     Frame), calibrate (Frame -> CalibratedFrame), features (the window's ring buffer), inference (the ONNX
     Runtime call), post-processing (local rotations, forward kinematics, axis-angle: inside the graph for
     `model` — its share of the call is in `inference` then, only unpacking is left — in numpy for
-    `baseline`, the same network exported without pose outputs) and publish (payload, msgpack, a ZeroMQ
-    send to a connected subscriber). Reader threads (serial read, byte parsing) come on top: the daemon
-    section measures the whole process.
+    `baseline`, the same network exported without pose outputs), with a `translation` model (prosipd's
+    default) translation (its window and ONNX Runtime call) and fusion (the root fusion, the foot lock and
+    the axis-angle of the joints it bent), and publish (payload, msgpack, a ZeroMQ send to a connected
+    subscriber). Reader threads (serial read, byte parsing) come on top: the daemon section measures the
+    whole process.
 
     The frames are paced at 60 Hz (the thread sleeps until the next frame is due, as the daemon waits for
     its data): a call after 16 ms of sleep runs on cold caches and costs measured 1.7x the same call in a
@@ -282,8 +284,9 @@ def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
     mock = MockDevice(seed=0, fast=True, loop=True)
     sample_lists = [mock.read(0.0) for _ in range(frames + 40)]
     results: dict[str, Any] = {"frames": frames}
+    results["translation_model"] = str(translation) if translation is not None else None
     for label, path in (("graph", model), ("numpy", baseline)):
-        results[label] = _stage_costs(path, label == "graph", sample_lists, mock.truth)
+        results[label] = _stage_costs(path, label == "graph", sample_lists, mock.truth, translation)
     graph, numpy_ = results["graph"], results["numpy"]
     results["post_processing_speedup"] = round(numpy_["stages"]["post_processing"]["cpu_ms_per_frame"]
                                                / max(graph["stages"]["post_processing"]["cpu_ms_per_frame"], 1e-6), 2)
@@ -295,7 +298,8 @@ def bench_stages(model: Path, baseline: Path, frames: int) -> dict[str, Any]:
     return results
 
 
-def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[str, Any]:
+def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth, translation: Path | None = None
+                 ) -> dict[str, Any]:
     import zmq
 
     from prosip.calibration.tpose import Calibration
@@ -305,6 +309,7 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
     from prosip.motion.body import builtin_body
     from prosip.poser import OnnxPoser
     from prosip.rotations import matrix_to_axis_angle
+    from prosip.translation import FootLock, OnnxTranslator, RootFuser
 
     cal = Calibration(r_mi=np.broadcast_to(truth.R_MI, (6, 3, 3)), r_sb=truth.R_SB, acc_offset=np.zeros((6, 3)),
                       sensor_ids=[f"mock:{i}" for i in range(6)])
@@ -317,6 +322,8 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
                                             if post_names else [])
     window = poser.online_window()
     window.set_body(body.bone_offsets)
+    stream = OnnxTranslator(translation).stream() if translation is not None else None
+    fuser, lock = RootFuser(), FootLock()
     assembler = FrameAssembler()
     ctx = zmq.Context.instance()
     endpoint = f"inproc://prosip-bench-stages-{int(in_graph)}"
@@ -344,7 +351,18 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
     def numpy_post(outs, root):
         local = reduced_to_full_local(outs[0][0, 0], root)
         _, joints = body.forward(local)
-        return matrix_to_axis_angle(local).reshape(72), joints.reshape(72)
+        return matrix_to_axis_angle(local).reshape(72), joints.reshape(72), local
+
+    def fuse(result, moved):  # as Pipeline._publish: root fusion, foot lock, the bent joints' axis-angle
+        axis_angle, joints, local = result
+        joints = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
+        root = fuser.step(joints, moved.contact, moved.velocity)
+        local, joints, changed = lock.step(local, joints, root, moved.contact)
+        if changed:
+            axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
+            axis_angle[changed] = matrix_to_axis_angle(local[changed])
+            axis_angle = axis_angle.reshape(-1)
+        return axis_angle, joints.reshape(-1), local
 
     def publish(result, tag, seq):
         payload = pose_payload_from_graph(seq, tag.time, result[0], result[1], tag.stale)
@@ -364,18 +382,19 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
         for frame in timed("assemble", assemble, samples):
             c = timed("calibrate", cal.apply, frame)
             timed("features", window.push, c.ori, c.acc, c, False)
+            moved = timed("translation", stream.push, c.ori, c.acc) if stream is not None else None
             if window.pushed <= window.delay:
                 continue
-            start = window._slot + 1
-            index = start + window.read_index
-            feeds = poser.feeds(window._feat[start : start + window.length][None], window._root[index][None],
-                                window.offsets)
+            root = window.ring.root(window.read_index)
+            feeds = poser.feeds(window.ring.window(), root[None], window.offsets)
             outs = timed("inference", poser.session.run, names, feeds)
             if in_graph:
-                result = timed("post_processing", lambda o: (o[2][0], o[3][0]), outs)
+                result = timed("post_processing", lambda o: (o[2][0], o[3][0], o[1][0]), outs)
             else:
-                result = timed("post_processing", numpy_post, outs, window._root[index])
-            timed("publish", publish, result, window._tags[index % window.length], seq)
+                result = timed("post_processing", numpy_post, outs, root)
+            if moved is not None:
+                result = timed("fusion", fuse, result, moved)
+            timed("publish", publish, result, window.ring.tag(window.read_index), seq)
             seq += 1
             with contextlib.suppress(zmq.Again):
                 while True:
@@ -384,7 +403,7 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth) -> dict[
     publisher.close()
     frames = max(1, len(cpu["calibrate"]))  # assembly is timed per read, the others per frame
     stages = {stage: {"cpu_ms_per_frame": round(float(np.sum(cpu[stage]) / 1e6 / frames), 4),
-                      **percentiles(np.asarray(wall[stage]) / 1e6)} for stage in STAGES}
+                      **percentiles(np.asarray(wall[stage]) / 1e6)} for stage in STAGES}  # 0 for a stage not run
     total = sum(v["cpu_ms_per_frame"] for v in stages.values())
     return {"model": str(path), "stages": stages, "cpu_ms_per_frame": round(total, 4),
             "fraction_of_a_core_at_60hz": round(total * skeleton.FPS / 1e3, 4)}
@@ -673,8 +692,9 @@ def table(results: dict[str, Any]) -> str:
                          f"{inf['speedup_threads_1'][name]['p50']:9.2f}")
     st = results.get("stages")
     if st:
+        with_stage = f"; translation stage {st['translation_model']}" if st.get("translation_model") else ""
         lines += ["", f"1b. daemon main thread per frame, CPU ms ({st['frames']} frames of the mock paced at 60 Hz, "
-                      "in-process)",
+                      f"in-process{with_stage})",
                   f"   {'stage':16s} {'graph post':>10s} {'numpy post':>10s}"]
         for stage in STAGES:
             lines.append(f"   {stage:16s} {st['graph']['stages'][stage]['cpu_ms_per_frame']:10.4f} "
@@ -745,7 +765,9 @@ def markdown(results: dict[str, Any]) -> str:
         out.append("")
     st = results.get("stages")
     if st:
-        out += ["| daemon main thread, CPU ms per frame | graph post-processing | numpy post-processing |",
+        title = "daemon main thread, CPU ms per frame" + (" (with the translation stage)" if st.get("translation_model")
+                                                           else "")
+        out += [f"| {title} | graph post-processing | numpy post-processing |",
                 "|---|---:|---:|"]
         out += [f"| {stage.replace('_', '-')} | {st['graph']['stages'][stage]['cpu_ms_per_frame']:.4f} | "
                 f"{st['numpy']['stages'][stage]['cpu_ms_per_frame']:.4f} |" for stage in STAGES]
@@ -877,7 +899,10 @@ def main(argv: list[str] | None = None) -> int:
             results["session_options"] = bench_session_options(paths[DAEMON_VARIANT], windows, iterations // 2)
         if "stages" not in skip:
             print("   daemon stages ...", file=sys.stderr, flush=True)
-            results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 120 if args.tiny else 1800)
+            translation = default_translation_path()
+            results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 120 if args.tiny else 1800,
+                                             translation if "translation" not in skip and translation.is_file()
+                                             else None)
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
