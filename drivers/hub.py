@@ -43,7 +43,7 @@ QUAT_NORM_TOLERANCE = 0.1  # | |q| - 1 | above this is not a unit quaternion
 ACC_LIMIT = 160.0  # m/s² per axis (≈ 16 g, the largest common accelerometer range)
 GYRO_LIMIT = 70.0  # rad/s per axis (≈ 4000 °/s)
 
-_I16_SCALES = np.array([QUAT_SCALE] * 4 + [ACC_SCALE] * 3 + [GYRO_SCALE] * 3)
+_I16_SCALES = (QUAT_SCALE,) * 4 + (ACC_SCALE,) * 3 + (GYRO_SCALE,) * 3
 _HEADER = struct.Struct("<BBHIBBBB")  # version, type, seq, t_us, slot_count, valid_mask, format, flags
 _CRC = struct.Struct("<I")
 _MAX_FRAME = _HEADER.size + MAX_SLOTS * 40 + _CRC.size
@@ -218,50 +218,38 @@ class HubProtocol(Protocol):
             return self._reject(chunk, "framing_errors")
         self.stats.frames += 1
         device_time = self._unwrap(seq, t_us, host_time)
-        # every slot's record at once (one array, vectorised checks), then one Sample per valid slot
+        # one record at a time on Python floats: for six records that is a fraction of what the same checks
+        # cost as numpy calls on small arrays (this runs in the reader thread for every frame)
         n = len(record.format) - 1
-        values = np.frombuffer(body, dtype="<f4" if fmt == FORMAT_F32 else "<i2", count=slots * n,
-                               offset=_HEADER.size).reshape(slots, n).astype(np.float64)
-        if fmt == FORMAT_I16:
-            values /= _I16_SCALES[:n]
-        quat, acc = values[:, :4], values[:, 4:7]
-        gyro = values[:, 7:10] if has_gyro else None
-        with np.errstate(invalid="ignore", over="ignore"):
-            norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
-            ok = np.isfinite(values).all(axis=1) & (np.abs(norm - 1.0) <= QUAT_NORM_TOLERANCE)
-            ok &= np.abs(acc).max(axis=1) <= ACC_LIMIT
-            if gyro is not None:
-                ok &= np.abs(gyro).max(axis=1) <= GYRO_LIMIT
-        present = np.array([bool(mask & (1 << slot)) for slot in range(slots)])
-        self.stats.rejected_values += int(np.count_nonzero(present & ~ok))
-        unit = quat / np.where(ok, norm, 1.0)[:, None]
+        values = struct.unpack_from(f"<{slots * n}{'f' if fmt == FORMAT_F32 else 'h'}", body, _HEADER.size)
+        scales = _I16_SCALES if fmt == FORMAT_I16 else None
         samples = []
-        for slot in np.flatnonzero(present & ok).tolist():
+        for slot in range(slots):
+            if not mask & (1 << slot):
+                continue
+            v = values[slot * n : (slot + 1) * n]
+            if scales is not None:
+                v = tuple(x / scale for x, scale in zip(v, scales, strict=False))
+            w, x, y, z = v[0], v[1], v[2], v[3]
+            norm = math.sqrt(w * w + x * x + y * y + z * z) if all(map(math.isfinite, v)) else math.nan
+            if not (abs(norm - 1.0) <= QUAT_NORM_TOLERANCE and max(abs(v[4]), abs(v[5]), abs(v[6])) <= ACC_LIMIT
+                    and (not has_gyro or max(abs(v[7]), abs(v[8]), abs(v[9])) <= GYRO_LIMIT)):
+                self.stats.rejected_values += 1
+                continue
             samples.append(
                 Sample(
                     sensor_id=self._sensor_ids[slot],
                     site=slot if slot < NUM_SENSORS else None,
                     device_time=device_time,
                     host_time=host_time,
-                    quat=unit[slot],
-                    acc=acc[slot],
+                    quat=np.array((w / norm, x / norm, y / norm, z / norm)),
+                    acc=np.array(v[4:7]),
                     acc_frame=AccFrame.SENSOR,
                     acc_includes_gravity=True,
-                    gyro=None if gyro is None else gyro[slot],
+                    gyro=np.array(v[7:10]) if has_gyro else None,
                 )
             )
         return samples
-
-    @staticmethod
-    def _plausible(quat: np.ndarray, acc: np.ndarray, gyro: np.ndarray | None) -> bool:
-        values = quat if gyro is None else np.concatenate([quat, gyro])
-        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(acc))):
-            return False
-        if abs(math.sqrt(float(quat @ quat)) - 1.0) > QUAT_NORM_TOLERANCE:
-            return False
-        if np.max(np.abs(acc)) > ACC_LIMIT:
-            return False
-        return gyro is None or np.max(np.abs(gyro)) <= GYRO_LIMIT
 
     def _unwrap(self, seq: int, t_us: int, host_time: float | None = None) -> float:
         """Unwrapped device seconds from the u32 µs clock; counts sequence gaps and clock resets.
