@@ -100,17 +100,42 @@ class TranslationNet(nn.Module):
 
 
 class DeployTranslation(nn.Module):
-    """The exported graph: one 26-frame window -> probabilities and velocity at window index 20 only."""
+    """The exported graph: one 26-frame window -> probabilities and velocity at window index 20 only.
+
+    The same function as `TranslationNet` read at that index, with less work (as the pose model's deploy
+    graph): the last BiLSTM layer runs forward over steps 0..k and backward over the last step..k only (its
+    output is needed at step k alone), and the head runs at that one step.
+    """
 
     def __init__(self, net: TranslationNet, index: int = skeleton.WINDOW_PAST):
         super().__init__()
         self.net = net
         self.index = index
+        lstm, cfg = net.lstm, net.cfg
+        last = lstm.num_layers - 1
+        self.lower = nn.LSTM(cfg.width, cfg.hidden, num_layers=last, batch_first=True, bidirectional=True) \
+            if last else None
+        last_input = 2 * cfg.hidden if last else cfg.width
+        self.last_forward = nn.LSTM(last_input, cfg.hidden, batch_first=True)
+        self.last_reverse = nn.LSTM(last_input, cfg.hidden, batch_first=True)
+        weights = dict(lstm.named_parameters())
+        with torch.no_grad():
+            if self.lower is not None:
+                for name, param in self.lower.named_parameters():
+                    param.copy_(weights[name])
+            for module, suffix in ((self.last_forward, ""), (self.last_reverse, "_reverse")):
+                for name, param in module.named_parameters():  # weight_ih_l0 <- weight_ih_l{last}{suffix}
+                    param.copy_(weights[name.replace("_l0", f"_l{last}") + suffix])
 
     def forward(self, imu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        logits, velocity = self.net(imu)
+        h = self.net.embed(imu)
+        if self.lower is not None:
+            h = self.lower(h)[0]
         k = self.index
-        return torch.sigmoid(logits[:, k : k + 1]), velocity[:, k : k + 1]
+        _, (forward_h, _) = self.last_forward(h[:, : k + 1])
+        _, (reverse_h, _) = self.last_reverse(torch.flip(h[:, k:], dims=[1]))
+        out = self.net.head(torch.cat([forward_h[-1], reverse_h[-1]], dim=-1))[:, None]
+        return torch.sigmoid(out[..., :2]), out[..., 2:]
 
 
 # --- data ------------------------------------------------------------------------------------------

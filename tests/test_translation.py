@@ -247,6 +247,24 @@ def test_training_is_resumable_and_exports(tmp_path):
     assert OnnxTranslator(tmp_path / "t.onnx").contract.training["steps"] == 8 == contract.training["steps"]
 
 
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_exported_graph_computes_the_network_at_its_read_index(tmp_path, layers):
+    """The deploy graph's shortened last layer is the same function as the whole BiLSTM read at index 20."""
+    import torch
+
+    from prosip.models.translation import TranslationNet, TranslationNetConfig, export_translation
+
+    torch.manual_seed(layers)
+    net = TranslationNet(TranslationNetConfig(hidden=8, width=8, layers=layers)).eval()
+    windows = np.random.default_rng(layers).standard_normal((5, 26, net.cfg.input_features)).astype(np.float32)
+    with torch.no_grad():
+        logits, velocity = net(torch.from_numpy(windows))
+    export_translation(net, tmp_path / "t.onnx")
+    contact, root_velocity = OnnxTranslator(tmp_path / "t.onnx").run_windows(windows)
+    np.testing.assert_allclose(contact, torch.sigmoid(logits[:, 20]).numpy(), atol=1e-6)
+    np.testing.assert_allclose(root_velocity, velocity[:, 20].numpy(), atol=1e-5)
+
+
 def test_training_pools_caches_and_validates_on_their_val_splits(tmp_path):
     from prosip.models.translation import TrainOptions, train
 
