@@ -236,17 +236,20 @@ def markdown(report: dict[str, Any]) -> str:
     for m in METHODS:
         cells = [_fmt(overall["window_error_cm"][m][f"{s}s"]) for s in WINDOWS_S]
         lines.append(f"| {m} | " + " | ".join(cells) + f" | {_fmt(overall['drift_percent'][m])} |")
-    lines += ["", "Per subject (fused; in brackets the better baseline of zero velocity and double integration):", "",
-              "| subject | sequences | distance (m) | " + " | ".join(f"{s} s" for s in WINDOWS_S) + " | drift (%) |",
-              "|" + "---|" * (len(WINDOWS_S) + 4)]
+    lines += ["", "Per subject (fused; in brackets the better baseline of zero velocity and double integration; "
+                  "skating in cm/s with the foot lock, in brackets the mocap's own):", "",
+              "| subject | sequences | distance (m) | " + " | ".join(f"{s} s" for s in WINDOWS_S)
+              + " | drift (%) | skating |", "|" + "---|" * (len(WINDOWS_S) + 5)]
     for subject, part in report["per_subject"].items():
         cells = []
         for s in WINDOWS_S:
             base = [part["window_error_cm"][b][f"{s}s"] for b in ("zero velocity", "double integration")]
             base = [b for b in base if b is not None]
             cells.append(f"{_fmt(part['window_error_cm']['fused'][f'{s}s'])} ({_fmt(min(base) if base else None)})")
+        skating = part["skating_cm_s"]
         lines.append(f"| {subject} | {part['sequences']} | {part['distance_m']} | " + " | ".join(cells)
-                     + f" | {_fmt(part['drift_percent']['fused'])} |")
+                     + f" | {_fmt(part['drift_percent']['fused'])} | {_fmt(skating.get(FOOT_LOCK))} "
+                       f"({_fmt(skating.get('mocap (truth)'))}) |")
     lines += ["", "Foot skating while in contact (horizontal toe speed, cm/s; \"firm\": the contact frames whose mocap "
               f"toe moves slower than {100 * FIRM_SPEED_M_S:.0f} cm/s) and floor contact (cm):", "",
               "| root from | skating | skating, firm | float | penetration |", "|---|---|---|---|---|"]
