@@ -79,7 +79,7 @@ commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	if [ -f runs/commercial/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/commercial.toml --resume --threads 1; \
 	else $(BIN)/prosip-train --config models/configs/commercial.toml --threads 1; fi
-	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx --anchor-smoothing 2
+	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx --weights models/commercial.pt --anchor-smoothing 2
 
 # The translation stage's network (models/translation.onnx, docs/TRANSLATION.md) on the commercially usable
 # sources (CMU, HDM05, ReActIdle), validated on their own validation splits; resumable.
@@ -90,7 +90,8 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
 results: $(STAMP) runs/v1/default_v1.onnx runs/v2/default_v2.onnx
-	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model v2=runs/v2/default_v2.onnx \
+	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
+	  --model v2=runs/v2/default_v2.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results
 

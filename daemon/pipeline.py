@@ -90,15 +90,17 @@ def load_translation(cfg: DaemonConfig, poser: OnnxPoser) -> OnnxTranslator | No
     """The translation stage's model: the configured one, else the packaged one beside the packaged pose model.
 
     None (the daemon streams root-relative poses) when disabled, or when a pose model of the user's own is
-    run without --translation-model. Its future (delay) must be the pose model's, so both output the same
-    frame on every call; it may look further into the past.
+    run without --translation-model; the packaged pose models (default.onnx, commercial.onnx) get the packaged
+    translation model. Its future (delay) must be the pose model's, so both output the same frame on every
+    call; it may look further into the past.
     """
     if not cfg.translation_enabled:
         return None
     path = cfg.translation
     if path is None:
         packaged = default_translation_path()
-        if cfg.model is not None or not packaged.is_file():
+        own_model = cfg.model is not None and Path(cfg.model).resolve().parent != packaged.resolve().parent
+        if own_model or not packaged.is_file():
             return None
         path = packaged
     translator = OnnxTranslator(path, threads=cfg.threads)

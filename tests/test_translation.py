@@ -401,6 +401,15 @@ def test_schema_version_1_and_no_stage(tiny_model_path, tiny_translation_path):
     assert pipeline.translator is None and pipeline.status()["translation"] is None
 
 
+def test_the_packaged_pose_models_run_the_packaged_translation_stage():
+    from prosip.daemon.pipeline import Pipeline, default_model_path
+    from prosip.translation import default_translation_path
+
+    for name in ("default.onnx", "commercial.onnx"):
+        pipeline = Pipeline(mock_config(default_model_path().parent / name, None))
+        assert pipeline.translator is not None and pipeline.translator.path == default_translation_path(), name
+
+
 def test_longer_past_runs_in_lockstep_and_another_delay_is_refused(tiny_model_path, tmp_path):
     from prosip.daemon.pipeline import Pipeline
     from prosip.models.data import generate_sequences
