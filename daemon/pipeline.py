@@ -42,7 +42,6 @@ from prosip.daemon.reader import DeviceReader, missing_path
 from prosip.drivers.base import Device, open_device, split_spec
 from prosip.errors import ContractError, DeviceError, InputFileError, ProsipError
 from prosip.poser import OnnxPoser
-from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import NUM_SENSORS, SENSOR_SITES
 from prosip.translation import FootLock, OnnxTranslator, RootFuser, default_translation_path
 from prosip.types import Frame, PoseFrame, Sample, SampleFlag
@@ -428,14 +427,11 @@ class Pipeline:
             contact = moved.contact
         local_rot, axis_angle, joints_out = out.local_rot, out.axis_angle, out.joints
         if self.foot_lock is not None and root_pos is not None:
-            local_rot, joints, changed = self.foot_lock.step(local_rot, joints, root_pos, contact)
+            local_rot, joints, axis_angle, changed = self.foot_lock.step_with_axis_angle(
+                local_rot, joints, axis_angle, root_pos, contact)
             if changed:
                 self.foot_locked_poses += 1
                 joints_out = joints.reshape(-1)
-                if graph:  # only the bent joints' axis-angle vectors change
-                    axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
-                    axis_angle[changed] = matrix_to_axis_angle(local_rot[changed])
-                    axis_angle = axis_angle.reshape(-1)
         if graph:
             payload = pose_payload_from_graph(self.seq, tag.time, axis_angle, joints_out, tag.stale,
                                               self.cfg.schema_version, root_pos, contact)

@@ -35,6 +35,7 @@ from prosip.contract import contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import SlidingWindowModel
+from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
 TRANSLATION_CONTRACT_VERSION = 1
@@ -435,6 +436,17 @@ class FootLock:
             _reach(local_rot, joints, chain, offset)
             changed += list(chain[:3])
         return local_rot, joints, changed
+
+    def step_with_axis_angle(self, local_rot: np.ndarray, joints: np.ndarray, axis_angle: np.ndarray | None,
+                             root: np.ndarray, contact: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[int]]:
+        """`step`, and the pose message's axis-angle vectors (72,) to match: only the bent joints' recomputed."""
+        local_rot, joints, changed = self.step(local_rot, joints, root, contact)
+        if changed and axis_angle is not None:
+            axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
+            axis_angle[changed] = matrix_to_axis_angle(local_rot[changed])
+            axis_angle = axis_angle.reshape(-1)
+        return local_rot, joints, axis_angle, changed
 
 
 # Three-vectors as tuples of floats: the foot lock runs on the daemon's hot path, where one numpy call on a

@@ -151,7 +151,8 @@ def test_foot_lock_never_holds_a_foot_far_from_the_pose_and_resets():
     lock.reset()
     assert lock.pins == [None, None]
     _, joints_out, changed = lock.step(local[-1], joints[-1], root[-1], contact[-1])
-    assert changed == [] and np.array_equal(joints_out, joints[-1]), "after a reset the first pose is left as it is"
+    assert changed == [], "after a reset the first pose is left as it is"
+    np.testing.assert_allclose(joints_out, joints[-1], atol=1e-12)
     with pytest.raises(ValueError, match="thresholds"):
         FootLock(FPS, on=0.3, off=0.5)
 

@@ -357,11 +357,7 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth, translat
         axis_angle, joints, local = result
         joints = np.asarray(joints, dtype=np.float64).reshape(-1, 3)
         root = fuser.step(joints, moved.contact, moved.velocity)
-        local, joints, changed = lock.step(local, joints, root, moved.contact)
-        if changed:
-            axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
-            axis_angle[changed] = matrix_to_axis_angle(local[changed])
-            axis_angle = axis_angle.reshape(-1)
+        local, joints, axis_angle, _ = lock.step_with_axis_angle(local, joints, axis_angle, root, moved.contact)
         return axis_angle, joints.reshape(-1), local
 
     def publish(result, tag, seq):
