@@ -140,7 +140,7 @@ def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     out[..., :, 1] = c1
     # c0 x c1 written out: np.cross and np.stack cost more than the rest together for one matrix (the
     # daemon filters the root this way every frame)
-    (x0, y0, z0), (x1, y1, z1) = np.moveaxis(c0, -1, 0), np.moveaxis(c1, -1, 0)
+    x0, y0, z0, x1, y1, z1 = c0[..., 0], c0[..., 1], c0[..., 2], c1[..., 0], c1[..., 1], c1[..., 2]
     out[..., 0, 2] = y0 * z1 - z0 * y1
     out[..., 1, 2] = z0 * x1 - x0 * z1
     out[..., 2, 2] = x0 * y1 - y0 * x1
