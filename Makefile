@@ -93,7 +93,7 @@ results: $(STAMP) runs/v1/default_v1.onnx runs/v2/default_v2.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
 	  --model v2=runs/v2/default_v2.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
-	  --out docs/results
+	  --out docs/results --threads 2
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -150,3 +150,24 @@ def test_training_curves_figure(tmp_path):
         logs.append((f"stage{k + 1}", path))
     out = training_curves(logs, tmp_path / "curves.png")
     assert out.stat().st_size > 5000
+
+
+def test_results_tool_writes_a_report_per_evaluation_and_the_summary(tiny_cache, tiny_model_path, tmp_path,
+                                                                      monkeypatch, capsys):
+    """`make results` in small: the evaluation caches it finds, one report each, one summary row per model."""
+    import shutil
+
+    from prosip.tools import results
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cache").mkdir()
+    shutil.copy(tiny_cache, tmp_path / "cache" / "tiny_eval.npz")  # present: nothing is prepared
+    monkeypatch.setattr(results, "EVALUATIONS", (("tiny_test", "tiny", "test"),))
+    assert results.main(["--model", f"a={tiny_model_path}", "--model", f"b={tiny_model_path}", "--out", "out",
+                         "--threads", "2"]) == 0
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    rows = [line for line in summary.splitlines() if line.startswith("| tiny_test")]
+    assert [r.split("|")[2].strip() for r in rows] == ["a", "b", "*sensor copy*", "*mean pose*"]
+    a, b = rows[0].split("|")[5:8], rows[1].split("|")[5:8]
+    assert a == b, "the same model gives the same figures"
+    assert (tmp_path / "out" / "tiny_test" / "results.md").is_file() and summary in capsys.readouterr().out

@@ -65,14 +65,16 @@ def _parse_models(specs: list[str]) -> list[tuple[str, str]]:
     return out
 
 
-def run(models: list[tuple[str, str]], out: Path, jobs: int, data_dir: Path = DATA_DIR) -> list[dict]:
+def run(models: list[tuple[str, str]], out: Path, jobs: int, data_dir: Path = DATA_DIR, threads: int = 1
+        ) -> list[dict]:
     from prosip.evaluation.cli import main as eval_main
 
     rows = []
     for name, dataset, split in EVALUATIONS:
         cache = eval_cache(dataset, jobs, data_dir)
         argv = [p for _, p in models] + sum((["--label", label] for label, _ in models), [])
-        argv += ["--cache", str(cache), "--split", split, "--out", str(out / name), "--quiet", "--no-plots"]
+        argv += ["--cache", str(cache), "--split", split, "--out", str(out / name), "--quiet", "--no-plots",
+                 "--threads", str(threads)]
         if split != "test":
             argv += ["--no-static"]  # the static check does not depend on the cache: once is enough
         print(f"prosip-eval … --cache {cache} --split {split}", file=sys.stderr, flush=True)
@@ -116,9 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("docs/results"), help="folder for the reports")
     p.add_argument("--jobs", type=int, default=2, help="prosip-prepare worker processes")
     p.add_argument("--data", type=Path, default=DATA_DIR, help="the shared data folder")
+    p.add_argument("--threads", type=int, default=1, help="prosip-eval threads (the figures do not depend on it)")
     args = p.parse_args(argv)
     models = _parse_models(args.model or ["default=models/default.onnx"])
-    rows = run(models, args.out, args.jobs, args.data)
+    rows = run(models, args.out, args.jobs, args.data, args.threads)
     table = summary_table(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.md").write_text(table)
