@@ -46,6 +46,8 @@ import numpy as np
 
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.features import local_to_global
+from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     ANCHOR_JOINTS,
@@ -135,9 +137,6 @@ class SequenceResult:
 def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
                       body, fps: float = FPS) -> SequenceResult:
     """All metrics of one sequence; `local_rot` (N, 24, 3, 3) is the pose being evaluated."""
-    from prosip.features import local_to_global
-    from prosip.rotations import geodesic_angle
-
     local_rot = np.asarray(local_rot, dtype=np.float64)
     _, joints = body.forward(local_rot)
     truth = np.array(seq.trans, dtype=np.float64)
@@ -215,14 +214,14 @@ def summarise(results: list[SequenceResult]) -> dict[str, Any]:
     return out
 
 
-def _mean(parts: list[np.ndarray]) -> float | None:
+def _mean(parts: list[np.ndarray], scale: float = 1.0) -> float | None:
+    """Mean over every value of every part, times `scale`, to 0.01; None when there are none."""
     values = np.concatenate([np.asarray(p, dtype=np.float64).ravel() for p in parts]) if parts else np.zeros(0)
-    return round(float(values.mean()), 2) if values.size else None
+    return round(scale * float(values.mean()), 2) if values.size else None
 
 
 def _mean_cm(parts: list[np.ndarray]) -> float | None:
-    values = np.concatenate([np.asarray(p, dtype=np.float64).ravel() for p in parts]) if parts else np.zeros(0)
-    return round(100.0 * float(values.mean()), 2) if values.size else None
+    return _mean(parts, 100.0)
 
 
 def markdown(report: dict[str, Any]) -> str:

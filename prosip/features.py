@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from prosip.skeleton import IGNORED_JOINTS, NUM_JOINTS, PARENTS, REDUCED_JOINTS, ROOT_SENSOR
+from prosip.skeleton import IGNORED_JOINTS, NUM_JOINTS, NUM_SENSORS, PARENTS, REDUCED_JOINTS, ROOT_SENSOR
 
 ACC_SCALE = 30.0
 LAYOUTS: dict[str, int] = {"prosip60": 60, "transpose72": 72}
@@ -67,8 +67,8 @@ class FeatureRing:
         self.roots = np.zeros((2 * length, 3, 3), dtype=np.float64)
         self.tags: list = [None] * length
         self.slot = -1  # ring slot of the newest frame
-        self._ori32 = np.empty((6, 3, 3), dtype=np.float32)
-        self._acc32 = np.empty((6, 3), dtype=np.float32)
+        self._ori32 = np.empty((NUM_SENSORS, 3, 3), dtype=np.float32)
+        self._acc32 = np.empty((NUM_SENSORS, 3), dtype=np.float32)
         self._rel_ori = np.empty((ROOT_SENSOR, 3, 3), dtype=np.float32)
         self._diff = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
         self._rel_acc = np.empty((ROOT_SENSOR, 3), dtype=np.float32)
