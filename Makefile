@@ -40,7 +40,7 @@ fuzz: $(STAMP)
 
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
-V2 := 695c7f6
+V3 := ab5ef9b
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
@@ -56,13 +56,13 @@ runs/v1/default_v1.pt runs/v1/default_v1.onnx:
 	git show $(V1):models/default.pt > runs/v1/default_v1.pt
 	git show $(V1):models/default.onnx > runs/v1/default_v1.onnx
 
-runs/v2/default_v2.onnx:
-	mkdir -p runs/v2
-	git show $(V2):models/default.onnx > runs/v2/default_v2.onnx
+runs/v3/default_v3.onnx:
+	mkdir -p runs/v3
+	git show $(V3):models/default.onnx > runs/v3/default_v3.onnx
 
-# Fine-tunes the previous default (v1) on all four datasets in two stages (models/configs/default_stage1.toml,
-# then default.toml) and exports it with the sensored bones' anchor filtered over five frames (v3 = v2's
-# weights + --anchor-smoothing 2, docs/RESULTS.md); resumable: run it again after a stop.
+# Fine-tunes the previous default (v1) on all four datasets in three stages (models/configs/default_stage1.toml,
+# default.toml, then default_stage3.toml: the rest stances) and exports it with the sensored bones' anchor
+# filtered over five frames (docs/RESULTS.md, "v4"); resumable: run it again after a stop.
 model: $(CACHES) runs/v1/default_v1.pt
 	if [ -f runs/default_stage1/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --resume --threads 1;\
@@ -72,7 +72,11 @@ model: $(CACHES) runs/v1/default_v1.pt
 	  $(BIN)/prosip-train --config models/configs/default.toml --resume --threads 1; \
 	else \
 	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/default_stage1/best.pt --threads 1; fi
-	$(BIN)/prosip-export runs/default/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
+	if [ -f runs/default_stage3/last.pt ]; then \
+	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --resume --threads 1; \
+	else \
+	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --init runs/default/best.pt --threads 1; fi
+	$(BIN)/prosip-export runs/default_stage3/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
@@ -89,9 +93,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v2/default_v2.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v3/default_v3.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v2=runs/v2/default_v2.onnx \
+	  --model v3=runs/v3/default_v3.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 

@@ -41,7 +41,7 @@ from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import ACC_SCALE
 from prosip.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from prosip.models.network import ModelConfig, ProSIP
+from prosip.models.network import ANCHORED_OUTPUTS, ModelConfig, ProSIP
 
 __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MODEL_CONFIG"]
 
@@ -234,6 +234,23 @@ def set_anchor_smoothing(model: ProSIP, k: int, source: Path) -> None:
     model.decoder.anchor_smoothing = k
 
 
+def scale_anchor_corrections(model: ProSIP, scale: float, source: Path) -> None:
+    """Shrink each sensored bone's predicted correction ΔR towards the identity (its 6D offset times `scale`).
+
+    The correction is the decoder MLP's last, linear layer, so this scales that layer's rows of the five
+    sensored bones: exact, free at run time, and no retraining. 0 outputs the (filtered) sensor itself.
+    """
+    if not model.cfg.anchor_sensors:
+        raise InputFileError(source, "--anchor-correction-scale needs a sensor-anchored model (anchor_sensors = true)")
+    if not 0.0 <= scale <= 1.0:
+        raise ProsipError(f"--anchor-correction-scale {scale:g}: must be within 0 … 1")
+    rows = [6 * joint + k for joint in ANCHORED_OUTPUTS for k in range(6)]
+    output = model.decoder.mlp.output
+    with torch.no_grad():
+        output.weight[rows] *= scale
+        output.bias[rows] *= scale
+
+
 def checkpoint_training_summary(state: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
     summary = dict(state.get("summary") or {})
     summary["checkpoint"] = checkpoint.name
@@ -264,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="anchor the sensored bones on their orientation filtered over frames t-K … t+K "
                              "(model field anchor_smoothing, 0-5; a fixed filter with no weights of its own, "
                              "docs/RESULTS.md \"Jitter\"); default: the checkpoint's")
+    parser.add_argument("--anchor-correction-scale", type=float, metavar="S",
+                        help="multiply the sensored bones' predicted corrections (6D offsets from the identity) by "
+                             "S in 0 … 1, folded into the weights (docs/RESULTS.md); default 1: as trained")
     args = parser.parse_args(argv)
     state = read_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(args.checkpoint)
@@ -272,6 +292,9 @@ def main(argv: list[str] | None = None) -> int:
         set_anchor_smoothing(model, args.anchor_smoothing, args.checkpoint)
         summary["anchor_smoothing_set_at_export"] = args.anchor_smoothing
         state.setdefault("config", {}).setdefault("model", {})["anchor_smoothing"] = args.anchor_smoothing
+    if args.anchor_correction_scale is not None:
+        scale_anchor_corrections(model, args.anchor_correction_scale, args.checkpoint)
+        summary["anchor_correction_scale_at_export"] = args.anchor_correction_scale
     try:
         precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph == "deploy" else "fp32")
         contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,

@@ -17,6 +17,7 @@ Config (TOML; relative paths are relative to the current directory):
                       weight (share of every batch)
     [[data.validation]]           # optional explicit validation sources (else split the sources by subject)
     [train]  seed, batch_size, lr, betas, weight_decay, max_steps, max_minutes, eval_every, patience, out_dir,
+             warmup_steps, keep_checkpoints (also step<N>.pt at every validation),
              device ("cpu" default; "cuda"/"auto" train on the GPU, one per torchrun process)
 """
 
@@ -87,6 +88,9 @@ class OptimConfig:
     weight_decay: float = 1e-4
     lr_schedule: str = "constant"  # "constant", or "cosine": from lr down to lr_final_fraction · lr at max_steps
     lr_final_fraction: float = 0.05
+    #: Linear warm-up from 0 over the first steps: a fine-tune starts with a fresh optimiser, whose first
+    #: Adamax steps are lr-sized whatever the gradient (0: none).
+    warmup_steps: int = 0
     max_steps: int = 0  # 0: until early stopping
     stop_at_step: int = 0  # stop here without changing the schedule (a cosine over max_steps cut short); 0: none
     max_minutes: float = 0.0  # wall time of one invocation (0: none); stops cleanly, --resume continues
@@ -97,6 +101,9 @@ class OptimConfig:
     #: The validation figure that picks best.pt and drives early stopping: "val_loss" (every frame of the
     #: validation windows) or "val_online_loss" (only what the online protocol outputs: index 20 of 26).
     select_on: str = "val_loss"
+    #: Also keep the weights of every validation as ``step<N>.pt`` (to check them on what the validation
+    #: loss does not see, e.g. the static poses of prosip-eval).
+    keep_checkpoints: bool = False
 
 
 @dataclass
@@ -313,11 +320,12 @@ def _distributed(device: torch.device) -> tuple[int, int]:
 
 def learning_rate(t: OptimConfig, step: int) -> float:
     """The learning rate of training step `step` (a pure function of the step, so --resume keeps it)."""
+    warmup = min(1.0, (step + 1) / t.warmup_steps) if t.warmup_steps > 0 else 1.0
     if t.lr_schedule == "constant" or not t.max_steps:
-        return t.lr
+        return warmup * t.lr
     progress = min(1.0, step / t.max_steps)
     final = t.lr * t.lr_final_fraction
-    return final + 0.5 * (t.lr - final) * (1.0 + math.cos(math.pi * progress))
+    return warmup * (final + 0.5 * (t.lr - final) * (1.0 + math.cos(math.pi * progress)))
 
 
 SHAPE_FIELDS = ("arch", "prior", "input_layout", "width", "lstm_hidden", "lstm_layers", "latent", "encoder_blocks",
@@ -449,6 +457,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
                 if improved:
                     save("best.pt", "best_so_far")
                 save("last.pt", "running")
+                if t.keep_checkpoints:
+                    save(f"step{trainer['step']}.pt", "kept")
                 bar.write(f"step {trainer['step']}: val_loss {result['val_loss']:.4f}, "
                           f"val angle {result['val_angle_deg']:.2f} deg" + (" (best)" if improved else ""))
                 if trainer["evals_since_best"] >= t.patience:

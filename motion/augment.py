@@ -17,8 +17,8 @@ from typing import TypeVar
 
 import numpy as np
 
-from prosip.rotations import matrix_to_quat, quat_to_matrix, slerp
-from prosip.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
+from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, slerp
+from prosip.skeleton import JOINT_NAMES, MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
 from prosip.types import ImuSequence, MotionClip
 
 T = TypeVar("T", MotionClip, ImuSequence)
@@ -124,30 +124,68 @@ def tpose_height() -> float:
     return float(-pos[:, 1].min())
 
 
+#: The rest stance a user drops into after the calibration T-pose: both arms lowered from the T-pose
+#: by a common angle (plus a little per arm), swung slightly forward, elbows a little bent, legs straight.
+STANCE_ARMS_DOWN_DEG = (10.0, 88.0)
+STANCE_ARM_SPREAD_DEG = 8.0
+STANCE_SWING_DEG = (0.0, 15.0)
+STANCE_ELBOW_DEG = (0.0, 20.0)
+
+
+def rest_stance(rng: np.random.Generator) -> np.ndarray:
+    """Local rotations (24, 3, 3) of a random standing stance with the arms somewhere between T and down.
+
+    Still poses other than the T-pose are where the model has least to go on: the upper arm carries no
+    sensor, so a forearm pointing down-and-out is an A-pose only if the network has seen one held
+    (docs/RESULTS.md, "Still stances"). Axes are those of the frame M (+x body-left, +y up, +z forward);
+    the right arm is the mirror image of the left.
+    """
+    local = np.broadcast_to(np.eye(3), (len(JOINT_NAMES), 3, 3)).copy()
+    common = rng.uniform(*STANCE_ARMS_DOWN_DEG)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        down = np.radians(np.clip(common + rng.uniform(-1, 1) * STANCE_ARM_SPREAD_DEG, 0.0, 90.0))
+        swing = np.radians(rng.uniform(*STANCE_SWING_DEG))
+        elbow = np.radians(rng.uniform(*STANCE_ELBOW_DEG))
+        # lower the arm about the forward axis, then swing it forward about the vertical
+        local[JOINT_NAMES.index(f"{side}_shoulder")] = (axis_angle_to_matrix(np.array([0.0, -sign * swing, 0.0]))
+                                                        @ axis_angle_to_matrix(np.array([0.0, 0.0, -sign * down])))
+        local[JOINT_NAMES.index(f"{side}_elbow")] = axis_angle_to_matrix(np.array([0.0, -sign * elbow, 0.0]))
+    return local
+
+
 def with_still_segments(clip: MotionClip, rng: np.random.Generator) -> MotionClip:
-    """The clip as a user would record it: a still calibration T-pose first, easing into the motion,
-    and one pause mid-clip where a pose of the clip is held.
+    """The clip as a user would record it: a still calibration T-pose, the arms lowered into a held rest
+    stance, easing into the motion, and one pause mid-clip where a pose of the clip is held.
 
     Still poses are where an IMU says least (no acceleration, only orientations), and the first pose a
     user sees is the calibration T-pose: without such segments the network never sees either
     (docs/RESULTS.md, "Still poses"). The T-pose keeps the clip's initial heading and position; it is
-    held 1-2.5 s and eases into the first frame over 0.3-0.8 s; the pause holds a random frame 0.5-2 s.
+    held 1-2.5 s, eases over 0.3-0.8 s into a `rest_stance` held 1-2 s, which eases into the first frame
+    over 0.3-0.8 s; the pause holds a random frame 0.5-2 s.
     """
     fps = clip.fps
     local = np.asarray(clip.local_rot, dtype=np.float64)
     trans = np.asarray(clip.trans, dtype=np.float64)
     tpose = np.broadcast_to(np.eye(3), local.shape[1:]).copy()
     tpose[0] = _yaw_only(local[0, 0])
+    stance = rest_stance(rng)
+    stance[0] = tpose[0]
     t_trans = np.array([trans[0, 0], tpose_height(), trans[0, 2]])
     hold = int(rng.uniform(1.0, 2.5) * fps)
+    to_stance = int(rng.uniform(0.3, 0.8) * fps)
+    stance_hold = int(rng.uniform(1.0, 2.0) * fps)
     ease = int(rng.uniform(0.3, 0.8) * fps)
-    ease_rot, ease_trans = _blend(tpose, local[0], t_trans, trans[0], ease)
+    to_stance_rot, to_stance_trans = _blend(tpose, stance, t_trans, t_trans, to_stance)
+    ease_rot, ease_trans = _blend(stance, local[0], t_trans, trans[0], ease)
     pause_at = int(rng.integers(0, len(clip)))
     pause = int(rng.uniform(0.5, 2.0) * fps)
-    rot = np.concatenate([np.broadcast_to(tpose, (hold, *tpose.shape)), ease_rot, local[: pause_at + 1],
+    rot = np.concatenate([np.broadcast_to(tpose, (hold, *tpose.shape)), to_stance_rot,
+                          np.broadcast_to(stance, (stance_hold, *tpose.shape)), ease_rot, local[: pause_at + 1],
                           np.broadcast_to(local[pause_at], (pause, *tpose.shape)), local[pause_at + 1:]])
-    pos = np.concatenate([np.broadcast_to(t_trans, (hold, 3)), ease_trans, trans[: pause_at + 1],
-                          np.broadcast_to(trans[pause_at], (pause, 3)), trans[pause_at + 1:]])
-    meta = dict(clip.meta, still_segments={"tpose_frames": hold, "ease_frames": ease,
-                                           "pause_at": hold + ease + pause_at, "pause_frames": pause})
+    pos = np.concatenate([np.broadcast_to(t_trans, (hold + to_stance + stance_hold, 3)), ease_trans,
+                          trans[: pause_at + 1], np.broadcast_to(trans[pause_at], (pause, 3)), trans[pause_at + 1:]])
+    lead = hold + to_stance + stance_hold + ease
+    meta = dict(clip.meta, still_segments={"tpose_frames": hold, "stance_at": hold + to_stance,
+                                           "stance_frames": stance_hold, "lead_in_frames": lead,
+                                           "pause_at": lead + pause_at, "pause_frames": pause})
     return dataclasses.replace(clip, name=f"{clip.name}+still", local_rot=rot, trans=pos, meta=meta)

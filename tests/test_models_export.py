@@ -178,3 +178,42 @@ def test_export_sets_the_anchor_filter_without_training(tmp_path: Path, capsys: 
         assert main([str(path), "-o", str(tmp_path / "x.onnx"), "--anchor-smoothing", k]) != 0
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and message in err, err
+
+
+def test_export_shrinks_the_sensored_bones_corrections(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--anchor-correction-scale 0 outputs each sensored bone as its sensor's orientation, 1 changes nothing,
+    0.5 lands in between; the unsensored joints never move. Out of range: one line, non-zero exit."""
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.export import main
+    from prosip.models.network import ANCHORED_OUTPUTS
+    from prosip.rotations import geodesic_angle
+
+    torch.manual_seed(0)
+    anchored = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, anchor_sensors=True)).eval()
+    with torch.no_grad():  # a trained-looking correction: clearly away from the identity
+        anchored.decoder.mlp.output.bias.normal_(0.0, 0.3)
+    save_checkpoint(tmp_path / "a.pt", anchored)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(1, 26, anchored.cfg.input_features)).astype(np.float32)
+    sensors = torch.linalg.qr(torch.from_numpy(rng.normal(size=(26, 5, 3, 3))))[0]
+    sensors = sensors * torch.det(sensors)[..., None, None]  # proper rotations
+    x.reshape(1, 26, 5, 12)[..., :9] = sensors.numpy().reshape(26, 5, 9)
+    out = {}
+    for scale in ("0", "0.5", "1"):
+        assert main([str(tmp_path / "a.pt"), "-o", str(tmp_path / f"s{scale}.onnx"),
+                     "--anchor-correction-scale", scale]) == 0
+        out[scale] = run_onnx(tmp_path / f"s{scale}.onnx", x)[0, 0]
+    anchored_rows = list(ANCHORED_OUTPUTS)
+    np.testing.assert_allclose(out["0"][anchored_rows], sensors[20].numpy(), atol=1e-5)
+    with torch.no_grad():
+        as_trained = anchored(torch.from_numpy(x))[0, 20].numpy()
+    np.testing.assert_allclose(out["1"], as_trained, atol=1e-5)
+    others = [j for j in range(15) if j not in anchored_rows]
+    for scale in ("0", "0.5"):
+        np.testing.assert_allclose(out[scale][others], as_trained[others], atol=1e-5)
+    off_full = geodesic_angle(out["1"][anchored_rows], sensors[20].numpy())
+    off_half = geodesic_angle(out["0.5"][anchored_rows], sensors[20].numpy())
+    assert np.all(off_half < off_full) and np.all(off_half > 0.2 * off_full)
+    assert main([str(tmp_path / "a.pt"), "-o", str(tmp_path / "x.onnx"), "--anchor-correction-scale", "1.5"]) != 0
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "must be within 0 … 1" in err, err

@@ -105,6 +105,17 @@ def test_online_terms_are_logged_and_pick_the_best_checkpoint(tmp_path: Path) ->
     assert summary["best_val_loss"] == pytest.approx(best)
 
 
+def test_keep_checkpoints_saves_the_weights_of_every_validation(tmp_path: Path) -> None:
+    train(tiny_config(tmp_path, max_steps=6, eval_every=3, keep_checkpoints=True), progress=False)
+    kept = sorted(p.name for p in tmp_path.glob("step*.pt"))
+    assert kept == ["step3.pt", "step6.pt"]
+    last, six = (torch.load(tmp_path / n, weights_only=True) for n in ("last.pt", "step6.pt"))
+    for name, value in last["model_state"].items():
+        torch.testing.assert_close(six["model_state"][name], value)
+    train(tiny_config(tmp_path / "plain", max_steps=3, eval_every=3), progress=False)
+    assert not list((tmp_path / "plain").glob("step*.pt"))
+
+
 def test_training_is_deterministic_and_resumes_exactly(tmp_path: Path) -> None:
     train(tiny_config(tmp_path / "a", max_steps=8, eval_every=4), progress=False)
     train(tiny_config(tmp_path / "b", max_steps=4, eval_every=4), progress=False)
@@ -227,6 +238,13 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert [s.weight for s in paper.data.sources] == [0.8, 0.2]
 
 
+@pytest.mark.parametrize("config", sorted((REPO / "models" / "configs").rglob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads(config: Path) -> None:
+    """The recipes in docs/RESULTS.md and the Makefile parse (a misspelt field would only show hours in)."""
+    cfg = load_config(config)
+    assert cfg.train.out_dir and cfg.data.sources
+
+
 def test_trains_from_a_prepared_cache_file(tmp_path: Path) -> None:
     from prosip.motion.cache import save_cache
 
@@ -251,6 +269,11 @@ def test_cosine_learning_rate_schedule_is_a_function_of_the_step() -> None:
     assert learning_rate(t, 1000) == pytest.approx(1e-4) and learning_rate(t, 5000) == pytest.approx(1e-4)
     assert all(learning_rate(t, k) >= learning_rate(t, k + 1) for k in range(0, 1000, 50))
     assert learning_rate(OptimConfig(lr=2e-3), 700) == 2e-3  # constant by default
+    warm = OptimConfig(lr=1e-3, lr_schedule="cosine", lr_final_fraction=0.1, max_steps=1000, warmup_steps=100)
+    assert learning_rate(warm, 0) == pytest.approx(1e-5, rel=1e-3)
+    assert learning_rate(warm, 49) == pytest.approx(0.5 * learning_rate(t, 49))
+    assert all(learning_rate(warm, k) < learning_rate(warm, k + 1) for k in range(99))
+    assert learning_rate(warm, 500) == pytest.approx(learning_rate(t, 500))  # then the schedule as without
 
 
 def test_fresh_sensor_errors_are_a_mounting_rotation_of_each_sensor() -> None:

@@ -261,26 +261,39 @@ def test_prepare_splits_each_dataset_and_says_which_rig(tmp_path: Path, capsys) 
         "bandai/dataset-1/dataset-1_bye_old_001": "val"}  # a held-out style; no still copy outside train
 
 
-def test_still_segments_hold_a_tpose_then_ease_into_the_motion() -> None:
-    from prosip.motion.augment import tpose_height, with_still_segments
+def test_still_segments_hold_a_tpose_then_a_rest_stance_then_ease_into_the_motion() -> None:
+    from prosip.motion.augment import STANCE_ARMS_DOWN_DEG, tpose_height, with_still_segments
     from prosip.motion.body import builtin_body
     from prosip.motion.imu import synthesize
+    from prosip.skeleton import JOINT_NAMES
 
     clip = load_motion(DATA / "bandai" / "dataset-1" / "dataset-1_bye_normal_001.bvh.xz")
     still = with_still_segments(clip, np.random.default_rng(0))
     info = still.meta["still_segments"]
-    hold, ease, pause_at, pause = info["tpose_frames"], info["ease_frames"], info["pause_at"], info["pause_frames"]
-    assert len(still) == len(clip) + hold + ease + pause
+    hold, lead, pause_at, pause = info["tpose_frames"], info["lead_in_frames"], info["pause_at"], info["pause_frames"]
+    stance_at, stance_len = info["stance_at"], info["stance_frames"]
+    assert len(still) == len(clip) + lead + pause
+    assert hold < stance_at < stance_at + stance_len < lead
     # the T-pose: every joint but the root at identity, upright, the clip's heading
     np.testing.assert_allclose(still.local_rot[:hold, 1:], np.broadcast_to(np.eye(3), (hold, 23, 3, 3)), atol=1e-12)
     assert still.local_rot[0, 0, 1, 1] == pytest.approx(1.0)
     assert still.trans[0, 1] == pytest.approx(tpose_height())
-    # the ease starts at the T-pose and ends next to the clip's first frame
-    jump_in = np.degrees(geodesic_angle(still.local_rot[hold + ease - 1], clip.local_rot[0])).max()
+    # the rest stance: held, legs and spine as in the T-pose, both upper arms lowered within the drawn range
+    stance = still.local_rot[stance_at : stance_at + stance_len]
+    np.testing.assert_allclose(stance, np.broadcast_to(stance[0], stance.shape), atol=1e-12)
+    arms = {"left_shoulder", "right_shoulder", "left_elbow", "right_elbow"}
+    others = [j for j, name in enumerate(JOINT_NAMES) if j > 0 and name not in arms]
+    np.testing.assert_allclose(stance[0, others], np.broadcast_to(np.eye(3), (len(others), 3, 3)), atol=1e-12)
+    for side in ("left", "right"):
+        upper_arm_down = np.degrees(geodesic_angle(stance[0, JOINT_NAMES.index(f"{side}_shoulder")], np.eye(3)))
+        assert STANCE_ARMS_DOWN_DEG[0] - 9.0 < upper_arm_down < 95.0
+    # the ease ends next to the clip's first frame
+    jump_in = np.degrees(geodesic_angle(still.local_rot[lead - 1], clip.local_rot[0])).max()
     assert jump_in < 15.0
     seq = synthesize(still, builtin_body(), None)
     # still segments are still: no acceleration inside them (away from their edges' finite differences)
     assert np.abs(seq.acc[5 : hold - 5]).max() < 1e-9
+    assert np.abs(seq.acc[stance_at + 5 : stance_at + stance_len - 5]).max() < 1e-9
     assert np.abs(seq.acc[pause_at + 5 : pause_at + pause - 5]).max() < 1e-9
 
 
