@@ -60,9 +60,9 @@ runs/v3/default_v3.onnx:
 	mkdir -p runs/v3
 	git show $(V3):models/default.onnx > runs/v3/default_v3.onnx
 
-# Fine-tunes the previous default (v1) on all four datasets in three stages (models/configs/default_stage1.toml,
-# default.toml, then default_stage3.toml: the rest stances) and exports it with the sensored bones' anchor
-# filtered over five frames (docs/RESULTS.md, "v4"); resumable: run it again after a stop.
+# Fine-tunes the previous default (v1) on all four datasets in four stages (models/configs/default_stage1.toml,
+# default.toml, then default_stage3.toml and default_stage4.toml: the rest stances) and exports it with the
+# sensored bones' anchor filtered over five frames (docs/RESULTS.md, "v4"); resumable: run it again after a stop.
 model: $(CACHES) runs/v1/default_v1.pt
 	if [ -f runs/default_stage1/last.pt ]; then \
 	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --resume --threads 1;\
@@ -76,7 +76,11 @@ model: $(CACHES) runs/v1/default_v1.pt
 	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --resume --threads 1; \
 	else \
 	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --init runs/default/best.pt --threads 1; fi
-	$(BIN)/prosip-export runs/default_stage3/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
+	if [ -f runs/default_stage4/last.pt ]; then \
+	  $(BIN)/prosip-train --config models/configs/default_stage4.toml --resume --threads 1; \
+	else \
+	  $(BIN)/prosip-train --config models/configs/default_stage4.toml --init runs/default_stage3/best.pt --threads 1; fi
+	$(BIN)/prosip-export runs/default_stage4/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
