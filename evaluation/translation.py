@@ -51,7 +51,9 @@ from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     ANCHOR_JOINTS,
+    MAX_FLIGHT_S,
     OnnxTranslator,
+    RootFuser,
     contact_labels,
     default_translation_path,
     floor_height,
@@ -135,7 +137,7 @@ class SequenceResult:
 
 
 def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
-                      body, fps: float = FPS) -> SequenceResult:
+                      body, fps: float = FPS, max_flight_s: float | None = MAX_FLIGHT_S) -> SequenceResult:
     """All metrics of one sequence; `local_rot` (N, 24, 3, 3) is the pose being evaluated."""
     local_rot = np.asarray(local_rot, dtype=np.float64)
     _, joints = body.forward(local_rot)
@@ -145,7 +147,7 @@ def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarr
     truth[:, 1] -= floor
     true_world[..., 1] -= floor
     true_contact = contact_labels(true_world, fps)
-    fused = fuse_sequence(joints, contact, velocity, fps)
+    fused = fuse_sequence(joints, contact, velocity, fps, RootFuser(fps, max_flight_s=max_flight_s))
     locked_rot, locked = lock_feet_sequence(local_rot, joints, fused, contact, fps)
     positions = {
         "fused": fused,
@@ -307,8 +309,8 @@ def topdown_plot(results: list[SequenceResult], path: Path, count: int = 4) -> P
 
 
 def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
-        true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = ()
-        ) -> tuple[dict[str, Any], list[SequenceResult]]:
+        true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
+        max_flight_s: float | None = MAX_FLIGHT_S) -> tuple[dict[str, Any], list[SequenceResult]]:
     from prosip.motion.body import builtin_body
     from prosip.motion.cache import load_sequences
     from prosip.poser import OnnxPoser
@@ -332,10 +334,10 @@ def run(cache: str, split: str = "test", model: str | Path | None = None, pose_m
         else:
             local = poser.predict_sequence(seq.ori, seq.acc, online=True)
         contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
-        results.append(evaluate_sequence(seq, local, contact, velocity, body, seq.fps))
+        results.append(evaluate_sequence(seq, local, contact, velocity, body, seq.fps, max_flight_s))
     report: dict[str, Any] = {
         "cache": Path(cache).name, "split": split, "translation_model": str(translator.path),
-        "pose": "truth" if true_pose else str(poser.path), "overall": summarise(results),
+        "pose": "truth" if true_pose else str(poser.path), "max_flight_s": max_flight_s, "overall": summarise(results),
         "per_subject": {s: summarise([r for r in results if r.subject == s])
                         for s in sorted({r.subject for r in results})},
     }
@@ -357,7 +359,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot-subject", default=None, help="subject whose walks the top-down figure shows (default: all)")
     p.add_argument("--figure", type=Path, help="where the top-down figure goes (default OUT/translation_topdown.png)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--max-flight", type=_max_flight, default=MAX_FLIGHT_S, metavar="S",
+                   help=f"seconds with no contact before the lower foot is taken as planted, or 'none' "
+                        f"(default {MAX_FLIGHT_S}, what the daemon uses)")
     return p
+
+
+def _max_flight(text: str) -> float | None:
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number of seconds nor 'none'") from None
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number of seconds")
+    return value
 
 
 @cli_entry("prosip-eval-translation")
@@ -366,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.model is not None and not args.model.is_file():
         raise InputFileError(args.model, "translation model file not found")
     subjects = tuple(s for s in args.subjects.split(",") if s)
-    report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects)
+    report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects,
+                          args.max_flight)
     text = markdown(report)
     print(text)
     if args.out is not None:

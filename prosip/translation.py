@@ -52,6 +52,12 @@ CONTACT_SPEED_M_S = 0.5
 #: Contact probability below which the network velocity alone moves the root, and above which the anchor alone.
 BLEND_LOW = 0.5
 BLEND_HIGH = 0.8
+#: No one is off the ground longer than this: after it, the fusion takes the lower foot as planted (the network
+#: missed a contact, as on the toes of a ballet dancer), easing in over FLIGHT_RAMP_S. None: never. The
+#: shortest of 1.0 / 0.5 / 0.3 s that changed no validation split's root error by more than 0.1 cm
+#: (docs/RESULTS.md, "Long flights").
+MAX_FLIGHT_S: float | None = 0.5
+FLIGHT_RAMP_S = 0.2
 #: Per leg (left, right): hip, knee, ankle and toe joints, the chain the foot lock bends.
 LEG_CHAINS: tuple[tuple[int, int, int, int], ...] = ((1, 4, 7, 10), (2, 5, 8, 11))
 #: The foot lock pins a foot whose contact probability reaches LOCK_ON, and lets it go below LOCK_OFF: the
@@ -320,12 +326,18 @@ class TranslationStream:
 class RootFuser:
     """Contacts + network velocity + pose -> pelvis position in M, one frame at a time (module docstring)."""
 
-    def __init__(self, fps: float = FPS, blend_low: float = BLEND_LOW, blend_high: float = BLEND_HIGH) -> None:
+    def __init__(self, fps: float = FPS, blend_low: float = BLEND_LOW, blend_high: float = BLEND_HIGH,
+                 max_flight_s: float | None = MAX_FLIGHT_S) -> None:
         if not 0.0 <= blend_low < blend_high <= 1.0:
             raise ValueError(f"blend thresholds must satisfy 0 <= low < high <= 1, got {blend_low}, {blend_high}")
+        if max_flight_s is not None and not max_flight_s > 0.0:
+            raise ValueError(f"max_flight_s must be positive or None, got {max_flight_s}")
         self.fps = float(fps)
         self.blend_low = blend_low
         self.blend_high = blend_high
+        self.max_flight = None if max_flight_s is None else max_flight_s * self.fps  # frames
+        self.flight_ramp = max(1.0, FLIGHT_RAMP_S * self.fps)
+        self.flight = 0  # frames in a row with no foot in contact
         self.resets = 0
         self.distance = 0.0  # horizontal path length since the last reset, metres
         self.reset()
@@ -336,6 +348,7 @@ class RootFuser:
         self.position: np.ndarray | None = None
         self._prev_anchor: np.ndarray | None = None
         self.distance = 0.0
+        self.flight = 0
         self.resets += 1
 
     def restart(self) -> None:
@@ -348,6 +361,13 @@ class RootFuser:
         w = (float(contact[foot]) - self.blend_low) / (self.blend_high - self.blend_low)
         return foot, min(1.0, max(0.0, w))
 
+    def _flight_fallback(self, foot: int, w: float, soles: np.ndarray) -> tuple[int, float]:
+        """After `max_flight` frames with no contact, ease the anchor onto the lower foot."""
+        self.flight = self.flight + 1 if w <= 0.0 else 0
+        if self.max_flight is None or self.flight <= self.max_flight:
+            return foot, w
+        return int(np.argmin(soles)), min(1.0, (self.flight - self.max_flight) / self.flight_ramp)
+
     def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """Root-relative joints (24, 3) in M, contact probabilities (2,), velocity (3,) m/s in M -> position (3,)."""
         joints = np.asarray(joints, dtype=np.float64)
@@ -359,7 +379,7 @@ class RootFuser:
         elif self._prev_anchor is None:  # after restart(): where we were, standing on the floor
             position = np.array([self.position[0], floor_height, self.position[2]])
         else:
-            foot, w = self.anchor_weight(np.asarray(contact, dtype=np.float64))
+            foot, w = self._flight_fallback(*self.anchor_weight(np.asarray(contact, dtype=np.float64)), soles)
             step_net = np.asarray(velocity, dtype=np.float64) / self.fps
             step_foot = self._prev_anchor[foot] - anchors[foot]
             position = self.position + w * step_foot + (1.0 - w) * step_net

@@ -61,6 +61,32 @@ def test_without_contact_the_network_velocity_moves_the_root_but_never_below_the
     assert lowest.min() > -1e-9 and np.allclose(lowest, 0.0, atol=1e-9)
 
 
+def test_a_flight_longer_than_anyone_jumps_stands_the_body_on_its_lower_foot():
+    """No contact for more than max_flight_s (a missed contact, not a jump): the lower foot takes over as the
+    anchor, easing in, so the network's velocity no longer carries a body whose feet do not move."""
+    n = 90  # 1.5 s
+    joints = standing_joints(n)
+    joints[:, [8, 11], 1] += 0.03  # the right foot a little higher: the left one is the lower foot
+    contact = np.zeros((n, 2))
+    velocity = np.tile([1.2, 0.0, 0.0], (n, 1))
+    free = fuse_sequence(joints, contact, velocity, FPS, RootFuser(FPS, max_flight_s=None))
+    root = fuse_sequence(joints, contact, velocity, FPS, RootFuser(FPS, max_flight_s=0.5))
+    np.testing.assert_allclose(free[-1, 0] - free[0, 0], 1.2 * (n - 1) / FPS, atol=1e-9)
+    np.testing.assert_allclose(root[:31], free[:31], atol=1e-12)  # a 0.5 s flight is a jump: the velocity moves it
+    ramp = 12  # FLIGHT_RAMP_S at 60 Hz
+    assert np.all(np.diff(root[31 : 31 + ramp, 0]) < 1.2 / FPS)  # easing onto the foot
+    np.testing.assert_allclose(np.diff(root[31 + ramp :, 0]), 0.0, atol=1e-12)  # then standing on it
+    lowest = (root[:, None, 1] + sole_heights(joints)).min(axis=1)
+    np.testing.assert_allclose(lowest[31 + ramp :], 0.0, atol=1e-9)
+    fuser = RootFuser(FPS, max_flight_s=0.5)
+    for j, v in zip(joints[:60], velocity[:60], strict=True):
+        fuser.step(j, np.zeros(2), v)
+    fuser.step(joints[60], np.array([0.9, 0.1]), velocity[60])  # a contact seen again ends the flight
+    assert fuser.flight == 0
+    with pytest.raises(ValueError, match="max_flight_s"):
+        RootFuser(FPS, max_flight_s=0.0)
+
+
 def test_contact_blend_between_the_thresholds():
     fuser = RootFuser(FPS)
     assert fuser.anchor_weight(np.array([0.3, 0.4])) == (1, 0.0)
@@ -328,6 +354,26 @@ def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
     cost = overall["foot_lock_cost"]
     assert cost["pose"]["leg_angle_deg"] == pytest.approx(0.0, abs=1e-3), "the true pose has no leg error"
     assert cost["foot lock"]["leg_angle_deg"] >= 0.0 and cost["foot lock"]["joint_position_cm"] >= 0.0
+    assert report["max_flight_s"] == pytest.approx(0.5)  # the daemon's fusion unless asked otherwise
+
+
+def test_evaluation_max_flight_option(tmp_path, tiny_translation_path, capsys):
+    import json
+
+    from prosip.evaluation.translation import main
+
+    cache = walking_cache(tmp_path / "walk.npz", sequences=1, frames=300)
+    out = tmp_path / "eval"
+    assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
+                 "--out", str(out), "--max-flight", "none"]) == 0
+    assert json.loads((out / "translation.json").read_text())["max_flight_s"] is None
+    capsys.readouterr()
+    for bad in ("-1", "soon"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--cache", str(cache), "--max-flight", bad])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert "--max-flight" in err[-1] and bad in err[-1]
 
 
 # --- the daemon runs the stage beside the pose model -------------------------------------------------
