@@ -565,6 +565,7 @@ class Pipeline:
         return {**self.translator.summary(), "position": None if position is None else [round(float(v), 4)
                                                                                           for v in position],
                 "distance_m": round(self.fuser.distance, 3), "resets": self.fuser.resets,
+                "long_flight_poses": self.fuser.long_flight_frames,
                 "foot_lock": self.foot_lock is not None, "foot_locked_poses": self.foot_locked_poses,
                 "feet_pinned": [pin is not None for pin in self.foot_lock.pins] if self.foot_lock else None}
 

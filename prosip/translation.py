@@ -338,6 +338,7 @@ class RootFuser:
         self.max_flight = None if max_flight_s is None else max_flight_s * self.fps  # frames
         self.flight_ramp = max(1.0, FLIGHT_RAMP_S * self.fps)
         self.flight = 0  # frames in a row with no foot in contact
+        self.long_flight_frames = 0  # frames anchored on the lower foot after a flight longer than max_flight
         self.resets = 0
         self.distance = 0.0  # horizontal path length since the last reset, metres
         self.reset()
@@ -366,6 +367,7 @@ class RootFuser:
         self.flight = self.flight + 1 if w <= 0.0 else 0
         if self.max_flight is None or self.flight <= self.max_flight:
             return foot, w
+        self.long_flight_frames += 1
         return int(np.argmin(soles)), min(1.0, (self.flight - self.max_flight) / self.flight_ramp)
 
     def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:

@@ -70,7 +70,9 @@ def test_a_flight_longer_than_anyone_jumps_stands_the_body_on_its_lower_foot():
     contact = np.zeros((n, 2))
     velocity = np.tile([1.2, 0.0, 0.0], (n, 1))
     free = fuse_sequence(joints, contact, velocity, FPS, RootFuser(FPS, max_flight_s=None))
-    root = fuse_sequence(joints, contact, velocity, FPS, RootFuser(FPS, max_flight_s=0.5))
+    fallback = RootFuser(FPS, max_flight_s=0.5)
+    root = fuse_sequence(joints, contact, velocity, FPS, fallback)
+    assert fallback.long_flight_frames == n - 31  # every frame after the first 0.5 s of flight
     np.testing.assert_allclose(free[-1, 0] - free[0, 0], 1.2 * (n - 1) / FPS, atol=1e-9)
     np.testing.assert_allclose(root[:31], free[:31], atol=1e-12)  # a 0.5 s flight is a jump: the velocity moves it
     ramp = 12  # FLIGHT_RAMP_S at 60 Hz
@@ -404,7 +406,8 @@ def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, t
     local = OnnxPoser(tiny_model_path).predict_sequence(truth.ori[start:], truth.acc[start:])
     _, joints = builtin_body().forward(local)
     contact, velocity = OnnxTranslator(tiny_translation_path).predict_sequence(truth.ori[start:], truth.acc[start:])
-    expected = fuse_sequence(joints, contact, velocity, FPS)
+    offline = RootFuser(FPS)
+    expected = fuse_sequence(joints, contact, velocity, FPS, offline)
     got = np.array([p["trans"] for p in poses])
     np.testing.assert_allclose(got, expected, atol=2e-4)  # float32 graph, rounded to 0.01 mm on the wire
     np.testing.assert_allclose([p["contact"] for p in poses], contact, atol=2e-4)
@@ -420,6 +423,7 @@ def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, t
     last = statuses[-1]["translation"]
     assert last["path"] == str(tiny_translation_path) and last["resets"] == 0
     np.testing.assert_allclose(last["position"], got[-1], atol=1e-3)
+    assert last["long_flight_poses"] == offline.long_flight_frames
 
 
 def test_reset_request_puts_the_next_pose_at_the_origin(tiny_model_path, tiny_translation_path):
