@@ -137,7 +137,7 @@ def rest_stance(rng: np.random.Generator) -> np.ndarray:
 
     Still poses other than the T-pose are where the model has least to go on: the upper arm carries no
     sensor, so a forearm pointing down-and-out is an A-pose only if the network has seen one held
-    (docs/RESULTS.md, "Still stances"). Axes are those of the frame M (+x body-left, +y up, +z forward);
+    (docs/RESULTS.md, "v4"). Axes are those of the frame M (+x body-left, +y up, +z forward);
     the right arm is the mirror image of the left.
     """
     local = np.broadcast_to(np.eye(3), (len(JOINT_NAMES), 3, 3)).copy()
