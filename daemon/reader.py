@@ -162,6 +162,7 @@ class DeviceReader(threading.Thread):
             except DeviceRefused:
                 raise
             except Exception as exc:  # noqa: BLE001 - lost device or driver bug: count, log, reopen
+                self.connected = False  # first: a status read never shows the new error on a connected device
                 self._fail("lost", exc)
                 self._close()
                 continue

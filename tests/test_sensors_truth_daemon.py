@@ -142,6 +142,7 @@ def test_reader_exceptions_are_logged_counted_and_the_device_retried(tiny_model_
     with LivePipeline(cfg) as live:
         # the second error (the lost read) is followed by a reopen after the back-off: wait for that too
         assert live.wait_for(lambda lp: lp.status() and lp.status()["devices"][0]["errors"] == 2
+                             and lp.status()["devices"][0]["reconnects"] == 1
                              and lp.status()["devices"][0]["connected"] and len(lp.poses) > 30, 10.0), \
             live.status().get("devices")
         device = live.status()["devices"][0]
