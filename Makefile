@@ -63,30 +63,21 @@ runs/v3/default_v3.onnx:
 # Fine-tunes the previous default (v1) on all four datasets in four stages (models/configs/default_stage1.toml,
 # default.toml, then default_stage3.toml and default_stage4.toml: the rest stances) and exports it with the
 # sensored bones' anchor filtered over five frames (docs/RESULTS.md, "v4"); resumable: run it again after a stop.
+# One resumable training stage: $(call train_stage,CONFIG,RUN_DIR[,INIT_CHECKPOINT]) resumes RUN_DIR/last.pt
+# when a stop left one, else starts (from INIT_CHECKPOINT when given).
+train_stage = if [ -f $(2)/last.pt ]; then $(BIN)/prosip-train --config $(1) --resume --threads 1; \
+	else $(BIN)/prosip-train --config $(1) $(if $(3),--init $(3)) --threads 1; fi
+
 model: $(CACHES) runs/v1/default_v1.pt
-	if [ -f runs/default_stage1/last.pt ]; then \
-	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --resume --threads 1;\
-	else \
-	  $(BIN)/prosip-train --config models/configs/default_stage1.toml --init runs/v1/default_v1.pt --threads 1; fi
-	if [ -f runs/default/last.pt ]; then \
-	  $(BIN)/prosip-train --config models/configs/default.toml --resume --threads 1; \
-	else \
-	  $(BIN)/prosip-train --config models/configs/default.toml --init runs/default_stage1/best.pt --threads 1; fi
-	if [ -f runs/default_stage3/last.pt ]; then \
-	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --resume --threads 1; \
-	else \
-	  $(BIN)/prosip-train --config models/configs/default_stage3.toml --init runs/default/best.pt --threads 1; fi
-	if [ -f runs/default_stage4/last.pt ]; then \
-	  $(BIN)/prosip-train --config models/configs/default_stage4.toml --resume --threads 1; \
-	else \
-	  $(BIN)/prosip-train --config models/configs/default_stage4.toml --init runs/default_stage3/best.pt --threads 1; fi
+	$(call train_stage,models/configs/default_stage1.toml,runs/default_stage1,runs/v1/default_v1.pt)
+	$(call train_stage,models/configs/default.toml,runs/default,runs/default_stage1/best.pt)
+	$(call train_stage,models/configs/default_stage3.toml,runs/default_stage3,runs/default/best.pt)
+	$(call train_stage,models/configs/default_stage4.toml,runs/default_stage4,runs/default_stage3/best.pt)
 	$(BIN)/prosip-export runs/default_stage4/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
-	if [ -f runs/commercial/last.pt ]; then \
-	  $(BIN)/prosip-train --config models/configs/commercial.toml --resume --threads 1; \
-	else $(BIN)/prosip-train --config models/configs/commercial.toml --threads 1; fi
+	$(call train_stage,models/configs/commercial.toml,runs/commercial)
 	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx --weights models/commercial.pt --anchor-smoothing 2
 
 # The translation stage's network (models/translation.onnx, docs/TRANSLATION.md) on the commercially usable
