@@ -355,6 +355,7 @@ class RootFuser:
     def restart(self) -> None:
         """The stream restarted (a clock jump): keep the position, take no step from the old stretch's last frame."""
         self._prev_anchor = None
+        self.flight = 0  # a flight does not go on across the gap
 
     def anchor_weight(self, contact: np.ndarray) -> tuple[int, float]:
         """The anchor foot (0 left, 1 right) and how much the root follows it (0 … 1)."""
@@ -363,7 +364,8 @@ class RootFuser:
         return foot, min(1.0, max(0.0, w))
 
     def _flight_fallback(self, foot: int, w: float, soles: np.ndarray) -> tuple[int, float]:
-        """After `max_flight` frames with no contact, ease the anchor onto the lower foot."""
+        """Count this frame's flight; after `max_flight` frames with no contact, ease the anchor onto the lower
+        foot (and count the frame in `long_flight_frames`)."""
         self.flight = self.flight + 1 if w <= 0.0 else 0
         if self.max_flight is None or self.flight <= self.max_flight:
             return foot, w
