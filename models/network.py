@@ -36,7 +36,7 @@ from torch.nn import functional
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
 from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
 from prosip.rotations import triangular_weights
-from prosip.skeleton import REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
+from prosip.skeleton import PARENTS, REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
 POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
@@ -73,6 +73,16 @@ class ModelConfig:
     #: frame-to-frame change against the true one (the stream's jitter: docs/RESULTS.md, "Online training").
     lambda_online: float = 0.0
     lambda_online_velocity: float = 0.0
+    #: Weight of a joint-position term on the inference path: the 24 joints' root-relative positions by
+    #: forward kinematics of the predicted and the true rotations on the built-in body (the body the
+    #: synthetic IMUs are made on), squared metres summed over joints. The rotation loss weighs a thigh's
+    #: error like a wrist's; where the feet end up is what the translation stage steps on
+    #: (docs/RESULTS.md, "v5").
+    lambda_joints: float = 0.0
+    #: Dropout rate while training (0: none), between the BiLSTM layers and on the BiLSTM's output features
+    #: of every encoder and of the decoder; inference (eval mode, the exported graph) is unchanged by it. The
+    #: network fits the training people far better than the validation people (docs/RESULTS.md).
+    dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -81,7 +91,7 @@ class ModelConfig:
             raise ValueError(f"model field prior={self.prior!r} must be 'learned' or 'fixed'")
         if self.input_layout not in LAYOUTS:
             raise ValueError(f"model field input_layout={self.input_layout!r} must be one of {', '.join(LAYOUTS)}")
-        for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl"):
+        for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl", "lambda_joints"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"model field {name}={getattr(self, name)!r} must be >= 0")
         for name in ("width", "lstm_hidden", "lstm_layers", "latent", "mlp_layers"):
@@ -92,6 +102,8 @@ class ModelConfig:
         if not 0 <= int(self.anchor_smoothing) <= 5:
             raise ValueError(f"model field anchor_smoothing={self.anchor_smoothing!r} must be 0 … 5 "
                              "(the window's future)")
+        if not 0.0 <= float(self.dropout) < 1.0:
+            raise ValueError(f"model field dropout={self.dropout!r} must be in [0, 1)")
         if self.mlp_layers < 2:
             raise ValueError(f"model field mlp_layers={self.mlp_layers!r} must be >= 2")
 
@@ -137,10 +149,12 @@ class SequenceEncoder(nn.Module):
         super().__init__()
         self.embed = ResidualStack(in_features, cfg.width, cfg.encoder_blocks)
         self.lstm = nn.LSTM(cfg.width, cfg.lstm_hidden, num_layers=cfg.lstm_layers, bidirectional=True,
-                            batch_first=True)
+                            batch_first=True, dropout=cfg.dropout if cfg.lstm_layers > 1 else 0.0)
+        self.dropout = float(cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.lstm(self.embed(x))[0]
+        out = self.lstm(self.embed(x))[0]
+        return functional.dropout(out, self.dropout, self.training) if self.dropout else out
 
 
 class GaussianEncoder(nn.Module):
@@ -252,6 +266,37 @@ def reconstruction_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tens
     return (pred - target).pow(2).flatten(-3).sum(dim=-1).mean()
 
 
+def builtin_bone_offsets() -> torch.Tensor:
+    """(24, 3) bone offsets of the built-in body, metres: joint j sits at its parent + R_parent · offset_j."""
+    from prosip.motion.body import builtin_body
+
+    body = builtin_body()
+    rest = torch.as_tensor(body.rest_joints, dtype=torch.float32)
+    return rest - rest[[max(p, 0) for p in PARENTS]]
+
+
+def joint_positions(rot: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """15 root-relative rotations (..., 15, 3, 3) -> the 24 joints' root-relative positions (..., 24, 3).
+
+    Joints the network does not predict keep their parent's orientation (identity local rotation), as
+    the deploy graph and `prosip.features` fill them.
+    """
+    eye = torch.eye(3, dtype=rot.dtype, device=rot.device).expand(*rot.shape[:-3], 3, 3)
+    glob: list[torch.Tensor] = [eye]
+    pos: list[torch.Tensor] = [rot.new_zeros(*rot.shape[:-3], 3)]
+    index = {joint: i for i, joint in enumerate(REDUCED_JOINTS)}
+    for j in range(1, len(PARENTS)):
+        parent = PARENTS[j]
+        glob.append(rot[..., index[j], :, :] if j in index else glob[parent])
+        pos.append(pos[parent] + glob[parent] @ offsets[j].to(rot.dtype))
+    return torch.stack(pos, dim=-2)
+
+
+def joint_position_error(pred: torch.Tensor, target: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Squared distance (m²) summed over the 24 joints per frame, averaged over frames and batch."""
+    return (joint_positions(pred, offsets) - joint_positions(target, offsets)).pow(2).sum(dim=(-2, -1)).mean()
+
+
 def online_windows(x: torch.Tensor) -> torch.Tensor:
     """(B, T, F) -> (B · (T - 25), 26, F): every online window inside x, consecutive ones of a row together."""
     if x.shape[1] < WINDOW_LENGTH:
@@ -270,6 +315,8 @@ class ProSIP(nn.Module):
         super().__init__()
         self.cfg = cfg
         feats = cfg.input_features
+        # not in the state dict: a fixed property of the body, and checkpoints from before it load as they are
+        self.register_buffer("bone_offsets", builtin_bone_offsets(), persistent=False)
         if cfg.arch == "regressor":
             self.prior_encoder = None
             self.posterior_encoder = None
@@ -352,13 +399,19 @@ class ProSIP(nn.Module):
 
     # --- training objective (Eq. 4-7) -------------------------------------------------------------
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec, + the online terms).
+        """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec, + λ_joints · joints,
+        + the online terms).
 
         Noise: torch's global RNG.
         """
         if not self.has_latent:
-            rec = reconstruction_error(self.decode(x, None), y)
-            return self._with_online(x, y, rec, {"rec": rec})
+            pred = self.decode(x, None)
+            rec = reconstruction_error(pred, y)
+            terms = {"rec": rec}
+            if self.cfg.lambda_joints > 0:
+                terms["joints"] = joint_position_error(pred, y, self.bone_offsets)
+                rec = rec + self.cfg.lambda_joints * terms["joints"]
+            return self._with_online(x, y, rec, terms)
         mu_q, logvar_q = self.posterior(x, y)
         mu_p, logvar_p = self.prior(x)
         z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)  # reparameterisation trick
@@ -367,7 +420,12 @@ class ProSIP(nn.Module):
         exp = reconstruction_error(self.decode(x, mu_q), y)
         total = rec + self.cfg.lambda_kl * kl + self.cfg.lambda_exp * exp
         terms = {"rec": rec, "kl": kl, "exp": exp}
-        if self.cfg.lambda_prior_rec > 0:
-            terms["prior_rec"] = reconstruction_error(self.decode(x, mu_p), y)
-            total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
+        if self.cfg.lambda_prior_rec > 0 or self.cfg.lambda_joints > 0:
+            inferred = self.decode(x, mu_p)
+            if self.cfg.lambda_prior_rec > 0:
+                terms["prior_rec"] = reconstruction_error(inferred, y)
+                total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
+            if self.cfg.lambda_joints > 0:
+                terms["joints"] = joint_position_error(inferred, y, self.bone_offsets)
+                total = total + self.cfg.lambda_joints * terms["joints"]
         return self._with_online(x, y, total, terms)

@@ -50,7 +50,7 @@ from prosip.models.data import (
     perturb_sensors,
     split_by_subject,
 )
-from prosip.models.network import ModelConfig, ProSIP, reconstruction_error
+from prosip.models.network import ModelConfig, ProSIP, joint_positions, reconstruction_error
 from prosip.models.rotations import geodesic_angle
 from prosip.skeleton import WINDOW_LENGTH, WINDOW_PAST
 from prosip.types import ImuSequence
@@ -278,7 +278,9 @@ def validate(model: ProSIP, val: list[WindowSource], max_windows: int, chunk: in
             y = torch.from_numpy(ys[start : start + step]).to(device)
             pred = model(x)
             n = len(x)
-            found = {"val_loss": reconstruction_error(pred, y), "val_angle": geodesic_angle(pred.double(), y.double())}
+            found = {"val_loss": reconstruction_error(pred, y), "val_angle": geodesic_angle(pred.double(), y.double()),
+                     "val_joints_cm": 100.0 * (joint_positions(pred, model.bone_offsets)
+                                               - joint_positions(y, model.bone_offsets)).norm(dim=-1).mean()}
             if with_online:
                 poses = model.online(x)
                 target = y[:, WINDOW_PAST : WINDOW_PAST + poses.shape[1]]

@@ -6,7 +6,15 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from prosip.models.network import ModelConfig, ProSIP, gaussian_kl, reconstruction_error
+from prosip.models.network import (
+    ModelConfig,
+    ProSIP,
+    builtin_bone_offsets,
+    gaussian_kl,
+    joint_position_error,
+    joint_positions,
+    reconstruction_error,
+)
 from prosip.models.rotations import sixd_to_matrix
 
 TINY = {"width": 16, "lstm_hidden": 8, "latent": 6, "encoder_blocks": 1}
@@ -155,6 +163,71 @@ def test_inference_path_reconstruction_term() -> None:
     paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
     assert torch.allclose(terms["total"], paper + 0.5 * expected, atol=1e-4)
     assert "prior_rec" not in ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8)).loss(x, y)
+
+
+def test_joint_positions_are_the_bodys_forward_kinematics() -> None:
+    """The loss's forward kinematics on 15 root-relative rotations = the built-in body's FK of the same pose
+    (unpredicted joints keep their parent's orientation), with the pelvis at the origin."""
+    import numpy as np
+
+    from prosip.features import pose_targets
+    from prosip.motion.body import builtin_body
+    from prosip.rotations import axis_angle_to_matrix
+    from prosip.skeleton import REDUCED_JOINTS
+
+    rng = np.random.default_rng(0)
+    axis_angle = rng.normal(0.0, 0.5, (4, 24, 3))
+    axis_angle[:, [j for j in range(24) if j not in REDUCED_JOINTS]] = 0.0
+    local = axis_angle_to_matrix(axis_angle)
+    _, expected = builtin_body().forward(local)
+    rot = torch.as_tensor(np.asarray(pose_targets(local)), dtype=torch.float64).reshape(4, 15, 3, 3)
+    got = joint_positions(rot, builtin_bone_offsets().double())
+    assert got.shape == (4, 24, 3)
+    assert torch.allclose(got, torch.as_tensor(expected), atol=1e-6)
+    assert float(joint_position_error(rot, rot, builtin_bone_offsets().double())) == 0.0
+
+
+def test_joint_position_term_joins_the_inference_path_loss() -> None:
+    """lambda_joints adds the joints' squared position error of decode(X, mu_prior) (0: no such term); the
+    body's offsets are not in the state dict, so older checkpoints load unchanged."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_joints=3.0)
+    model = ProSIP(cfg)
+    x, y = batch(cfg.input_features, b=2, t=6)
+    torch.manual_seed(1)
+    terms = model.loss(x, y)
+    expected = joint_position_error(model.decode(x, model.prior_mean(x)), y, model.bone_offsets)
+    assert torch.allclose(terms["joints"], expected, atol=1e-6)
+    paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
+    assert torch.allclose(terms["total"], paper + 3.0 * expected, atol=1e-4)
+    assert "prior_rec" not in terms
+    plain = ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1))
+    assert "joints" not in plain.loss(x, y)
+    assert "bone_offsets" not in model.state_dict()
+    plain.load_state_dict(model.state_dict())
+    regressor = ProSIP(ModelConfig(arch="regressor", width=16, lstm_hidden=8, encoder_blocks=1, lambda_joints=3.0))
+    terms = regressor.loss(x, y)
+    assert torch.allclose(terms["total"], terms["rec"] + 3.0 * terms["joints"], atol=1e-5)
+    with pytest.raises(ValueError, match="lambda_joints"):
+        ModelConfig(lambda_joints=-1.0)
+
+
+def test_dropout_acts_in_training_only() -> None:
+    """With dropout the training forward pass is random and inference (eval) equals the same weights without
+    it: the exported graph needs no change."""
+    torch.manual_seed(0)
+    model = ProSIP(ModelConfig(**TINY, dropout=0.3))
+    plain = ProSIP(ModelConfig(**TINY))
+    plain.load_state_dict(model.state_dict())
+    x, _ = batch(model.cfg.input_features)
+    model.train()
+    assert not torch.allclose(model(x), model(x))
+    model.eval()
+    plain.eval()
+    with torch.no_grad():
+        assert torch.allclose(model(x), plain(x))
+    with pytest.raises(ValueError, match="dropout"):
+        ModelConfig(dropout=1.0)
 
 
 def test_online_terms_train_what_the_daemon_runs() -> None:

@@ -239,8 +239,9 @@ def test_stream_equals_whole_sequence(tiny_translation_path):
     np.testing.assert_allclose(np.stack([o.velocity for o in outs]), velocity, atol=1e-6)
 
 
-def walking_cache(path, sequences: int = 6, frames: int = 150):
-    """Generated motions with a root trajectory (1 m/s along the body's heading), as a real cache file."""
+def walking_cache(path, sequences: int = 6, frames: int = 150, straight: bool = False):
+    """Generated motions with a root trajectory (1 m/s along the body's heading, or along x when `straight`),
+    as a real cache file."""
     from prosip.models.data import generate_sequences
     from prosip.motion.cache import save_cache
 
@@ -248,6 +249,8 @@ def walking_cache(path, sequences: int = 6, frames: int = 150):
     for k, s in enumerate(seqs):
         heading = s.ori[:, 5] @ np.array([0.0, 0.0, 1.0])
         heading[:, 1] = 0.0
+        if straight:
+            heading = np.repeat([[1.0, 0.0, 0.0]], len(heading), axis=0)
         s.trans[:] = np.cumsum(heading / FPS, axis=0) + [0.0, 0.95, 0.0]
         s.meta["split"] = "test" if k == 0 else "train"
     save_cache(path, seqs)
@@ -376,6 +379,40 @@ def test_evaluation_max_flight_option(tmp_path, tiny_translation_path, capsys):
         assert exit_info.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert "--max-flight" in err[-1] and bad in err[-1]
+
+
+def test_fusion_variants_tool_scores_the_shipped_fusion_as_the_evaluation_does(tmp_path, tiny_model_path,
+                                                                             tiny_translation_path, capsys):
+    """prosip.tools.fusion_variants (the not-kept fusion rules of docs/RESULTS.md): its "shipped" row is
+    prosip-eval-translation's fused root on the same outputs, every variant gets a row, and --strides and
+    --plot produce their table and figure."""
+    import json
+
+    from prosip.evaluation.translation import main as evaluate
+    from prosip.tools.fusion_variants import VARIANTS
+    from prosip.tools.fusion_variants import main as variants
+
+    cache = walking_cache(tmp_path / "walk.npz", sequences=2, frames=700, straight=True)
+    common = ["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path)]
+    assert evaluate([*common, "--pose-model", str(tiny_model_path), "--out", str(tmp_path / "eval")]) == 0
+    fused = json.loads((tmp_path / "eval" / "translation.json").read_text())["overall"]["window_error_cm"]["fused"]
+    capsys.readouterr()
+    assert variants([*common, "--pose-model", str(tiny_model_path)]) == 0
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and not line.startswith("| fusion")}
+    assert set(rows) == set(VARIANTS)
+    assert float(rows["shipped"][0]) == pytest.approx(fused["1s"], abs=0.01)
+    assert float(rows["shipped"][1]) == pytest.approx(fused["2s"], abs=0.01)
+    assert variants([*common, "--pose-model", str(tiny_model_path), "--strides"]) == 0
+    assert "| **all** |" in capsys.readouterr().out  # the walks go somewhere in a straight line
+    from prosip.motion.cache import load_sequences
+
+    name = next(iter(load_sequences(cache, split="test"))).name
+    figure = tmp_path / "one.png"
+    assert variants([*common, "--pose-model", str(tiny_model_path), "--plot", name, "--figure", str(figure)]) == 0
+    assert figure.stat().st_size > 5000
+    assert variants([*common, "--pose-model", str(tiny_model_path), "--plot", "nope", "--figure", str(figure)]) == 2
+    assert "no sequence 'nope'" in capsys.readouterr().err
 
 
 # --- the daemon runs the stage beside the pose model -------------------------------------------------
