@@ -40,7 +40,7 @@ fuzz: $(STAMP)
 
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
-V4 := 7459909
+V5 := d7d337f
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
@@ -56,14 +56,14 @@ runs/v1/default_v1.pt runs/v1/default_v1.onnx:
 	git show $(V1):models/default.pt > runs/v1/default_v1.pt
 	git show $(V1):models/default.onnx > runs/v1/default_v1.onnx
 
-runs/v4/default_v4.onnx:
-	mkdir -p runs/v4
-	git show $(V4):models/default.onnx > runs/v4/default_v4.onnx
+runs/v5/default_v5.onnx:
+	mkdir -p runs/v5
+	git show $(V5):models/default.onnx > runs/v5/default_v5.onnx
 
-# Fine-tunes the previous default (v1) on all four datasets in five stages (models/configs/default_stage1.toml,
-# default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, and default_stage5.toml: the
-# joint-position term) and exports it with the sensored bones' anchor filtered over five frames
-# (docs/RESULTS.md, "v5"); resumable: run it again after a stop.
+# Fine-tunes the previous default (v1) on all four datasets in seven stages (models/configs/default_stage1.toml,
+# default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, default_stage5.toml: the
+# joint-position term, default_stage6.toml and default_stage7.toml: dropout) and exports it with the sensored
+# bones' anchor filtered over five frames (docs/RESULTS.md, "v6"); resumable: run it again after a stop.
 # One resumable training stage: $(call train_stage,CONFIG,RUN_DIR[,INIT_CHECKPOINT]) resumes RUN_DIR/last.pt
 # when a stop left one, else starts (from INIT_CHECKPOINT when given).
 train_stage = if [ -f $(2)/last.pt ]; then $(BIN)/prosip-train --config $(1) --resume --threads 1; \
@@ -75,7 +75,9 @@ model: $(CACHES) runs/v1/default_v1.pt
 	$(call train_stage,models/configs/default_stage3.toml,runs/default_stage3,runs/default/best.pt)
 	$(call train_stage,models/configs/default_stage4.toml,runs/default_stage4,runs/default_stage3/best.pt)
 	$(call train_stage,models/configs/default_stage5.toml,runs/default_stage5,runs/default_stage4/best.pt)
-	$(BIN)/prosip-export runs/default_stage5/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
+	$(call train_stage,models/configs/default_stage6.toml,runs/default_stage6,runs/default_stage5/best.pt)
+	$(call train_stage,models/configs/default_stage7.toml,runs/default_stage7,runs/default_stage6/best.pt)
+	$(BIN)/prosip-export runs/default_stage7/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
 # The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
@@ -90,9 +92,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v4/default_v4.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v5/default_v5.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v4=runs/v4/default_v4.onnx \
+	  --model v5=runs/v5/default_v5.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 

@@ -76,7 +76,7 @@ class ModelConfig:
     #: Weight of a joint-position term on the inference path: the 24 joints' root-relative positions by
     #: forward kinematics of the predicted and the true rotations on the built-in body (the body the
     #: synthetic IMUs are made on), squared metres summed over joints. The rotation loss weighs a thigh's
-    #: error like a wrist's; where the feet end up is what the translation stage steps on
+    #: error like a collar's; where the feet end up is what the translation stage steps on
     #: (docs/RESULTS.md, "v5").
     lambda_joints: float = 0.0
     #: Dropout rate while training (0: none), between the BiLSTM layers and on the BiLSTM's output features
@@ -406,12 +406,12 @@ class ProSIP(nn.Module):
         """
         if not self.has_latent:
             pred = self.decode(x, None)
-            rec = reconstruction_error(pred, y)
-            terms = {"rec": rec}
+            terms = {"rec": reconstruction_error(pred, y)}
+            total = terms["rec"]
             if self.cfg.lambda_joints > 0:
                 terms["joints"] = joint_position_error(pred, y, self.bone_offsets)
-                rec = rec + self.cfg.lambda_joints * terms["joints"]
-            return self._with_online(x, y, rec, terms)
+                total = total + self.cfg.lambda_joints * terms["joints"]
+            return self._with_online(x, y, total, terms)
         mu_q, logvar_q = self.posterior(x, y)
         mu_p, logvar_p = self.prior(x)
         z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)  # reparameterisation trick
