@@ -84,9 +84,10 @@ def test_tiny_training_lowers_the_loss(tmp_path: Path) -> None:
     summary = train(tiny_config(tmp_path, max_steps=30, eval_every=10), progress=False)
     rows = (tmp_path / "log.csv").read_text().splitlines()
     header, values = rows[0].split(","), [dict(zip(rows[0].split(","), r.split(","), strict=True)) for r in rows[1:]]
-    assert {"train_rec", "train_kl", "train_exp", "val_loss", "val_angle_deg"} <= set(header)
+    assert {"train_rec", "train_kl", "train_exp", "val_loss", "val_angle_deg", "val_joints_cm"} <= set(header)
     first, last = float(values[0]["val_loss"]), float(values[-1]["val_loss"])
     assert last < 0.85 * first
+    assert float(values[-1]["val_joints_cm"]) < float(values[0]["val_joints_cm"])  # the joints follow the rotations
     assert float(values[-1]["train_total"]) < float(values[0]["train_total"])
     assert summary["steps"] == 30 and summary["stop_reason"] == "max_steps"
     state = torch.load(tmp_path / "best.pt", weights_only=True)
