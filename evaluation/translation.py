@@ -308,14 +308,24 @@ def topdown_plot(results: list[SequenceResult], path: Path, count: int = 4) -> P
     return path
 
 
-def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
-        true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
-        max_flight_s: float | None = MAX_FLIGHT_S) -> tuple[dict[str, Any], list[SequenceResult]]:
-    from prosip.motion.body import builtin_body
+@dataclass
+class NetworkOutputs:
+    """What the two networks say about one sequence: the pose being evaluated and the translation outputs."""
+
+    seq: ImuSequence
+    local_rot: np.ndarray  # (N, 24, 3, 3): the pose model's online output, or the true pose
+    contact: np.ndarray  # (N, 2)
+    velocity: np.ndarray  # (N, 3) m/s in M
+
+
+def network_outputs(cache: str, split: str = "test", model: str | Path | None = None,
+                    pose_model: str | Path | None = None, true_pose: bool = False, threads: int = 1,
+                    subjects: tuple[str, ...] = ()) -> tuple[list[NetworkOutputs], str, str]:
+    """Run the pose model (online, as the daemon does) and the translation model on every sequence of the
+    split that has a root trajectory; also returns the two models' paths for the report."""
     from prosip.motion.cache import load_sequences
     from prosip.poser import OnnxPoser
 
-    body = builtin_body()
     translator = OnnxTranslator(model or default_translation_path(), threads=threads)
     poser = None
     if not true_pose:
@@ -327,17 +337,30 @@ def run(cache: str, split: str = "test", model: str | Path | None = None, pose_m
     if not sequences:
         chosen = f" of subjects {', '.join(subjects)}" if subjects else ""
         raise ProsipError(f"{cache}: no sequence of split {split!r}{chosen} has a root trajectory")
-    results = []
+    outputs = []
     for seq in sequences:
-        if true_pose:
+        if poser is None:
             local = np.asarray(seq.pose, dtype=np.float64)
         else:
             local = poser.predict_sequence(seq.ori, seq.acc, online=True)
         contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
-        results.append(evaluate_sequence(seq, local, contact, velocity, body, seq.fps, max_flight_s))
+        outputs.append(NetworkOutputs(seq, local, contact, velocity))
+    return outputs, str(translator.path), "truth" if poser is None else str(poser.path)
+
+
+def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
+        true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
+        max_flight_s: float | None = MAX_FLIGHT_S) -> tuple[dict[str, Any], list[SequenceResult]]:
+    from prosip.motion.body import builtin_body
+
+    body = builtin_body()
+    outputs, translation_path, pose_path = network_outputs(cache, split, model, pose_model, true_pose, threads,
+                                                           subjects)
+    results = [evaluate_sequence(o.seq, o.local_rot, o.contact, o.velocity, body, o.seq.fps, max_flight_s)
+               for o in outputs]
     report: dict[str, Any] = {
-        "cache": Path(cache).name, "split": split, "translation_model": str(translator.path),
-        "pose": "truth" if true_pose else str(poser.path), "max_flight_s": max_flight_s, "overall": summarise(results),
+        "cache": Path(cache).name, "split": split, "translation_model": translation_path,
+        "pose": pose_path, "max_flight_s": max_flight_s, "overall": summarise(results),
         "per_subject": {s: summarise([r for r in results if r.subject == s])
                         for s in sorted({r.subject for r in results})},
     }

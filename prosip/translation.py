@@ -360,8 +360,13 @@ class RootFuser:
     def anchor_weight(self, contact: np.ndarray) -> tuple[int, float]:
         """The anchor foot (0 left, 1 right) and how much the root follows it (0 … 1)."""
         foot = int(np.argmax(contact))
-        w = (float(contact[foot]) - self.blend_low) / (self.blend_high - self.blend_low)
-        return foot, min(1.0, max(0.0, w))
+        return foot, self.contact_weight(float(contact[foot]))
+
+    def contact_weight(self, probability: float) -> float:
+        """How much the root follows a foot with this contact probability: 0 below `blend_low`, 1 above
+        `blend_high`, linear between."""
+        w = (probability - self.blend_low) / (self.blend_high - self.blend_low)
+        return min(1.0, max(0.0, w))
 
     def _flight_fallback(self, foot: int, w: float, soles: np.ndarray) -> tuple[int, float]:
         """Count this frame's flight; after `max_flight` frames with no contact, ease the anchor onto the lower

@@ -22,7 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import ProsipError, cli_entry
-from prosip.evaluation.translation import MIN_DISTANCE_M, WINDOW_STRIDE_S, WINDOWS_S, path_length, window_errors
+from prosip.evaluation.translation import (
+    MIN_DISTANCE_M,
+    WINDOW_STRIDE_S,
+    WINDOWS_S,
+    path_length,
+    window_errors,
+)
+from prosip.evaluation.translation import network_outputs as evaluation_outputs
 from prosip.translation import RootFuser, floor_height, fuse_sequence, integrate_velocity
 
 #: A sequence counts as "nearly straight" when its end-to-end distance is at least this share of its path.
@@ -46,7 +53,7 @@ class HysteresisFuser(RootFuser):
         foot, w = super().anchor_weight(contact)
         if self._foot is not None and foot != self._foot and float(contact[self._foot]) >= self.keep:
             foot = self._foot
-            w = min(1.0, max(0.0, (float(contact[foot]) - self.blend_low) / (self.blend_high - self.blend_low)))
+            w = self.contact_weight(float(contact[foot]))
         self._foot = foot
         return foot, w
 
@@ -134,29 +141,20 @@ class Outputs:
 
 def network_outputs(cache: str, split: str, pose_model: str | None, subjects: tuple[str, ...] = (),
                     translation_model: str | None = None) -> list[Outputs]:
-    from prosip.daemon.pipeline import default_model_path
+    """The evaluation's network outputs (`prosip.evaluation.translation.network_outputs`), with the joints by
+    forward kinematics and the truth on the floor, ready for any number of fusion rules."""
     from prosip.motion.body import builtin_body
-    from prosip.motion.cache import load_sequences
-    from prosip.poser import OnnxPoser
-    from prosip.translation import OnnxTranslator, default_translation_path
 
     body = builtin_body()
-    poser = OnnxPoser(pose_model or default_model_path())
-    translator = OnnxTranslator(translation_model or default_translation_path())
+    found, _, _ = evaluation_outputs(cache, split, translation_model, pose_model, subjects=subjects)
     out = []
-    for seq in load_sequences(cache, split=split):
-        if not np.any(np.abs(seq.trans) > 1e-6) or (subjects and seq.subject not in subjects):
-            continue
-        local = poser.predict_sequence(seq.ori, seq.acc, online=True)
-        contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
-        truth = np.array(seq.trans, dtype=np.float64)
-        pose = np.asarray(seq.pose, dtype=np.float64)
+    for o in found:
+        truth = np.array(o.seq.trans, dtype=np.float64)
+        pose = np.asarray(o.seq.pose, dtype=np.float64)
         _, true_world = body.forward(pose, truth)
         truth[:, 1] -= floor_height(true_world)
-        out.append(Outputs(seq.name, seq.subject, seq.fps, body.forward(np.asarray(local, np.float64))[1],
-                           body.forward(pose)[1], contact, velocity, truth))
-    if not out:
-        raise ProsipError(f"{cache}: no sequence of split {split!r} has a root trajectory")
+        out.append(Outputs(o.seq.name, o.seq.subject, o.seq.fps, body.forward(np.asarray(o.local_rot, np.float64))[1],
+                           body.forward(pose)[1], o.contact, o.velocity, truth))
     return out
 
 
@@ -234,6 +232,26 @@ def plot(outputs: list[Outputs], name: str, path: Path) -> Path:
     return path
 
 
+def excursions(o: Outputs) -> str:
+    """The figures quoted with a --plot: how far each root gets from its start, and its 10 s window error."""
+    fused = fuse_sequence(o.joints, o.contact, o.velocity, o.fps, RootFuser(o.fps))
+    true_pose = fuse_sequence(o.true_joints, o.contact, o.velocity, o.fps, RootFuser(o.fps))
+
+    def reach(p: np.ndarray) -> float:
+        return 100 * float(np.hypot(*(p - p[0])[:, [0, 2]].T).max())
+
+    def ten_s(p: np.ndarray) -> str:
+        e = window_errors(p, o.truth, round(10 * o.fps), max(1, round(WINDOW_STRIDE_S * o.fps)))
+        return f"{100 * e.mean():.1f}" if e.size else "—"
+
+    off = (true_pose - true_pose[0]) - (o.truth - o.truth[0])
+    still = np.repeat(fused[:1], len(fused), axis=0)
+    return (f"{o.name}: farthest from the start (cm): mocap {reach(o.truth):.1f}, fused {reach(fused):.1f}; "
+            f"fused on the true pose at most {100 * float(np.hypot(off[:, 0], off[:, 2]).max()):.1f} from the "
+            f"mocap; 10 s window error (cm): fused {ten_s(fused)}, true pose {ten_s(true_pose)}, "
+            f"zero velocity {ten_s(still)}")
+
+
 def _cell(value: float | None) -> str:
     return "—" if value is None else f"{value:.2f}"
 
@@ -254,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     outputs = network_outputs(args.cache, args.split, args.pose_model, subjects, args.model)
     if args.plot:
         print(f"wrote {plot(outputs, args.plot, args.figure)}")
+        print(excursions(next(o for o in outputs if o.name == args.plot)))
         return 0
     if args.strides:
         print("| sequence | true distance (m) | fused | network velocity | fused, true pose |\n|---|---|---|---|---|")
