@@ -8,13 +8,11 @@ Set PROSIP_VIEWER_SCREENSHOT=path to keep the screenshot (docs/viewer.png was ma
 from __future__ import annotations
 
 import asyncio
-import base64
 import contextlib
 import io
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 import threading
@@ -29,12 +27,8 @@ from websockets.sync.client import connect
 
 from prosip.clients.posestream import capture
 from prosip.clients.viewer import run_viewer, static_dir, zmq_messages
-
-CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--window-size=1000,700", "--remote-debugging-port=0", "--remote-allow-origins=*",
-]  # fmt: skip
+from prosip.errors import ProsipError
+from prosip.tools.browser import DevTools, find_chromium, open_page
 
 
 class ViewerThread:
@@ -161,105 +155,54 @@ def test_view_cli_rejects_bad_capture(tmp_path):
 
 
 def chromium_binary() -> str:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
+    path = find_chromium()
+    if path:
+        return path
     if os.environ.get("CI"):
         pytest.fail("chromium is not installed: CI must run `apt-get install -y chromium` first")
     pytest.skip("chromium is not installed (Debian: apt-get update && apt-get install -y chromium)")
 
 
-class DevTools:
-    """The smallest DevTools-protocol client: call(method, **params) -> result."""
+def screenshot(tools: DevTools) -> tuple[np.ndarray, bytes]:
+    """The page as an RGB array, and the PNG it came from."""
+    from PIL import Image
 
-    def __init__(self, ws) -> None:
-        self._ws = ws
-        self._id = 0
-
-    def call(self, method: str, timeout: float = 30.0, **params):
-        self._id += 1
-        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
-        deadline = time.monotonic() + timeout
-        while True:
-            msg = json.loads(self._ws.recv(timeout=max(0.1, deadline - time.monotonic())))
-            if msg.get("id") == self._id:
-                if "error" in msg:
-                    raise RuntimeError(f"{method}: {msg['error']}")
-                return msg["result"]
-
-    def evaluate(self, expression: str):
-        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
-        return result["result"].get("value")
-
-    def screenshot(self) -> np.ndarray:
-        from PIL import Image
-
-        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
-        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")), data
+    data = tools.screenshot_png()
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")), data
 
 
-def start_chromium(url: str, profile: Path) -> tuple[subprocess.Popen, str]:
-    """Chromium on `url` with its DevTools port open; returns the process and the page's DevTools URL."""
-    proc = subprocess.Popen([chromium_binary(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", url],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    port_file = profile / "DevToolsActivePort"
-    deadline = time.monotonic() + 60
-    while not port_file.is_file() or len(port_file.read_text().split()) < 2:
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            pytest.fail("chromium did not open its DevTools port")
-        time.sleep(0.1)
-    port = int(port_file.read_text().split()[0])
-    while True:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list") as resp:
-            pages = [t for t in json.load(resp) if t["type"] == "page" and t["url"].startswith(url)]
-        if pages or time.monotonic() > deadline:
-            break
-        time.sleep(0.2)
-    assert pages, "chromium has no page for the viewer"
-    return proc, pages[0]["webSocketDebuggerUrl"]
-
-
-def wait_for(tools: DevTools, expression: str, timeout: float = 30.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = tools.evaluate(expression)
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f"page never satisfied {expression}; state: {tools.evaluate('JSON.stringify(window.prosip)')}")
+@contextlib.contextmanager
+def page(url: str, profile: Path):
+    """`prosip.tools.browser.open_page`, skipped without chromium; its errors fail the test."""
+    chromium_binary()
+    try:
+        with open_page(url, profile) as tools:
+            yield tools
+    except ProsipError as exc:
+        raise AssertionError(str(exc)) from None
 
 
 def drive_page(url: str, profile: Path, min_frames: int = 20, status: bool = True) -> dict:
     """Load the viewer page, check frames arrive and the body moves, return what was seen."""
-    proc, devtools_url = start_chromium(url, profile)
-    try:
-        with connect(devtools_url, max_size=None, open_timeout=20) as ws:
-            return _inspect_page(DevTools(ws), min_frames, status)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    with page(url, profile) as tools:
+        return _inspect_page(tools, min_frames, status)
 
 
 def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     """Frame counter, two screenshots, the stale rows and a side-view screenshot."""
     ready = f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}"
-    assert wait_for(tools, ready, timeout=60) is True
+    assert tools.wait_for(ready, timeout=60) is True
     if status:  # the status topic comes once a second: wait until every sensor row shows it
-        wait_for(tools, "document.querySelectorAll('#sensors tr[data-rate]').length === 6", timeout=15)
+        tools.wait_for("document.querySelectorAll('#sensors tr[data-rate]').length === 6", timeout=15)
     frames_a = tools.evaluate("window.prosip.frames")
-    first, png = tools.screenshot()
+    first, png = screenshot(tools)
     # The second screenshot: the one most different from the first of up to five, 0.6 s apart (a busy
     # 2-core machine renders headless Chromium at a few frames per second, and a looping capture can
     # come back to nearly the same pose).
     second, best = first, -1
     for _ in range(5):
         time.sleep(0.6)
-        shot, _ = tools.screenshot()
+        shot, _ = screenshot(tools)
         moved = int(moved_pixels(first, shot))
         if moved > best:
             second, best = shot, moved
@@ -270,9 +213,9 @@ def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     sensor_text = tools.evaluate("document.getElementById('sensors').innerText")
     errors = tools.evaluate("window.prosip.errors")
     title = tools.evaluate("document.title")
-    tools.evaluate("document.getElementById('side').click()")
+    tools.click("#side")
     time.sleep(0.3)
-    side, _ = tools.screenshot()
+    side, _ = screenshot(tools)
     return {"frames": (frames_a, frames_b), "first": first, "second": second, "side": side, "png": png,
             "stale_rows": stale_rows, "title": title, "sensor_text": sensor_text, "errors": errors,
             "drawn": tools.evaluate("window.prosip.drawn")}
@@ -386,23 +329,50 @@ def test_viewer_skins_an_smpl_mesh(tmp_path):
             ViewerThread(lambda: zmq_messages(daemon.endpoint), mesh=mesh) as viewer:
         with urllib.request.urlopen(viewer.url + "mesh.json") as resp:
             assert len(json.load(resp)["vertices"]) == 24 * 8 * 3
-        proc, devtools_url = start_chromium(viewer.url, tmp_path / "profile")
-        try:
-            with connect(devtools_url, max_size=None, open_timeout=20) as ws:
-                tools = DevTools(ws)
-                wait_for(tools, "window.prosip.mesh && window.prosip.drawn > 5", timeout=60)
-                time.sleep(0.3)
-                boxes = np.array(tools.evaluate("[...Array(192).keys()].map(i => window.prosip.meshVertex(i))"))
-                with_mesh, _ = tools.screenshot()
-                tools.evaluate("document.getElementById('mesh').click()")
-                time.sleep(0.5)
-                skeleton, _ = tools.screenshot()
-                errors = tools.evaluate("window.prosip.errors")
-        finally:
-            proc.terminate()
-            proc.wait(timeout=10)
+        with page(viewer.url, tmp_path / "profile") as tools:
+            tools.wait_for("window.prosip.mesh && window.prosip.drawn > 5", timeout=60)
+            time.sleep(0.3)
+            boxes = np.array(tools.evaluate("[...Array(192).keys()].map(i => window.prosip.meshVertex(i))"))
+            with_mesh, _ = screenshot(tools)
+            tools.click("#mesh")
+            time.sleep(0.5)
+            skeleton, _ = screenshot(tools)
+            errors = tools.evaluate("window.prosip.errors")
     assert errors == []
     # every box is centred on its joint as the stream poses it: skinning matches the forward kinematics
     centres = boxes.reshape(24, 8, 3).mean(axis=1)
     np.testing.assert_allclose(centres, forward_kinematics(wave_pose(0.4)), atol=1e-3)
     assert not np.array_equal(with_mesh, skeleton), "the Mesh/Skeleton button switches the drawing"
+
+
+def test_viewer_screenshot_tool_rejects_bad_arguments(tmp_path, capsys):
+    from prosip.tools.viewer_screenshot import main
+
+    assert main(["--recording", str(tmp_path / "none.prosiprec"), "-o", str(tmp_path / "x.png")]) != 0
+    assert "none.prosiprec: recording not found" in capsys.readouterr().err
+    assert main(["--size", "wide", "-o", str(tmp_path / "x.png")]) != 0
+    assert "--size 'wide': expected WIDTHxHEIGHT" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.slow
+def test_viewer_screenshot_tool_draws_the_replayed_recording(tmp_path, tiny_model_path, repo_root):
+    """The docs' screenshot command: real prosip-replay -> capture -> prosip-view --play -> Chromium -> PNG."""
+    from PIL import Image
+
+    from prosip.tools.viewer_screenshot import main
+
+    chromium_binary()
+    recording = demo_recording(repo_root)
+    if recording is None:
+        pytest.skip("no bundled demo recording")
+    out = tmp_path / "shots" / "side.png"
+    capture = tmp_path / "replay.posestream"
+    assert main(["--model", str(tiny_model_path), "--seconds", "1", "--view", "side", "--size", "800x600",
+                 "--keep-capture", str(capture), "-o", str(out)]) == 0
+    image = np.asarray(Image.open(out).convert("RGB"))
+    assert image.shape == (600, 800, 3)
+    assert body_pixels(image).sum() > 1000, "the body is drawn"
+    from prosip.clients.posestream import read_capture
+
+    assert len(read_capture(capture).poses) == 60

@@ -637,13 +637,11 @@ def test_recording_export_carries_the_root_translation(tmp_path, tiny_model_path
 def test_viewer_walks_the_body_over_the_floor_in_chromium(tmp_path):
     """A captured walk with translation and contact, played in the viewer: the body moves, the feet show contact."""
     from clients_support import pose_message, wave_pose
-    from test_clients_viewer import ViewerThread, body_pixels, chromium_binary, start_chromium, wait_for
-    from websockets.sync.client import connect
+    from test_clients_viewer import ViewerThread, body_pixels, page, screenshot
 
     from prosip.clients.posestream import CaptureWriter
     from prosip.clients.viewer import capture_messages
 
-    chromium_binary()  # skips without chromium (CI installs it)
     path = tmp_path / "walk.posestream"
     with CaptureWriter(path, "test") as writer:
         for seq in range(240):  # 4 s walking 1 m/s forwards, left/right feet alternating
@@ -651,23 +649,15 @@ def test_viewer_walks_the_body_over_the_floor_in_chromium(tmp_path):
             left = (seq // 30) % 2 == 0
             msg.update(v=2, contact=[0.9 if left else 0.1, 0.1 if left else 0.9])
             writer.write("pose", msg)
-    with ViewerThread(lambda: capture_messages(path), source="capture") as viewer:
-        proc, devtools_url = start_chromium(viewer.url, tmp_path / "profile")
-        try:
-            with connect(devtools_url, max_size=None, open_timeout=20) as ws:
-                from test_clients_viewer import DevTools
-
-                tools = DevTools(ws)
-                wait_for(tools, "window.prosip && window.prosip.webgl && window.prosip.frames > 20", timeout=60)
-                wait_for(tools, "window.prosip.root && window.prosip.root[2] > 1.0", timeout=30)
-                contact = tools.evaluate("window.prosip.contact")
-                text = tools.evaluate("document.getElementById('contact').textContent")
-                root_text = tools.evaluate("document.getElementById('root').textContent")
-                shot, _ = tools.screenshot()
-                errors = tools.evaluate("window.prosip.errors")
-        finally:
-            proc.terminate()
-            proc.wait(timeout=10)
+    with ViewerThread(lambda: capture_messages(path), source="capture") as viewer, \
+            page(viewer.url, tmp_path / "profile") as tools:  # skips without chromium (CI installs it)
+        tools.wait_for("window.prosip && window.prosip.webgl && window.prosip.frames > 20", timeout=60)
+        tools.wait_for("window.prosip.root && window.prosip.root[2] > 1.0", timeout=30)
+        contact = tools.evaluate("window.prosip.contact")
+        text = tools.evaluate("document.getElementById('contact').textContent")
+        root_text = tools.evaluate("document.getElementById('root').textContent")
+        shot, _ = screenshot(tools)
+        errors = tools.evaluate("window.prosip.errors")
     assert errors == [], "no script error in the page"
     assert contact is not None and len(contact) == 2 and ("●" in text and "○" in text), text
     assert root_text.endswith(" m") and root_text != "–"
