@@ -36,7 +36,7 @@ from torch.nn import functional
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
 from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
 from prosip.rotations import triangular_weights
-from prosip.skeleton import PARENTS, REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
+from prosip.skeleton import FPS, PARENTS, REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
 
 NUM_OUTPUT_JOINTS = len(REDUCED_JOINTS)  # 15
 POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
@@ -79,6 +79,13 @@ class ModelConfig:
     #: error like a collar's; where the feet end up is what the translation stage steps on
     #: (docs/RESULTS.md, "v5").
     lambda_joints: float = 0.0
+    #: Weight of the joints' velocity term on the inference path: the change of the same root-relative joint
+    #: positions over `joint_velocity_lag` frames against the true change, in m/s, squared and summed over
+    #: joints. A stride is a foot's root-relative motion during its stance: the translation stage's root
+    #: covers the distance the predicted feet sweep back (docs/RESULTS.md, "v7"). The lag (1/6 s by default)
+    #: looks past the frame-to-frame noise, most of which is the mocap's own and cannot be predicted.
+    lambda_joint_velocity: float = 0.0
+    joint_velocity_lag: int = 10
     #: Dropout rate while training (0: none), between the BiLSTM layers and on the BiLSTM's output features
     #: of every encoder and of the decoder; inference (eval mode, the exported graph) is unchanged by it. The
     #: network fits the training people far better than the validation people (docs/RESULTS.md).
@@ -91,7 +98,8 @@ class ModelConfig:
             raise ValueError(f"model field prior={self.prior!r} must be 'learned' or 'fixed'")
         if self.input_layout not in LAYOUTS:
             raise ValueError(f"model field input_layout={self.input_layout!r} must be one of {', '.join(LAYOUTS)}")
-        for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl", "lambda_joints"):
+        for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl", "lambda_joints",
+                     "lambda_joint_velocity"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"model field {name}={getattr(self, name)!r} must be >= 0")
         for name in ("width", "lstm_hidden", "lstm_layers", "latent", "mlp_layers"):
@@ -102,6 +110,8 @@ class ModelConfig:
         if not 0 <= int(self.anchor_smoothing) <= 5:
             raise ValueError(f"model field anchor_smoothing={self.anchor_smoothing!r} must be 0 … 5 "
                              "(the window's future)")
+        if int(self.joint_velocity_lag) < 1:
+            raise ValueError(f"model field joint_velocity_lag={self.joint_velocity_lag!r} must be a positive integer")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"model field dropout={self.dropout!r} must be in [0, 1)")
         if self.mlp_layers < 2:
@@ -297,6 +307,14 @@ def joint_position_error(pred: torch.Tensor, target: torch.Tensor, offsets: torc
     return (joint_positions(pred, offsets) - joint_positions(target, offsets)).pow(2).sum(dim=(-2, -1)).mean()
 
 
+def joint_velocity_error(pred: torch.Tensor, target: torch.Tensor, offsets: torch.Tensor, lag: int = 1) -> torch.Tensor:
+    """Squared velocity error ((m/s)²) of the 24 root-relative joints over `lag` frames, summed over joints,
+    averaged over frame pairs and batch; rotations (B, T, 15, 3, 3) at FPS, T > lag."""
+    error = joint_positions(pred, offsets) - joint_positions(target, offsets)
+    velocity = (error[:, lag:] - error[:, :-lag]) * (FPS / lag)
+    return velocity.pow(2).sum(dim=(-2, -1)).mean()
+
+
 def online_windows(x: torch.Tensor) -> torch.Tensor:
     """(B, T, F) -> (B · (T - 25), 26, F): every online window inside x, consecutive ones of a row together."""
     if x.shape[1] < WINDOW_LENGTH:
@@ -400,7 +418,7 @@ class ProSIP(nn.Module):
     # --- training objective (Eq. 4-7) -------------------------------------------------------------
     def loss(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
         """Loss terms; "total" = rec + λ_KL · kl + λ_exp · exp (+ λ_prior · prior_rec, + λ_joints · joints,
-        + the online terms).
+        + λ_joint_velocity · joint_vel, + the online terms).
 
         Noise: torch's global RNG.
         """
@@ -408,9 +426,7 @@ class ProSIP(nn.Module):
             pred = self.decode(x, None)
             terms = {"rec": reconstruction_error(pred, y)}
             total = terms["rec"]
-            if self.cfg.lambda_joints > 0:
-                terms["joints"] = joint_position_error(pred, y, self.bone_offsets)
-                total = total + self.cfg.lambda_joints * terms["joints"]
+            total = self._joint_terms(pred, y, total, terms)
             return self._with_online(x, y, total, terms)
         mu_q, logvar_q = self.posterior(x, y)
         mu_p, logvar_p = self.prior(x)
@@ -420,12 +436,22 @@ class ProSIP(nn.Module):
         exp = reconstruction_error(self.decode(x, mu_q), y)
         total = rec + self.cfg.lambda_kl * kl + self.cfg.lambda_exp * exp
         terms = {"rec": rec, "kl": kl, "exp": exp}
-        if self.cfg.lambda_prior_rec > 0 or self.cfg.lambda_joints > 0:
+        if self.cfg.lambda_prior_rec > 0 or self.cfg.lambda_joints > 0 or self.cfg.lambda_joint_velocity > 0:
             inferred = self.decode(x, mu_p)
             if self.cfg.lambda_prior_rec > 0:
                 terms["prior_rec"] = reconstruction_error(inferred, y)
                 total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
-            if self.cfg.lambda_joints > 0:
-                terms["joints"] = joint_position_error(inferred, y, self.bone_offsets)
-                total = total + self.cfg.lambda_joints * terms["joints"]
+            total = self._joint_terms(inferred, y, total, terms)
         return self._with_online(x, y, total, terms)
+
+    def _joint_terms(self, pred: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
+                     terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The joint-position and joint-velocity terms of the inference path's poses (added to `terms`)."""
+        if self.cfg.lambda_joints > 0:
+            terms["joints"] = joint_position_error(pred, y, self.bone_offsets)
+            total = total + self.cfg.lambda_joints * terms["joints"]
+        lag = int(self.cfg.joint_velocity_lag)
+        if self.cfg.lambda_joint_velocity > 0 and pred.shape[1] > lag:
+            terms["joint_vel"] = joint_velocity_error(pred, y, self.bone_offsets, lag)
+            total = total + self.cfg.lambda_joint_velocity * terms["joint_vel"]
+        return total

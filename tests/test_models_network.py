@@ -212,6 +212,44 @@ def test_joint_position_term_joins_the_inference_path_loss() -> None:
         ModelConfig(lambda_joints=-1.0)
 
 
+def test_joint_velocity_term_weighs_the_change_of_the_joint_error_over_its_lag() -> None:
+    """lambda_joint_velocity adds the root-relative joints' velocity error over joint_velocity_lag frames
+    of decode(X, mu_prior); a constant position error costs nothing, a growing one does."""
+    from prosip.models.network import joint_velocity_error
+    from prosip.skeleton import FPS
+
+    offsets = builtin_bone_offsets().double()
+    torch.manual_seed(0)
+    y = sixd_to_matrix(torch.randn(2, 12, 15, 6, dtype=torch.float64))
+    tilt = sixd_to_matrix(torch.randn(1, 1, 15, 6, dtype=torch.float64) * 0.1 + torch.tensor([1.0, 0, 0, 0, 1, 0]))
+    assert float(joint_velocity_error(tilt.expand(2, 12, 15, 3, 3) @ y[:, :1], y[:, :1].expand(2, 12, 15, 3, 3),
+                                      offsets, lag=4)) < 1e-20  # the same wrong pose on every frame
+    moved = torch.cat([y[:, :6], y[:, 6:] @ tilt.expand(2, 6, 15, 3, 3)], dim=1)  # wrong from frame 6 on
+    error = joint_positions(moved, offsets) - joint_positions(y, offsets)
+    for lag in (1, 4):
+        expected = ((error[:, lag:] - error[:, :-lag]) * FPS / lag).pow(2).sum(dim=(-2, -1)).mean()
+        assert torch.allclose(joint_velocity_error(moved, y, offsets, lag), expected)
+        assert float(expected) > 0
+    cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_joint_velocity=0.5,
+                      joint_velocity_lag=2)
+    model = ProSIP(cfg)
+    x, y = batch(cfg.input_features, b=2, t=6)
+    torch.manual_seed(1)
+    terms = model.loss(x, y)
+    expected = joint_velocity_error(model.decode(x, model.prior_mean(x)), y, model.bone_offsets, lag=2)
+    assert torch.allclose(terms["joint_vel"], expected, atol=1e-6)
+    paper = terms["rec"] + cfg.lambda_kl * terms["kl"] + cfg.lambda_exp * terms["exp"]
+    assert torch.allclose(terms["total"], paper + 0.5 * expected, atol=1e-4)
+    assert "joints" not in terms and "prior_rec" not in terms
+    short = ProSIP(ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_joint_velocity=0.5,
+                               joint_velocity_lag=6))
+    assert "joint_vel" not in short.loss(x, y)  # windows no longer than the lag: no pair to compare
+    with pytest.raises(ValueError, match="joint_velocity_lag"):
+        ModelConfig(joint_velocity_lag=0)
+    with pytest.raises(ValueError, match="lambda_joint_velocity"):
+        ModelConfig(lambda_joint_velocity=-1.0)
+
+
 def test_dropout_acts_in_training_only() -> None:
     """With dropout the training forward pass is random and inference (eval) equals the same weights without
     it: the exported graph needs no change."""
