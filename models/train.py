@@ -365,7 +365,8 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         trainer["init"] = str(init)
         if cfg.model.anchor_sensors and not theirs.get("anchor_sensors", False):
             start_anchored_at_the_sensors(model)
-        changed = sorted(k for k in ours if k not in SHAPE_FIELDS and theirs.get(k, ours[k]) != ours[k])
+        defaults = ModelConfig().to_dict()  # what a checkpoint from before a field was added trained with
+        changed = sorted(k for k in ours if k not in SHAPE_FIELDS and theirs.get(k, defaults[k]) != ours[k])
         if changed and is_main_process():
             print(f"prosip-train: --init {init}: same network, new {', '.join(changed)} from the config")
     if resume is not None:

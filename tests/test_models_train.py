@@ -141,6 +141,19 @@ def test_init_fine_tunes_from_weights_with_a_fresh_schedule(tmp_path: Path) -> N
         assert torch.allclose(value, fine["model_state"][key], atol=1e-6), key
 
 
+def test_init_names_the_loss_settings_that_differ_from_the_checkpoint(tmp_path: Path, capsys) -> None:
+    """A checkpoint from before a field existed trained with its default: a config that sets it is named."""
+    train(tiny_config(tmp_path / "pre", max_steps=1, eval_every=1), progress=False)
+    state = read_checkpoint(tmp_path / "pre" / "last.pt")
+    del state["model_config"]["lambda_joint_velocity"]  # as written before the field was added
+    torch.save(state, tmp_path / "old.pt")
+    cfg = tiny_config(tmp_path / "fine", max_steps=1, eval_every=1)
+    cfg.model.lambda_joint_velocity = 0.5
+    capsys.readouterr()
+    train(cfg, init=tmp_path / "old.pt", progress=False)
+    assert "same network, new lambda_joint_velocity from the config" in capsys.readouterr().out
+
+
 def test_early_stopping_and_wall_time(tmp_path: Path) -> None:
     summary = train(tiny_config(tmp_path / "es", max_steps=0, eval_every=1, patience=1, lr=1e-9), progress=False)
     assert summary["stop_reason"] == "early_stopping" and summary["steps"] < 20
