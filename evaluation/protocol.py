@@ -16,7 +16,8 @@ import numpy as np
 
 from prosip.contract import ModelContract
 from prosip.features import normalize_imu, reduced_to_full_local
-from prosip.skeleton import ROOT_SENSOR
+from prosip.rotations import matrix_to_sixd, sixd_to_matrix
+from prosip.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS, REDUCED_JOINTS, ROOT_SENSOR
 from prosip.types import ImuSequence
 
 PROTOCOLS = ("online", "offline")
@@ -30,6 +31,36 @@ class WindowModel(Protocol):
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
         """Whole sequence (N, 6, 3, 3), (N, 6, 3) -> reduced rotations (N, 15, 3, 3), one per input frame."""
         ...
+
+
+#: Output slot of each reduced joint's left/right counterpart.
+MIRROR_REDUCED: tuple[int, ...] = tuple(REDUCED_JOINTS.index(MIRROR_JOINTS[j]) for j in REDUCED_JOINTS)
+
+
+class MirrorAveraged:
+    """Left/right test-time augmentation of a WindowModel (`prosip-eval --mirror-average`).
+
+    The model runs on the readings and on their mirror image (`prosip.motion.augment.mirror`'s maps: sensor
+    slots swapped, R -> P R P, a -> P a), the second result is mirrored back and the two are averaged
+    (their mean matrix, back onto SO(3) by Gram-Schmidt). Twice the inference; the daemon does not run it.
+    """
+
+    def __init__(self, model: WindowModel) -> None:
+        self.model = model
+        self.contract = model.contract
+
+    def __getattr__(self, name: str):  # full_sequence, path, ... of the wrapped model
+        return getattr(self.model, name)
+
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
+        p = MIRROR_REFLECTION
+        sensors = list(MIRROR_SENSORS)
+        direct = np.asarray(self.model.predict_reduced(ori, acc, online=online), dtype=np.float64)
+        mirrored_ori = p @ np.asarray(ori, dtype=np.float64)[:, sensors] @ p
+        mirrored_acc = np.asarray(acc, dtype=np.float64)[:, sensors] @ p
+        mirrored = np.asarray(self.model.predict_reduced(mirrored_ori, mirrored_acc, online=online), dtype=np.float64)
+        back = p @ mirrored[:, list(MIRROR_REDUCED)] @ p
+        return sixd_to_matrix(matrix_to_sixd((direct + back) / 2)).astype(np.float32)
 
 
 def online_window_indices(num_frames: int, past: int, future: int) -> np.ndarray:

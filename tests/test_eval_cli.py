@@ -52,6 +52,16 @@ def test_table_json_and_figures(tiny_model_path, tiny_cache, tmp_path, capsys):
         assert (out / f"{name}.png").stat().st_size > 5000, name
 
 
+def test_mirror_average_changes_the_estimate_not_the_report(tiny_model_path, tiny_cache, tmp_path, capsys):
+    plain = tmp_path / "plain"
+    averaged = tmp_path / "averaged"
+    common = ["--cache", tiny_cache, "--quiet", "--no-plots", "--no-static", "--no-references"]
+    assert _run(capsys, tiny_model_path, *common, "--out", plain)[0] == 0
+    assert _run(capsys, tiny_model_path, *common, "--out", averaged, "--mirror-average")[0] == 0
+    a, b = (json.loads((d / "results.json").read_text())["models"][0]["pooled"] for d in (plain, averaged))
+    assert a["frames"] == b["frames"] and a["jae"]["mean"] != b["jae"]["mean"]
+
+
 def test_checkpoint_offline_and_prior_samples(tiny_cache, tmp_path, capsys):
     torch = pytest.importorskip("torch")
     from prosip.models.checkpoint import save_checkpoint

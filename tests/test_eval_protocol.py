@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prosip.evaluation.protocol import online_window_indices, predict_pose
+from prosip.evaluation.protocol import MirrorAveraged, online_window_indices, predict_pose
 from prosip.features import normalize_imu, reduced_to_full_local
 from prosip.poser import OnnxPoser
 from prosip.rotations import random_rotations
@@ -71,3 +71,33 @@ def test_checkpoint_and_its_onnx_export_evaluate_alike(tmp_path):
     assert np.allclose(predict_pose(from_ckpt, seq, "offline"), predict_pose(full, seq, "offline"), atol=1e-4)
     # a bidirectional model sees the whole sequence offline: the two protocols differ
     assert not np.allclose(predict_pose(full, seq, "offline"), online_ckpt, atol=1e-4)
+
+
+def test_mirror_average_is_mirror_equivariant_and_returns_rotations(tiny_model_path):
+    """--mirror-average: the estimate of a mirrored sequence is the mirror image of the estimate (whatever the
+    network), every output is a rotation, and a model that is itself mirror-equivariant is left unchanged."""
+    from prosip.evaluation.protocol import MIRROR_REDUCED
+    from prosip.motion.augment import mirror
+    from prosip.skeleton import MIRROR_REFLECTION as P
+
+    poser = OnnxPoser(tiny_model_path)
+    averaged = MirrorAveraged(poser)
+    seq = _sequence(30, 2)
+    out = averaged.predict_reduced(seq.ori, seq.acc)
+    flipped = mirror(seq)
+    out_of_mirror = averaged.predict_reduced(flipped.ori, flipped.acc)
+    np.testing.assert_allclose(out_of_mirror, P @ out[:, list(MIRROR_REDUCED)] @ P, atol=2e-5)
+    np.testing.assert_allclose(out @ np.swapaxes(out, -1, -2), np.broadcast_to(np.eye(3), out.shape), atol=1e-5)
+    assert np.allclose(np.linalg.det(out), 1.0, atol=1e-5)
+    direct = poser.predict_reduced(seq.ori, seq.acc)
+    assert not np.allclose(out, direct, atol=1e-3), "a random network is not mirror-symmetric"
+    assert averaged.contract is poser.contract and averaged.full_sequence == poser.full_sequence
+
+    class Equivariant:  # estimates each joint as a fixed function that commutes with mirroring
+        contract = poser.contract
+
+        def predict_reduced(self, ori, acc, online=True):
+            return np.repeat(ori[:, [4]], 15, axis=1)  # every joint takes the head sensor's orientation
+
+    head = MirrorAveraged(Equivariant()).predict_reduced(seq.ori, seq.acc)
+    np.testing.assert_allclose(head, np.repeat(seq.ori[:, [4]], 15, axis=1), atol=1e-6)
