@@ -324,3 +324,27 @@ def test_augmented_training_runs_and_refuses_other_layouts(tmp_path: Path) -> No
     data["model"]["input_layout"] = "transpose72"
     with pytest.raises(InputFileError, match="augment_rotation_deg"):
         parse_config(data, TINY_TOML)
+
+
+def test_average_checkpoints_tool_averages_the_weights_of_one_network(tmp_path: Path, capsys) -> None:
+    from prosip.models.checkpoint import load_checkpoint
+    from prosip.tools.average_checkpoints import main as average_main
+
+    train(tiny_config(tmp_path / "run", max_steps=4, eval_every=2, keep_checkpoints=True), progress=False)
+    a, b = tmp_path / "run" / "step2.pt", tmp_path / "run" / "step4.pt"
+    assert average_main([str(a), str(b), "-o", str(tmp_path / "avg.pt")]) == 0
+    model, _ = load_checkpoint(tmp_path / "avg.pt")
+    sa, sb = read_checkpoint(a)["model_state"], read_checkpoint(b)["model_state"]
+    for key, value in model.state_dict().items():
+        if key in sa:
+            torch.testing.assert_close(value, (sa[key] + sb[key]) / 2, msg=key)
+    assert not torch.equal(sa[next(iter(sa))], sb[next(iter(sb))]), "two different steps"
+    assert "optimizer_state" not in read_checkpoint(tmp_path / "avg.pt")
+    other = tiny_config(tmp_path / "wide", max_steps=1, eval_every=1)
+    other.model.width *= 2
+    train(other, progress=False)
+    capsys.readouterr()
+    assert average_main([str(a), str(tmp_path / "wide" / "last.pt"), "-o", str(tmp_path / "x.pt")]) != 0
+    assert "not the network of" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
+    assert average_main([str(a), "-o", str(tmp_path / "x.pt")]) != 0
+    assert average_main([str(a), str(b), "-o", str(a)]) != 0
