@@ -52,6 +52,7 @@ from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     ANCHOR_JOINTS,
     MAX_FLIGHT_S,
+    FootLock,
     OnnxTranslator,
     RootFuser,
     contact_labels,
@@ -137,7 +138,8 @@ class SequenceResult:
 
 
 def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
-                      body, fps: float = FPS, max_flight_s: float | None = MAX_FLIGHT_S) -> SequenceResult:
+                      body, fps: float = FPS, max_flight_s: float | None = MAX_FLIGHT_S,
+                      lock_pose_contact: tuple[float, float] | None = None) -> SequenceResult:
     """All metrics of one sequence; `local_rot` (N, 24, 3, 3) is the pose being evaluated."""
     local_rot = np.asarray(local_rot, dtype=np.float64)
     _, joints = body.forward(local_rot)
@@ -148,7 +150,8 @@ def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarr
     true_world[..., 1] -= floor
     true_contact = contact_labels(true_world, fps)
     fused = fuse_sequence(joints, contact, velocity, fps, RootFuser(fps, max_flight_s=max_flight_s))
-    locked_rot, locked = lock_feet_sequence(local_rot, joints, fused, contact, fps)
+    locked_rot, locked = lock_feet_sequence(local_rot, joints, fused, contact, fps,
+                                            FootLock(fps, pose_contact=lock_pose_contact))
     positions = {
         "fused": fused,
         "network velocity": integrate_velocity(velocity, fused[0], fps),
@@ -350,17 +353,19 @@ def network_outputs(cache: str, split: str = "test", model: str | Path | None = 
 
 def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
         true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
-        max_flight_s: float | None = MAX_FLIGHT_S) -> tuple[dict[str, Any], list[SequenceResult]]:
+        max_flight_s: float | None = MAX_FLIGHT_S,
+        lock_pose_contact: tuple[float, float] | None = None) -> tuple[dict[str, Any], list[SequenceResult]]:
     from prosip.motion.body import builtin_body
 
     body = builtin_body()
     outputs, translation_path, pose_path = network_outputs(cache, split, model, pose_model, true_pose, threads,
                                                            subjects)
-    results = [evaluate_sequence(o.seq, o.local_rot, o.contact, o.velocity, body, o.seq.fps, max_flight_s)
-               for o in outputs]
+    results = [evaluate_sequence(o.seq, o.local_rot, o.contact, o.velocity, body, o.seq.fps, max_flight_s,
+                                 lock_pose_contact) for o in outputs]
     report: dict[str, Any] = {
         "cache": Path(cache).name, "split": split, "translation_model": translation_path,
         "pose": pose_path, "max_flight_s": max_flight_s, "overall": summarise(results),
+        **({"lock_pose_contact": list(lock_pose_contact)} if lock_pose_contact else {}),
         "per_subject": {s: summarise([r for r in results if r.subject == s])
                         for s in sorted({r.subject for r in results})},
     }
@@ -385,7 +390,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-flight", type=_max_flight, default=MAX_FLIGHT_S, metavar="S",
                    help=f"seconds with no contact before the lower foot is taken as planted, or 'none' "
                         f"(default {MAX_FLIGHT_S}, what the daemon uses)")
+    p.add_argument("--lock-pose-contact", type=_pose_contact, default=None, metavar="H,V",
+                   help="experiment: the foot lock also pins a foot whose sole the pose puts below H m and whose "
+                        "toe moves slower than V m/s (docs/RESULTS.md, 'After v6'; the daemon does not)")
     return p
+
+
+def _pose_contact(text: str) -> tuple[float, float]:
+    try:
+        height, speed = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HEIGHT_M,SPEED_M_S, e.g. 0.03,0.4") from None
+    if not (height > 0 and speed > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: height and speed must be positive")
+    return height, speed
 
 
 def _max_flight(text: str) -> float | None:
@@ -407,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
         raise InputFileError(args.model, "translation model file not found")
     subjects = tuple(s for s in args.subjects.split(",") if s)
     report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects,
-                          args.max_flight)
+                          args.max_flight, args.lock_pose_contact)
     text = markdown(report)
     print(text)
     if args.out is not None:

@@ -414,17 +414,36 @@ class FootLock:
     """
 
     def __init__(self, fps: float = FPS, on: float = LOCK_ON, off: float = LOCK_OFF,
-                 max_offset_m: float = LOCK_MAX_OFFSET_M, fade_s: float = LOCK_FADE_S) -> None:
+                 max_offset_m: float = LOCK_MAX_OFFSET_M, fade_s: float = LOCK_FADE_S,
+                 pose_contact: tuple[float, float] | None = None) -> None:
+        """`pose_contact` (height m, speed m/s), an experiment (docs/RESULTS.md, "After v6"): also treat as in
+        contact a foot whose sole the pose puts below that height and whose toe moves slower than that."""
         if not 0.0 <= off <= on <= 1.0:
             raise ValueError(f"foot lock thresholds must satisfy 0 <= off <= on <= 1, got {off}, {on}")
+        if pose_contact is not None and not (pose_contact[0] > 0 and pose_contact[1] > 0):
+            raise ValueError(f"pose_contact height and speed must be positive, got {pose_contact}")
         self.on, self.off, self.max_offset = on, off, max_offset_m
+        self.fps = float(fps)
         self.decay = float(np.exp(-1.0 / (fade_s * fps))) if fade_s > 0 else 0.0
+        self.pose_contact = pose_contact
         self.reset()
 
     def reset(self) -> None:
         """Forget the pins (a reset of the root or a restarted stream: the old positions mean nothing)."""
         self.pins: list[np.ndarray | None] = [None, None]
         self.fade = [np.zeros(3), np.zeros(3)]
+        self._prev_toes: np.ndarray | None = None
+
+    def _with_pose_contact(self, joints: np.ndarray, root: np.ndarray, toes: np.ndarray,
+                           contact: np.ndarray) -> np.ndarray:
+        """Contact raised to 1 for a foot the pose itself keeps low and slow (`pose_contact`)."""
+        height, speed = self.pose_contact  # type: ignore[misc]
+        previous, self._prev_toes = self._prev_toes, toes
+        if previous is None:
+            return contact
+        soles = sole_heights(joints) + root[1]
+        moved = np.hypot(toes[:, 0] - previous[:, 0], toes[:, 2] - previous[:, 2]) * self.fps
+        return np.maximum(contact, ((soles < height) & (moved < speed)).astype(np.float64))
 
     def offsets(self, toes_world: np.ndarray, contact: np.ndarray) -> list[np.ndarray]:
         """World toe positions (2, 3) and contact (2,) -> the correction (3,) of each foot; updates the pins."""
@@ -453,8 +472,12 @@ class FootLock:
              ) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """Local rotations (24, 3, 3), root-relative joints (24, 3), root position (3,), contact (2,) ->
         the corrected local rotations and joints (copies when changed) and the joints whose rotation changed."""
-        toes = np.asarray(joints, dtype=np.float64)[list(ANCHOR_JOINTS)] + np.asarray(root, dtype=np.float64)
-        offsets = self.offsets(toes, np.asarray(contact, dtype=np.float64))
+        root = np.asarray(root, dtype=np.float64)
+        toes = np.asarray(joints, dtype=np.float64)[list(ANCHOR_JOINTS)] + root
+        contact = np.asarray(contact, dtype=np.float64)
+        if self.pose_contact is not None:
+            contact = self._with_pose_contact(np.asarray(joints, dtype=np.float64), root, toes, contact)
+        offsets = self.offsets(toes, contact)
         changed: list[int] = []
         for chain, offset in zip(LEG_CHAINS, offsets, strict=True):
             if float(offset @ offset) < 1e-8:  # under 0.1 mm: nothing to do

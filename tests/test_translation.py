@@ -185,6 +185,28 @@ def test_foot_lock_never_holds_a_foot_far_from_the_pose_and_resets():
         FootLock(FPS, on=0.3, off=0.5)
 
 
+def test_foot_lock_on_the_pose_contact_pins_a_low_slow_foot_the_network_missed():
+    """pose_contact (the experiment of docs/RESULTS.md "After v6"): the sliding right foot is on the floor and
+    slow, so it is pinned although the network gives it no contact; fast or lifted, it is not."""
+    n = 40
+    local, joints, contact = sliding_double_support(n)  # the right toe slides ~0.1 m/s
+    contact[:, 1] = 0.0  # the network missed the right foot's contact
+    root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
+    _, plain = lock_feet_sequence(local, joints, root, contact, FPS)
+    np.testing.assert_allclose(plain, joints, atol=1e-12)  # no contact: no pin
+    _, locked = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=(0.03, 0.4)))
+    pinned = root + locked[:, ANCHOR_JOINTS[1]]
+    np.testing.assert_allclose(pinned[1:], np.repeat(pinned[1:2], n - 1, axis=0), atol=1e-6)
+    _, slow_only = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=(0.03, 0.01)))
+    np.testing.assert_allclose(slow_only, joints, atol=1e-12)  # faster than 1 cm/s: not held
+    lifted = root.copy()
+    lifted[:, 1] += 0.05
+    _, high = lock_feet_sequence(local, joints, lifted, contact, FPS, FootLock(FPS, pose_contact=(0.03, 0.4)))
+    np.testing.assert_allclose(high, joints, atol=1e-12)  # 5 cm above the floor: not held
+    with pytest.raises(ValueError, match="pose_contact"):
+        FootLock(FPS, pose_contact=(0.0, 0.4))
+
+
 def test_ground_truth_contact_and_root_velocity():
     n = 20
     world = standing_joints(n)
@@ -362,7 +384,7 @@ def test_evaluation_reports_every_table(tmp_path, tiny_translation_path):
     assert report["max_flight_s"] == pytest.approx(0.5)  # the daemon's fusion unless asked otherwise
 
 
-def test_evaluation_max_flight_option(tmp_path, tiny_translation_path, capsys):
+def test_evaluation_max_flight_and_lock_pose_contact_options(tmp_path, tiny_translation_path, capsys):
     import json
 
     from prosip.evaluation.translation import main
@@ -379,6 +401,14 @@ def test_evaluation_max_flight_option(tmp_path, tiny_translation_path, capsys):
         assert exit_info.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert "--max-flight" in err[-1] and bad in err[-1]
+    assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
+                 "--out", str(out), "--lock-pose-contact", "0.03,0.4"]) == 0
+    assert json.loads((out / "translation.json").read_text())["lock_pose_contact"] == [0.03, 0.4]
+    capsys.readouterr()
+    for bad in ("0.03", "0,0.4", "low,slow"):
+        with pytest.raises(SystemExit):
+            main(["--cache", str(cache), "--lock-pose-contact", bad])
+        assert "--lock-pose-contact" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_fusion_variants_tool_scores_the_shipped_fusion_as_the_evaluation_does(tmp_path, tiny_model_path,
