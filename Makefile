@@ -41,6 +41,7 @@ fuzz: $(STAMP)
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
 V5 := d7d337f
+COMMERCIAL_V1 := b459197
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
@@ -59,6 +60,10 @@ runs/v1/default_v1.pt runs/v1/default_v1.onnx:
 runs/v5/default_v5.onnx:
 	mkdir -p runs/v5
 	git show $(V5):models/default.onnx > runs/v5/default_v5.onnx
+
+runs/commercial_v1/commercial_v1.onnx:
+	mkdir -p runs/commercial_v1
+	git show $(COMMERCIAL_V1):models/commercial.onnx > runs/commercial_v1/commercial_v1.onnx
 
 # Fine-tunes the previous default (v1) on all four datasets in seven stages (models/configs/default_stage1.toml,
 # default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, default_stage5.toml: the
@@ -79,10 +84,13 @@ model: $(CACHES) runs/v1/default_v1.pt
 	$(call train_stage,models/configs/default_stage7.toml,runs/default_stage7,runs/default_stage6/best.pt)
 	$(BIN)/prosip-export runs/default_stage7/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
 
-# The same recipe on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
+# The same network on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
+# Two stages: the paper's losses from scratch (models/configs/commercial.toml), then what the default's stages
+# 3-7 added, in one fine-tune (commercial_stage2.toml: rest stances, the inference path, joints, dropout).
 commercial-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	$(call train_stage,models/configs/commercial.toml,runs/commercial)
-	$(BIN)/prosip-export runs/commercial/best.pt -o models/commercial.onnx --weights models/commercial.pt --anchor-smoothing 2
+	$(call train_stage,models/configs/commercial_stage2.toml,runs/commercial_v2,runs/commercial/best.pt)
+	$(BIN)/prosip-export runs/commercial_v2/best.pt -o models/commercial.onnx --weights models/commercial.pt --anchor-smoothing 2
 
 # The translation stage's network (models/translation.onnx, docs/TRANSLATION.md) on the commercially usable
 # sources (CMU, HDM05, ReActIdle), validated on their own validation splits; resumable.
@@ -92,9 +100,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v5/default_v5.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v5/default_v5.onnx runs/commercial_v1/commercial_v1.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v5=runs/v5/default_v5.onnx \
+	  --model v5=runs/v5/default_v5.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 
