@@ -130,8 +130,10 @@ def open_page(url: str, profile: Path | None = None, window: tuple[int, int] = (
 
     `profile`: Chromium's user-data directory (a temporary one when None).
     """
-    from websockets.sync.client import connect
-
+    try:
+        from websockets.sync.client import connect
+    except ImportError:
+        raise ProsipError("driving Chromium needs the websockets package (pip install 'prosip[viewer]')") from None
     with contextlib.ExitStack() as stack:
         if profile is None:
             profile = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="prosip-chromium-")))
