@@ -11,6 +11,7 @@ from prosip.models.export import TINY_MODEL_CONFIG
 from prosip.models.network import ModelConfig, ProSIP
 from prosip.tools.streaming_study import (
     StreamingPoser,
+    build_step_graph,
     export_step,
     initial_state,
     main,
@@ -29,7 +30,7 @@ def tiny_anchored(tmp_path_factory):
     return model, path
 
 
-def test_onnx_step_streams_what_the_torch_step_does(tiny_anchored, tmp_path):
+def test_both_onnx_steps_stream_what_the_torch_step_does(tiny_anchored, tmp_path):
     model, _ = tiny_anchored
     rng = np.random.default_rng(0)
     features = rng.normal(size=(40, model.cfg.input_features)).astype(np.float32)
@@ -52,9 +53,10 @@ def test_onnx_step_streams_what_the_torch_step_does(tiny_anchored, tmp_path):
         def features(ori, acc):
             return features
 
-    poser = StreamingPoser(Windowed(), tmp_path / "step.onnx", model)
-    got = poser.predict_reduced(np.zeros((40, 6, 3, 3)), np.zeros((40, 6, 3)))
-    np.testing.assert_allclose(got, expected, atol=1e-4)
+    for poser in (StreamingPoser(Windowed(), str(tmp_path / "step.onnx"), model, time_major=False),
+                  StreamingPoser(Windowed(), build_step_graph(model).SerializeToString(), model)):
+        got = poser.predict_reduced(np.zeros((40, 6, 3, 3)), np.zeros((40, 6, 3)))
+        np.testing.assert_allclose(got, expected, atol=1e-4)
     # the forward states carry the past: the same frames after another history give another pose
     shifted = stream_sequence(torch_run, initial_state(model, features[0]), np.concatenate([features[20:], features]))
     assert not np.allclose(shifted[20:25], expected[:5], atol=1e-3)
@@ -67,9 +69,9 @@ def test_study_reports_both_forms_on_a_cache(tiny_anchored, tmp_path, capsys):
     _, checkpoint = tiny_anchored
     cache = tmp_path / "tiny.npz"
     save_cache(cache, generate_sequences(num_sequences=2, frames=60, seed=1, subjects=1), {"s0": "val"})
-    assert main(["--checkpoint", str(checkpoint), "--cache", str(cache), "--split", "val", "--calls", "8"]) == 0
+    assert main(["--checkpoint", str(checkpoint), "--cache", str(cache), "--split", "val", "--calls", "12"]) == 0
     out = capsys.readouterr().out
     assert "| windowed (what the daemon runs) |" in out and "| streaming, weights as trained |" in out
-    assert "median thread CPU per frame" in out
+    assert "median thread CPU per call" in out and "streaming node by node" in out
     assert main(["--checkpoint", str(tmp_path / "none.pt"), "--cache", str(cache)]) != 0
     assert "checkpoint file not found" in capsys.readouterr().err

@@ -15,8 +15,10 @@ keeps every forward direction's state from frame to frame and re-runs only the b
 
 That is 38 cell steps instead of 183. It is not the same function: the forward states remember more than
 20 frames, and the backward pass at an earlier frame saw at most 5 frames ahead. This tool measures, with the
-trained weights as they are (no retraining): the online JAE of the streaming form against the windowed one on
-a split, and what its cell steps cost against the windowed network's (torch, one thread, paced at 60 Hz).
+trained weights as they are (no retraining), both through ONNX Runtime: `prosip-eval`'s online metrics of the
+streaming step (`build_step_graph`, written node by node) against the windowed deploy graph on a split, and
+the CPU of one call of each, paced at 60 Hz as in the daemon (also of the step as torch's tracer exports it).
+Results: docs/PERFORMANCE.md, "A streaming form of the same network".
 """
 
 from __future__ import annotations
@@ -130,28 +132,154 @@ def paced_cost(fn, calls: int) -> float:
     return float(np.median(times[calls // 10 :])) / 1e6
 
 
+def build_step_graph(model):
+    """The streaming step written node by node (as prosip.models.deploy_graph writes the windowed one): the
+    LSTM nodes' own reverse direction instead of flips, the kept states as LSTM inputs, E_θ's first layer
+    folded with F_φ's μ rows. Inputs and outputs as `streaming_step`'s, time-major ([T, 1, …])."""
+    import onnx
+    import torch
+    from onnx import TensorProto, helper
+
+    from prosip.models.deploy_graph import (
+        OPSET,
+        _anchor_on_sensors,
+        _GraphBuilder,
+        _np,
+        _onnx_gates,
+        _sixd_to_matrix,
+    )
+
+    cfg = model.cfg
+    hidden, width, feats, k = cfg.lstm_hidden, cfg.width, cfg.input_features, int(cfg.anchor_smoothing)
+    g = _GraphBuilder()
+    weights: dict[tuple[str, int, bool], tuple[str, str, str]] = {}
+
+    def lstm(x: str, module, layer: int, reverse: bool, name: str, state: tuple[str, str] | None = None):
+        key = (name.split(".")[0], layer, reverse)
+        if key not in weights:
+            sfx = f"_l{layer}" + ("_reverse" if reverse else "")
+            tag = f"{key[0]}.l{layer}{'r' if reverse else 'f'}"
+            weights[key] = (
+                g.const(f"{tag}.W", _onnx_gates(_np(getattr(module, "weight_ih" + sfx)))[None]),
+                g.const(f"{tag}.R", _onnx_gates(_np(getattr(module, "weight_hh" + sfx)))[None]),
+                g.const(f"{tag}.B", np.concatenate([_onnx_gates(_np(getattr(module, "bias_ih" + sfx))),
+                                                    _onnx_gates(_np(getattr(module, "bias_hh" + sfx)))])[None]))
+        inputs = [x, *weights[key]] + (["", *state] if state else [])
+        y, y_h, y_c = g.op("LSTM", inputs, outputs=3, name=name, hidden_size=hidden,
+                           direction="reverse" if reverse else "forward")
+        seq = g.op("Squeeze", [y, g.const(f"{name}.axis", np.array([1], np.int64))])  # [T, 1, H]
+        return seq, y_h, y_c
+
+    def cat(parts: list[str], axis: int, name: str) -> str:
+        return g.op("Concat", parts, axis=axis, name=name)
+
+    prior, decoder = model.prior_encoder, model.decoder
+    p_lstm, d_lstm = prior.body.lstm, decoder.body.lstm
+    with torch.no_grad():
+        e = g.residual_stack("x_new", prior.body.embed, "prior.embed")  # [1, 1, W]
+        fwd1_new, p1_h, p1_c = lstm(e, p_lstm, 0, False, "prior.l0f", ("p1_h", "p1_c"))
+        embeds = cat(["embed_ring", e], 0, "prior.embeds")  # frames t … h
+        fwd1 = cat(["fwd1_ring", fwd1_new], 0, "prior.fwd1")
+        bwd1, _, _ = lstm(embeds, p_lstm, 0, True, "prior.l0r")
+        in2 = cat([fwd1, bwd1], 2, "prior.in2")
+        first, p2_h, p2_c = lstm(g.time_slice(in2, 0, 1, "prior.in2_t"), p_lstm, 1, False, "prior.l1f",
+                                 ("p2_h", "p2_c"))
+        rest, _, _ = lstm(g.time_slice(in2, 1, SPAN, "prior.in2_ahead"), p_lstm, 1, False, "prior.l1f_ahead",
+                          (p2_h, p2_c))
+        bwd2, _, _ = lstm(in2, p_lstm, 1, True, "prior.l1r")
+        h2 = cat([cat([first, rest], 0, "prior.fwd2"), bwd2], 2, "prior.out")  # [6, 1, 2H]
+        xs = cat(["x_ring", "x_new"], 0, "x.window")  # frames t-k … h
+        x6 = g.time_slice(xs, k, k + SPAN, "x.span")
+        w_in, b_in = decoder.body.embed.input.weight, decoder.body.embed.input.bias
+        w_mu, b_mu = prior.head.weight[: cfg.latent], prior.head.bias[: cfg.latent]
+        w_x, w_z = w_in[:, :feats], w_in[:, feats:]
+        first_layer = g.linear(cat([x6, h2], 2, "decoder.in"), torch.cat([w_x, w_z @ w_mu], dim=1),
+                               b_in + w_z @ b_mu, "decoder.embed.input")
+        ed = g.residual_stack(g.op("Relu", [first_layer]), decoder.body.embed, "decoder.embed", skip_input=True)
+        first, d1_h, d1_c = lstm(g.time_slice(ed, 0, 1, "decoder.ed_t"), d_lstm, 0, False, "decoder.l0f",
+                                 ("d1_h", "d1_c"))
+        rest, _, _ = lstm(g.time_slice(ed, 1, SPAN, "decoder.ed_ahead"), d_lstm, 0, False, "decoder.l0f_ahead",
+                          (d1_h, d1_c))
+        bwd1d, _, _ = lstm(ed, d_lstm, 0, True, "decoder.l0r")
+        in2d = cat([cat([first, rest], 0, "decoder.fwd1"), bwd1d], 2, "decoder.in2")
+        _, d2_h, d2_c = lstm(g.time_slice(in2d, 0, 1, "decoder.in2_t"), d_lstm, 1, False, "decoder.l1f",
+                             ("d2_h", "d2_c"))
+        _, back_h, _ = lstm(in2d, d_lstm, 1, True, "decoder.l1r")  # its state after frame t
+        d6 = g.residual_stack(cat([d2_h, back_h], 2, "decoder.features"), decoder.mlp, "decoder.mlp")
+    if cfg.anchor_sensors:
+        bias = _np(decoder.anchor_bias).reshape(-1)
+        _sixd_to_matrix(g, g.op("Add", [d6, g.const("anchor.bias", bias)], name="anchor.identity"), "anchor.delta")
+        _anchor_on_sensors(g, xs, "anchor.delta", "rot5", cfg.input_layout, k, k)
+    else:
+        _sixd_to_matrix(g, d6, "rot5")
+    g.nodes.append(helper.make_node("Reshape", ["rot5", g.const("rot.shape", np.array([1, 15, 3, 3], np.int64))],
+                                    ["reduced_rot"], name="rot.reshape"))
+    ring = g.const("ring.one", np.array([1], np.int64))
+    big = g.const("ring.end", np.array([1 << 30], np.int64))
+    zero = g.const("ring.axis", np.array([0], np.int64))
+    outputs_map = {"x_ring_out": xs, "embed_ring_out": embeds, "fwd1_ring_out": fwd1}
+    for out, src in outputs_map.items():
+        g.nodes.append(helper.make_node("Slice", [src, ring, big, zero], [out], name=f"{out}.slice"))
+    for out, src in zip([f"{n}_out" for n in STATE_NAMES], [p1_h, p1_c, p2_h, p2_c, d1_h, d1_c, d2_h, d2_c],
+                        strict=True):
+        g.nodes.append(helper.make_node("Identity", [src], [out], name=f"{out}.id"))
+
+    def info(name: str, shape: list[int]):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+    state_shape = [1, 1, hidden]
+    inputs = [info("x_new", [1, 1, feats]), info("x_ring", [SPAN - 1 + k, 1, feats]),
+              info("embed_ring", [SPAN - 1, 1, width]), info("fwd1_ring", [SPAN - 1, 1, hidden]),
+              *[info(n, state_shape) for n in STATE_NAMES]]
+    outputs = [info("reduced_rot", [1, 15, 3, 3]), info("x_ring_out", [SPAN - 1 + k, 1, feats]),
+               info("embed_ring_out", [SPAN - 1, 1, width]), info("fwd1_ring_out", [SPAN - 1, 1, hidden]),
+               *[info(f"{n}_out", state_shape) for n in STATE_NAMES]]
+    graph = helper.make_graph(g.nodes, "prosip_streaming_step", inputs, outputs, g.initializers)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="prosip-study")
+    proto.ir_version = 8
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def time_major_state(state: list[np.ndarray]) -> list[np.ndarray]:
+    """initial_state's rings ([1, T, C], batch-major as the torch step takes them) as [T, 1, C]."""
+    return [np.ascontiguousarray(np.swapaxes(a, 0, 1)) for a in state[:3]] + list(state[3:])
+
+
+def one_thread_session(model_bytes_or_path):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    return ort.InferenceSession(model_bytes_or_path, options, providers=["CPUExecutionProvider"])
+
+
 class StreamingPoser:
-    """The streaming step's ONNX graph behind the evaluator's WindowModel interface (online protocol only)."""
+    """A streaming step graph behind the evaluator's WindowModel interface (online protocol only).
 
-    def __init__(self, windowed, step_path: Path, model) -> None:
-        import onnxruntime as ort
+    `step`: the node-by-node graph (time-major rings, `build_step_graph`) or the traced one (`export_step`,
+    batch-major), as bytes or a path."""
 
+    def __init__(self, windowed, step, model, time_major: bool = True) -> None:
         self.contract = windowed.contract
         self.full_sequence = False
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(step_path), options, providers=["CPUExecutionProvider"])
+        self.session = one_thread_session(step)
         self.inputs = [i.name for i in self.session.get_inputs()]
         self.model = model
         self.features = windowed.features
+        self.time_major = time_major
 
     def run(self, *tensors):
         return self.session.run(None, dict(zip(self.inputs, tensors, strict=True)))
 
+    def initial_state(self, x0: np.ndarray) -> list[np.ndarray]:
+        state = initial_state(self.model, x0)
+        return time_major_state(state) if self.time_major else state
+
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
         feats = self.features(ori, acc).astype(np.float32)
-        return stream_sequence(self.run, initial_state(self.model, feats[0]), feats)
+        return stream_sequence(self.run, self.initial_state(feats[0]), feats)
 
 
 def export_step(model, path: Path) -> None:
@@ -182,34 +310,39 @@ def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, work
 
     torch.set_num_threads(1)
     model, _ = load_checkpoint(checkpoint)
-    windowed_path, step_path = workdir / "windowed.onnx", workdir / "streaming_step.onnx"
+    windowed_path, traced_path = workdir / "windowed.onnx", workdir / "streaming_traced.onnx"
     export_onnx(model, windowed_path, pose_outputs=False)  # the deploy graph, as prosip-export writes it
-    export_step(model, step_path)
+    export_step(model, traced_path)
     windowed = OnnxPoser(windowed_path)
-    streaming = StreamingPoser(windowed, step_path, model)
+    nodes = StreamingPoser(windowed, build_step_graph(model).SerializeToString(), model)
+    traced = StreamingPoser(windowed, str(traced_path), model, time_major=False)
     sequences = load_split(cache, split, limit)
     body, _ = load_body(None)
     result: dict = {"sequences": len(sequences)}
-    for name, poser in (("windowed", windowed), ("streaming", streaming)):
+    for name, poser in (("windowed", windowed), ("streaming", nodes)):
         evaluation, _ = evaluate_sequences(poser, sequences, body, label=name)
         pooled = evaluation.pooled()
-        result[name] = {k: pooled[k][0] for k in ("jae", "jpe", "jitter")}
+        result[name] = {key: pooled[key][0] for key in ("jae", "jpe", "jitter")}
     feats = windowed.features(sequences[0].ori, sequences[0].acc).astype(np.float32)
     window = np.ascontiguousarray(feats[None, : windowed.window_length])
-    frames = iter(np.resize(feats, (calls, feats.shape[1])))
-    state = initial_state(model, feats[0])
 
-    def push() -> None:
-        nonlocal state
-        _, *state = streaming.run(next(frames).reshape(1, 1, -1), *state)
+    def pusher(poser: StreamingPoser):
+        frames = iter(np.resize(feats, (calls, 1, 1, feats.shape[1])))
+        state = poser.initial_state(feats[0])
 
-    # alternating rounds, so that both see the same machine
-    costs: dict[str, list[float]] = {"windowed": [], "streaming": []}
-    for _ in range(2):
-        costs["windowed"].append(paced_cost(lambda: windowed.run(window), calls // 4))
-        costs["streaming"].append(paced_cost(push, calls // 4))
-    result["windowed_ms"] = float(np.median(costs["windowed"]))
-    result["streaming_ms"] = float(np.median(costs["streaming"]))
+        def push() -> None:
+            nonlocal state
+            _, *state = poser.run(next(frames), *state)
+
+        return push
+
+    forms = {"windowed": lambda: windowed.run(window), "streaming": pusher(nodes), "traced": pusher(traced)}
+    costs: dict[str, list[float]] = {name: [] for name in forms}
+    for _ in range(2):  # alternating rounds, so that every form sees the same machine
+        for name, call in forms.items():
+            costs[name].append(paced_cost(call, calls // 6))
+    for name in forms:
+        result[f"{name}_ms"] = float(np.median(costs[name]))
     return result
 
 
@@ -234,9 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, label in forms:
         m = r[name]
         print(f"| {label} | {m['jae']:.2f} | {m['jpe']:.2f} | {m['jitter']:.2f} |")
-    print(f"ONNX Runtime, one thread, paced at 60 Hz, median thread CPU per frame (no pose outputs in either graph): "
-          f"windowed {r['windowed_ms']:.3f} ms, streaming {r['streaming_ms']:.3f} ms "
-          f"({r['windowed_ms'] / max(r['streaming_ms'], 1e-9):.2f}x less)")
+    print(f"ONNX Runtime, one thread, paced at 60 Hz, median thread CPU per call (no pose outputs in any graph): "
+          f"windowed {r['windowed_ms']:.3f} ms, streaming node by node {r['streaming_ms']:.3f} ms "
+          f"({r['windowed_ms'] / max(r['streaming_ms'], 1e-9):.2f}x less), streaming traced by torch "
+          f"{r['traced_ms']:.3f} ms")
     return 0
 
 
