@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +110,8 @@ class Options:
     val_subjects: tuple[str, ...] | None = None
     still: bool = False
     tc_positions: str | None = None
+    #: SensorNoise fields changed from their defaults (`--noise-param NAME=VALUE`), as (name, value) pairs.
+    noise_params: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -287,7 +289,7 @@ def process_item(item: WorkItem) -> ItemResult:
                 return ItemResult(item.index, [], [(label, f"too short ({len(clip)} frames <= {MIN_FRAMES - 1})")])
             default = _default_split(item) if options.fmt == "cmu" else "train"
             clip.meta["split"] = _split(item.subject, options, default)
-            noise = SensorNoise() if options.noise else None
+            noise = SensorNoise(**dict(options.noise_params)) if options.noise else None
             clips = [clip]
             if clip.meta["split"] == "train":  # test motions stay as recorded
                 clips += [_at_speed(clip, factor) for factor in options.speeds]
@@ -421,6 +423,7 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
         "noise": bool(options.noise and options.fmt in ("cmu", "amass")), "mirror": options.mirror,
         "speeds": list(options.speeds), "seed": options.seed, "files": len(items),
         "skipped": [{"file": f, "reason": r} for f, r in skipped], "rigs": rigs, "still": options.still,
+        **({"noise_params": dict(options.noise_params)} if options.noise_params else {}),
     }
     save_cache(output, sequences, {}, info=info)
     summary = cache_summary(output)
@@ -454,6 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=float, help="body height in metres for the built-in skeleton")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="apply the sensor error model to synthetic IMUs (default: on)")
+    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="change one term of the sensor error model (repeatable), e.g. mount_rot_deg=6; names: "
+                        + ", ".join(NOISE_PARAMS) + " (docs/DATA.md §3)")
     p.add_argument("--mirror", action="store_true", help="also add the left/right mirror of every sequence")
     p.add_argument("--speeds", default="", metavar="F,F",
                    help="motion capture only: also add each training clip played F times as fast (e.g. 0.8,1.25)")
@@ -467,6 +473,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tc-positions", help="TotalCapture root with S1..S5/<motion>/gt_skel_gbl_pos.txt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+#: The sensor error model's terms `--noise-param` may change (SensorNoise's fields but its seed).
+NOISE_PARAMS = tuple(f.name for f in fields(SensorNoise) if f.name != "seed")
+
+
+def parse_noise_params(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """`NAME=VALUE` strings -> (name, value) pairs; a one-line error for an unknown name or a bad value."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in NOISE_PARAMS:
+            raise ProsipError(f"--noise-param {item!r}: expected NAME=VALUE with NAME one of {', '.join(NOISE_PARAMS)}")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ProsipError(f"--noise-param {item!r}: {text!r} is not a number") from None
+        if not (value >= 0 and np.isfinite(value)):
+            raise ProsipError(f"--noise-param {item!r}: the value must be a finite number >= 0")
+        out[name] = value
+    return tuple(out.items())
 
 
 @cli_entry("prosip-prepare")
@@ -489,9 +517,12 @@ def main(argv: list[str] | None = None) -> int:
         raise ProsipError(f"--speeds: expected comma-separated numbers, got {args.speeds!r}") from None
     if any(not (0.25 <= f <= 4.0) for f in speeds):
         raise ProsipError(f"--speeds: each factor must lie in 0.25..4, got {args.speeds!r}")
+    noise_params = parse_noise_params(args.noise_param)
+    if noise_params and not args.noise:
+        raise ProsipError("--noise-param changes the sensor error model, which --no-noise turns off")
     options = Options(fmt=fmt, smpl=args.smpl, height=args.height, noise=args.noise, mirror=args.mirror,
                       speeds=speeds, seed=args.seed, test_subjects=test_subjects, val_subjects=val_subjects,
-                      still=args.still, tc_positions=args.tc_positions)
+                      still=args.still, tc_positions=args.tc_positions, noise_params=noise_params)
     if args.smpl:
         load_body(args.smpl)  # fail early, with one line, on a bad model file
     summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)

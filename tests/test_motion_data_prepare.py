@@ -63,6 +63,36 @@ def test_prepare_mirror_and_no_noise(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_prepare_noise_params_change_one_term_of_the_error_model(tmp_path, capsys):
+    """--noise-param NAME=VALUE: the same draws with one term changed (here: no mounting rotation), recorded in
+    the cache's info; unknown names, bad values and --no-noise with it are one-line errors."""
+    from prosip.motion.cache import cache_summary
+
+    _amass_tree(tmp_path / "amass")
+    caches = {}
+    for label, extra in (("default", []), ("mount0", ["--noise-param", "mount_rot_deg=0"]),
+                         ("all0", [f"--noise-param={n}=0" for n in ("acc_white_std", "acc_bias_std", "ori_white_deg",
+                                                                     "heading_drift_deg_per_sqrt_s", "mount_rot_deg",
+                                                                     "placement_std_m")])):
+        caches[label] = tmp_path / f"{label}.npz"
+        assert main([str(tmp_path / "amass"), "-o", str(caches[label]), "--format", "amass", "--jobs", "1",
+                     "--no-progress", *extra]) == 0
+    default, mount0, all0 = (load_sequences(caches[k]) for k in ("default", "mount0", "all0"))
+    assert len(default) == len(mount0) == len(all0)
+    assert not np.allclose(default[0].ori, mount0[0].ori, atol=1e-3), "the mounting rotation is gone"
+    assert np.allclose(default[0].pose, mount0[0].pose)
+    assert cache_summary(caches["mount0"])["info"]["noise_params"] == {"mount_rot_deg": 0.0}
+    assert main([str(tmp_path / "amass"), "-o", str(tmp_path / "exact.npz"), "--format", "amass", "--jobs", "1",
+                 "--no-progress", "--no-noise"]) == 0
+    np.testing.assert_allclose(all0[0].ori, load_sequences(tmp_path / "exact.npz")[0].ori, atol=1e-5)
+    capsys.readouterr()
+    for bad in (["--noise-param", "mount=6"], ["--noise-param", "mount_rot_deg=much"],
+                ["--noise-param", "mount_rot_deg=-1"], ["--noise-param", "mount_rot_deg=6", "--no-noise"]):
+        assert main([str(tmp_path / "amass"), "-o", str(tmp_path / "x.npz"), "--jobs", "1", *bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--noise-param" in err[0], err
+
+
 def test_prepare_speed_augmentation_only_on_the_training_split(tmp_path, capsys):
     _amass_tree(tmp_path / "amass")
     out = tmp_path / "s.npz"
