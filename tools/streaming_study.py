@@ -299,6 +299,22 @@ def export_step(model, path: Path) -> None:
                           opset_version=OPSET, dynamo=False, input_names=names, output_names=outputs)
 
 
+def static_worst_joints(posers: dict) -> dict[str, dict[str, float]]:
+    """prosip-eval's static-pose check per form: the largest per-joint global error (deg) of each still pose."""
+    from prosip.evaluation.protocol import predict_pose
+    from prosip.evaluation.static_poses import static_pose_sequences
+    from prosip.features import local_to_global
+    from prosip.rotations import geodesic_angle
+
+    out: dict[str, dict[str, float]] = {name: {} for name in posers}
+    for seq in static_pose_sequences():
+        truth = local_to_global(np.asarray(seq.pose, dtype=np.float64))
+        for name, poser in posers.items():
+            pred = local_to_global(predict_pose(poser, seq))
+            out[name][seq.name.split("/")[-1]] = float(np.degrees(geodesic_angle(pred, truth)).mean(axis=0).max())
+    return out
+
+
 def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, workdir: Path) -> dict:
     import torch
 
@@ -323,6 +339,7 @@ def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, work
         evaluation, _ = evaluate_sequences(poser, sequences, body, label=name)
         pooled = evaluation.pooled()
         result[name] = {key: pooled[key][0] for key in ("jae", "jpe", "jitter")}
+    result["static"] = static_worst_joints({"windowed": windowed, "streaming": nodes})
     feats = windowed.features(sequences[0].ori, sequences[0].acc).astype(np.float32)
     window = np.ascontiguousarray(feats[None, : windowed.window_length])
 
@@ -367,6 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, label in forms:
         m = r[name]
         print(f"| {label} | {m['jae']:.2f} | {m['jpe']:.2f} | {m['jitter']:.2f} |")
+    print("still poses, worst joint (deg): " + "; ".join(
+        f"{name} " + ", ".join(f"{pose} {err:.1f}" for pose, err in r["static"][name].items()) for name, _ in forms))
     print(f"ONNX Runtime, one thread, paced at 60 Hz, median thread CPU per call (no pose outputs in any graph): "
           f"windowed {r['windowed_ms']:.3f} ms, streaming node by node {r['streaming_ms']:.3f} ms "
           f"({r['windowed_ms'] / max(r['streaming_ms'], 1e-9):.2f}x less), streaming traced by torch "
