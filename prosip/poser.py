@@ -37,6 +37,22 @@ def _dim_is(dim: Any, value: int) -> bool:
     return not isinstance(dim, int) or dim == value
 
 
+def cpu_session(model: str | Path | bytes, threads: int = 1):
+    """An ONNX Runtime CPU session as the daemon runs its networks: `threads` intra-op threads that do not spin
+    between frames (a spinning pool burns the CPU the daemon is budgeted by), sequential execution, all graph
+    optimisations (docs/PERFORMANCE.md, "Ideas measured"). `model`: a file or the serialised graph."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(1, int(threads))
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
+
+
 class SlidingWindowModel:
     """What a model that reads one output per 20/1/5 window says about its timing (its contract's fields).
 
@@ -93,15 +109,7 @@ class OnnxPoser(SlidingWindowModel):
         self._check_graph()
 
     def _new_session(self, threads: int):
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        return ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        return cpu_session(self.path, threads)
 
     # --- contract ------------------------------------------------------------------------------
     def _check_graph(self) -> None:

@@ -34,7 +34,7 @@ from prosip import skeleton
 from prosip.contract import contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
-from prosip.poser import SlidingWindowModel
+from prosip.poser import SlidingWindowModel, cpu_session
 from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
@@ -178,17 +178,11 @@ class OnnxTranslator(SlidingWindowModel):
     BATCH_WINDOWS = 64
 
     def __init__(self, model_path: str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
-
         self.path = Path(model_path)
         if not self.path.is_file():
             raise InputFileError(self.path, "translation model file not found")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = max(1, int(threads))
-        options.inter_op_num_threads = 1
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+            self.session = cpu_session(self.path, threads)
         except Exception as exc:  # onnxruntime raises several types for corrupt files
             problem = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
             raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None

@@ -246,15 +246,6 @@ def time_major_state(state: list[np.ndarray]) -> list[np.ndarray]:
     return [np.ascontiguousarray(np.swapaxes(a, 0, 1)) for a in state[:3]] + list(state[3:])
 
 
-def one_thread_session(model_bytes_or_path):
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    return ort.InferenceSession(model_bytes_or_path, options, providers=["CPUExecutionProvider"])
-
-
 class StreamingPoser:
     """A streaming step graph behind the evaluator's WindowModel interface (online protocol only).
 
@@ -262,9 +253,11 @@ class StreamingPoser:
     batch-major), as bytes or a path."""
 
     def __init__(self, windowed, step, model, time_major: bool = True) -> None:
+        from prosip.poser import cpu_session
+
         self.contract = windowed.contract
         self.full_sequence = False
-        self.session = one_thread_session(step)
+        self.session = cpu_session(step)
         self.inputs = [i.name for i in self.session.get_inputs()]
         self.model = model
         self.features = windowed.features
