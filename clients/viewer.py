@@ -365,13 +365,15 @@ async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, di
 
 
 def launch(endpoint: str = DEFAULT_ENDPOINT, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-           timeout_s: float = 30.0) -> tuple[subprocess.Popen, str]:
+           timeout_s: float = 30.0, play: Path | None = None) -> tuple[subprocess.Popen, str]:
     """Start `prosip-view` as a child process (e.g. next to the daemon in `make run`); returns it and its URL.
 
-    The child's output goes to a temporary file (a pipe nobody reads would stall it once full).
+    `play`: a captured pose stream to play in a loop instead of subscribing to `endpoint`. The child's output
+    goes to a temporary file (a pipe nobody reads would stall it once full).
     """
+    source = ["--play", str(play)] if play is not None else ["--endpoint", endpoint]
     log_file = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (the child writes to it for its whole life)
-    proc = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", "--endpoint", endpoint, "--host", host,
+    proc = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", *source, "--host", host,
                              "--port", str(port)], stdout=log_file, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -17,7 +17,6 @@ import argparse
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from prosip.cli import add_version_argument
@@ -51,39 +50,23 @@ def capture_replay(recording: Path, model: Path | None, seconds: float, out: Pat
 
 def screenshot_capture(capture_path: Path, min_frames: int, window: tuple[int, int], view: str = "front") -> bytes:
     """PNG of prosip-view playing `capture_path` from the camera `view`, after the page drew `min_frames` frames."""
+    from prosip.clients.viewer import launch
     from prosip.tools.browser import open_page
 
-    with tempfile.TemporaryFile(mode="w+") as log:
-        viewer = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", "--play", str(capture_path),
-                                   "--port", "0"], stdout=log, stderr=subprocess.STDOUT, text=True)
-        try:
-            url = _viewer_url(viewer, log)
-            with open_page(url, window=window) as page:
-                page.set_viewport(*window)
-                page.wait_for(f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}",
-                              timeout=60)
-                errors = page.evaluate("window.prosip.errors")
-                if errors:
-                    raise ProsipError(f"the viewer page reported errors: {errors}")
-                page.click(f"#{view}")
-                page.wait_for(f"window.prosip.drawn > {page.evaluate('window.prosip.drawn') + 2}", timeout=30)
-                return page.screenshot_png()
-        finally:
-            viewer.terminate()
-            viewer.wait(timeout=10)
-
-
-def _viewer_url(view: subprocess.Popen, log, timeout_s: float = 30.0) -> str:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        log.seek(0)
-        for line in log.read().splitlines():
-            if line.startswith("prosip-view: open "):
-                return line.split()[2]
-        if view.poll() is not None:
-            raise ProsipError(f"prosip-view exited with {view.returncode}")
-        time.sleep(0.1)
-    raise ProsipError(f"prosip-view did not start within {timeout_s:g} s")
+    viewer, url = launch(port=0, play=capture_path)
+    try:
+        with open_page(url, window=window) as page:
+            page.set_viewport(*window)
+            page.wait_for(f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}", timeout=60)
+            errors = page.evaluate("window.prosip.errors")
+            if errors:
+                raise ProsipError(f"the viewer page reported errors: {errors}")
+            page.click(f"#{view}")
+            page.wait_for(f"window.prosip.drawn > {page.evaluate('window.prosip.drawn') + 2}", timeout=30)
+            return page.screenshot_png()
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=10)
 
 
 def build_parser() -> argparse.ArgumentParser:
