@@ -255,7 +255,12 @@ def test_viewer_in_headless_chromium(tmp_path):
     cols = np.nonzero(first & blue)[1]
     orange_cols = np.nonzero(first & ~blue)[1]
     assert cols.mean() > orange_cols.mean(), "the front view shows the body facing the camera"
-    assert not np.array_equal(seen["side"], seen["second"]), "the side button moves the camera"
+    # side view (the camera on the body's left): left and right limbs line up instead of lying side by side
+    side = body_pixels(seen["side"])
+    side_blue = seen["side"][..., 2].astype(int) > 180
+    front_gap = cols.mean() - orange_cols.mean()
+    side_gap = np.nonzero(side & side_blue)[1].mean() - np.nonzero(side & ~side_blue)[1].mean()
+    assert abs(side_gap) < 0.5 * front_gap, f"the side button moves the camera (gap {side_gap:.0f} vs {front_gap:.0f})"
     (tmp_path / "viewer.png").write_bytes(seen["png"])
     keep = os.environ.get("PROSIP_VIEWER_SCREENSHOT")
     if keep:

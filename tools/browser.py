@@ -74,8 +74,8 @@ class DevTools:
         self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
 
     def click(self, selector: str) -> None:
-        """A left click in the middle of the element, as a mouse would (an element's .click() from a script
-        did not reach the viewer's camera buttons in headless Chromium)."""
+        """A left click in the middle of the element, as a user's mouse would (through the input pipeline,
+        hit testing included, not a script's element.click())."""
         box = self.evaluate(f"(() => {{ const r = document.querySelector({json.dumps(selector)})"
                             ".getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()")
         if not box:
