@@ -24,6 +24,7 @@ Results: docs/PERFORMANCE.md, "A streaming form of the same network".
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from pathlib import Path
 
@@ -115,6 +116,18 @@ def stream_sequence(run, state: list[np.ndarray], features: np.ndarray) -> np.nd
         if k >= WINDOW_PAST + AHEAD:  # the output of padded frame k - 5, a real frame from here on
             out.append(rot[0])
     return np.stack(out)
+
+
+def loop_cost(fn, calls: int) -> float:
+    """Median thread CPU ms of `fn()` called back to back (warm caches), after 20 calls of warm-up."""
+    for _ in range(20):
+        fn()
+    times = []
+    for _ in range(calls):
+        c0 = time.thread_time_ns()
+        fn()
+        times.append(time.thread_time_ns() - c0)
+    return float(np.median(times)) / 1e6
 
 
 def paced_cost(fn, calls: int) -> float:
@@ -292,26 +305,11 @@ def export_step(model, path: Path) -> None:
                           opset_version=OPSET, dynamo=False, input_names=names, output_names=outputs)
 
 
-def static_worst_joints(posers: dict) -> dict[str, dict[str, float]]:
-    """prosip-eval's static-pose check per form: the largest per-joint global error (deg) of each still pose."""
-    from prosip.evaluation.protocol import predict_pose
-    from prosip.evaluation.static_poses import static_pose_sequences
-    from prosip.features import local_to_global
-    from prosip.rotations import geodesic_angle
-
-    out: dict[str, dict[str, float]] = {name: {} for name in posers}
-    for seq in static_pose_sequences():
-        truth = local_to_global(np.asarray(seq.pose, dtype=np.float64))
-        for name, poser in posers.items():
-            pred = local_to_global(predict_pose(poser, seq))
-            out[name][seq.name.split("/")[-1]] = float(np.degrees(geodesic_angle(pred, truth)).mean(axis=0).max())
-    return out
-
-
 def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, workdir: Path) -> dict:
+    import onnx
     import torch
 
-    from prosip.evaluation.cli import load_body, load_split
+    from prosip.evaluation.cli import load_body, load_split, static_pose_errors
     from prosip.evaluation.evaluate import evaluate_sequences
     from prosip.models.checkpoint import load_checkpoint
     from prosip.models.export import export_onnx
@@ -323,21 +321,25 @@ def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, work
     export_onnx(model, windowed_path, pose_outputs=False)  # the deploy graph, as prosip-export writes it
     export_step(model, traced_path)
     windowed = OnnxPoser(windowed_path)
-    nodes = StreamingPoser(windowed, build_step_graph(model).SerializeToString(), model)
+    step_graph = build_step_graph(model)
+    nodes = StreamingPoser(windowed, step_graph.SerializeToString(), model)
     traced = StreamingPoser(windowed, str(traced_path), model, time_major=False)
     sequences = load_split(cache, split, limit)
     body, _ = load_body(None)
-    result: dict = {"sequences": len(sequences)}
+    result: dict = {"sequences": len(sequences), "node_counts": {
+        "windowed": len(onnx.load(windowed_path).graph.node), "streaming": len(step_graph.graph.node),
+        "traced": len(onnx.load(traced_path).graph.node)}}
     for name, poser in (("windowed", windowed), ("streaming", nodes)):
         evaluation, _ = evaluate_sequences(poser, sequences, body, label=name)
         pooled = evaluation.pooled()
         result[name] = {key: pooled[key][0] for key in ("jae", "jpe", "jitter")}
-    result["static"] = static_worst_joints({"windowed": windowed, "streaming": nodes})
+    result["static"] = {name: {pose: float(err.max()) for pose, err in static_pose_errors(poser, body).items()}
+                        for name, poser in (("windowed", windowed), ("streaming", nodes))}
     feats = windowed.features(sequences[0].ori, sequences[0].acc).astype(np.float32)
     window = np.ascontiguousarray(feats[None, : windowed.window_length])
 
     def pusher(poser: StreamingPoser):
-        frames = iter(np.resize(feats, (calls, 1, 1, feats.shape[1])))
+        frames = itertools.cycle(feats.reshape(-1, 1, 1, feats.shape[1]))
         state = poser.initial_state(feats[0])
 
         def push() -> None:
@@ -351,8 +353,9 @@ def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, work
     for _ in range(2):  # alternating rounds, so that every form sees the same machine
         for name, call in forms.items():
             costs[name].append(paced_cost(call, calls // 6))
-    for name in forms:
+    for name, call in forms.items():
         result[f"{name}_ms"] = float(np.median(costs[name]))
+        result[f"{name}_loop_ms"] = loop_cost(call, max(calls, 20))
     return result
 
 
@@ -379,10 +382,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {label} | {m['jae']:.2f} | {m['jpe']:.2f} | {m['jitter']:.2f} |")
     print("still poses, worst joint (deg): " + "; ".join(
         f"{name} " + ", ".join(f"{pose} {err:.1f}" for pose, err in r["static"][name].items()) for name, _ in forms))
-    print(f"ONNX Runtime, one thread, paced at 60 Hz, median thread CPU per call (no pose outputs in any graph): "
-          f"windowed {r['windowed_ms']:.3f} ms, streaming node by node {r['streaming_ms']:.3f} ms "
-          f"({r['windowed_ms'] / max(r['streaming_ms'], 1e-9):.2f}x less), streaming traced by torch "
-          f"{r['traced_ms']:.3f} ms")
+    print("ONNX Runtime, one thread, median thread CPU per call (no pose outputs in any graph):")
+    print("| graph | nodes | paced at 60 Hz (ms) | back to back (ms) |\n|---|---|---|---|")
+    for name, label in (("windowed", "windowed deploy graph"), ("streaming", "streaming node by node"),
+                        ("traced", "streaming traced by torch")):
+        print(f"| {label} | {r['node_counts'][name]} | {r[name + '_ms']:.3f} | {r[name + '_loop_ms']:.3f} |")
     return 0
 
 
