@@ -16,8 +16,9 @@ import numpy as np
 
 from prosip.contract import ModelContract
 from prosip.features import normalize_imu, reduced_to_full_local
+from prosip.motion.augment import mirror_readings, mirror_rotations
 from prosip.rotations import matrix_to_sixd, sixd_to_matrix
-from prosip.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS, REDUCED_JOINTS, ROOT_SENSOR
+from prosip.skeleton import MIRROR_JOINTS, REDUCED_JOINTS, ROOT_SENSOR
 from prosip.types import ImuSequence
 
 PROTOCOLS = ("online", "offline")
@@ -40,7 +41,7 @@ MIRROR_REDUCED: tuple[int, ...] = tuple(REDUCED_JOINTS.index(MIRROR_JOINTS[j]) f
 class MirrorAveraged:
     """Left/right test-time augmentation of a WindowModel (`prosip-eval --mirror-average`).
 
-    The model runs on the readings and on their mirror image (`prosip.motion.augment.mirror`'s maps: sensor
+    The model runs on the readings and on their mirror image (`prosip.motion.augment.mirror_readings`: sensor
     slots swapped, R -> P R P, a -> P a), the second result is mirrored back and the two are averaged
     (their mean matrix, back onto SO(3) by Gram-Schmidt). Twice the inference; the daemon does not run it.
     """
@@ -53,13 +54,10 @@ class MirrorAveraged:
         return getattr(self.model, name)
 
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
-        p = MIRROR_REFLECTION
-        sensors = list(MIRROR_SENSORS)
         direct = np.asarray(self.model.predict_reduced(ori, acc, online=online), dtype=np.float64)
-        mirrored_ori = p @ np.asarray(ori, dtype=np.float64)[:, sensors] @ p
-        mirrored_acc = np.asarray(acc, dtype=np.float64)[:, sensors] @ p
+        mirrored_ori, mirrored_acc = mirror_readings(np.asarray(ori, np.float64), np.asarray(acc, np.float64))
         mirrored = np.asarray(self.model.predict_reduced(mirrored_ori, mirrored_acc, online=online), dtype=np.float64)
-        back = p @ mirrored[:, list(MIRROR_REDUCED)] @ p
+        back = mirror_rotations(mirrored, MIRROR_REDUCED)
         return sixd_to_matrix(matrix_to_sixd((direct + back) / 2)).astype(np.float32)
 
 

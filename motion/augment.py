@@ -26,8 +26,14 @@ MIRROR_SUFFIX = "~mirror"
 _P = MIRROR_REFLECTION
 
 
-def _mirror_rotations(rot: np.ndarray, swap: tuple[int, ...]) -> np.ndarray:
+def mirror_rotations(rot: np.ndarray, swap: tuple[int, ...]) -> np.ndarray:
+    """Rotations (N, K, 3, 3) of K joints or sensor slots -> their mirror image, slot k taking slot swap[k]."""
     return _P @ np.asarray(rot)[:, list(swap)] @ _P
+
+
+def mirror_readings(ori: np.ndarray, acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Six sensors' orientations (N, 6, 3, 3) and accelerations (N, 6, 3) -> those of the mirrored body."""
+    return mirror_rotations(ori, MIRROR_SENSORS), np.asarray(acc)[:, list(MIRROR_SENSORS)] @ _P
 
 
 def _mirror_name(name: str) -> str:
@@ -43,13 +49,10 @@ def mirror(item: T) -> T:
     trans = np.asarray(item.trans) @ _P
     if isinstance(item, MotionClip):
         return dataclasses.replace(item, name=_mirror_name(item.name), meta=meta, trans=trans,
-                                   local_rot=_mirror_rotations(item.local_rot, MIRROR_JOINTS))
-    return dataclasses.replace(
-        item, name=_mirror_name(item.name), meta=meta, trans=trans,
-        pose=_mirror_rotations(item.pose, MIRROR_JOINTS),
-        ori=_mirror_rotations(item.ori, MIRROR_SENSORS),
-        acc=np.asarray(item.acc)[:, list(MIRROR_SENSORS)] @ _P,
-    )
+                                   local_rot=mirror_rotations(item.local_rot, MIRROR_JOINTS))
+    ori, acc = mirror_readings(item.ori, item.acc)
+    return dataclasses.replace(item, name=_mirror_name(item.name), meta=meta, trans=trans,
+                               pose=mirror_rotations(item.pose, MIRROR_JOINTS), ori=ori, acc=acc)
 
 
 def resample_frames(clip: MotionClip, positions: np.ndarray, fps: float) -> MotionClip:
