@@ -228,7 +228,7 @@ def test_joint_velocity_term_weighs_the_change_of_the_joint_error_over_its_lag()
     error = joint_positions(moved, offsets) - joint_positions(y, offsets)
     for lag in (1, 4):
         expected = ((error[:, lag:] - error[:, :-lag]) * FPS / lag).pow(2).sum(dim=(-2, -1)).mean()
-        assert torch.allclose(joint_velocity_error(moved, y, offsets, lag), expected)
+        assert torch.allclose(joint_velocity_error(moved, y, offsets, lag), expected, rtol=1e-6, atol=1e-9)
         assert float(expected) > 0
     cfg = ModelConfig(width=16, lstm_hidden=8, latent=8, encoder_blocks=1, lambda_joint_velocity=0.5,
                       joint_velocity_lag=2)

@@ -337,7 +337,7 @@ def test_average_checkpoints_tool_averages_the_weights_of_one_network(tmp_path: 
     sa, sb = read_checkpoint(a)["model_state"], read_checkpoint(b)["model_state"]
     for key, value in model.state_dict().items():
         if key in sa:
-            torch.testing.assert_close(value, (sa[key] + sb[key]) / 2, msg=key)
+            torch.testing.assert_close(value, (sa[key] + sb[key]) / 2, rtol=1e-5, atol=1e-6, msg=key)
     assert not torch.equal(sa[next(iter(sa))], sb[next(iter(sb))]), "two different steps"
     assert "optimizer_state" not in read_checkpoint(tmp_path / "avg.pt")
     other = tiny_config(tmp_path / "wide", max_steps=1, eval_every=1)

@@ -80,7 +80,7 @@ def test_prepare_noise_params_change_one_term_of_the_error_model(tmp_path, capsy
     default, mount0, all0 = (load_sequences(caches[k]) for k in ("default", "mount0", "all0"))
     assert len(default) == len(mount0) == len(all0)
     assert not np.allclose(default[0].ori, mount0[0].ori, atol=1e-3), "the mounting rotation is gone"
-    assert np.allclose(default[0].pose, mount0[0].pose)
+    np.testing.assert_allclose(default[0].pose, mount0[0].pose, atol=1e-9)
     assert cache_summary(caches["mount0"])["info"]["noise_params"] == {"mount_rot_deg": 0.0}
     assert main([str(tmp_path / "amass"), "-o", str(tmp_path / "exact.npz"), "--format", "amass", "--jobs", "1",
                  "--no-progress", "--no-noise"]) == 0
