@@ -82,8 +82,9 @@ class ModelConfig:
     #: Weight of the joints' velocity term on the inference path: the change of the same root-relative joint
     #: positions over `joint_velocity_lag` frames against the true change, in m/s, squared and summed over
     #: joints. A stride is a foot's root-relative motion during its stance: the translation stage's root
-    #: covers the distance the predicted feet sweep back (docs/RESULTS.md, "v7"). The lag (1/6 s by default)
-    #: looks past the frame-to-frame noise, most of which is the mocap's own and cannot be predicted.
+    #: covers the distance the predicted feet sweep back. The lag (1/6 s by default) looks past the
+    #: frame-to-frame noise, most of which is the mocap's own and cannot be predicted. Measured, not used by a
+    #: shipped model: it shortened the strides (docs/RESULTS.md, "After v6: what did not help").
     lambda_joint_velocity: float = 0.0
     joint_velocity_lag: int = 10
     #: Dropout rate while training (0: none), between the BiLSTM layers and on the BiLSTM's output features
