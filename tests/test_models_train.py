@@ -348,3 +348,40 @@ def test_average_checkpoints_tool_averages_the_weights_of_one_network(tmp_path: 
     assert "not the network of" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
     assert average_main([str(a), "-o", str(tmp_path / "x.pt")]) != 0
     assert average_main([str(a), str(b), "-o", str(a)]) != 0
+
+
+def test_widen_checkpoint_tool_keeps_the_function_and_trains_on(tmp_path: Path, capsys) -> None:
+    from prosip.tools.widen_checkpoint import main as widen_main
+
+    train(tiny_config(tmp_path / "run", max_steps=2, eval_every=2), progress=False)
+    small_path, wide_path = tmp_path / "run" / "last.pt", tmp_path / "wide.pt"
+    # width 32 -> 64, lstm_hidden 16 -> 32 (the MLP stays residual), latent 16 -> 40
+    assert widen_main([str(small_path), "-o", str(wide_path), "--width", "64", "--lstm-hidden", "32",
+                       "--latent", "40"]) == 0
+    small, _ = load_checkpoint(small_path)
+    wide, cfg = load_checkpoint(wide_path)
+    assert (cfg.width, cfg.lstm_hidden, cfg.latent) == (64, 32, 40)
+    assert sum(p.numel() for p in wide.parameters()) > 3 * sum(p.numel() for p in small.parameters())
+    x = torch.from_numpy(np.random.default_rng(3).normal(size=(2, 26, 60)).astype(np.float32))
+    y = torch.linalg.matrix_exp(torch.randn(2, 26, 15, 3, 3).mT - torch.randn(2, 26, 15, 3, 3))
+    with torch.no_grad():
+        torch.testing.assert_close(wide(x), small(x), rtol=0, atol=1e-5)
+        torch.testing.assert_close(wide.prior_mean(x)[..., :16], small.prior_mean(x), rtol=0, atol=1e-5)
+        torch.testing.assert_close(wide.posterior(x, y)[0][..., :16], small.posterior(x, y)[0], rtol=0, atol=1e-5)
+        torch.testing.assert_close(wide.posterior(x, y)[1][..., :16], small.posterior(x, y)[1], rtol=0, atol=1e-5)
+        # the new units are initialised, not silent: a wider network is not the small one padded with zeros
+        assert wide.decoder.body.lstm.weight_ih_l0[16:32].abs().sum() > 0
+    assert "optimizer_state" not in read_checkpoint(wide_path)
+    # it is a start for --init of the wider configuration
+    wider = tiny_config(tmp_path / "wide_run", max_steps=2, eval_every=2)
+    wider.model.width, wider.model.lstm_hidden, wider.model.latent = 64, 32, 40
+    summary = train(wider, progress=False, init=wide_path)
+    assert summary["steps"] == 2 and np.isfinite(summary["best_val_loss"])
+    capsys.readouterr()
+    # shrinking, or widening the MLP out of its residual form, is refused with one line
+    assert widen_main([str(small_path), "-o", str(tmp_path / "x.pt"), "--width", "16", "--lstm-hidden", "16",
+                       "--latent", "16"]) != 0
+    assert "cannot shrink" in capsys.readouterr().err
+    assert widen_main([str(small_path), "-o", str(tmp_path / "x.pt"), "--width", "64", "--lstm-hidden", "16",
+                       "--latent", "16"]) != 0
+    assert "widen both or neither" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
