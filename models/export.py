@@ -46,7 +46,7 @@ from prosip.models.network import ANCHORED_OUTPUTS, ModelConfig, ProSIP
 __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MODEL_CONFIG"]
 
 OPSET = 18
-GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder"}
+GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder", "stream": "deploy_stream"}
 EXPORTERS = ("nodes", "torchscript", "dynamo")
 PRECISIONS = ("fp32", "int8")
 #: What `prosip-export --graph deploy` writes unless told otherwise: float32. int8 dynamic quantisation is a
@@ -123,7 +123,8 @@ class DeployGraph(nn.Module):
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,
                   exporter: str = "torchscript", precision: str = "fp32",
-                  pose_outputs: dict[str, str] | None = None) -> ModelContract:
+                  pose_outputs: dict[str, str] | None = None, stream: dict[str, Any] | None = None,
+                  stream_input: str = "imu_frame") -> ModelContract:
     model_info = {**cfg.to_dict(), "output_representation": "6d_gram_schmidt", "exporter": exporter,
                   "opset": OPSET, "precision": precision}
     return ModelContract(
@@ -132,9 +133,11 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         fps=skeleton.FPS,
         window_past=skeleton.WINDOW_PAST,
         window_future=skeleton.WINDOW_FUTURE,
-        output_time_index=skeleton.WINDOW_PAST if graph == "deploy" else None,
+        output_time_index=skeleton.WINDOW_PAST if graph in ("deploy", "stream") else None,
         graph=GRAPHS[graph] + ("_int8" if precision == "int8" else ""),
         pose_outputs=dict(pose_outputs) if pose_outputs else None,
+        input_name=stream_input if stream is not None else "imu",
+        stream=stream,
         model=model_info,
         training=dict(training or {}),
     )
@@ -171,11 +174,13 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
 
     if graph not in GRAPHS:
         raise ProsipError(f"unknown graph {graph!r} (expected one of {', '.join(GRAPHS)})")
-    exporter = exporter or ("nodes" if graph == "deploy" else "torchscript")
+    exporter = exporter or ("nodes" if graph in ("deploy", "stream") else "torchscript")
     if exporter not in EXPORTERS:
         raise ProsipError(f"unknown exporter {exporter!r} (expected one of {', '.join(EXPORTERS)})")
     if precision not in PRECISIONS:
         raise ProsipError(f"unknown precision {precision!r} (expected one of {', '.join(PRECISIONS)})")
+    if graph == "stream" and exporter != "nodes":
+        raise ProsipError(f"the streaming graph is written node by node: --exporter nodes, not {exporter}")
     if exporter == "nodes" and graph == "full":
         raise ProsipError("the nodes exporter writes only --graph deploy; use torchscript for --graph full")
     if exporter == "dynamo" and graph == "full":
@@ -184,15 +189,25 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = None
-    if exporter == "nodes" and pose_outputs:
+    if exporter == "nodes" and pose_outputs:  # (the streaming graph is written node by node too)
         from prosip.models.deploy_graph import POSE_TENSORS
 
         tensors = POSE_TENSORS  # the node-by-node deploy graph carries the daemon's post-processing
-    contract = make_contract(model.cfg, graph, training, exporter, precision, tensors)
+    stream = None
+    if graph == "stream":
+        from prosip.models.stream_graph import FRAME_INPUT, stream_contract
+
+        stream = stream_contract(model)
+    contract = make_contract(model.cfg, graph, training, exporter, precision, tensors, stream,
+                             FRAME_INPUT if stream else "imu")
     contract.validate(str(path))
     model = model.eval()
     window = contract.window_length
-    if exporter == "nodes":
+    if graph == "stream":
+        from prosip.models.stream_graph import build_stream_graph
+
+        proto = build_stream_graph(model, pose_outputs=tensors is not None)
+    elif exporter == "nodes":
         from prosip.models.deploy_graph import build_deploy_graph
 
         proto = build_deploy_graph(model, contract.input_name, contract.output_name, contract.output_time_index,
@@ -265,7 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoint", type=Path, help="checkpoint written by prosip-train (.pt)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
     parser.add_argument("--graph", choices=sorted(GRAPHS), default="deploy",
-                        help="deploy: 26-frame window -> pose at index 20 (default); full: pose at every step")
+                        help="deploy: 26-frame window -> pose at index 20 (default); full: pose at every step; "
+                             "stream: one frame and the kept LSTM states -> the pose 5 frames back "
+                             "(docs/PERFORMANCE.md)")
     parser.add_argument("--exporter", choices=EXPORTERS, default=None,
                         help="default: nodes for --graph deploy (written node by node), torchscript for full")
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
@@ -296,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         scale_anchor_corrections(model, args.anchor_correction_scale, args.checkpoint)
         summary["anchor_correction_scale_at_export"] = args.anchor_correction_scale
     try:
-        precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph == "deploy" else "fp32")
+        precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph != "full" else "fp32")
         contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
                                training=summary, pose_outputs=not args.no_pose_outputs)
     except OSError as exc:
@@ -311,8 +328,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.weights}: model weights of {args.checkpoint} (no optimiser state)")
     index = contract.output_time_index
     out_time = "time" if index is None else f"1 (window index {index})"
+    frames = {"deploy": "batch, 26", "full": "batch, time", "stream": "frames, 1"}[args.graph]
     print(f"wrote {args.output}: graph={contract.graph}, layout={contract.input_layout}, "
-          f"input {contract.input_name}[batch, {'26' if args.graph == 'deploy' else 'time'}, "
-          f"{model.cfg.input_features}], output {contract.output_name}[batch, {out_time}, 15, 3, 3]"
+          f"input {contract.input_name}[{frames}, {model.cfg.input_features}]"
+          + (f" and {len(contract.stream['states'])} kept state tensors" if contract.stream else "")
+          + f", output {contract.output_name}[batch, {out_time}, 15, 3, 3]"
           + (", pose outputs local_rot/pose/joints (inputs root_rot, bone_offsets)" if contract.pose_outputs else ""))
     return 0

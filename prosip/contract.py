@@ -68,6 +68,13 @@ class ModelContract:
     #: (bone offsets), both with defaults in the graph; outputs local_rot [B, 24, 3, 3], axis_angle [B, 72],
     #: joints [B, 72] (root-relative, metres). Without it the consumer does this in numpy.
     pose_outputs: dict[str, str] | None = None
+    #: None (a windowed graph), or the state a streaming graph ("deploy_stream") keeps between frames: it takes
+    #: one frame [1, 1, F] as `input_name` and returns the pose of the frame `window_future` back. "states":
+    #: [{"input", "output", "shape", "init"}] — each kept tensor's graph input, the graph output that is its next
+    #: value, its float32 shape and its start value ("zeros", or "first_frame": the first frame's features
+    #: repeated along axis 0); "warmup_frames": copies of the first frame run before it (the windowed
+    #: protocol's fill). prosip.poser.StreamingWindow runs it.
+    stream: dict[str, Any] | None = None
     model: dict[str, Any] = field(default_factory=dict)  # architecture hyper-parameters
     training: dict[str, Any] = field(default_factory=dict)  # data, steps, validation loss, date, …
     contract_version: int = CONTRACT_VERSION
@@ -105,11 +112,38 @@ class ModelContract:
                                               or set(self.pose_outputs) != keys
                                               or not all(isinstance(v, str) for v in self.pose_outputs.values())):
             raise ContractError(f"{source}: contract field pose_outputs must name {', '.join(sorted(keys))}")
+        if self.stream is not None:
+            self._check_stream(source)
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
             raise ContractError(
                 f"{source}: contract field output_time_index={self.output_time_index} is outside the window"
             )
 
+
+    def _check_stream(self, source: str) -> None:
+        stream = self.stream
+        problem = None
+        if not isinstance(stream, dict) or set(stream) != {"states", "warmup_frames"}:
+            problem = "must hold states and warmup_frames"
+        elif not isinstance(stream["warmup_frames"], int) or not 0 <= stream["warmup_frames"] <= 10_000:
+            problem = "warmup_frames must be an integer in 0..10000"
+        elif not isinstance(stream["states"], list) or not stream["states"]:
+            problem = "states must be a non-empty list"
+        else:
+            for state in stream["states"]:
+                if (not isinstance(state, dict) or set(state) != {"input", "output", "shape", "init"}
+                        or not isinstance(state["input"], str) or not isinstance(state["output"], str)):
+                    problem = "every state must name its input and output, shape and init"
+                elif (not isinstance(state["shape"], list) or not state["shape"]
+                      or not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= 1 << 20
+                                 for d in state["shape"])):
+                    problem = f"state {state['input']}: shape must be a list of positive integers"
+                elif state["init"] not in ("zeros", "first_frame"):
+                    problem = f"state {state['input']}: init must be 'zeros' or 'first_frame'"
+                if problem:
+                    break
+        if problem:
+            raise ContractError(f"{source}: contract field stream {problem}")
 
     def _check_types(self, source: str) -> None:
         """Every field of the type and range the daemon relies on (a string fps, acc_scale 0, …)."""

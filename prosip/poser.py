@@ -142,11 +142,29 @@ class OnnxPoser(SlidingWindowModel):
             if missing:
                 raise ContractError(f"{src}: contract pose_outputs names tensors the graph lacks "
                                     f"({', '.join(missing)})")
+        if c.stream is not None:
+            self._check_stream_graph(inputs, outputs, in_shape)
+            self._fixed_time = None
+            return
         self._fixed_time = in_shape[1] if isinstance(in_shape[1], int) else None
         if self._fixed_time is not None and self._fixed_time != c.window_length:
             raise ContractError(
                 f"{src}: graph input time dimension is {self._fixed_time}, contract window is {c.window_length}"
             )
+
+    def _check_stream_graph(self, inputs: dict, outputs: dict, in_shape: list) -> None:
+        """A streaming graph takes one frame, and every kept tensor is an input and an output of its shape."""
+        c, src = self.contract, str(self.path)
+        if not _dim_is(in_shape[1], 1) or c.output_time_index is None:
+            raise ContractError(f"{src}: a streaming graph's input {c.input_name} must be [frames, 1, "
+                                f"{self.num_features}] (it is {in_shape}) with output_time_index set")
+        for state in c.stream["states"]:
+            for name, tensors in ((state["input"], inputs), (state["output"], outputs)):
+                if name not in tensors:
+                    raise ContractError(f"{src}: contract stream state {name!r} is not in the graph")
+                if list(tensors[name].shape) != list(state["shape"]):
+                    raise ContractError(f"{src}: stream state {name} has shape {tensors[name].shape} in the graph, "
+                                        f"{state['shape']} in the contract")
 
     @property
     def full_sequence(self) -> bool:
@@ -196,6 +214,8 @@ class OnnxPoser(SlidingWindowModel):
 
     def run(self, windows: np.ndarray) -> np.ndarray:
         """Raw graph call: input [B, T, F] float32 -> reduced rotations [B, out_T, 15, 3, 3] float32."""
+        if self.contract.stream is not None:
+            raise ContractError(f"{self.path}: a streaming graph takes one frame at a time, not windows")
         windows = np.ascontiguousarray(windows, dtype=np.float32)
         return self.session.run([self.contract.output_name], self.feeds(windows))[0]
 
@@ -205,6 +225,8 @@ class OnnxPoser(SlidingWindowModel):
         With threads > 1 the batches run `threads` at a time on a one-thread session (ONNX Runtime
         releases the GIL and allows concurrent runs of one session).
         """
+        if self.contract.stream is not None:
+            raise ContractError(f"{self.path}: a streaming graph takes one frame at a time, not windows")
         windows = np.ascontiguousarray(windows, dtype=np.float32)
         out = np.empty((windows.shape[0], NUM_REDUCED, 3, 3), dtype=np.float32)
         pick = 0 if self.contract.output_time_index is not None else self.read_index
@@ -238,6 +260,12 @@ class OnnxPoser(SlidingWindowModel):
             raise ValueError(f"expected ori (N, 6, 3, 3) and acc (N, 6, 3), got {ori.shape} and {np.shape(acc)}")
         if n == 0:
             return np.zeros((0, NUM_REDUCED, 3, 3), dtype=np.float32)
+        if self.contract.stream is not None:
+            if not online:
+                raise ContractError(f"{self.path}: a streaming graph serves the online protocol only")
+            window = StreamingWindow(self)
+            outputs = [window.push(o, a) for o, a in zip(ori, np.asarray(acc), strict=True)] + window.flush()
+            return np.stack([out.reduced for out in outputs if out is not None])
         feats = self.features(ori, acc)
         if not online:
             if not self.full_sequence:
@@ -271,7 +299,8 @@ class OnnxPoser(SlidingWindowModel):
         return reduced_to_full_local(reduced, root)
 
     def online_window(self) -> OnlineWindow:
-        return OnlineWindow(self)
+        """The per-frame runner of this graph: a StreamingWindow for a streaming graph, else an OnlineWindow."""
+        return StreamingWindow(self) if self.contract.stream is not None else OnlineWindow(self)
 
 
 @dataclass(slots=True)
@@ -283,6 +312,7 @@ class WindowOutput:
     infer_ms: float  # time spent in the ONNX Runtime call
     axis_angle: np.ndarray | None = None  # (72,) float32 from the graph's pose outputs (None: compute in numpy)
     joints: np.ndarray | None = None  # (72,) float32 root-relative joint positions (m), likewise
+    reduced: np.ndarray | None = None  # (15, 3, 3) the graph's root-relative rotations (streaming graphs)
 
 
 class OnlineWindow:
@@ -331,17 +361,22 @@ class OnlineWindow:
         self.pushed += 1
         self._last = (ori, acc, tag)
 
+    def _output_root(self) -> np.ndarray:
+        """The pelvis orientation of the output frame, through the anchors' filter (OnnxPoser.predict_sequence)."""
+        ring = self.ring
+        k = ring.start + self.read_index
+        if not self._smooth:
+            return ring.roots[k]
+        near = ring.roots[k - self._smooth : k + self._smooth + 1]
+        return sixd_to_matrix(matrix_to_sixd((self._smooth_weights[:, None, None] * near).sum(axis=0)))
+
     def _infer(self) -> WindowOutput:
         import time
 
         ring = self.ring
         window = ring.window()
-        k = ring.start + self.read_index
         tag = ring.tag(self.read_index)
-        root = ring.roots[k]
-        if self._smooth:  # the pelvis orientation through the anchors' filter (OnnxPoser.predict_sequence)
-            near = ring.roots[k - self._smooth : k + self._smooth + 1]
-            root = sixd_to_matrix(matrix_to_sixd((self._smooth_weights[:, None, None] * near).sum(axis=0)))
+        root = self._output_root()
         if self._post is not None:
             self._root32[0] = root
             feeds = {self._input_name: window, self._post["root_input"]: self._root32,
@@ -376,5 +411,96 @@ class OnlineWindow:
             self._append(ori, acc, None)
             if self.pushed > self.delay:
                 outputs.append(self._infer())
+        self._last = None
+        return outputs
+
+
+class StreamingWindow(OnlineWindow):
+    """The per-frame runner of a streaming graph (contract field `stream`, `prosip-export --graph stream`).
+
+    The same interface and timing as OnlineWindow — push one frame, get the pose of the frame `delay` pushes
+    ago — but a push runs the graph on the new frame alone and feeds its kept state (forward LSTM states, the
+    newest frames' rings) back into the next call. Frames pushed with infer=False (the daemon behind real
+    time) wait in the ring and go into the next inference together, in one call (the graph takes n frames).
+    A fresh state — the stream's first frame, or more frames waiting than the ring holds — starts on the
+    ring: the first frame's `warmup_frames` copies and the frames so far (the windowed protocol's fill), or
+    the whole ring, again in one call; `resyncs` counts the second kind.
+    """
+
+    def __init__(self, poser: OnnxPoser) -> None:
+        super().__init__(poser)
+        spec = poser.contract.stream
+        self._states = spec["states"]
+        self._warmup = int(spec["warmup_frames"])
+        self._names = list(self._output_names) + [s["output"] for s in self._states]
+        self._count = len(self._output_names)  # graph outputs before the kept state
+        self._state: dict[str, np.ndarray] | None = None
+        self._waiting = 0  # frames pushed and not run yet
+        self.resyncs = 0
+
+    def reset(self) -> None:
+        super().reset()
+        self._state = None
+        self._waiting = 0
+
+    def _start(self, row: np.ndarray) -> None:
+        self._state = {s["input"]: (np.broadcast_to(row, s["shape"]).copy() if s["init"] == "first_frame"
+                                    else np.zeros(s["shape"], np.float32)) for s in self._states}
+
+    def _frames_to_run(self) -> np.ndarray:
+        """The rows of the next call, time-major [n, 1, F]; a fresh state when there is none to continue."""
+        rows = self.ring.window()[0]
+        waiting, self._waiting = self._waiting, 0
+        if self._state is not None and waiting <= self.length:
+            return rows[self.length - waiting :, None]
+        if self.pushed <= self.length:  # the stream's start: copies of the first frame before it
+            first = rows[self.length - self.pushed]
+            self._start(first)
+            return np.concatenate([np.repeat(first[None], self._warmup, 0), rows[self.length - self.pushed :]])[:, None]
+        self.resyncs += 1  # more frames waited than the ring holds: start afresh on the ring
+        self._start(rows[0])
+        return rows[:, None]
+
+    def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None, infer: bool = True) -> WindowOutput | None:
+        self._append(ori, acc, tag)
+        self._waiting += 1
+        if not infer:
+            return None
+        return self._infer()
+
+    def _infer(self) -> WindowOutput | None:
+        import time
+
+        feeds = {self._input_name: self._frames_to_run(), **self._state}
+        root = self._output_root()
+        if self._post is not None:
+            self._root32[0] = root
+            feeds[self._post["root_input"]] = self._root32
+            feeds[self._post["offsets_input"]] = self.offsets
+        t0 = time.perf_counter()
+        outputs = self.poser.session.run(self._names, feeds)
+        infer_ms = (time.perf_counter() - t0) * 1e3
+        for state, value in zip(self._states, outputs[self._count :], strict=True):
+            self._state[state["input"]] = value
+        if self.pushed <= self.delay:  # the output would be for a frame before the first
+            return None
+        tag = self.ring.tag(self.read_index)
+        reduced = outputs[0][0, 0]
+        if self._post is not None:
+            _, local, pose, joints = outputs[: self._count]
+            return WindowOutput(local_rot=local[0], tag=tag, infer_ms=infer_ms, axis_angle=pose[0],
+                                joints=joints[0], reduced=reduced)
+        return WindowOutput(local_rot=reduced_to_full_local(reduced, root), tag=tag, infer_ms=infer_ms,
+                            reduced=reduced)
+
+    def flush(self) -> list[WindowOutput]:
+        if self._last is None:
+            return []
+        ori, acc, _ = self._last
+        outputs = []
+        for _ in range(self.delay):
+            out = self.push(ori, acc, None)
+            if out is not None:
+                outputs.append(out)
         self._last = None
         return outputs

@@ -33,3 +33,13 @@ def tiny_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("model") / "tiny.onnx"
     build_tiny_onnx(path, layout="prosip60", seed=0)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_stream_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same kind of tiny model, sensor-anchored with a filtered anchor, exported as the streaming graph."""
+    from prosip.models.export import build_tiny_onnx
+
+    path = tmp_path_factory.mktemp("model") / "tiny_stream.onnx"
+    build_tiny_onnx(path, layout="prosip60", seed=0, graph="stream", anchor_sensors=True, anchor_smoothing=2)
+    return path

@@ -32,13 +32,10 @@ import numpy as np
 
 from prosip.cli import add_version_argument
 from prosip.errors import ProsipError, cli_entry
+from prosip.models.stream_graph import SPAN, STATE_NAMES
 from prosip.skeleton import FPS, WINDOW_FUTURE, WINDOW_PAST
 
 AHEAD = WINDOW_FUTURE  # 5 frames of look-ahead
-SPAN = AHEAD + 1  # frames t … h
-
-
-STATE_NAMES = ("p1_h", "p1_c", "p2_h", "p2_c", "d1_h", "d1_c", "d2_h", "d2_c")
 
 
 def streaming_step(model):
@@ -114,7 +111,7 @@ def stream_sequence(run, state: list[np.ndarray], features: np.ndarray) -> np.nd
     for k, frame in enumerate(padded.astype(np.float32)):
         rot, *state = run(frame.reshape(1, 1, -1), *state)
         if k >= WINDOW_PAST + AHEAD:  # the output of padded frame k - 5, a real frame from here on
-            out.append(rot[0])
+            out.append(np.reshape(rot, (15, 3, 3)))
     return np.stack(out)
 
 
@@ -146,112 +143,11 @@ def paced_cost(fn, calls: int) -> float:
 
 
 def build_step_graph(model):
-    """The streaming step written node by node (as prosip.models.deploy_graph writes the windowed one): the
-    LSTM nodes' own reverse direction instead of flips, the kept states as LSTM inputs, E_θ's first layer
-    folded with F_φ's μ rows. Inputs and outputs as `streaming_step`'s, time-major ([T, 1, …])."""
-    import onnx
-    import torch
-    from onnx import TensorProto, helper
+    """The streaming step as `prosip-export --graph stream` writes it, without the pose post-processing (the
+    windowed graph it is compared with has none either). Inputs and outputs as `streaming_step`'s, time-major."""
+    from prosip.models.stream_graph import build_stream_graph
 
-    from prosip.models.deploy_graph import (
-        OPSET,
-        _anchor_on_sensors,
-        _GraphBuilder,
-        _np,
-        _onnx_gates,
-        _sixd_to_matrix,
-    )
-
-    cfg = model.cfg
-    hidden, width, feats, k = cfg.lstm_hidden, cfg.width, cfg.input_features, int(cfg.anchor_smoothing)
-    g = _GraphBuilder()
-    weights: dict[tuple[str, int, bool], tuple[str, str, str]] = {}
-
-    def lstm(x: str, module, layer: int, reverse: bool, name: str, state: tuple[str, str] | None = None):
-        key = (name.split(".")[0], layer, reverse)
-        if key not in weights:
-            sfx = f"_l{layer}" + ("_reverse" if reverse else "")
-            tag = f"{key[0]}.l{layer}{'r' if reverse else 'f'}"
-            weights[key] = (
-                g.const(f"{tag}.W", _onnx_gates(_np(getattr(module, "weight_ih" + sfx)))[None]),
-                g.const(f"{tag}.R", _onnx_gates(_np(getattr(module, "weight_hh" + sfx)))[None]),
-                g.const(f"{tag}.B", np.concatenate([_onnx_gates(_np(getattr(module, "bias_ih" + sfx))),
-                                                    _onnx_gates(_np(getattr(module, "bias_hh" + sfx)))])[None]))
-        inputs = [x, *weights[key]] + (["", *state] if state else [])
-        y, y_h, y_c = g.op("LSTM", inputs, outputs=3, name=name, hidden_size=hidden,
-                           direction="reverse" if reverse else "forward")
-        seq = g.op("Squeeze", [y, g.const(f"{name}.axis", np.array([1], np.int64))])  # [T, 1, H]
-        return seq, y_h, y_c
-
-    def cat(parts: list[str], axis: int, name: str) -> str:
-        return g.op("Concat", parts, axis=axis, name=name)
-
-    prior, decoder = model.prior_encoder, model.decoder
-    p_lstm, d_lstm = prior.body.lstm, decoder.body.lstm
-    with torch.no_grad():
-        e = g.residual_stack("x_new", prior.body.embed, "prior.embed")  # [1, 1, W]
-        fwd1_new, p1_h, p1_c = lstm(e, p_lstm, 0, False, "prior.l0f", ("p1_h", "p1_c"))
-        embeds = cat(["embed_ring", e], 0, "prior.embeds")  # frames t … h
-        fwd1 = cat(["fwd1_ring", fwd1_new], 0, "prior.fwd1")
-        bwd1, _, _ = lstm(embeds, p_lstm, 0, True, "prior.l0r")
-        in2 = cat([fwd1, bwd1], 2, "prior.in2")
-        first, p2_h, p2_c = lstm(g.time_slice(in2, 0, 1, "prior.in2_t"), p_lstm, 1, False, "prior.l1f",
-                                 ("p2_h", "p2_c"))
-        rest, _, _ = lstm(g.time_slice(in2, 1, SPAN, "prior.in2_ahead"), p_lstm, 1, False, "prior.l1f_ahead",
-                          (p2_h, p2_c))
-        bwd2, _, _ = lstm(in2, p_lstm, 1, True, "prior.l1r")
-        h2 = cat([cat([first, rest], 0, "prior.fwd2"), bwd2], 2, "prior.out")  # [6, 1, 2H]
-        xs = cat(["x_ring", "x_new"], 0, "x.window")  # frames t-k … h
-        x6 = g.time_slice(xs, k, k + SPAN, "x.span")
-        w_in, b_in = decoder.body.embed.input.weight, decoder.body.embed.input.bias
-        w_mu, b_mu = prior.head.weight[: cfg.latent], prior.head.bias[: cfg.latent]
-        w_x, w_z = w_in[:, :feats], w_in[:, feats:]
-        first_layer = g.linear(cat([x6, h2], 2, "decoder.in"), torch.cat([w_x, w_z @ w_mu], dim=1),
-                               b_in + w_z @ b_mu, "decoder.embed.input")
-        ed = g.residual_stack(g.op("Relu", [first_layer]), decoder.body.embed, "decoder.embed", skip_input=True)
-        first, d1_h, d1_c = lstm(g.time_slice(ed, 0, 1, "decoder.ed_t"), d_lstm, 0, False, "decoder.l0f",
-                                 ("d1_h", "d1_c"))
-        rest, _, _ = lstm(g.time_slice(ed, 1, SPAN, "decoder.ed_ahead"), d_lstm, 0, False, "decoder.l0f_ahead",
-                          (d1_h, d1_c))
-        bwd1d, _, _ = lstm(ed, d_lstm, 0, True, "decoder.l0r")
-        in2d = cat([cat([first, rest], 0, "decoder.fwd1"), bwd1d], 2, "decoder.in2")
-        _, d2_h, d2_c = lstm(g.time_slice(in2d, 0, 1, "decoder.in2_t"), d_lstm, 1, False, "decoder.l1f",
-                             ("d2_h", "d2_c"))
-        _, back_h, _ = lstm(in2d, d_lstm, 1, True, "decoder.l1r")  # its state after frame t
-        d6 = g.residual_stack(cat([d2_h, back_h], 2, "decoder.features"), decoder.mlp, "decoder.mlp")
-    if cfg.anchor_sensors:
-        bias = _np(decoder.anchor_bias).reshape(-1)
-        _sixd_to_matrix(g, g.op("Add", [d6, g.const("anchor.bias", bias)], name="anchor.identity"), "anchor.delta")
-        _anchor_on_sensors(g, xs, "anchor.delta", "rot5", cfg.input_layout, k, k)
-    else:
-        _sixd_to_matrix(g, d6, "rot5")
-    g.nodes.append(helper.make_node("Reshape", ["rot5", g.const("rot.shape", np.array([1, 15, 3, 3], np.int64))],
-                                    ["reduced_rot"], name="rot.reshape"))
-    ring = g.const("ring.one", np.array([1], np.int64))
-    big = g.const("ring.end", np.array([1 << 30], np.int64))
-    zero = g.const("ring.axis", np.array([0], np.int64))
-    outputs_map = {"x_ring_out": xs, "embed_ring_out": embeds, "fwd1_ring_out": fwd1}
-    for out, src in outputs_map.items():
-        g.nodes.append(helper.make_node("Slice", [src, ring, big, zero], [out], name=f"{out}.slice"))
-    for out, src in zip([f"{n}_out" for n in STATE_NAMES], [p1_h, p1_c, p2_h, p2_c, d1_h, d1_c, d2_h, d2_c],
-                        strict=True):
-        g.nodes.append(helper.make_node("Identity", [src], [out], name=f"{out}.id"))
-
-    def info(name: str, shape: list[int]):
-        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
-
-    state_shape = [1, 1, hidden]
-    inputs = [info("x_new", [1, 1, feats]), info("x_ring", [SPAN - 1 + k, 1, feats]),
-              info("embed_ring", [SPAN - 1, 1, width]), info("fwd1_ring", [SPAN - 1, 1, hidden]),
-              *[info(n, state_shape) for n in STATE_NAMES]]
-    outputs = [info("reduced_rot", [1, 15, 3, 3]), info("x_ring_out", [SPAN - 1 + k, 1, feats]),
-               info("embed_ring_out", [SPAN - 1, 1, width]), info("fwd1_ring_out", [SPAN - 1, 1, hidden]),
-               *[info(f"{n}_out", state_shape) for n in STATE_NAMES]]
-    graph = helper.make_graph(g.nodes, "prosip_streaming_step", inputs, outputs, g.initializers)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="prosip-study")
-    proto.ir_version = 8
-    onnx.checker.check_model(proto)
-    return proto
+    return build_stream_graph(model, pose_outputs=False)
 
 
 def time_major_state(state: list[np.ndarray]) -> list[np.ndarray]:
