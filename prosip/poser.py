@@ -370,7 +370,8 @@ class OnlineWindow:
         near = ring.roots[k - self._smooth : k + self._smooth + 1]
         return sixd_to_matrix(matrix_to_sixd((self._smooth_weights[:, None, None] * near).sum(axis=0)))
 
-    def _infer(self) -> WindowOutput:
+    def infer(self) -> WindowOutput:
+        """The pose of the output frame from the frames pushed so far (push(infer=True) calls it)."""
         import time
 
         ring = self.ring
@@ -399,7 +400,7 @@ class OnlineWindow:
         self._append(ori, acc, tag)
         if self.pushed <= self.delay or not infer:
             return None
-        return self._infer()
+        return self.infer()
 
     def flush(self) -> list[WindowOutput]:
         """End of stream: pad with copies of the last frame, return the poses still owed."""
@@ -410,7 +411,7 @@ class OnlineWindow:
         for _ in range(self.delay):
             self._append(ori, acc, None)
             if self.pushed > self.delay:
-                outputs.append(self._infer())
+                outputs.append(self.infer())
         self._last = None
         return outputs
 
@@ -466,9 +467,10 @@ class StreamingWindow(OnlineWindow):
         self._waiting += 1
         if not infer:
             return None
-        return self._infer()
+        return self.infer()
 
-    def _infer(self) -> WindowOutput | None:
+    def infer(self) -> WindowOutput | None:
+        """Run the frames pushed since the last call; None while the output frame is before the first."""
         import time
 
         feeds = {self._input_name: self._frames_to_run(), **self._state}

@@ -36,7 +36,8 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
             assert timing["n"] == 20 and 0 < timing["p50"] <= timing["p99"]
     assert set(data["inference"]["speedup_threads_1"]) == set(VARIANTS)
     # graph post-processing, the numpy baseline, and prosipd's default with the packaged translation stage
-    for key in ("daemon", "daemon_numpy_post", "daemon_translation"):
+    # … and the same network as the streaming graph, alone and with the translation stage
+    for key in ("daemon", "daemon_numpy_post", "daemon_translation", "daemon_stream", "daemon_stream_translation"):
         daemon = data[key]
         assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
         assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0
@@ -44,7 +45,7 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
     assert data["daemon"]["poses_with_root_position"] == 0  # --model alone: no translation stage
     assert data["daemon_translation"]["poses_with_root_position"] == data["daemon_translation"]["poses"]
     stages = data["stages"]
-    for label in ("graph", "numpy"):
+    for label in ("graph", "numpy", "stream"):
         costs = stages[label]["stages"]
         # with the packaged translation stage (as prosipd runs by default) its call and the fusion are stages too
         assert set(costs) == {"assemble", "calibrate", "features", "inference", "post_processing", "translation",

@@ -59,9 +59,13 @@ DAEMON_VARIANT = "deploy_fp32"
 #: The same deploy graph without the pose outputs (the daemon then converts in numpy): the CPU baseline.
 NUMPY_POST = "deploy_fp32_numpy_post"
 HEADLINE_BASE = "full"
+#: The same network as the streaming graph (prosip-export --graph stream: kept forward states, one frame a call).
+STREAM = "deploy_stream"
 #: The daemon runs of section 2 (results key -> what differs).
 DAEMON_RUNS = {"daemon": "graph post-processing", "daemon_numpy_post": "numpy post-processing (baseline)",
-               "daemon_translation": "graph post-processing + the packaged translation stage (prosipd's default)"}
+               "daemon_translation": "graph post-processing + the packaged translation stage (prosipd's default)",
+               "daemon_stream": "the streaming graph",
+               "daemon_stream_translation": "the streaming graph + the packaged translation stage"}
 
 
 # --- machine ------------------------------------------------------------------------------------------
@@ -137,6 +141,11 @@ def export_variants(model, folder: Path, checkpoint: Path | None) -> dict[str, P
     export_onnx(model, paths["deploy_int8"], graph="deploy", precision="int8", training=training)
     paths[NUMPY_POST] = folder / f"{NUMPY_POST}.onnx"  # the daemon's graph before issue 14: post-processing in numpy
     export_onnx(model, paths[NUMPY_POST], graph="deploy", precision="fp32", training=training, pose_outputs=False)
+    try:
+        paths[STREAM] = folder / f"{STREAM}.onnx"
+        export_onnx(model, paths[STREAM], graph="stream", training=training)
+    except ProsipError:  # a network the streaming graph does not cover (the regressor, one LSTM layer)
+        paths.pop(STREAM)
     if checkpoint is None:
         checkpoint = folder / "reference.pt"
         save_checkpoint(checkpoint, model)
@@ -261,7 +270,8 @@ def bench_session_options(path: Path, windows: np.ndarray, iterations: int) -> d
 STAGES = ("assemble", "calibrate", "features", "inference", "post_processing", "translation", "fusion", "publish")
 
 
-def bench_stages(model: Path, baseline: Path, frames: int, translation: Path | None = None) -> dict[str, Any]:
+def bench_stages(model: Path, baseline: Path, frames: int, translation: Path | None = None,
+                 stream: Path | None = None) -> dict[str, Any]:
     """What the daemon's main thread spends per frame in each stage, in-process, on the mock's 60 Hz stream.
 
     The same code the pipeline runs, stage by stage, timed with this thread's CPU clock (time.thread_time:
@@ -273,7 +283,8 @@ def bench_stages(model: Path, baseline: Path, frames: int, translation: Path | N
     default) translation (its window and ONNX Runtime call) and fusion (the root fusion, the foot lock and
     the axis-angle of the joints it bent), and publish (payload, msgpack, a ZeroMQ send to a connected
     subscriber). Reader threads (serial read, byte parsing) come on top: the daemon section measures the
-    whole process.
+    whole process. With `stream` (the same network as the streaming graph) a third run: its inference is the
+    StreamingWindow's call, which feeds the kept state.
 
     The frames are paced at 60 Hz (the thread sleeps until the next frame is due, as the daemon waits for
     its data): a call after 16 ms of sleep runs on cold caches and costs measured 1.7x the same call in a
@@ -285,8 +296,9 @@ def bench_stages(model: Path, baseline: Path, frames: int, translation: Path | N
     sample_lists = [mock.read(0.0) for _ in range(frames + 40)]
     results: dict[str, Any] = {"frames": frames}
     results["translation_model"] = str(translation) if translation is not None else None
-    for label, path in (("graph", model), ("numpy", baseline)):
-        results[label] = _stage_costs(path, label == "graph", sample_lists, mock.truth, translation)
+    runs = [("graph", model), ("numpy", baseline)] + ([("stream", stream)] if stream is not None else [])
+    for label, path in runs:
+        results[label] = _stage_costs(path, label != "numpy", sample_lists, mock.truth, translation)
     graph, numpy_ = results["graph"], results["numpy"]
     results["post_processing_speedup"] = round(numpy_["stages"]["post_processing"]["cpu_ms_per_frame"]
                                                / max(graph["stages"]["post_processing"]["cpu_ms_per_frame"], 1e-6), 2)
@@ -326,7 +338,7 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth, translat
     fuser, lock = RootFuser(), FootLock()
     assembler = FrameAssembler()
     ctx = zmq.Context.instance()
-    endpoint = f"inproc://prosip-bench-stages-{int(in_graph)}"
+    endpoint = f"inproc://prosip-bench-stages-{path.stem}"
     publisher = Publisher(endpoint, sndhwm=100_000, context=ctx)
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"")
@@ -381,13 +393,17 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth, translat
             moved = timed("translation", stream.push, c.ori, c.acc) if stream is not None else None
             if window.pushed <= window.delay:
                 continue
-            root = window.ring.root(window.read_index)
-            feeds = poser.feeds(window.ring.window(), root[None], window.offsets)
-            outs = timed("inference", poser.session.run, names, feeds)
-            if in_graph:
-                result = timed("post_processing", lambda o: (o[2][0], o[3][0], o[1][0]), outs)
+            if poser.contract.stream is not None:  # the streaming graph: its runner feeds the kept state
+                out = timed("inference", window.infer)
+                result = timed("post_processing", lambda o: (o.axis_angle, o.joints, o.local_rot), out)
             else:
-                result = timed("post_processing", numpy_post, outs, root)
+                root = window.ring.root(window.read_index)
+                feeds = poser.feeds(window.ring.window(), root[None], window.offsets)
+                outs = timed("inference", poser.session.run, names, feeds)
+                if in_graph:
+                    result = timed("post_processing", lambda o: (o[2][0], o[3][0], o[1][0]), outs)
+                else:
+                    result = timed("post_processing", numpy_post, outs, root)
             if moved is not None:
                 result = timed("fusion", fuse, result, moved)
             timed("publish", publish, result, window.ring.tag(window.read_index), seq)
@@ -691,14 +707,15 @@ def table(results: dict[str, Any]) -> str:
         with_stage = f"; translation stage {st['translation_model']}" if st.get("translation_model") else ""
         lines += ["", f"1b. daemon main thread per frame, CPU ms ({st['frames']} frames of the mock paced at 60 Hz, "
                       f"in-process{with_stage})",
-                  f"   {'stage':16s} {'graph post':>10s} {'numpy post':>10s}"]
+                  f"   {'stage':16s} {'graph post':>10s} {'numpy post':>10s}"
+                  + (f" {'streaming':>10s}" if "stream" in st else "")]
+        runs = [r for r in ("graph", "numpy", "stream") if r in st]
         for stage in STAGES:
-            lines.append(f"   {stage:16s} {st['graph']['stages'][stage]['cpu_ms_per_frame']:10.4f} "
-                         f"{st['numpy']['stages'][stage]['cpu_ms_per_frame']:10.4f}")
-        lines.append(f"   {'all':16s} {st['graph']['cpu_ms_per_frame']:10.4f} {st['numpy']['cpu_ms_per_frame']:10.4f}"
-                     f"   (= {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % / "
-                     f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % of a core at 60 Hz; inference + post "
-                     f"{st['inference_plus_post_speedup']:.2f}x)")
+            lines.append(f"   {stage:16s} " + " ".join(f"{st[r]['stages'][stage]['cpu_ms_per_frame']:10.4f}"
+                                                    for r in runs))
+        lines.append(f"   {'all':16s} " + " ".join(f"{st[r]['cpu_ms_per_frame']:10.4f}" for r in runs)
+                     + "   (= " + " / ".join(f"{100 * st[r]['fraction_of_a_core_at_60hz']:.1f} %" for r in runs)
+                     + f" of a core at 60 Hz; inference + post {st['inference_plus_post_speedup']:.2f}x)")
     for key, label in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -763,13 +780,14 @@ def markdown(results: dict[str, Any]) -> str:
     if st:
         title = "daemon main thread, CPU ms per frame" + (" (with the translation stage)" if st.get("translation_model")
                                                            else "")
-        out += [f"| {title} | graph post-processing | numpy post-processing |",
-                "|---|---:|---:|"]
-        out += [f"| {stage.replace('_', '-')} | {st['graph']['stages'][stage]['cpu_ms_per_frame']:.4f} | "
-                f"{st['numpy']['stages'][stage]['cpu_ms_per_frame']:.4f} |" for stage in STAGES]
-        out += [f"| all | {st['graph']['cpu_ms_per_frame']:.4f} | {st['numpy']['cpu_ms_per_frame']:.4f} |",
-                f"| = share of a core at 60 Hz | {100 * st['graph']['fraction_of_a_core_at_60hz']:.1f} % | "
-                f"{100 * st['numpy']['fraction_of_a_core_at_60hz']:.1f} % |", ""]
+        runs = [r for r in ("graph", "numpy", "stream") if r in st]
+        heads = {"graph": "graph post-processing", "numpy": "numpy post-processing", "stream": "streaming graph"}
+        out += [f"| {title} | " + " | ".join(heads[r] for r in runs) + " |", "|---|" + "---:|" * len(runs)]
+        out += [f"| {stage.replace('_', '-')} | " + " | ".join(f"{st[r]['stages'][stage]['cpu_ms_per_frame']:.4f}"
+                                                           for r in runs) + " |" for stage in STAGES]
+        out += ["| all | " + " | ".join(f"{st[r]['cpu_ms_per_frame']:.4f}" for r in runs) + " |",
+                "| = share of a core at 60 Hz | " + " | ".join(f"{100 * st[r]['fraction_of_a_core_at_60hz']:.1f} %"
+                                                             for r in runs) + " |", ""]
     for key, title in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -854,12 +872,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rss-after", type=float, help="seconds after start to read the daemon's RSS (default 60)")
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N test sequences")
     p.add_argument("--skip", default="",
-                   help="comma list of sections to skip: inference,options,stages,daemon,baseline,translation,eval "
-                        "(baseline: the daemon run with numpy post-processing; translation: the one with the "
-                        "packaged translation stage)")
+                   help="comma list of sections to skip: inference,options,stages,daemon,baseline,translation,"
+                        "stream,eval (baseline: the daemon run with numpy post-processing; translation: the runs "
+                        "with the packaged translation stage; stream: those with the streaming graph)")
     args = p.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "translation", "eval"}
+    unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "translation", "stream", "eval"}
     if unknown:
         raise ProsipError(f"--skip: unknown section(s) {', '.join(sorted(unknown))}")
     iterations = args.iterations or (50 if args.tiny else 2000)
@@ -898,7 +916,7 @@ def main(argv: list[str] | None = None) -> int:
             translation = default_translation_path()
             results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 120 if args.tiny else 1800,
                                              translation if "translation" not in skip and translation.is_file()
-                                             else None)
+                                             else None, None if "stream" in skip else paths.get(STREAM))
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
@@ -911,6 +929,12 @@ def main(argv: list[str] | None = None) -> int:
                       flush=True)
                 results["daemon_translation"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after,
                                                              translation=translation)
+            if "stream" not in skip and STREAM in paths:
+                print("     and with the streaming graph ...", file=sys.stderr, flush=True)
+                results["daemon_stream"] = bench_daemon(paths[STREAM], seconds, rss_after)
+                if "translation" not in skip and translation.is_file():
+                    results["daemon_stream_translation"] = bench_daemon(paths[STREAM], seconds, rss_after,
+                                                                        translation=translation)
         if "eval" not in skip:
             print("3/5. prosip-eval ...", file=sys.stderr, flush=True)
             results["cache"] = str(cache)
