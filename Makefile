@@ -82,7 +82,8 @@ model: $(CACHES) runs/v1/default_v1.pt
 	$(call train_stage,models/configs/default_stage5.toml,runs/default_stage5,runs/default_stage4/best.pt)
 	$(call train_stage,models/configs/default_stage6.toml,runs/default_stage6,runs/default_stage5/best.pt)
 	$(call train_stage,models/configs/default_stage7.toml,runs/default_stage7,runs/default_stage6/best.pt)
-	$(BIN)/prosip-export runs/default_stage7/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2
+	$(BIN)/prosip-export runs/default_stage7/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2 \
+	  --graph stream
 
 # The same network on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 # Two stages: the paper's losses from scratch (models/configs/commercial.toml), then what the default's stages

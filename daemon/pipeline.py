@@ -548,7 +548,8 @@ class Pipeline:
             "sensors": self._sensor_status(asm["sensors"], now),
             "assembler": {k: asm[k] for k in ("unmapped", "resyncs", "clock")},
             "devices": [r.status() for r in self.readers],
-            "model": self.poser.summary(),
+            # a streaming graph's fresh starts after more skipped frames than its ring holds (None: windowed)
+            "model": {**self.poser.summary(), "stream_resyncs": getattr(self.window, "resyncs", None)},
             "translation": self.translation_status(),
             "inference_ms": {"mean": round(self._infer_ms_sum / self.seq, 4) if self.seq else None,
                              "max": round(self._infer_ms_max, 4)},

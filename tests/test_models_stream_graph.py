@@ -176,7 +176,7 @@ def test_daemon_streams_a_streaming_model_and_stays_real_time_under_load(tiny_st
     latency = np.array([p["latency_ms"] for p in poses[5:]])
     assert np.percentile(latency, 95) < 200 and latency[-20:].max() < 250  # bounded, not growing
     assert status["skipped"] >= 60 and max(p["skipped"] for p in poses) >= 1
-    assert status["model"]["graph"] == "deploy_stream"
+    assert status["model"]["graph"] == "deploy_stream" and status["model"]["stream_resyncs"] == 0
 
 
 def test_prosip_export_cli_writes_the_streaming_graph(tmp_path, capsys) -> None:

@@ -72,7 +72,7 @@ def test_study_reports_both_forms_on_a_cache(tiny_anchored, tmp_path, capsys):
     assert main(["--checkpoint", str(checkpoint), "--cache", str(cache), "--split", "val", "--calls", "12"]) == 0
     out = capsys.readouterr().out
     assert "| windowed (what the daemon runs) |" in out and "| streaming, weights as trained |" in out
-    assert "median thread CPU per call" in out and "streaming node by node" in out
+    assert "median thread CPU per call" in out and "streaming node by node" in out and "26 frames in one call" in out
     assert "still poses, worst joint (deg): windowed T-pose" in out
     assert main(["--checkpoint", str(tmp_path / "none.pt"), "--cache", str(cache)]) != 0
     assert "checkpoint file not found" in capsys.readouterr().err

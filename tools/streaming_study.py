@@ -244,7 +244,14 @@ def study(checkpoint: Path, cache: str, split: str, limit: int, calls: int, work
 
         return push
 
-    forms = {"windowed": lambda: windowed.run(window), "streaming": pusher(nodes), "traced": pusher(traced)}
+    catch_up = np.ascontiguousarray(feats[: windowed.window_length, None])  # 26 frames in one call [26, 1, F]
+    catch_up_state = nodes.initial_state(feats[0])
+
+    def catch_up_26() -> None:  # what the daemon's StreamingWindow runs after skipped frames, or a fresh start
+        nodes.run(catch_up, *catch_up_state)
+
+    forms = {"windowed": lambda: windowed.run(window), "streaming": pusher(nodes), "traced": pusher(traced),
+             "catch_up": catch_up_26}
     costs: dict[str, list[float]] = {name: [] for name in forms}
     for _ in range(2):  # alternating rounds, so that every form sees the same machine
         for name, call in forms.items():
@@ -281,8 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     print("ONNX Runtime, one thread, median thread CPU per call (no pose outputs in any graph):")
     print("| graph | nodes | paced at 60 Hz (ms) | back to back (ms) |\n|---|---|---|---|")
     for name, label in (("windowed", "windowed deploy graph"), ("streaming", "streaming node by node"),
-                        ("traced", "streaming traced by torch")):
-        print(f"| {label} | {r['node_counts'][name]} | {r[name + '_ms']:.3f} | {r[name + '_loop_ms']:.3f} |")
+                        ("traced", "streaming traced by torch"),
+                        ("catch_up", "streaming node by node, 26 frames in one call")):
+        nodes = r["node_counts"]["streaming" if name == "catch_up" else name]
+        print(f"| {label} | {nodes} | {r[name + '_ms']:.3f} | {r[name + '_loop_ms']:.3f} |")
     return 0
 
 
