@@ -72,6 +72,27 @@ def stream_contract(model: ProSIP) -> dict:
             "warmup_frames": WINDOW_PAST}
 
 
+def one_direction(g: _GraphBuilder, weights: dict, x: str, module: torch.nn.LSTM, layer: int, reverse: bool,
+                  name: str, state: tuple[str, str] | None = None) -> tuple[str, str, str]:
+    """One direction of one layer of a torch LSTM as an ONNX LSTM node over time-major x [T, 1, C], from
+    `state` (h, c) or zeros: (Y [T, 1, H], Y_h, Y_c). `weights` caches the initialisers per direction, so
+    the nodes that run one direction over different spans share them (named by `name`'s first part)."""
+    key = (name.split(".")[0], layer, reverse)
+    if key not in weights:
+        sfx = f"_l{layer}" + ("_reverse" if reverse else "")
+        tag = f"{key[0]}.l{layer}{'r' if reverse else 'f'}"
+        weights[key] = (
+            g.const(f"{tag}.W", _onnx_gates(_np(getattr(module, "weight_ih" + sfx)))[None]),
+            g.const(f"{tag}.R", _onnx_gates(_np(getattr(module, "weight_hh" + sfx)))[None]),
+            g.const(f"{tag}.B", np.concatenate([_onnx_gates(_np(getattr(module, "bias_ih" + sfx))),
+                                                _onnx_gates(_np(getattr(module, "bias_hh" + sfx)))])[None]))
+    inputs = [x, *weights[key]] + (["", *state] if state else [])
+    y, y_h, y_c = g.op("LSTM", inputs, outputs=3, name=name, hidden_size=module.hidden_size,
+                       direction="reverse" if reverse else "forward")
+    seq = g.op("Squeeze", [y, g.const(f"{name}.axis", np.array([1], np.int64))])  # [T, 1, H]
+    return seq, y_h, y_c
+
+
 def build_stream_graph(model: ProSIP, pose_outputs: bool = True) -> onnx.ModelProto:
     """The streaming step of `model` written node by node (the LSTM nodes' own reverse direction instead of
     flips, the kept states as LSTM initial states, E_θ's first layer folded with F_φ's μ rows as in the
@@ -85,25 +106,12 @@ def build_stream_graph(model: ProSIP, pose_outputs: bool = True) -> onnx.ModelPr
                           f"(this one: arch {cfg.arch}, prior {cfg.prior}, lstm_layers {cfg.lstm_layers})")
     if model.decoder.body.embed.input_is_residual:
         raise ProsipError("the streaming graph does not support a decoder input layer with a residual connection")
-    hidden, feats, k = cfg.lstm_hidden, cfg.input_features, int(cfg.anchor_smoothing)
+    feats, k = cfg.input_features, int(cfg.anchor_smoothing)
     g = _GraphBuilder()
-    weights: dict[tuple[str, int, bool], tuple[str, str, str]] = {}
+    weights: dict = {}
 
     def lstm(x: str, module, layer: int, reverse: bool, name: str, state: tuple[str, str] | None = None):
-        key = (name.split(".")[0], layer, reverse)
-        if key not in weights:  # one set of initialisers per direction, shared by the nodes that run it
-            sfx = f"_l{layer}" + ("_reverse" if reverse else "")
-            tag = f"{key[0]}.l{layer}{'r' if reverse else 'f'}"
-            weights[key] = (
-                g.const(f"{tag}.W", _onnx_gates(_np(getattr(module, "weight_ih" + sfx)))[None]),
-                g.const(f"{tag}.R", _onnx_gates(_np(getattr(module, "weight_hh" + sfx)))[None]),
-                g.const(f"{tag}.B", np.concatenate([_onnx_gates(_np(getattr(module, "bias_ih" + sfx))),
-                                                    _onnx_gates(_np(getattr(module, "bias_hh" + sfx)))])[None]))
-        inputs = [x, *weights[key]] + (["", *state] if state else [])
-        y, y_h, y_c = g.op("LSTM", inputs, outputs=3, name=name, hidden_size=hidden,
-                           direction="reverse" if reverse else "forward")
-        seq = g.op("Squeeze", [y, g.const(f"{name}.axis", np.array([1], np.int64))])  # [T, 1, H]
-        return seq, y_h, y_c
+        return one_direction(g, weights, x, module, layer, reverse, name, state)
 
     def cat(parts: list[str], axis: int, name: str) -> str:
         return g.op("Concat", parts, axis=axis, name=name)

@@ -304,16 +304,32 @@ def load_net(path: Path) -> tuple[TranslationNet, dict[str, Any]]:
 
 
 # --- export ----------------------------------------------------------------------------------------
-def export_translation(net: TranslationNet, path: str | Path, training: dict[str, Any] | None = None
-                       ) -> TranslationContract:
-    """The deploy graph ([batch, 26, 72] -> contact [batch, 1, 2], velocity [batch, 1, 3]) with its contract."""
+def export_translation(net: TranslationNet, path: str | Path, training: dict[str, Any] | None = None,
+                       graph: str = "window") -> TranslationContract:
+    """The deploy graph with its contract: "window" ([batch, 26, 72] -> contact [batch, 1, 2], velocity
+    [batch, 1, 3]) or "stream" (`build_translation_stream_graph`: one frame and the kept state)."""
     import onnx
 
+    if graph not in ("window", "stream"):
+        raise ProsipError(f"unknown translation graph {graph!r} (expected window or stream)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    stream = None
+    if graph == "stream":
+        stream = {"states": [{"input": name, "output": f"{name}_out", "shape": shape, "init": "zeros"}
+                             for name, shape in stream_state_shapes(net.cfg).items()],
+                  "warmup_frames": net.cfg.window_past}
     contract = TranslationContract(input_layout=net.cfg.input_layout, model=net.cfg.to_dict(), training=training or {},
-                                   window_past=net.cfg.window_past, output_time_index=net.cfg.window_past)
+                                   window_past=net.cfg.window_past, output_time_index=net.cfg.window_past,
+                                   graph=f"translation_{graph}", stream=stream,
+                                   input_name=STREAM_INPUT if stream else "imu")
     contract.validate(str(path))
+    if graph == "stream":
+        proto = build_translation_stream_graph(net)
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = TRANSLATION_METADATA_KEY, contract.to_json()
+        onnx.save(proto, str(path))
+        return contract
     wrapper = DeployTranslation(net.eval(), contract.output_time_index)
     example = torch.zeros(1, contract.window_length, net.cfg.input_features)
     names = [contract.contact_name, contract.velocity_name]
@@ -331,13 +347,105 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     return contract
 
 
-def build_tiny_translation_onnx(path: str | Path, seed: int = 0, window_past: int = skeleton.WINDOW_PAST
-                                ) -> TranslationContract:
+#: The streaming graph's frame input (time-major [n, 1, F]) and its kept tensors.
+STREAM_INPUT = "imu_frames"
+
+
+def stream_state_shapes(cfg: TranslationNetConfig) -> dict[str, list[int]]:
+    """The streaming graph's kept tensors: the newest 5 frames' embeddings (and, with 2 layers, the first
+    layer's forward outputs), and each layer's forward state (h, c)."""
+    ahead = skeleton.WINDOW_FUTURE
+    shapes = {"embed_ring": [ahead, 1, cfg.width]}
+    if cfg.layers == 2:
+        shapes["fwd1_ring"] = [ahead, 1, cfg.hidden]
+    for layer in range(1, cfg.layers + 1):
+        shapes[f"l{layer}_h"] = [1, 1, cfg.hidden]
+        shapes[f"l{layer}_c"] = [1, 1, cfg.hidden]
+    return shapes
+
+
+def build_translation_stream_graph(net: TranslationNet):
+    """The streaming form of the translation network, node by node (the pose model's, models/stream_graph.py):
+    the first layer's forward state kept from frame to frame, its backward pass over the 6 newest frames, the
+    last layer forward up to the output frame t = h - 5 (kept) and backward over h … t, the head at t.
+    Inputs `imu_frames` [n, 1, F] and the kept tensors; outputs contact [1, 1, 2] (sigmoid), velocity
+    [1, 1, 3], then `<name>_out` for every kept tensor. With n > 1 the kept passes run over all n frames
+    (a catch-up, or a fresh start on copies of the first frame)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from prosip.models.deploy_graph import _GraphBuilder
+    from prosip.models.stream_graph import one_direction
+
+    cfg = net.eval().cfg
+    if cfg.layers not in (1, 2):
+        raise ProsipError(f"the streaming translation graph covers 1 or 2 LSTM layers, not {cfg.layers}")
+    ahead, span, end = skeleton.WINDOW_FUTURE, skeleton.WINDOW_FUTURE + 1, 1 << 30
+    g = _GraphBuilder()
+    weights: dict = {}
+    lstm = net.lstm
+
+    def cat(parts: list[str], axis: int, name: str) -> str:
+        return g.op("Concat", parts, axis=axis, name=name)
+
+    with torch.no_grad():
+        linear = net.embed[0]
+        e = g.op("Relu", [g.linear(STREAM_INPUT, linear.weight, linear.bias, "embed")])  # [n, 1, W]
+        seq = cat(["embed_ring", e], 0, "embeds")  # [5 + n, 1, W], ending at frame h
+        kept = {"embed_ring_out": seq}
+        if cfg.layers == 2:
+            fwd1_new, h1, c1 = one_direction(g, weights, e, lstm, 0, False, "l0f", ("l1_h", "l1_c"))
+            fwd1 = cat(["fwd1_ring", fwd1_new], 0, "fwd1")
+            bwd1, _, _ = one_direction(g, weights, seq, lstm, 0, True, "l0r")
+            kept.update({"fwd1_ring_out": fwd1, "l1_h_out": h1, "l1_c_out": c1})
+            seq = cat([fwd1, bwd1], 2, "in2")
+        top = cfg.layers - 1
+        _, top_h, top_c = one_direction(g, weights, g.time_slice(seq, 0, -ahead, "top.to_t"), lstm, top, False,
+                                        f"l{top}f", (f"l{cfg.layers}_h", f"l{cfg.layers}_c"))  # up to t: kept
+        _, back_h, _ = one_direction(g, weights, g.time_slice(seq, -span, end, "top.span"), lstm, top, True,
+                                     f"l{top}r")  # h … t
+        kept.update({f"l{cfg.layers}_h_out": top_h, f"l{cfg.layers}_c_out": top_c})
+        out = g.linear(cat([top_h, back_h], 2, "features"), net.head.weight, net.head.bias, "head")  # [1, 1, 5]
+    axis = g.const("out.axis", np.array([2], np.int64))
+    g.nodes.append(helper.make_node("Sigmoid", [g.op("Slice", [out, g.const("out.c0", np.array([0], np.int64)),
+                                                             g.const("out.c1", np.array([2], np.int64)), axis])],
+                                    ["contact"], name="contact"))
+    g.nodes.append(helper.make_node("Slice", [out, g.const("out.v0", np.array([2], np.int64)),
+                                              g.const("out.v1", np.array([5], np.int64)), axis],
+                                    ["velocity"], name="velocity"))
+    shapes = stream_state_shapes(cfg)
+    for name, shape in shapes.items():
+        source = kept[f"{name}_out"]
+        if name.endswith("_ring"):  # the newest frames only
+            start, stop = g.const(f"{name}.start", np.array([-shape[0]], np.int64)), g.const(
+                f"{name}.end", np.array([end], np.int64))
+            g.nodes.append(helper.make_node("Slice", [source, start, stop, g.const(f"{name}.axis",
+                                                                                    np.array([0], np.int64))],
+                                            [f"{name}_out"], name=f"{name}.slice"))
+        else:
+            g.nodes.append(helper.make_node("Identity", [source], [f"{name}_out"], name=f"{name}.keep"))
+
+    def info(name: str, shape: list):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+    inputs = [info(STREAM_INPUT, ["frames", 1, cfg.input_features]), *[info(n, s) for n, s in shapes.items()]]
+    outputs = [info("contact", [1, 1, 2]), info("velocity", [1, 1, 3]),
+               *[info(f"{n}_out", s) for n, s in shapes.items()]]
+    graph = helper.make_graph(g.nodes, "prosip_translation_stream", inputs, outputs, g.initializers)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="prosip-export-translation")
+    proto.ir_version = 8
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def build_tiny_translation_onnx(path: str | Path, seed: int = 0, window_past: int = skeleton.WINDOW_PAST,
+                                graph: str = "window") -> TranslationContract:
     """A tiny translation network with seeded random weights, exported (pipeline tests)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         net = TranslationNet(TranslationNetConfig(**TINY_CONFIG, window_past=window_past))
-    return export_translation(net, path, training={"note": "random weights, not trained", "seed": seed})
+    return export_translation(net, path, training={"note": "random weights, not trained", "seed": seed}, graph=graph)
 
 
 # --- training --------------------------------------------------------------------------------------
@@ -557,13 +665,19 @@ def export_main(argv: list[str] | None = None) -> int:
     add_version_argument(p)
     p.add_argument("checkpoint", type=Path, help="checkpoint written by prosip-train-translation (.pt)")
     p.add_argument("-o", "--output", type=Path, required=True, help="ONNX file to write")
+    p.add_argument("--graph", choices=("window", "stream"), default="window",
+                   help="window: a 26-frame window per call (default); stream: one frame and the kept LSTM states "
+                        "(docs/TRANSLATION.md)")
     args = p.parse_args(argv)
     net, state = load_net(args.checkpoint)
     try:
-        contract = export_translation(net, args.output, training=checkpoint_training_summary(state, args.checkpoint))
+        contract = export_translation(net, args.output, training=checkpoint_training_summary(state, args.checkpoint),
+                                      graph=args.graph)
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
-    print(f"wrote {args.output}: {contract.graph}, input {contract.input_name}[batch, {contract.window_length}, "
-          f"{net.cfg.input_features}], outputs {contract.contact_name}[batch, 1, 2], "
-          f"{contract.velocity_name}[batch, 1, 3] at window index {contract.output_time_index}")
+    frames = f"frames, 1, {net.cfg.input_features}] and {len(contract.stream['states'])} kept state tensors" \
+        if contract.stream else f"batch, {contract.window_length}, {net.cfg.input_features}]"
+    print(f"wrote {args.output}: {contract.graph}, input {contract.input_name}[{frames}, outputs "
+          f"{contract.contact_name}[batch, 1, 2], {contract.velocity_name}[batch, 1, 3] at window index "
+          f"{contract.output_time_index}")
     return 0

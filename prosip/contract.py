@@ -43,6 +43,33 @@ def contract_fields(text: str, source: str, what: str, version: int, known: set[
     return data
 
 
+def check_stream_field(stream: Any, source: str, what: str) -> None:
+    """A streaming graph's `stream` field (ModelContract.stream; the translation contract's too): one-line errors."""
+    problem = None
+    if not isinstance(stream, dict) or set(stream) != {"states", "warmup_frames"}:
+        problem = "must hold states and warmup_frames"
+    elif (not isinstance(stream["warmup_frames"], int) or isinstance(stream["warmup_frames"], bool)
+          or not 0 <= stream["warmup_frames"] <= 10_000):
+        problem = "warmup_frames must be an integer in 0..10000"
+    elif not isinstance(stream["states"], list) or not stream["states"]:
+        problem = "states must be a non-empty list"
+    else:
+        for state in stream["states"]:
+            if (not isinstance(state, dict) or set(state) != {"input", "output", "shape", "init"}
+                    or not isinstance(state["input"], str) or not isinstance(state["output"], str)):
+                problem = "every state must name its input and output, shape and init"
+            elif (not isinstance(state["shape"], list) or not state["shape"]
+                  or not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= 1 << 20
+                             for d in state["shape"])):
+                problem = f"state {state['input']}: shape must be a list of positive integers"
+            elif state["init"] not in ("zeros", "first_frame"):
+                problem = f"state {state['input']}: init must be 'zeros' or 'first_frame'"
+            if problem:
+                break
+    if problem:
+        raise ContractError(f"{source}: {what} field stream {problem}")
+
+
 @dataclass
 class ModelContract:
     input_layout: str = DEFAULT_LAYOUT
@@ -113,37 +140,12 @@ class ModelContract:
                                               or not all(isinstance(v, str) for v in self.pose_outputs.values())):
             raise ContractError(f"{source}: contract field pose_outputs must name {', '.join(sorted(keys))}")
         if self.stream is not None:
-            self._check_stream(source)
+            check_stream_field(self.stream, source, "contract")
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
             raise ContractError(
                 f"{source}: contract field output_time_index={self.output_time_index} is outside the window"
             )
 
-
-    def _check_stream(self, source: str) -> None:
-        stream = self.stream
-        problem = None
-        if not isinstance(stream, dict) or set(stream) != {"states", "warmup_frames"}:
-            problem = "must hold states and warmup_frames"
-        elif not isinstance(stream["warmup_frames"], int) or not 0 <= stream["warmup_frames"] <= 10_000:
-            problem = "warmup_frames must be an integer in 0..10000"
-        elif not isinstance(stream["states"], list) or not stream["states"]:
-            problem = "states must be a non-empty list"
-        else:
-            for state in stream["states"]:
-                if (not isinstance(state, dict) or set(state) != {"input", "output", "shape", "init"}
-                        or not isinstance(state["input"], str) or not isinstance(state["output"], str)):
-                    problem = "every state must name its input and output, shape and init"
-                elif (not isinstance(state["shape"], list) or not state["shape"]
-                      or not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= 1 << 20
-                                 for d in state["shape"])):
-                    problem = f"state {state['input']}: shape must be a list of positive integers"
-                elif state["init"] not in ("zeros", "first_frame"):
-                    problem = f"state {state['input']}: init must be 'zeros' or 'first_frame'"
-                if problem:
-                    break
-        if problem:
-            raise ContractError(f"{source}: contract field stream {problem}")
 
     def _check_types(self, source: str) -> None:
         """Every field of the type and range the daemon relies on (a string fps, acc_scale 0, …)."""

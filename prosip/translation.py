@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from prosip import skeleton
-from prosip.contract import contract_fields
+from prosip.contract import check_stream_field, contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import SlidingWindowModel, cpu_session
@@ -135,6 +135,9 @@ class TranslationContract:
     contact_rule: dict[str, Any] = field(default_factory=lambda: {
         "height_m": CONTACT_HEIGHT_M, "speed_m_s": CONTACT_SPEED_M_S, "joints": [list(f) for f in FOOT_JOINTS]})
     graph: str = "translation_window"
+    #: None (a windowed graph), or what a streaming graph ("translation_stream") keeps between frames, in the
+    #: pose contract's form (prosip.contract.ModelContract.stream); StreamingTranslation runs it.
+    stream: dict[str, Any] | None = None
     model: dict[str, Any] = field(default_factory=dict)
     training: dict[str, Any] = field(default_factory=dict)
     contract_version: int = TRANSLATION_CONTRACT_VERSION
@@ -166,6 +169,8 @@ class TranslationContract:
                                 "is unknown")
         if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
             raise ContractError(f"{source}: translation contract fields fps/window_past/window_future are out of range")
+        if self.stream is not None:
+            check_stream_field(self.stream, source, "translation contract")
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:
             raise ContractError(f"{source}: translation contract field output_time_index="
                                 f"{self.output_time_index} is outside the window")
@@ -209,6 +214,13 @@ class OnnxTranslator(SlidingWindowModel):
         shape = inputs[c.input_name].shape
         if len(shape) != 3 or (isinstance(shape[2], int) and shape[2] != self.num_features):
             raise ContractError(f"{src}: graph input has shape {shape}, expected [batch, time, {self.num_features}]")
+        if c.stream is not None:
+            for state in c.stream["states"]:
+                for name, tensors in ((state["input"], inputs), (state["output"], outputs)):
+                    if name not in tensors or list(tensors[name].shape) != list(state["shape"]):
+                        raise ContractError(f"{src}: translation stream state {name!r} is not a graph tensor of "
+                                            f"shape {state['shape']}")
+            return
         if isinstance(shape[1], int) and shape[1] != c.window_length:
             raise ContractError(f"{src}: graph input time dimension {shape[1]} differs from the contract window "
                                 f"{c.window_length}")
@@ -224,6 +236,8 @@ class OnnxTranslator(SlidingWindowModel):
     def run_windows(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Windows [B, L, F] -> contact probabilities (B, 2) and root-frame velocities (B, 3) at the read index."""
         c = self.contract
+        if c.stream is not None:
+            raise ContractError(f"{self.path}: a streaming translation graph takes one frame at a time, not windows")
         windows = np.ascontiguousarray(windows, dtype=np.float32)
         pick = 0 if c.output_time_index is not None else self.read_index
         contact = np.empty((len(windows), 2), dtype=np.float32)
@@ -245,6 +259,11 @@ class OnnxTranslator(SlidingWindowModel):
         n = ori.shape[0]
         if ori.shape[1:] != (NUM_SENSORS, 3, 3) or np.shape(acc) != (n, NUM_SENSORS, 3):
             raise ValueError(f"expected ori (N, 6, 3, 3) and acc (N, 6, 3), got {ori.shape} and {np.shape(acc)}")
+        if self.contract.stream is not None:  # frame by frame, as the daemon runs it
+            stream = self.stream()
+            outputs = [stream.push(o, a) for o, a in zip(ori, np.asarray(acc), strict=True)] + stream.flush()
+            outputs = [out for out in outputs if out is not None]
+            return np.stack([o.contact for o in outputs]), np.stack([o.velocity for o in outputs])
         feats = self.features(ori, acc)
         offsets = np.arange(self.window_length) - self.read_index
         index = np.clip(np.arange(n)[:, None] + offsets[None, :], 0, max(n - 1, 0))
@@ -258,7 +277,8 @@ class OnnxTranslator(SlidingWindowModel):
         return contact, world
 
     def stream(self) -> TranslationStream:
-        return TranslationStream(self)
+        """The per-frame runner: a StreamingTranslation for a streaming graph, else a TranslationStream."""
+        return StreamingTranslation(self) if self.contract.stream is not None else TranslationStream(self)
 
 
 @dataclass(slots=True)
@@ -314,6 +334,52 @@ class TranslationStream:
                 out.append(self._infer())
         self._last = None
         return out
+
+
+class StreamingTranslation(TranslationStream):
+    """The per-frame runner of a streaming translation graph: every push runs the new frame alone, feeding
+    the kept state back; the first starts it on `warmup_frames` copies of the first frame and the frame
+    itself, in one call (the windowed protocol's fill). Same timing as TranslationStream."""
+
+    def __init__(self, translator: OnnxTranslator) -> None:
+        super().__init__(translator)
+        c = translator.contract
+        self._states = c.stream["states"]
+        self._warmup = int(c.stream["warmup_frames"])
+        self._names = [c.contact_name, c.velocity_name] + [s["output"] for s in self._states]
+        self._state: dict[str, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._state = None
+
+    def _run(self) -> TranslationOutput:
+        rows = self.ring.window()[0]
+        if self._state is None:  # the first frame: copies of it before it
+            self._state = {s["input"]: np.zeros(s["shape"], np.float32) for s in self._states}
+            frames = np.repeat(rows[-1:], self._warmup + 1, 0)[:, None]
+        else:
+            frames = rows[-1:, None]
+        outputs = self.translator.session.run(self._names, {self.translator.contract.input_name: frames,
+                                                            **self._state})
+        for state, value in zip(self._states, outputs[2:], strict=True):
+            self._state[state["input"]] = value
+        root = self.ring.root(self.read_index)
+        return TranslationOutput(contact=outputs[0][0, 0].astype(np.float64),
+                                 velocity=root @ outputs[1][0, 0].astype(np.float64))
+
+    def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
+        self._append(ori, acc)
+        out = self._run()  # every frame: the state follows the stream
+        return None if self.pushed <= self.delay else out
+
+    def flush(self) -> list[TranslationOutput]:
+        if self._last is None:
+            return []
+        ori, acc = self._last
+        out = [self.push(ori, acc) for _ in range(self.delay)]
+        self._last = None
+        return [o for o in out if o is not None]
 
 
 # --- fusion ----------------------------------------------------------------------------------------

@@ -240,6 +240,80 @@ def tiny_translation_path(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def tiny_stream_translation_path(tmp_path_factory):
+    from prosip.models.translation import build_tiny_translation_onnx
+
+    path = tmp_path_factory.mktemp("translation") / "tiny_translation_stream.onnx"
+    build_tiny_translation_onnx(path, seed=0, graph="stream")
+    return path
+
+
+def test_streaming_graph_is_the_network_with_kept_forward_states(tmp_path):
+    """One layer (the tiny network): the output of frame t is the forward LSTM over everything before it — 5
+    zero embeddings and 21 copies of the first frame (the start), then frames 1 … t — and the backward LSTM
+    over frames t … t+5, as the graph's schedule says (models/translation.py)."""
+    import torch
+
+    from prosip.models.translation import TINY_CONFIG, TranslationNet, TranslationNetConfig, export_translation
+
+    torch.manual_seed(5)
+    net = TranslationNet(TranslationNetConfig(**TINY_CONFIG)).eval()
+    export_translation(net, tmp_path / "s.onnx", graph="stream")
+    translator = OnnxTranslator(tmp_path / "s.onnx")
+    assert translator.contract.graph == "translation_stream" and translator.contract.input_name == "imu_frames"
+    from prosip.models.data import generate_sequences
+
+    seq = generate_sequences(1, frames=40, seed=4)[0]
+    contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
+    feats = torch.from_numpy(translator.features(seq.ori, seq.acc).astype(np.float32))
+    padded = torch.cat([feats, feats[-1:].expand(5, -1)])
+    lstm = net.lstm
+    with torch.no_grad():
+        e = net.embed(padded)
+        forward = torch.nn.LSTM(lstm.input_size, lstm.hidden_size)
+        backward = torch.nn.LSTM(lstm.input_size, lstm.hidden_size)
+        for name, param in forward.named_parameters():
+            param.copy_(getattr(lstm, name))
+            getattr(backward, name).copy_(getattr(lstm, name + "_reverse"))
+        start = torch.cat([torch.zeros(5, e.shape[1]), e[:1].expand(20, -1)])
+        for t in (0, 7, 39):
+            fwd = forward(torch.cat([start, e[: t + 1]]))[0][-1]
+            bwd = backward(torch.flip(e[t : t + 6], [0]))[0][-1]
+            out = net.head(torch.cat([fwd, bwd]))
+            np.testing.assert_allclose(contact[t], torch.sigmoid(out[:2]).numpy(), atol=1e-5)
+            root = np.asarray(seq.ori[t, 5], dtype=np.float64)
+            np.testing.assert_allclose(velocity[t], root @ out[2:].numpy(), atol=1e-5)
+    with pytest.raises(ContractError, match="one frame at a time"):
+        translator.run_windows(np.zeros((1, 26, 72), np.float32))
+
+
+def test_two_layer_streaming_graph_runs_frame_by_frame(tmp_path):
+    import torch
+
+    from prosip.models.translation import TranslationNet, TranslationNetConfig, export_translation
+
+    torch.manual_seed(6)
+    export_translation(TranslationNet(TranslationNetConfig(hidden=8, width=8, layers=2)), tmp_path / "s.onnx",
+                       graph="stream")
+    translator = OnnxTranslator(tmp_path / "s.onnx")
+    assert {s["input"] for s in translator.contract.stream["states"]} == {"embed_ring", "fwd1_ring", "l1_h", "l1_c",
+                                                                           "l2_h", "l2_c"}
+    from prosip.models.data import generate_sequences
+
+    seq = generate_sequences(1, frames=30, seed=5)[0]
+    stream = translator.stream()
+    outs = [stream.push(o, a) for o, a in zip(seq.ori, seq.acc, strict=True)]
+    assert all(o is None for o in outs[:5])
+    outs = [o for o in outs if o is not None] + stream.flush()
+    assert len(outs) == 30 and all(((o.contact > 0) & (o.contact < 1)).all() for o in outs)
+    contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
+    np.testing.assert_allclose(np.stack([o.contact for o in outs]), contact, atol=1e-6)
+    with pytest.raises(ProsipError, match="1 or 2 LSTM layers"):
+        export_translation(TranslationNet(TranslationNetConfig(hidden=8, width=8, layers=3)), tmp_path / "x.onnx",
+                           graph="stream")
+
+
 def test_pose_model_is_refused_as_translation_model(tiny_model_path):
     with pytest.raises(InputFileError, match="prosip_translation_contract.*pose model"):
         OnnxTranslator(tiny_model_path)
@@ -461,9 +535,14 @@ def run_daemon(cfg, reset_after: int | None = None):
     return run_pipeline(cfg, prepare=hook_reset if reset_after is not None else None)
 
 
-def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, tiny_translation_path):
+@pytest.mark.parametrize("graph", ["window", "stream"])
+def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, tiny_translation_path,
+                                                              tiny_stream_translation_path, graph):
     from prosip.drivers.mock import MockDevice
     from prosip.poser import OnnxPoser
+
+    if graph == "stream":  # the streaming translation graph: the daemon and the evaluator run the same runner
+        tiny_translation_path = tiny_stream_translation_path
 
     poses, statuses, pipeline = run_daemon(mock_config(tiny_model_path, tiny_translation_path))
     truth = MockDevice(fast=True, loop=False).truth
