@@ -41,6 +41,7 @@ fuzz: $(STAMP)
 # --- the default model (docs/RESULTS.md, "Pose quality"): hours of CPU, never part of the tests ---------
 V1 := e86e9d1
 V5 := d7d337f
+V6 := 763551a
 COMMERCIAL_V1 := b459197
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
@@ -61,14 +62,20 @@ runs/v5/default_v5.onnx:
 	mkdir -p runs/v5
 	git show $(V5):models/default.onnx > runs/v5/default_v5.onnx
 
+runs/v6/default_v6.onnx:
+	mkdir -p runs/v6
+	git show $(V6):models/default.onnx > runs/v6/default_v6.onnx
+
 runs/commercial_v1/commercial_v1.onnx:
 	mkdir -p runs/commercial_v1
 	git show $(COMMERCIAL_V1):models/commercial.onnx > runs/commercial_v1/commercial_v1.onnx
 
 # Fine-tunes the previous default (v1) on all four datasets in seven stages (models/configs/default_stage1.toml,
 # default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, default_stage5.toml: the
-# joint-position term, default_stage6.toml and default_stage7.toml: dropout) and exports it with the sensored
-# bones' anchor filtered over five frames (docs/RESULTS.md, "v6"); resumable: run it again after a stop.
+# joint-position term, default_stage6.toml and default_stage7.toml: dropout), widens the result to the paper's
+# widths computing the same function and trains that (default_stage8.toml), and exports it as the streaming
+# graph with the sensored bones' anchor filtered over five frames (docs/RESULTS.md, "v7"); resumable: run it
+# again after a stop.
 # One resumable training stage: $(call train_stage,CONFIG,RUN_DIR[,INIT_CHECKPOINT]) resumes RUN_DIR/last.pt
 # when a stop left one, else starts (from INIT_CHECKPOINT when given).
 train_stage = if [ -f $(2)/last.pt ]; then $(BIN)/prosip-train --config $(1) --resume --threads 1; \
@@ -82,7 +89,10 @@ model: $(CACHES) runs/v1/default_v1.pt
 	$(call train_stage,models/configs/default_stage5.toml,runs/default_stage5,runs/default_stage4/best.pt)
 	$(call train_stage,models/configs/default_stage6.toml,runs/default_stage6,runs/default_stage5/best.pt)
 	$(call train_stage,models/configs/default_stage7.toml,runs/default_stage7,runs/default_stage6/best.pt)
-	$(BIN)/prosip-export runs/default_stage7/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2 \
+	[ -f runs/default_stage8_init.pt ] || $(BIN)/python -m prosip.tools.widen_checkpoint runs/default_stage7/best.pt \
+	  -o runs/default_stage8_init.pt --width 256 --lstm-hidden 128 --latent 1024
+	$(call train_stage,models/configs/default_stage8.toml,runs/default_stage8,runs/default_stage8_init.pt)
+	$(BIN)/prosip-export runs/default_stage8/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2 \
 	  --graph stream
 
 # The same network on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
@@ -101,9 +111,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v5/default_v5.onnx runs/commercial_v1/commercial_v1.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v6/default_v6.onnx runs/commercial_v1/commercial_v1.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v5=runs/v5/default_v5.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
+	  --model v6=runs/v6/default_v6.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 
