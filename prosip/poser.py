@@ -407,11 +407,7 @@ class OnlineWindow:
         if self._last is None:
             return []
         ori, acc, _ = self._last
-        outputs = []
-        for _ in range(self.delay):
-            self._append(ori, acc, None)
-            if self.pushed > self.delay:
-                outputs.append(self.infer())
+        outputs = [out for out in (self.push(ori, acc, None) for _ in range(self.delay)) if out is not None]
         self._last = None
         return outputs
 
@@ -494,15 +490,3 @@ class StreamingWindow(OnlineWindow):
                                 joints=joints[0], reduced=reduced)
         return WindowOutput(local_rot=reduced_to_full_local(reduced, root), tag=tag, infer_ms=infer_ms,
                             reduced=reduced)
-
-    def flush(self) -> list[WindowOutput]:
-        if self._last is None:
-            return []
-        ori, acc, _ = self._last
-        outputs = []
-        for _ in range(self.delay):
-            out = self.push(ori, acc, None)
-            if out is not None:
-                outputs.append(out)
-        self._last = None
-        return outputs

@@ -327,11 +327,7 @@ class TranslationStream:
         if self._last is None:
             return []
         ori, acc = self._last
-        out = []
-        for _ in range(self.delay):
-            self._append(ori, acc)
-            if self.pushed > self.delay:
-                out.append(self._infer())
+        out = [o for o in (self.push(ori, acc) for _ in range(self.delay)) if o is not None]
         self._last = None
         return out
 
@@ -372,14 +368,6 @@ class StreamingTranslation(TranslationStream):
         self._append(ori, acc)
         out = self._run()  # every frame: the state follows the stream
         return None if self.pushed <= self.delay else out
-
-    def flush(self) -> list[TranslationOutput]:
-        if self._last is None:
-            return []
-        ori, acc = self._last
-        out = [self.push(ori, acc) for _ in range(self.delay)]
-        self._last = None
-        return [o for o in out if o is not None]
 
 
 # --- fusion ----------------------------------------------------------------------------------------
