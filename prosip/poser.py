@@ -10,6 +10,9 @@ same window (conventions §8.3):
   call k is the estimate for input frame k − 5. A whole sequence is padded with 5 copies of its last
   frame and the first 5 outputs are discarded, leaving one pose per input frame.
 * offline: the whole sequence through the graph at once (full-sequence graphs only).
+* streaming graphs (contract field `stream`, `prosip-export --graph stream`): one frame per call with the
+  network's kept state fed back (`StreamingWindow`), the same timing as the online window; the evaluator
+  runs them frame by frame too.
 
 Reconstruction to 24 local rotations is `prosip.features.reduced_to_full_local` with the root taken
 from the pelvis sensor's R_5 of the output frame (conventions §5).
