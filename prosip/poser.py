@@ -56,6 +56,23 @@ def cpu_session(model: str | Path | bytes, threads: int = 1):
     return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])
 
 
+def check_stream_tensors(stream: dict, inputs: dict, outputs: dict, source: str) -> None:
+    """Every kept tensor of a streaming graph's contract (`stream` field) is a graph input and output of its shape."""
+    for state in stream["states"]:
+        for name, tensors in ((state["input"], inputs), (state["output"], outputs)):
+            if name not in tensors:
+                raise ContractError(f"{source}: contract stream state {name!r} is not in the graph")
+            if list(tensors[name].shape) != list(state["shape"]):
+                raise ContractError(f"{source}: stream state {name} has shape {tensors[name].shape} in the graph, "
+                                    f"{state['shape']} in the contract")
+
+
+def initial_stream_state(stream: dict, first_row: np.ndarray) -> dict[str, np.ndarray]:
+    """A streaming graph's kept tensors before its first call: zeros, or the first frame's features repeated."""
+    return {s["input"]: (np.broadcast_to(first_row, s["shape"]).astype(np.float32) if s["init"] == "first_frame"
+                         else np.zeros(s["shape"], np.float32)) for s in stream["states"]}
+
+
 class SlidingWindowModel:
     """What a model that reads one output per 20/1/5 window says about its timing (its contract's fields).
 
@@ -161,13 +178,7 @@ class OnnxPoser(SlidingWindowModel):
         if not _dim_is(in_shape[1], 1) or c.output_time_index is None:
             raise ContractError(f"{src}: a streaming graph's input {c.input_name} must be [frames, 1, "
                                 f"{self.num_features}] (it is {in_shape}) with output_time_index set")
-        for state in c.stream["states"]:
-            for name, tensors in ((state["input"], inputs), (state["output"], outputs)):
-                if name not in tensors:
-                    raise ContractError(f"{src}: contract stream state {name!r} is not in the graph")
-                if list(tensors[name].shape) != list(state["shape"]):
-                    raise ContractError(f"{src}: stream state {name} has shape {tensors[name].shape} in the graph, "
-                                        f"{state['shape']} in the contract")
+        check_stream_tensors(c.stream, inputs, outputs, src)
 
     @property
     def full_sequence(self) -> bool:
@@ -444,8 +455,7 @@ class StreamingWindow(OnlineWindow):
         self._waiting = 0
 
     def _start(self, row: np.ndarray) -> None:
-        self._state = {s["input"]: (np.broadcast_to(row, s["shape"]).copy() if s["init"] == "first_frame"
-                                    else np.zeros(s["shape"], np.float32)) for s in self._states}
+        self._state = initial_stream_state(self.poser.contract.stream, row)
 
     def _frames_to_run(self) -> np.ndarray:
         """The rows of the next call, time-major [n, 1, F]; a fresh state when there is none to continue."""

@@ -34,7 +34,7 @@ from prosip import skeleton
 from prosip.contract import check_stream_field, contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
-from prosip.poser import SlidingWindowModel, cpu_session
+from prosip.poser import SlidingWindowModel, check_stream_tensors, cpu_session, initial_stream_state
 from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
@@ -215,11 +215,7 @@ class OnnxTranslator(SlidingWindowModel):
         if len(shape) != 3 or (isinstance(shape[2], int) and shape[2] != self.num_features):
             raise ContractError(f"{src}: graph input has shape {shape}, expected [batch, time, {self.num_features}]")
         if c.stream is not None:
-            for state in c.stream["states"]:
-                for name, tensors in ((state["input"], inputs), (state["output"], outputs)):
-                    if name not in tensors or list(tensors[name].shape) != list(state["shape"]):
-                        raise ContractError(f"{src}: translation stream state {name!r} is not a graph tensor of "
-                                            f"shape {state['shape']}")
+            check_stream_tensors(c.stream, inputs, outputs, src)
             return
         if isinstance(shape[1], int) and shape[1] != c.window_length:
             raise ContractError(f"{src}: graph input time dimension {shape[1]} differs from the contract window "
@@ -352,7 +348,7 @@ class StreamingTranslation(TranslationStream):
     def _run(self) -> TranslationOutput:
         rows = self.ring.window()[0]
         if self._state is None:  # the first frame: copies of it before it
-            self._state = {s["input"]: np.zeros(s["shape"], np.float32) for s in self._states}
+            self._state = initial_stream_state(self.translator.contract.stream, rows[-1])
             frames = np.repeat(rows[-1:], self._warmup + 1, 0)[:, None]
         else:
             frames = rows[-1:, None]
