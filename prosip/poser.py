@@ -73,6 +73,70 @@ def initial_stream_state(stream: dict, first_row: np.ndarray) -> dict[str, np.nd
                          else np.zeros(s["shape"], np.float32)) for s in stream["states"]}
 
 
+class KeptStateCall:
+    """One streaming graph's calls with its kept state bound in place (ONNX Runtime IOBinding).
+
+    The kept tensors live in two buffer sets that the graph reads from and writes to in turn, and the
+    caller's fixed inputs (`fixed`: numpy buffers it updates in place) and the graph's other outputs are
+    bound once, so a call converts nothing between numpy and ONNX Runtime but the new frames
+    (docs/PERFORMANCE.md measures what that saves). `run` returns views of the output buffers, valid until
+    the next call.
+    """
+
+    def __init__(self, owner: Any, stream: dict, outputs: list[str], fixed: dict[str, np.ndarray],
+                 frame_input: str) -> None:
+        self._owner = owner  # its `session` is read at every call (a wrapped session takes effect)
+        self._stream = stream
+        self._states = stream["states"]
+        self._outputs = list(outputs)
+        self._frame_input = frame_input
+        self.fixed = fixed
+        self._buffers = [{s["input"]: np.zeros(s["shape"], np.float32) for s in self._states} for _ in range(2)]
+        self._bindings: list[Any] = []
+        self._out_buffers: list[np.ndarray] | None = None  # shaped by the first call
+        self._parity = 0  # the buffer set the next call reads
+        self.started = False
+
+    def start(self, first_row: np.ndarray) -> None:
+        """A fresh state (initial_stream_state) for the next call."""
+        for name, value in initial_stream_state(self._stream, first_row).items():
+            np.copyto(self._buffers[self._parity][name], value)
+        self.started = True
+
+    def _bind(self, first_outputs: list[np.ndarray]) -> None:
+        import onnxruntime as ort
+
+        self._out_buffers = [np.array(v) for v in first_outputs]
+        for parity in range(2):
+            binding = self._owner.session.io_binding()
+            for s in self._states:
+                binding.bind_cpu_input(s["input"], self._buffers[parity][s["input"]])
+                binding.bind_ortvalue_output(s["output"], ort.OrtValue.ortvalue_from_numpy(
+                    self._buffers[1 - parity][s["input"]]))
+            for name, buffer in self.fixed.items():
+                binding.bind_cpu_input(name, buffer)
+            for name, buffer in zip(self._outputs, self._out_buffers, strict=True):
+                binding.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(buffer))
+            self._bindings.append(binding)
+
+    def run(self, frames: np.ndarray) -> list[np.ndarray]:
+        """The graph on frames [n, 1, F] from the kept state; the state moves on."""
+        frames = np.ascontiguousarray(frames, dtype=np.float32)
+        if self._out_buffers is None:  # the first call learns the output shapes, then binds them
+            feeds = {self._frame_input: frames, **self.fixed, **self._buffers[self._parity]}
+            values = self._owner.session.run(self._outputs + [s["output"] for s in self._states], feeds)
+            self._parity = 1 - self._parity
+            for s, value in zip(self._states, values[len(self._outputs) :], strict=True):
+                np.copyto(self._buffers[self._parity][s["input"]], value)
+            self._bind(values[: len(self._outputs)])
+            return self._out_buffers  # type: ignore[return-value]
+        binding = self._bindings[self._parity]
+        binding.bind_cpu_input(self._frame_input, frames)
+        self._owner.session.run_with_iobinding(binding)
+        self._parity = 1 - self._parity
+        return self._out_buffers
+
+
 class SlidingWindowModel:
     """What a model that reads one output per 20/1/5 window says about its timing (its contract's fields).
 
@@ -441,34 +505,40 @@ class StreamingWindow(OnlineWindow):
     def __init__(self, poser: OnnxPoser) -> None:
         super().__init__(poser)
         spec = poser.contract.stream
-        self._states = spec["states"]
         self._warmup = int(spec["warmup_frames"])
-        self._names = list(self._output_names) + [s["output"] for s in self._states]
-        self._count = len(self._output_names)  # graph outputs before the kept state
-        self._state: dict[str, np.ndarray] | None = None
+        fixed = {}
+        if self._post is not None:  # bound once: set_body and the root update these buffers in place
+            self.offsets = np.array(self.offsets, dtype=np.float32)
+            fixed = {self._post["root_input"]: self._root32, self._post["offsets_input"]: self.offsets}
+        self._call = KeptStateCall(poser, spec, self._output_names, fixed, self._input_name)
         self._waiting = 0  # frames pushed and not run yet
         self.resyncs = 0
 
+    def set_body(self, bone_offsets: np.ndarray) -> None:
+        if self._post is None:
+            return super().set_body(bone_offsets)
+        offsets = np.asarray(bone_offsets, dtype=np.float32)
+        if offsets.shape != self.offsets.shape:
+            raise ValueError(f"bone offsets of shape {offsets.shape}, the graph takes {self.offsets.shape}")
+        np.copyto(self.offsets, offsets)  # the bound buffer
+
     def reset(self) -> None:
         super().reset()
-        self._state = None
+        self._call.started = False
         self._waiting = 0
-
-    def _start(self, row: np.ndarray) -> None:
-        self._state = initial_stream_state(self.poser.contract.stream, row)
 
     def _frames_to_run(self) -> np.ndarray:
         """The rows of the next call, time-major [n, 1, F]; a fresh state when there is none to continue."""
         rows = self.ring.window()[0]
         waiting, self._waiting = self._waiting, 0
-        if self._state is not None and waiting <= self.length:
+        if self._call.started and waiting <= self.length:
             return rows[self.length - waiting :, None]
         if self.pushed <= self.length:  # the stream's start: copies of the first frame before it
             first = rows[self.length - self.pushed]
-            self._start(first)
+            self._call.start(first)
             return np.concatenate([np.repeat(first[None], self._warmup, 0), rows[self.length - self.pushed :]])[:, None]
         self.resyncs += 1  # more frames waited than the ring holds: start afresh on the ring
-        self._start(rows[0])
+        self._call.start(rows[0])
         return rows[:, None]
 
     def push(self, ori: np.ndarray, acc: np.ndarray, tag: Any = None, infer: bool = True) -> WindowOutput | None:
@@ -482,24 +552,20 @@ class StreamingWindow(OnlineWindow):
         """Run the frames pushed since the last call; None while the output frame is before the first."""
         import time
 
-        feeds = {self._input_name: self._frames_to_run(), **self._state}
+        frames = self._frames_to_run()
         root = self._output_root()
         if self._post is not None:
             self._root32[0] = root
-            feeds[self._post["root_input"]] = self._root32
-            feeds[self._post["offsets_input"]] = self.offsets
         t0 = time.perf_counter()
-        outputs = self.poser.session.run(self._names, feeds)
+        outputs = self._call.run(frames)  # views of the bound buffers: copied below
         infer_ms = (time.perf_counter() - t0) * 1e3
-        for state, value in zip(self._states, outputs[self._count :], strict=True):
-            self._state[state["input"]] = value
         if self.pushed <= self.delay:  # the output would be for a frame before the first
             return None
         tag = self.ring.tag(self.read_index)
-        reduced = outputs[0][0, 0]
+        reduced = outputs[0][0, 0].copy()
         if self._post is not None:
-            _, local, pose, joints = outputs[: self._count]
-            return WindowOutput(local_rot=local[0], tag=tag, infer_ms=infer_ms, axis_angle=pose[0],
-                                joints=joints[0], reduced=reduced)
+            _, local, pose, joints = outputs
+            return WindowOutput(local_rot=local[0].copy(), tag=tag, infer_ms=infer_ms, axis_angle=pose[0].copy(),
+                                joints=joints[0].copy(), reduced=reduced)
         return WindowOutput(local_rot=reduced_to_full_local(reduced, root), tag=tag, infer_ms=infer_ms,
                             reduced=reduced)

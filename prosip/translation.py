@@ -34,7 +34,7 @@ from prosip import skeleton
 from prosip.contract import check_stream_field, contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
-from prosip.poser import SlidingWindowModel, check_stream_tensors, cpu_session, initial_stream_state
+from prosip.poser import KeptStateCall, SlidingWindowModel, check_stream_tensors, cpu_session
 from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
@@ -336,29 +336,25 @@ class StreamingTranslation(TranslationStream):
     def __init__(self, translator: OnnxTranslator) -> None:
         super().__init__(translator)
         c = translator.contract
-        self._states = c.stream["states"]
         self._warmup = int(c.stream["warmup_frames"])
-        self._names = [c.contact_name, c.velocity_name] + [s["output"] for s in self._states]
-        self._state: dict[str, np.ndarray] | None = None
+        self._call = KeptStateCall(translator, c.stream, [c.contact_name, c.velocity_name], {},
+                                   c.input_name)
 
     def reset(self) -> None:
         super().reset()
-        self._state = None
+        self._call.started = False
 
     def _run(self) -> TranslationOutput:
         rows = self.ring.window()[0]
-        if self._state is None:  # the first frame: copies of it before it
-            self._state = initial_stream_state(self.translator.contract.stream, rows[-1])
+        if not self._call.started:  # the first frame: copies of it before it
+            self._call.start(rows[-1])
             frames = np.repeat(rows[-1:], self._warmup + 1, 0)[:, None]
         else:
             frames = rows[-1:, None]
-        outputs = self.translator.session.run(self._names, {self.translator.contract.input_name: frames,
-                                                            **self._state})
-        for state, value in zip(self._states, outputs[2:], strict=True):
-            self._state[state["input"]] = value
+        contact, velocity = self._call.run(frames)
         root = self.ring.root(self.read_index)
-        return TranslationOutput(contact=outputs[0][0, 0].astype(np.float64),
-                                 velocity=root @ outputs[1][0, 0].astype(np.float64))
+        return TranslationOutput(contact=contact[0, 0].astype(np.float64),
+                                 velocity=root @ velocity[0, 0].astype(np.float64))
 
     def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
         self._append(ori, acc)

@@ -34,6 +34,11 @@ class SlowSession:
         time.sleep(self.seconds)
         return self.session.run(*args, **kwargs)
 
+    def run_with_iobinding(self, *args, **kwargs):  # streaming graphs' calls (prosip.poser.KeptStateCall)
+        self.calls += 1
+        time.sleep(self.seconds)
+        return self.session.run_with_iobinding(*args, **kwargs)
+
     def __getattr__(self, name):
         return getattr(self.session, name)
 

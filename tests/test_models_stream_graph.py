@@ -19,6 +19,22 @@ from prosip.features import reduced_to_full_local
 from prosip.poser import OnnxPoser, StreamingWindow
 
 
+class RecordingBinding:
+    """An IOBinding that remembers the frames bound last."""
+
+    def __init__(self, binding) -> None:
+        self.binding = binding
+        self.frames = None
+
+    def bind_cpu_input(self, name, value):
+        if name == "imu_frames":
+            self.frames = value
+        return self.binding.bind_cpu_input(name, value)
+
+    def __getattr__(self, name):
+        return getattr(self.binding, name)
+
+
 class CountingSession:
     """An ONNX Runtime session that counts its calls and the frames fed to each."""
 
@@ -29,6 +45,13 @@ class CountingSession:
     def run(self, names, feeds):
         self.frames.append(len(feeds["imu_frames"]))
         return self.session.run(names, feeds)
+
+    def io_binding(self):
+        return RecordingBinding(self.session.io_binding())
+
+    def run_with_iobinding(self, binding, *args):
+        self.frames.append(len(binding.frames))
+        return self.session.run_with_iobinding(binding.binding, *args)
 
     def __getattr__(self, name):
         return getattr(self.session, name)
