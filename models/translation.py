@@ -465,6 +465,8 @@ class TrainOptions:
     checkpoint_every: int = 250
     eval_every: int = 250
     window_past: int = skeleton.WINDOW_PAST
+    width: int = TranslationNetConfig.width  # the network's input layer and LSTM sizes (TranslationNetConfig)
+    hidden: int = TranslationNetConfig.hidden
     threads: int | None = 1  # measured: one thread is ~10x faster than two on a busy 2-core machine
     #: Validation from this split of every cache (e.g. "val", prosip-prepare's per-dataset split) instead
     #: of `val_subjects` / `val_fraction` of the train split.
@@ -530,7 +532,7 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     train_parts, val_data, data_summary = load_training_data(options)
     train_data = merged(train_parts)
-    cfg = TranslationNetConfig(window_past=options.window_past)
+    cfg = TranslationNetConfig(window_past=options.window_past, width=options.width, hidden=options.hidden)
     window, index = cfg.window, cfg.window_past
     val_batches = tiled_batches(val_data, window)
     torch.manual_seed(options.seed)
@@ -626,6 +628,10 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--window-past", type=int, default=skeleton.WINDOW_PAST,
                    help="past frames the network sees (default 20, as the pose model; the future is always 5)")
+    p.add_argument("--width", type=int, default=TrainOptions.width,
+                   help=f"input layer width (default {TrainOptions.width})")
+    p.add_argument("--hidden", type=int, default=TrainOptions.hidden,
+                   help=f"LSTM hidden size per direction (default {TrainOptions.hidden})")
     p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
     p.add_argument("--val-split", default=None,
                    help="validate on this split of every cache instead (e.g. val: prosip-prepare's per-dataset split)")
@@ -637,6 +643,8 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
     args = p.parse_args(argv)
+    if args.width < 1 or args.hidden < 1:
+        raise ProsipError(f"--width {args.width} / --hidden {args.hidden}: both must be positive")
     weights = None
     if args.weights is not None:
         try:
@@ -646,6 +654,7 @@ def train_main(argv: list[str] | None = None) -> int:
     options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, weights=weights,
                            steps=args.steps, batch=args.batch, lr=args.lr,
                            seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
+                           width=args.width, hidden=args.hidden,
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
     result = train(options, resume=args.resume)
     print(f"{args.out}: {result['steps']} steps ({result['stop_reason']}), best step {result['best_step']}: "

@@ -412,6 +412,24 @@ def test_training_pools_caches_and_validates_on_their_val_splits(tmp_path):
     assert data["train_sequences"] == 6 and data["val_sequences"] == 2 and data["val_split"] == "val"
 
 
+def test_training_sizes_the_network_as_asked_and_the_export_serves_it(tmp_path):
+    from prosip.models.translation import TrainOptions, load_net, train
+    from prosip.translation import OnnxTranslator
+
+    cache = walking_cache(tmp_path / "walk.npz", sequences=3)
+    out = tmp_path / "run"
+    summary = train(TrainOptions(cache=(str(cache),), out_dir=str(out), batch=4, steps=2, eval_every=2, width=12,
+                                 hidden=10), progress=False)
+    net, _ = load_net(out / "best.pt")
+    assert net.cfg.width == 12 and net.cfg.hidden == 10
+    assert summary["parameters"] == sum(p.numel() for p in net.parameters())
+    from prosip.models.translation import export_translation
+
+    export_translation(net, tmp_path / "t.onnx")
+    translator = OnnxTranslator(tmp_path / "t.onnx")
+    assert translator.contract.model["width"] == 12 and translator.contract.model["hidden"] == 10
+
+
 def test_batches_mix_the_caches_at_the_given_ratio_not_by_size():
     from prosip.models.translation import TranslationExamples, mixed_window_batch
 
@@ -782,6 +800,7 @@ def test_training_options_give_one_line_errors(tmp_path, capsys):
         ("--weights", "1"): "1 weights for 2 caches: give one per cache",
         ("--weights=-1,1",): "must be non-negative",
         ("--val-split", "val"): "no sequences in split 'val'",
+        ("--hidden", "0"): "--width 48 / --hidden 0: both must be positive",
     }
     for extra, expected in cases.items():
         code = train_main([str(cache), str(cache), "-o", str(tmp_path / "run"), "--steps", "1", *extra])
