@@ -54,6 +54,10 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
         assert all(v["cpu_ms_per_frame"] >= 0 and v["n"] > 0 for v in costs.values())
         assert stages[label]["cpu_ms_per_frame"] > 0
     assert stages["post_processing_speedup"] > 0 and "1b. daemon main thread" in printed
+    # the streaming graph's call with its state bound in place against the state fed through session.run
+    state = data["stream_state"]
+    assert state["calls"] > 0 and state["bound"]["cpu_p50"] > 0 and state["fed"]["cpu_p50"] > 0
+    assert state["max_output_difference"] < 1e-5 and "1c. streaming graph call" in printed
     assert data["throughput"]["threads_1"]["frames"] == data["throughput"]["threads_2"]["frames"] > 0
     accuracy = data["accuracy"]
     # the float32 graphs compute the torch model's function: the same errors to rounding

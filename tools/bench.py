@@ -422,6 +422,58 @@ def _stage_costs(path: Path, in_graph: bool, sample_lists: list, truth, translat
 
 
 # --- 2 + 4. the daemon --------------------------------------------------------------------------------
+def bench_state_binding(path: Path, calls: int, rounds: int = 6) -> dict[str, Any]:
+    """The streaming graph's kept state bound in place (the daemon's `KeptStateCall`) against the same graph
+    with its state fed through `session.run` on every call (the daemon until 2026-12-24): thread CPU per call,
+    one frame a call, paced at 60 Hz, the two in alternating rounds (separate sessions of the same file)."""
+    from prosip.poser import KeptStateCall, OnnxPoser, initial_stream_state
+
+    posers = {"bound": OnnxPoser(path), "fed": OnnxPoser(path)}
+    c = posers["bound"].contract
+    post = c.pose_outputs
+    outputs = [c.output_name] + ([post["local_rot"], post["axis_angle"], post["joints"]] if post else [])
+    fixed = {} if not post else {post["root_input"]: np.eye(3, dtype=np.float32)[None],
+                                 post["offsets_input"]: posers["bound"].default_offsets()}
+    rows = np.random.default_rng(0).standard_normal((calls + 1, 1, 1, posers["bound"].num_features)).astype(np.float32)
+    bound = KeptStateCall(posers["bound"], c.stream, outputs, dict(fixed), c.input_name)
+    bound.start(rows[0, 0, 0])
+    state = initial_stream_state(c.stream, rows[0, 0, 0])
+    session, names = posers["fed"].session, outputs + [st["output"] for st in c.stream["states"]]
+
+    last: list[np.ndarray] = []
+
+    def fed(frame: np.ndarray) -> None:
+        values = session.run(names, {c.input_name: frame, **fixed, **state})
+        for st, value in zip(c.stream["states"], values[len(outputs) :], strict=True):
+            state[st["input"]] = value
+        last[:] = values[: len(outputs)]
+
+    bound_out: list[np.ndarray] = []
+
+    def bound_run(frame: np.ndarray) -> None:
+        bound_out[:] = bound.run(frame)
+
+    runs = {"bound": bound_run, "fed": fed}
+    cpu: dict[str, list[float]] = {k: [] for k in runs}
+    per_round = max(1, calls // rounds)
+    for r in range(rounds):
+        for key, run in runs.items():
+            for k in range(per_round):
+                frame = rows[1 + (r * per_round + k) % calls]
+                c0 = time.thread_time()
+                run(frame)
+                cpu[key].append((time.thread_time() - c0) * 1e3)
+                time.sleep(1 / skeleton.FPS)
+    result: dict[str, Any] = {"what": "streaming graph, one frame a call paced at 60 Hz, thread CPU ms per call",
+                              "calls": per_round * rounds}
+    for key, values in cpu.items():
+        result[key] = {"cpu_p50": round(float(np.median(values)), 4), "cpu_mean": round(float(np.mean(values)), 4)}
+    result["saved_ms_p50"] = round(result["fed"]["cpu_p50"] - result["bound"]["cpu_p50"], 4)
+    # the same frames in the same order through both: the same outputs
+    result["max_output_difference"] = float(max(np.abs(a - b).max() for a, b in zip(bound_out, last, strict=True)))
+    return result
+
+
 def _free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -716,6 +768,11 @@ def table(results: dict[str, Any]) -> str:
         lines.append(f"   {'all':16s} " + " ".join(f"{st[r]['cpu_ms_per_frame']:10.4f}" for r in runs)
                      + "   (= " + " / ".join(f"{100 * st[r]['fraction_of_a_core_at_60hz']:.1f} %" for r in runs)
                      + f" of a core at 60 Hz; inference + post {st['inference_plus_post_speedup']:.2f}x)")
+    sb = results.get("stream_state")
+    if sb:
+        lines += ["", f"1c. streaming graph call, thread CPU per call paced at 60 Hz ({sb['calls']} calls each): "
+                      f"state bound in place {sb['bound']['cpu_p50']:.3f} ms p50, fed through session.run "
+                      f"{sb['fed']['cpu_p50']:.3f} ms (saves {sb['saved_ms_p50']:.3f} ms)"]
     for key, label in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -788,6 +845,14 @@ def markdown(results: dict[str, Any]) -> str:
         out += ["| all | " + " | ".join(f"{st[r]['cpu_ms_per_frame']:.4f}" for r in runs) + " |",
                 "| = share of a core at 60 Hz | " + " | ".join(f"{100 * st[r]['fraction_of_a_core_at_60hz']:.1f} %"
                                                              for r in runs) + " |", ""]
+    sb = results.get("stream_state")
+    if sb:
+        out += ["| streaming graph call, paced at 60 Hz | thread CPU p50 | mean |", "|---|---:|---:|",
+                f"| kept state bound in place (the daemon) | {sb['bound']['cpu_p50']:.3f} ms | "
+                f"{sb['bound']['cpu_mean']:.3f} ms |",
+                f"| kept state fed through session.run | {sb['fed']['cpu_p50']:.3f} ms | "
+                f"{sb['fed']['cpu_mean']:.3f} ms |",
+                ""]
     for key, title in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -917,6 +982,9 @@ def main(argv: list[str] | None = None) -> int:
             results["stages"] = bench_stages(paths[DAEMON_VARIANT], paths[NUMPY_POST], 120 if args.tiny else 1800,
                                              translation if "translation" not in skip and translation.is_file()
                                              else None, None if "stream" in skip else paths.get(STREAM))
+        if "stages" not in skip and "stream" not in skip and STREAM in paths:
+            print("   streaming graph: state bound vs fed ...", file=sys.stderr, flush=True)
+            results["stream_state"] = bench_state_binding(paths[STREAM], 120 if args.tiny else 1200)
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
