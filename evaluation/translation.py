@@ -353,19 +353,28 @@ def network_outputs(cache: str, split: str = "test", model: str | Path | None = 
 
 def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
         true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
-        max_flight_s: float | None = MAX_FLIGHT_S,
-        lock_pose_contact: tuple[float, float] | None = None) -> tuple[dict[str, Any], list[SequenceResult]]:
+        max_flight_s: float | None = MAX_FLIGHT_S, lock_pose_contact: tuple[float, float] | None = None,
+        every: int = 1) -> tuple[dict[str, Any], list[SequenceResult]]:
+    """`every` > 1, an experiment (docs/PERFORMANCE.md): the translation network's outputs of every `every`-th
+    frame only, held over the frames between (what running it at a lower rate would give; the daemon runs it
+    on every frame)."""
     from prosip.motion.body import builtin_body
 
     body = builtin_body()
     outputs, translation_path, pose_path = network_outputs(cache, split, model, pose_model, true_pose, threads,
                                                            subjects)
-    results = [evaluate_sequence(o.seq, o.local_rot, o.contact, o.velocity, body, o.seq.fps, max_flight_s,
-                                 lock_pose_contact) for o in outputs]
+    if every < 1:
+        raise ProsipError(f"every must be a positive number of frames, got {every}")
+    results = []
+    for o in outputs:
+        held = np.arange(len(o.contact)) // every * every
+        results.append(evaluate_sequence(o.seq, o.local_rot, o.contact[held], o.velocity[held], body, o.seq.fps,
+                                         max_flight_s, lock_pose_contact))
     report: dict[str, Any] = {
         "cache": Path(cache).name, "split": split, "translation_model": translation_path,
         "pose": pose_path, "max_flight_s": max_flight_s, "overall": summarise(results),
         **({"lock_pose_contact": list(lock_pose_contact)} if lock_pose_contact else {}),
+        **({"translation_every": every} if every > 1 else {}),
         "per_subject": {s: summarise([r for r in results if r.subject == s])
                         for s in sorted({r.subject for r in results})},
     }
@@ -393,7 +402,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lock-pose-contact", type=_pose_contact, default=None, metavar="H,V",
                    help="experiment: the foot lock also pins a foot whose sole the pose puts below H m and whose "
                         "toe moves slower than V m/s (docs/RESULTS.md, 'After v6'; the daemon does not)")
+    p.add_argument("--every", type=_positive_int, default=1, metavar="N",
+                   help="experiment: the translation network's outputs of every Nth frame only, held between "
+                        "(docs/PERFORMANCE.md; the daemon runs it on every frame)")
     return p
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be 1 or more")
+    return value
 
 
 def _pose_contact(text: str) -> tuple[float, float]:
@@ -425,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         raise InputFileError(args.model, "translation model file not found")
     subjects = tuple(s for s in args.subjects.split(",") if s)
     report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects,
-                          args.max_flight, args.lock_pose_contact)
+                          args.max_flight, args.lock_pose_contact, args.every)
     text = markdown(report)
     print(text)
     if args.out is not None:

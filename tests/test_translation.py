@@ -503,6 +503,27 @@ def test_evaluation_max_flight_and_lock_pose_contact_options(tmp_path, tiny_tran
         assert "--lock-pose-contact" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
+def test_evaluation_every_option_holds_the_network_outputs_between_frames(tmp_path, tiny_translation_path, capsys):
+    import json
+
+    from prosip.evaluation.translation import main, run
+
+    cache = walking_cache(tmp_path / "walk.npz", sequences=1, frames=300)
+    every1, _ = run(str(cache), "test", tiny_translation_path, true_pose=True)
+    again, _ = run(str(cache), "test", tiny_translation_path, true_pose=True, every=1)
+    every4, _ = run(str(cache), "test", tiny_translation_path, true_pose=True, every=4)
+    assert again["overall"] == every1["overall"] and "translation_every" not in every1
+    assert every4["translation_every"] == 4 and every4["overall"] != every1["overall"]
+    out = tmp_path / "eval"
+    assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
+                 "--out", str(out), "--every", "4"]) == 0
+    assert json.loads((out / "translation.json").read_text())["overall"] == json.loads(json.dumps(every4["overall"]))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["--cache", str(cache), "--every", "0"])
+    assert "--every" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
 def test_fusion_variants_tool_scores_the_shipped_fusion_as_the_evaluation_does(tmp_path, tiny_model_path,
                                                                              tiny_translation_path, capsys):
     """prosip.tools.fusion_variants (the not-kept fusion rules of docs/RESULTS.md): its "shipped" row is
