@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -318,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
                                training=summary, pose_outputs=not args.no_pose_outputs)
     except OSError as exc:
         raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    if precision == "int8" and args.graph == "stream":
+        print("warning: int8 with the streaming graph is not recommended: for the shipped network it cost 3° of "
+              "JAE on the CMU validation split and 10° on HDM05's (docs/PERFORMANCE.md)", file=sys.stderr)
     if args.weights is not None:
         try:
             kept = ("step", "frames", "elapsed_s", "best_val", "best_step", "best_val_angle_deg")

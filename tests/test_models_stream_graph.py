@@ -218,3 +218,9 @@ def test_prosip_export_cli_writes_the_streaming_graph(tmp_path, capsys) -> None:
     assert export_main([str(tmp_path / "tiny.pt"), "-o", str(tmp_path / "t.onnx"), "--graph", "stream",
                         "--exporter", "dynamo"]) != 0
     assert "node by node" in capsys.readouterr().err
+    # int8 is allowed but warned about: it was measured to cost degrees with the streaming graph
+    assert export_main([str(tmp_path / "tiny.pt"), "-o", str(tmp_path / "q.onnx"), "--graph", "stream",
+                        "--precision", "int8"]) == 0
+    err = capsys.readouterr().err
+    assert "int8 with the streaming graph is not recommended" in err and len(err.strip().splitlines()) == 1
+    assert OnnxPoser(tmp_path / "q.onnx").contract.graph == "deploy_stream_int8"
