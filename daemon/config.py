@@ -98,7 +98,6 @@ class DaemonConfig:
     translation: Path | None = None  # None: the packaged translation model, with the packaged pose model only
     translation_enabled: bool = True  # false: no translation stage (poses stay root-relative, no `trans`)
     foot_lock: bool = True  # with the translation stage: pin feet in contact by bending the legs (FootLock)
-    translation_thread: bool = True  # run the translation network beside the pose model's call (2+ CPUs)
     schema_version: int = 2  # pose messages as schema version 1 (no translation keys) for old subscribers
     threads: int = 1
     expect_layout: str | None = None
@@ -209,8 +208,7 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
     if "body_height" in top:
         cfg.body_height = float(_typed(top, "body_height", (int, float), "top level"))
     if "model" in top:
-        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window", "translation", "foot_lock",
-                                         "translation_thread"},
+        t = _check_keys(top["model"], {"path", "threads", "input_layout", "window", "translation", "foot_lock"},
                         "[model]")
         if "path" in t:
             cfg.model = Path(_typed(t, "path", str, "model"))
@@ -221,8 +219,6 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             cfg.translation, cfg.translation_enabled = (Path(value), True) if value else (None, False)
         if "foot_lock" in t:
             cfg.foot_lock = _typed(t, "foot_lock", bool, "model")
-        if "translation_thread" in t:
-            cfg.translation_thread = _typed(t, "translation_thread", bool, "model")
         if "threads" in t:
             cfg.threads = _typed(t, "threads", int, "model")
         if "input_layout" in t:

@@ -163,16 +163,6 @@ class FrameTag:
     flags: np.ndarray  # (6,) int: SampleFlag bits of each slot's newest sample (Xsens StatusWord)
 
 
-def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask where the platform has one)."""
-    import os
-
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
-
-
 class Pipeline:
     """Owns the devices, the stages and the sockets; `run()` until `stop()` or the sources end."""
 
@@ -190,13 +180,6 @@ class Pipeline:
         self.window = self.poser.online_window()
         self.translator = load_translation(cfg, self.poser)
         self.translation = self.translator.stream() if self.translator is not None else None
-        # The translation network's call runs on a second thread while the pose model's runs (ONNX Runtime
-        # releases the GIL): the pose waits for the longer of the two, not their sum (docs/PERFORMANCE.md).
-        self._translation_thread = None
-        if self.translation is not None and cfg.translation_thread and usable_cpus() > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._translation_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prosipd-translation")
         self.fuser = RootFuser(cfg.fps)
         self.foot_lock = FootLock(cfg.fps) if cfg.foot_lock else None
         self.foot_locked_poses = 0  # poses whose legs the foot lock bent
@@ -381,15 +364,9 @@ class Pipeline:
                     self.foot_lock.reset()
         cal = self.calibration.apply(frame)
         tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=self._slot_flags.copy())
-        # the translation stage runs on every frame (its root path must not lose the frames a pose skips)
-        beside = moved = None
-        if self._translation_thread is not None:
-            beside = self._translation_thread.submit(self.translation.push, cal.ori, cal.acc)
-        elif self.translation is not None:
-            moved = self.translation.push(cal.ori, cal.acc)
         out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
-        if beside is not None:
-            moved = beside.result()
+        # the translation stage runs on every frame (its root path must not lose the frames a pose skips)
+        moved = self.translation.push(cal.ori, cal.acc) if self.translation is not None else None
         self._last_arrival = frame.arrival
         if out is not None:
             self._publish(out, frame.arrival, moved)
@@ -591,7 +568,6 @@ class Pipeline:
                 "distance_m": round(self.fuser.distance, 3), "resets": self.fuser.resets,
                 "long_flight_poses": self.fuser.long_flight_frames,
                 "foot_lock": self.foot_lock is not None, "foot_locked_poses": self.foot_locked_poses,
-                "thread": self._translation_thread is not None,
                 "feet_pinned": [pin is not None for pin in self.foot_lock.pins] if self.foot_lock else None}
 
     # --- running ----------------------------------------------------------------------------------
@@ -680,8 +656,6 @@ class Pipeline:
 
     def shutdown(self) -> None:
         self.stop_event.set()
-        if self._translation_thread is not None:
-            self._translation_thread.shutdown(wait=True)
         for reader in self.readers:
             if reader.is_alive():
                 reader.join(timeout=2.0)

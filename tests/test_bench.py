@@ -37,9 +37,7 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
     assert set(data["inference"]["speedup_threads_1"]) == set(VARIANTS)
     # graph post-processing, the numpy baseline, and prosipd's default with the packaged translation stage
     # … and the same network as the streaming graph, alone and with the translation stage
-    # … and that one with the translation network's call after the pose model's instead of beside it
-    for key in ("daemon", "daemon_numpy_post", "daemon_translation", "daemon_stream", "daemon_stream_translation",
-                "daemon_stream_translation_serial"):
+    for key in ("daemon", "daemon_numpy_post", "daemon_translation", "daemon_stream", "daemon_stream_translation"):
         daemon = data[key]
         assert daemon["poses"] > 0 and daemon["added_latency_ms"]["p50"] >= 0
         assert daemon["rss_mb"] > 0 and daemon["start_to_first_pose_s"] > 0

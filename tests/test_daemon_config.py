@@ -38,9 +38,6 @@ def test_documented_example_parses(tmp_path):
     assert cfg.record == Path("session.prosiprec") and cfg.late_tolerance == pytest.approx(0.05)
     assert [d.spec for d in cfg.devices] == ["/dev/ttyUSB0", "witmotion:/dev/ttyUSB3@115200"]
     assert cfg.devices[0].sensor_sites == {"hub:0": 0} and cfg.devices[1].site == 4
-    assert cfg.foot_lock and cfg.translation_thread
-    path.write_text(example.replace("translation_thread = true", "translation_thread = false"))
-    assert not load_config_file(path).translation_thread
 
 
 def test_command_line_overrides_the_file(tmp_path):
@@ -70,7 +67,6 @@ def test_device_arguments():
     ("[publisher]\nendpoint = '5555'\n", "not a ZeroMQ endpoint"),
     ("[calibration]\nheading_axis = 'up'\n", "calibration.heading_axis"),
     ("devices = 3\n", "devices: expected an array"),
-    ("[model]\ntranslation_thread = 'yes'\n", "model.translation_thread: expected bool"),
 ])  # fmt: skip
 def test_bad_values_name_file_and_field(tmp_path, text, problem):
     path = tmp_path / "bad.toml"

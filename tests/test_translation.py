@@ -574,22 +574,16 @@ def run_daemon(cfg, reset_after: int | None = None):
     return run_pipeline(cfg, prepare=hook_reset if reset_after is not None else None)
 
 
-@pytest.mark.parametrize(("graph", "thread"), [("window", True), ("stream", True), ("window", False)])
+@pytest.mark.parametrize("graph", ["window", "stream"])
 def test_daemon_publishes_the_fused_root_of_the_offline_stage(tiny_model_path, tiny_translation_path,
-                                                              tiny_stream_translation_path, graph, thread,
-                                                              monkeypatch):
-    from prosip.daemon import pipeline as pipeline_module
+                                                              tiny_stream_translation_path, graph):
     from prosip.drivers.mock import MockDevice
     from prosip.poser import OnnxPoser
 
     if graph == "stream":  # the streaming translation graph: the daemon and the evaluator run the same runner
         tiny_translation_path = tiny_stream_translation_path
-    # its call beside the pose model's on a second thread (two CPUs or more), or one after the other
-    cfg = mock_config(tiny_model_path, tiny_translation_path)
-    cfg.translation_thread = thread
-    monkeypatch.setattr(pipeline_module, "usable_cpus", lambda: 2)
-    poses, statuses, pipeline = run_daemon(cfg)
-    assert statuses[-1]["translation"]["thread"] is thread
+
+    poses, statuses, pipeline = run_daemon(mock_config(tiny_model_path, tiny_translation_path))
     truth = MockDevice(fast=True, loop=False).truth
     start = pipeline._capture_needed
     assert len(poses) == len(truth.ori) - start

@@ -65,9 +65,7 @@ STREAM = "deploy_stream"
 DAEMON_RUNS = {"daemon": "graph post-processing", "daemon_numpy_post": "numpy post-processing (baseline)",
                "daemon_translation": "graph post-processing + the packaged translation stage (prosipd's default)",
                "daemon_stream": "the streaming graph",
-               "daemon_stream_translation": "the streaming graph + the packaged translation stage",
-               "daemon_stream_translation_serial": "the same, the translation network's call after the pose "
-                                                   "model's instead of beside it (model.translation_thread false)"}
+               "daemon_stream_translation": "the streaming graph + the packaged translation stage"}
 
 
 # --- machine ------------------------------------------------------------------------------------------
@@ -565,19 +563,17 @@ DAEMON_START_LIMIT_S = 120.0
 
 
 def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1,
-                 translation: Path | None = None, config: str = "") -> dict[str, Any]:
+                 translation: Path | None = None) -> dict[str, Any]:
     """Hub frames at 60 Hz into a pty -> the real prosipd; latency from its pose messages, RSS from /proc.
 
     `translation`: also run that translation stage, as prosipd does with its packaged models (a daemon
-    given its pose model by --model runs none unless told). `config`: more of prosipd's TOML configuration.
+    given its pose model by --model runs none unless told).
     """
     import msgpack
     import zmq
 
     from prosip.drivers.mock import MockDevice
     from prosip.tools.hub_sim import mock_frames, open_pty, start_background
-
-    extra = config  # the name is the configuration file's below
 
     heading = ",".join(f"{v:.9f}" for v in MockDevice(seed=0, fast=True).truth.R_SB[skeleton.ROOT_SENSOR][:, 2])
     master, slave, port = open_pty()
@@ -593,7 +589,7 @@ def bench_daemon(model: Path, seconds: float, rss_after: float, threads: int = 1
             sim = start_background(mock_frames(seed=0, loop=True), writer, rate=skeleton.FPS)
             endpoint = _free_endpoint()
             config = Path(tmp) / "prosipd.toml"
-            config.write_text("[publisher]\nstatus_interval = 1.0\n" + extra)
+            config.write_text("[publisher]\nstatus_interval = 1.0\n")
             sub.setsockopt(zmq.SUBSCRIBE, b"pose")
             sub.setsockopt(zmq.SUBSCRIBE, b"status")
             sub.setsockopt(zmq.RCVHWM, 1_000_000)
@@ -1007,9 +1003,6 @@ def main(argv: list[str] | None = None) -> int:
                 if "translation" not in skip and translation.is_file():
                     results["daemon_stream_translation"] = bench_daemon(paths[STREAM], seconds, rss_after,
                                                                         translation=translation)
-                    results["daemon_stream_translation_serial"] = bench_daemon(
-                        paths[STREAM], seconds, rss_after, translation=translation,
-                        config="[model]\ntranslation_thread = false\n")
         if "eval" not in skip:
             print("3/5. prosip-eval ...", file=sys.stderr, flush=True)
             results["cache"] = str(cache)
