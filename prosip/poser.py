@@ -90,7 +90,7 @@ class KeptStateCall:
         self._states = stream["states"]
         self._outputs = list(outputs)
         self._frame_input = frame_input
-        self.fixed = fixed
+        self._fixed = fixed
         self._buffers = [{s["input"]: np.zeros(s["shape"], np.float32) for s in self._states} for _ in range(2)]
         self._bindings: list[Any] = []
         self._out_buffers: list[np.ndarray] | None = None  # shaped by the first call
@@ -103,6 +103,10 @@ class KeptStateCall:
             np.copyto(self._buffers[self._parity][name], value)
         self.started = True
 
+    def forget(self) -> None:
+        """Drop the state: the next call needs start() first."""
+        self.started = False
+
     def _bind(self, first_outputs: list[np.ndarray]) -> None:
         import onnxruntime as ort
 
@@ -113,7 +117,7 @@ class KeptStateCall:
                 binding.bind_cpu_input(s["input"], self._buffers[parity][s["input"]])
                 binding.bind_ortvalue_output(s["output"], ort.OrtValue.ortvalue_from_numpy(
                     self._buffers[1 - parity][s["input"]]))
-            for name, buffer in self.fixed.items():
+            for name, buffer in self._fixed.items():
                 binding.bind_cpu_input(name, buffer)
             for name, buffer in zip(self._outputs, self._out_buffers, strict=True):
                 binding.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(buffer))
@@ -123,7 +127,7 @@ class KeptStateCall:
         """The graph on frames [n, 1, F] from the kept state; the state moves on."""
         frames = np.ascontiguousarray(frames, dtype=np.float32)
         if self._out_buffers is None:  # the first call learns the output shapes, then binds them
-            feeds = {self._frame_input: frames, **self.fixed, **self._buffers[self._parity]}
+            feeds = {self._frame_input: frames, **self._fixed, **self._buffers[self._parity]}
             values = self._owner.session.run(self._outputs + [s["output"] for s in self._states], feeds)
             self._parity = 1 - self._parity
             for s, value in zip(self._states, values[len(self._outputs) :], strict=True):
@@ -524,7 +528,7 @@ class StreamingWindow(OnlineWindow):
 
     def reset(self) -> None:
         super().reset()
-        self._call.started = False
+        self._call.forget()
         self._waiting = 0
 
     def _frames_to_run(self) -> np.ndarray:

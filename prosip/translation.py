@@ -342,7 +342,7 @@ class StreamingTranslation(TranslationStream):
 
     def reset(self) -> None:
         super().reset()
-        self._call.started = False
+        self._call.forget()
 
     def _run(self) -> TranslationOutput:
         rows = self.ring.window()[0]
