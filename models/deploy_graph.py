@@ -386,3 +386,52 @@ def quantize_int8(proto: onnx.ModelProto) -> onnx.ModelProto:
         finally:
             root.setLevel(level)
         return onnx.load(str(dst))
+
+
+def quantize_lstms_per_channel(proto: onnx.ModelProto, directions: tuple[str, ...] = ("reverse",)) -> onnx.ModelProto:
+    """The LSTM nodes running in `directions` as ONNX Runtime's DynamicQuantizeLSTM with int8 weights, one
+    scale per gate row (symmetric, zero point 0); everything else stays float32.
+
+    Written here rather than by `quantize_dynamic(per_channel=True)`, which breaks on LSTM weights shared by
+    two nodes (the streaming graph runs one direction over two spans with the same weights). For the
+    streaming graph, "reverse" are the backward passes that start from zero on every frame, so their rounding
+    does not accumulate in a kept state (docs/PERFORMANCE.md measures what it costs the poses).
+    """
+    inits = {i.name: i for i in proto.graph.initializer}
+    quantised: dict[str, tuple[str, str, str]] = {}
+
+    def per_row(name: str) -> tuple[str, str, str]:
+        if name not in quantised:
+            w = numpy_helper.to_array(inits[name]).astype(np.float64)  # [directions, 4H, inputs]
+            scale = np.abs(w).max(axis=2) / 127.0
+            scale[scale == 0.0] = 1.0
+            q = np.clip(np.round(w / scale[..., None]), -127, 127).astype(np.int8).transpose(0, 2, 1)
+            names = (f"{name}_int8", f"{name}_scale", f"{name}_zero")
+            proto.graph.initializer.extend([numpy_helper.from_array(np.ascontiguousarray(q), names[0]),
+                                            numpy_helper.from_array(scale.astype(np.float32), names[1]),
+                                            numpy_helper.from_array(np.zeros(scale.shape, np.int8), names[2])])
+            quantised[name] = names
+        return quantised[name]
+
+    nodes = []
+    for node in proto.graph.node:
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        direction = attrs.get("direction", b"forward")
+        direction = direction.decode() if isinstance(direction, bytes) else direction
+        if node.op_type != "LSTM" or direction not in directions:
+            nodes.append(node)
+            continue
+        inputs = list(node.input) + [""] * (8 - len(node.input))  # X, W, R, B, lengths, h0, c0, P
+        w, r = per_row(inputs[1]), per_row(inputs[2])
+        quantised_inputs = [inputs[0], w[0], r[0], *inputs[3:8], w[1], w[2], r[1], r[2]]
+        nodes.append(helper.make_node("DynamicQuantizeLSTM", quantised_inputs, list(node.output), f"{node.name}_int8",
+                                      domain="com.microsoft", **{k: v for k, v in attrs.items() if k != "layout"}))
+    del proto.graph.node[:]
+    proto.graph.node.extend(nodes)
+    used = {name for node in proto.graph.node for name in node.input}
+    kept = [i for i in proto.graph.initializer if i.name in used]
+    del proto.graph.initializer[:]
+    proto.graph.initializer.extend(kept)
+    if not any(o.domain == "com.microsoft" for o in proto.opset_import):
+        proto.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    return proto

@@ -49,7 +49,7 @@ __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MO
 OPSET = 18
 GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder", "stream": "deploy_stream"}
 EXPORTERS = ("nodes", "torchscript", "dynamo")
-PRECISIONS = ("fp32", "int8")
+PRECISIONS = ("fp32", "int8", "int8-reverse")
 #: What `prosip-export --graph deploy` writes unless told otherwise: float32. int8 dynamic quantisation is a
 #: third faster and keeps the mean errors, but nearly doubles the jitter of the pose stream (docs/RESULTS.md).
 DEFAULT_DEPLOY_PRECISION = "fp32"
@@ -135,7 +135,7 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         window_past=skeleton.WINDOW_PAST,
         window_future=skeleton.WINDOW_FUTURE,
         output_time_index=skeleton.WINDOW_PAST if graph in ("deploy", "stream") else None,
-        graph=GRAPHS[graph] + ("_int8" if precision == "int8" else ""),
+        graph=GRAPHS[graph] + {"fp32": "", "int8": "_int8", "int8-reverse": "_int8_reverse"}[precision],
         pose_outputs=dict(pose_outputs) if pose_outputs else None,
         input_name=stream_input if stream is not None else "imu",
         stream=stream,
@@ -180,6 +180,8 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         raise ProsipError(f"unknown exporter {exporter!r} (expected one of {', '.join(EXPORTERS)})")
     if precision not in PRECISIONS:
         raise ProsipError(f"unknown precision {precision!r} (expected one of {', '.join(PRECISIONS)})")
+    if precision == "int8-reverse" and graph != "stream":
+        raise ProsipError("int8-reverse quantises the streaming graph's backward passes: use --graph stream")
     if graph == "stream" and exporter != "nodes":
         raise ProsipError(f"the streaming graph is written node by node: --exporter nodes, not {exporter}")
     if exporter == "nodes" and graph == "full":
@@ -221,6 +223,10 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         from prosip.models.deploy_graph import quantize_int8
 
         proto = quantize_int8(proto)
+    elif precision == "int8-reverse":
+        from prosip.models.deploy_graph import quantize_lstms_per_channel
+
+        proto = quantize_lstms_per_channel(proto, ("reverse",))
     del proto.metadata_props[:]
     entry = proto.metadata_props.add()
     entry.key, entry.value = METADATA_KEY, contract.to_json()
@@ -288,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="default: nodes for --graph deploy (written node by node), torchscript for full")
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
                         help=f"deploy default {DEFAULT_DEPLOY_PRECISION}; int8 is ONNX Runtime dynamic quantisation "
-                             "(docs/PERFORMANCE.md)")
+                             "(docs/PERFORMANCE.md); int8-reverse (--graph stream): int8 weights, one scale per "
+                             "row, for the backward LSTM passes only")
     parser.add_argument("--no-pose-outputs", action="store_true",
                         help="deploy graph without the pose post-processing (local rotations, axis-angle, joints)")
     parser.add_argument("--weights", type=Path, metavar="PT",

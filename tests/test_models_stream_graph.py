@@ -224,3 +224,34 @@ def test_prosip_export_cli_writes_the_streaming_graph(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert "int8 with the streaming graph is not recommended" in err and len(err.strip().splitlines()) == 1
     assert OnnxPoser(tmp_path / "q.onnx").contract.graph == "deploy_stream_int8"
+
+
+def test_int8_reverse_quantises_only_the_backward_passes_and_stays_close(tmp_path, tiny_stream_model_path) -> None:
+    import onnx
+
+    from prosip.errors import ProsipError
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
+    from prosip.models.network import ModelConfig, ProSIP
+
+    torch.manual_seed(2)
+    model = ProSIP(ModelConfig(**TINY_MODEL_CONFIG, anchor_sensors=True))
+    save_checkpoint(tmp_path / "tiny.pt", model)
+    export_onnx(model, tmp_path / "f.onnx", graph="stream")
+    contract = export_onnx(model, tmp_path / "q.onnx", graph="stream", precision="int8-reverse")
+    assert contract.graph == "deploy_stream_int8_reverse"
+
+    def lstms(path, op):
+        return sorted(n.name for n in onnx.load(str(path)).graph.node if n.op_type == op)
+
+    backward = [n.name for n in onnx.load(str(tmp_path / "f.onnx")).graph.node if n.op_type == "LSTM"
+                and any(a.name == "direction" and a.s == b"reverse" for a in n.attribute)]
+    assert backward and lstms(tmp_path / "q.onnx", "DynamicQuantizeLSTM") == sorted(f"{n}_int8" for n in backward)
+    assert len(lstms(tmp_path / "q.onnx", "LSTM")) == len(lstms(tmp_path / "f.onnx", "LSTM")) - len(backward)
+    ori, acc = _readings(60, seed=3)
+    windows = [OnnxPoser(tmp_path / name).online_window() for name in ("f.onnx", "q.onnx")]
+    poses = [[w.push(o, a) for o, a in zip(ori, acc, strict=True)][5:] for w in windows]
+    difference = np.mean([np.abs(p.local_rot - q.local_rot).mean() for p, q in zip(*poses, strict=True)])
+    assert 0.0 < difference < 0.05  # int8 rounding changes the poses, by little (mean |Δ| of matrix entries)
+    with pytest.raises(ProsipError, match="use --graph stream"):
+        export_onnx(model, tmp_path / "w.onnx", graph="deploy", precision="int8-reverse")
