@@ -10,7 +10,9 @@ from __future__ import annotations
 import base64
 import contextlib
 import json
+import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -94,12 +96,13 @@ def start_chromium(url: str, profile: Path, window: tuple[int, int] = (1000, 700
     if binary is None:
         raise ProsipError("chromium is not installed (Debian: apt-get install chromium)")
     proc = subprocess.Popen([binary, *CHROMIUM_FLAGS, f"--window-size={window[0]},{window[1]}",
-                             f"--user-data-dir={profile}", url], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             f"--user-data-dir={profile}", url], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
     port_file = profile / "DevToolsActivePort"
     deadline = time.monotonic() + 60
     while not port_file.is_file() or len(port_file.read_text().split()) < 2:
         if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
+            stop(proc)
             raise ProsipError("chromium did not open its DevTools port")
         time.sleep(0.1)
     port = int(port_file.read_text().split()[0])
@@ -116,12 +119,30 @@ def start_chromium(url: str, profile: Path, window: tuple[int, int] = (1000, 700
 
 
 def stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
+    """Stops the browser and every helper it started (its own process group): the renderer, GPU and
+    crash-handler processes outlive the main one and keep writing into the profile."""
+    def signal_group(sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, sig)
+
+    signal_group(signal.SIGTERM)
+    with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    signal_group(signal.SIGKILL)
+    proc.wait()
+
+
+def remove_profile(profile: Path, attempts: int = 20) -> None:
+    """Deletes a temporary profile, retrying while a dying helper still writes into it."""
+    for _ in range(attempts - 1):
+        try:
+            shutil.rmtree(profile)
+            return
+        except FileNotFoundError:
+            return
+        except OSError:
+            time.sleep(0.1)
+    shutil.rmtree(profile, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -136,7 +157,8 @@ def open_page(url: str, profile: Path | None = None, window: tuple[int, int] = (
         raise ProsipError("driving Chromium needs the websockets package (pip install 'prosip[viewer]')") from None
     with contextlib.ExitStack() as stack:
         if profile is None:
-            profile = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="prosip-chromium-")))
+            profile = Path(tempfile.mkdtemp(prefix="prosip-chromium-"))
+            stack.callback(remove_profile, profile)
         proc, devtools_url = start_chromium(url, profile, window)
         stack.callback(stop, proc)
         with connect(devtools_url, max_size=None, open_timeout=20) as ws:
