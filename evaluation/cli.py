@@ -20,7 +20,7 @@ from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import check_protocol, evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
-from prosip.evaluation.protocol import MirrorAveraged
+from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged
 from prosip.evaluation.report import ModelEvaluation, full_report, write_outputs
 from prosip.types import ImuSequence
 
@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror-average", action="store_true",
                    help="test-time augmentation: every model also on the left/right mirrored input, the two poses "
                         "averaged (twice the inference; not what the daemon runs)")
+    p.add_argument("--knee-hinge", choices=KNEE_HINGE_KEEPS,
+                   help="experiment: every predicted knee made a pure hinge, keeping the shin or the thigh as "
+                        "predicted (not what the daemon runs)")
     p.add_argument("--no-plots", action="store_true", help="write only the table and the JSON")
     p.add_argument("--no-references", action="store_true",
                    help="leave out the reference rows (sensor copy, mean pose of the cache's train split)")
@@ -198,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     check_protocol(models, args.models, args.protocol)
     if args.mirror_average:
         models = [MirrorAveraged(m) for m in models]
+    if args.knee_hinge:
+        models = [KneeHinged(m, args.knee_hinge) for m in models]
     sequences = load_split(args.cache, args.split, args.limit)
     body, body_name = load_body(args.smpl)
     if args.sequence:

@@ -17,7 +17,7 @@ import numpy as np
 from prosip.contract import ModelContract
 from prosip.features import normalize_imu, reduced_to_full_local
 from prosip.motion.augment import mirror_readings, mirror_rotations
-from prosip.rotations import matrix_to_sixd, sixd_to_matrix
+from prosip.rotations import matrix_to_sixd, rot_x, sixd_to_matrix
 from prosip.skeleton import MIRROR_JOINTS, REDUCED_JOINTS, ROOT_SENSOR
 from prosip.types import ImuSequence
 
@@ -59,6 +59,44 @@ class MirrorAveraged:
         mirrored = np.asarray(self.model.predict_reduced(mirrored_ori, mirrored_acc, online=online), dtype=np.float64)
         back = mirror_rotations(mirrored, MIRROR_REDUCED)
         return sixd_to_matrix(matrix_to_sixd((direct + back) / 2)).astype(np.float32)
+
+
+#: (thigh, shin) output slots of the two knees (SMPL joints 1/4 and 2/5).
+KNEE_PAIRS: tuple[tuple[int, int], ...] = tuple((REDUCED_JOINTS.index(hip), REDUCED_JOINTS.index(knee))
+                                                for hip, knee in ((1, 4), (2, 5)))
+KNEE_HINGE_KEEPS = ("shin", "thigh")
+
+
+class KneeHinged:
+    """Each predicted knee made a pure hinge about the knee's x axis (`prosip-eval --knee-hinge KEEP`).
+
+    Every dataset's true knees are such hinges (docs/RESULTS.md, "After v7"). The knee's local rotation
+    Gₜᵀ Gₛ is replaced by the nearest rotation about x (largest trace), and the bone named by `keep` stays
+    as predicted while the other follows: "shin" keeps the sensor-anchored lower leg and moves the thigh
+    onto it, "thigh" the reverse. An experiment, measured and not kept; the daemon does not run it.
+    """
+
+    def __init__(self, model: WindowModel, keep: str = "shin") -> None:
+        if keep not in KNEE_HINGE_KEEPS:
+            raise ValueError(f"keep must be one of {', '.join(KNEE_HINGE_KEEPS)}, got {keep!r}")
+        self.model = model
+        self.keep = keep
+        self.contract = model.contract
+
+    def __getattr__(self, name: str):  # full_sequence, path, ... of the wrapped model
+        return getattr(self.model, name)
+
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
+        reduced = np.array(self.model.predict_reduced(ori, acc, online=online), dtype=np.float64)
+        for thigh, shin in KNEE_PAIRS:
+            upper, lower = reduced[:, thigh].copy(), reduced[:, shin].copy()
+            local = np.swapaxes(upper, -1, -2) @ lower
+            hinge = rot_x(np.arctan2(local[:, 2, 1] - local[:, 1, 2], local[:, 1, 1] + local[:, 2, 2]))
+            if self.keep == "shin":
+                reduced[:, thigh] = lower @ np.swapaxes(hinge, -1, -2)
+            else:
+                reduced[:, shin] = upper @ hinge
+        return reduced.astype(np.float32)
 
 
 def online_window_indices(num_frames: int, past: int, future: int) -> np.ndarray:

@@ -63,6 +63,7 @@ class SourceConfig:
     path: str | None = None
     split: str | None = "train"
     generated: dict[str, int] | None = None  # generate_sequences(**generated), for tests and bring-up
+    name_contains: str = ""  # only the cache's sequences whose name holds this, e.g. "+offsets" (one augmentation)
 
 
 @dataclass
@@ -205,7 +206,11 @@ def load_source(src: SourceConfig, config_path: str) -> list[ImuSequence]:
         from prosip.motion.cache import load_sequences
     except ImportError:
         raise ProsipError("the dataset cache reader prosip.motion.cache is not installed") from None
-    return list(load_sequences(path, split=src.split))
+    sequences = [s for s in load_sequences(path, split=src.split) if src.name_contains in s.name]
+    if not sequences and src.name_contains:
+        raise InputFileError(path, f"dataset {src.name!r} (from {config_path}): no sequences in split {src.split!r}"
+                                   f" whose name contains {src.name_contains!r}")
+    return sequences
 
 
 @dataclass

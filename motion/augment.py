@@ -1,4 +1,5 @@
-"""Augmentations for small motion datasets: left/right mirroring and playback-speed changes.
+"""Augmentations for small motion datasets: left/right mirroring, playback-speed changes, still
+segments and random pose offsets.
 
 Mirroring reflects the world through the body's sagittal plane, P = MIRROR_REFLECTION = diag(−1, 1, 1)
 (+x is body-left in M), and swaps left and right: joint j takes the rotation of MIRROR_JOINTS[j] and
@@ -192,3 +193,57 @@ def with_still_segments(clip: MotionClip, rng: np.random.Generator) -> MotionCli
                                            "stance_frames": stance_hold, "lead_in_frames": lead,
                                            "pause_at": lead + pause_at, "pause_frames": pause})
     return dataclasses.replace(clip, name=f"{clip.name}+still", local_rot=rot, trans=pos, meta=meta)
+
+
+#: Largest offset (degrees, as a share of `with_pose_offsets`' `degrees`) per joint: the legs and arms,
+#: whose unsensored bones (thighs, upper arms) a network must infer from the sensored ones, most; the spine
+#: and neck a little. The knees bend only about their hinge (x), within their range; the elbows and the
+#: rest stay as recorded.
+POSE_OFFSET_SHARES: dict[str, float] = {
+    "left_hip": 1.0, "right_hip": 1.0, "left_shoulder": 1.0, "right_shoulder": 1.0,
+    "spine1": 0.3, "spine2": 0.3, "spine3": 0.3, "neck": 0.3, "left_collar": 0.3, "right_collar": 0.3,
+}
+KNEE_BEND_SHARE = 0.7
+KNEE_RANGE_RAD = (0.0, np.radians(150.0))
+POSE_OFFSET_KEY_SECONDS = (0.7, 2.0)
+
+
+def _smooth_keys(rng: np.random.Generator, frames: int, fps: float, size: int) -> np.ndarray:
+    """(frames, size) values easing (smoothstep) between uniform [-1, 1] keys 0.7-2 s apart."""
+    times = [0]
+    while times[-1] < frames - 1:
+        times.append(times[-1] + max(1, int(rng.uniform(*POSE_OFFSET_KEY_SECONDS) * fps)))
+    keys = rng.uniform(-1.0, 1.0, size=(len(times), size))
+    frame = np.arange(frames)
+    seg = np.clip(np.searchsorted(times, frame, side="right") - 1, 0, len(times) - 2)
+    u = (frame - np.asarray(times)[seg]) / np.diff(times)[seg]
+    w = (u * u * (3.0 - 2.0 * u))[:, None]
+    return keys[seg] * (1.0 - w) + keys[seg + 1] * w
+
+
+def with_pose_offsets(clip: MotionClip, rng: np.random.Generator, degrees: float = 30.0) -> MotionClip:
+    """The clip with slowly changing random offsets on the hips, shoulders, spine and knees: poses no
+    dataset holds (a leg raised higher, an arm further out), whose synthetic IMUs follow from them.
+
+    The unsensored thighs and upper arms are what a network guesses from the motion it has seen; with
+    offsets it must read them more from the sensored shins and forearms (docs/RESULTS.md, "Pose offsets").
+    Each offset is a rotation in the joint's own frame, its axis-angle vector easing between random keys
+    0.7-2 s apart, at most `degrees` × the joint's share (POSE_OFFSET_SHARES) per axis; each knee's bend
+    changes by up to 0.7 × `degrees` about x and stays within 0-150°. Root, translation and timing stay.
+    """
+    local = np.array(clip.local_rot, dtype=np.float64, copy=True)
+    frames = len(clip)
+    names = list(POSE_OFFSET_SHARES)
+    shares = np.array([POSE_OFFSET_SHARES[n] for n in names])
+    offsets = _smooth_keys(rng, frames, clip.fps, 3 * len(names)).reshape(frames, len(names), 3)
+    offsets *= np.radians(degrees) * shares[None, :, None]
+    joints = [JOINT_NAMES.index(n) for n in names]
+    local[:, joints] = local[:, joints] @ axis_angle_to_matrix(offsets)
+    bends = _smooth_keys(rng, frames, clip.fps, 2) * np.radians(degrees) * KNEE_BEND_SHARE
+    for side, knee in enumerate((JOINT_NAMES.index("left_knee"), JOINT_NAMES.index("right_knee"))):
+        rot = local[:, knee]
+        bend = np.arctan2(rot[:, 2, 1] - rot[:, 1, 2], rot[:, 1, 1] + rot[:, 2, 2])
+        target = np.clip(bend + bends[:, side], *KNEE_RANGE_RAD)
+        local[:, knee] = rot @ axis_angle_to_matrix(np.multiply.outer(target - bend, [1.0, 0.0, 0.0]))
+    return dataclasses.replace(clip, name=f"{clip.name}+offsets", local_rot=local,
+                               meta=dict(clip.meta, pose_offsets_deg=float(degrees)))

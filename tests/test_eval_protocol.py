@@ -101,3 +101,52 @@ def test_mirror_average_is_mirror_equivariant_and_returns_rotations(tiny_model_p
 
     head = MirrorAveraged(Equivariant()).predict_reduced(seq.ori, seq.acc)
     np.testing.assert_allclose(head, np.repeat(seq.ori[:, [4]], 15, axis=1), atol=1e-6)
+
+
+def test_knee_hinge_leaves_a_hinge_knee_alone_and_makes_every_knee_a_hinge(tiny_model_path):
+    """--knee-hinge: a knee that already bends about x is unchanged, any knee comes out as a rotation about x,
+    the kept bone is the predicted one, and every other joint is untouched."""
+    from prosip.evaluation.protocol import KNEE_PAIRS, KneeHinged
+    from prosip.rotations import axis_angle_to_matrix
+
+    rng = np.random.default_rng(7)
+    poser = OnnxPoser(tiny_model_path)
+    seq = _sequence(30, 2)
+    frames = len(seq)
+    thighs = axis_angle_to_matrix(rng.normal(scale=0.8, size=(frames, 2, 3)))
+    bend = axis_angle_to_matrix(np.stack([rng.uniform(0.0, 2.0, (frames, 2)), np.zeros((frames, 2)),
+                                          np.zeros((frames, 2))], axis=-1))
+    twist = axis_angle_to_matrix(rng.normal(scale=0.3, size=(frames, 2, 3)))
+
+    class Fixed:  # whatever the readings: random thighs, knees bent about x (then twisted off the hinge)
+        contract = poser.contract
+        off_hinge = False
+
+        def predict_reduced(self, ori, acc, online=True):
+            out = np.broadcast_to(np.eye(3), (frames, 15, 3, 3)).copy()
+            out[:, 7] = ori[:, 4]
+            for side, (thigh, shin) in enumerate(KNEE_PAIRS):
+                out[:, thigh] = thighs[:, side]
+                local = bend[:, side] @ twist[:, side] if self.off_hinge else bend[:, side]
+                out[:, shin] = thighs[:, side] @ local
+            return out
+
+    fixed = Fixed()
+    direct = fixed.predict_reduced(seq.ori, seq.acc)
+    for keep in ("shin", "thigh"):
+        np.testing.assert_allclose(KneeHinged(fixed, keep).predict_reduced(seq.ori, seq.acc), direct, atol=1e-5)
+    fixed.off_hinge = True
+    direct = fixed.predict_reduced(seq.ori, seq.acc)
+    for keep in ("shin", "thigh"):
+        out = KneeHinged(fixed, keep).predict_reduced(seq.ori, seq.acc)
+        others = [j for j in range(15) if all(j not in pair for pair in KNEE_PAIRS)]
+        np.testing.assert_allclose(out[:, others], direct[:, others], atol=1e-6)
+        for thigh, shin in KNEE_PAIRS:
+            kept = shin if keep == "shin" else thigh
+            np.testing.assert_allclose(out[:, kept], direct[:, kept], atol=1e-6)
+            local = np.swapaxes(out[:, thigh], -1, -2) @ out[:, shin]
+            np.testing.assert_allclose(local[:, 0], np.broadcast_to([1.0, 0.0, 0.0], (frames, 3)), atol=1e-5)
+            assert not np.allclose(out[:, thigh] if keep == "shin" else out[:, shin],
+                                   direct[:, thigh] if keep == "shin" else direct[:, shin], atol=1e-3)
+    with pytest.raises(ValueError, match="keep must be one of"):
+        KneeHinged(fixed, "hip")

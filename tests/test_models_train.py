@@ -274,6 +274,24 @@ def test_trains_from_a_prepared_cache_file(tmp_path: Path) -> None:
     assert summary["data"]["val_frames"] == 180
 
 
+def test_a_source_can_take_only_the_sequences_of_one_augmentation(tmp_path: Path) -> None:
+    """`name_contains` (e.g. "+offsets"): one augmentation of a cache as its own share of every batch."""
+    import dataclasses
+
+    from prosip.errors import InputFileError
+    from prosip.models.train import SourceConfig, load_source
+    from prosip.motion.cache import save_cache
+
+    seqs = generate_sequences(4, 60, seed=5, subjects=2)
+    seqs += [dataclasses.replace(seqs[0], name=f"{seqs[0].name}+offsets")]
+    cache = save_cache(tmp_path / "c.npz", seqs, splits={"s0": "train", "s1": "train"})
+    chosen = load_source(SourceConfig(name="c", path=str(cache), name_contains="+offsets"), "cfg.toml")
+    assert [s.name for s in chosen] == [f"{seqs[0].name}+offsets"]
+    assert len(load_source(SourceConfig(name="c", path=str(cache)), "cfg.toml")) == 5
+    with pytest.raises(InputFileError, match="whose name contains '~nothing'"):
+        load_source(SourceConfig(name="c", path=str(cache), name_contains="~nothing"), "cfg.toml")
+
+
 def test_cosine_learning_rate_schedule_is_a_function_of_the_step() -> None:
     from prosip.models.train import OptimConfig, learning_rate
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prosip.motion.augment import change_speed, mirror, resample
+from prosip.motion.augment import KNEE_RANGE_RAD, POSE_OFFSET_SHARES, change_speed, mirror, resample, with_pose_offsets
 from prosip.motion.body import BodyModel, builtin_body
 from prosip.motion.imu import synthesize
-from prosip.rotations import axis_angle_to_matrix, rot_y, rot_z
-from prosip.skeleton import MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
+from prosip.rotations import axis_angle_to_matrix, geodesic_angle, rot_x, rot_y, rot_z
+from prosip.skeleton import JOINT_NAMES, MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
 from prosip.types import MotionClip
 
 P = MIRROR_REFLECTION
@@ -98,3 +98,35 @@ def test_change_speed():
     np.testing.assert_allclose(slow.trans[1], [0.005, 0, 0], atol=1e-6)
     with pytest.raises(ValueError):
         change_speed(clip, 0)
+
+
+def test_pose_offsets_move_only_the_chosen_joints_smoothly_and_keep_the_knees_hinges():
+    """--pose-offsets: hips, shoulders, spine and knees change by at most their share of the size, slowly;
+    every other joint, the root and the translation stay; a knee stays a bend about x within its range."""
+    n = 600
+    clip = _clip(n, seed=3)
+    local = clip.local_rot.copy()
+    knees = [JOINT_NAMES.index("left_knee"), JOINT_NAMES.index("right_knee")]
+    local[:, knees] = rot_x(np.linspace(0.0, 2.5, n))[:, None]  # a hinge, up to 143°
+    clip = MotionClip(name="c", local_rot=local, trans=clip.trans, subject="s", source="test")
+    out = with_pose_offsets(clip, np.random.default_rng(0), degrees=30.0)
+    assert out.name == "c+offsets" and out.meta["pose_offsets_deg"] == 30.0
+    moved = np.degrees(geodesic_angle(clip.local_rot, out.local_rot))  # (n, 24)
+    shares = {JOINT_NAMES.index(name): share for name, share in POSE_OFFSET_SHARES.items()}
+    for j in range(24):
+        if j in shares:  # at most the share of 30° on each of three axes, and really moved
+            assert moved[:, j].max() <= 30.0 * shares[j] * np.sqrt(3) + 1e-6 and moved[:, j].mean() > 1.0
+        elif j not in knees:
+            assert moved[:, j].max() < 1e-6, JOINT_NAMES[j]
+    np.testing.assert_allclose(out.trans, clip.trans)
+    for knee in knees:
+        rot = out.local_rot[:, knee]
+        np.testing.assert_allclose(rot[:, 0], np.broadcast_to([1.0, 0.0, 0.0], (n, 3)), atol=1e-9)
+        bend = np.arctan2(rot[:, 2, 1], rot[:, 1, 1])
+        assert bend.min() >= KNEE_RANGE_RAD[0] - 1e-9 and bend.max() <= KNEE_RANGE_RAD[1] + 1e-9
+        assert moved[:, knee].max() <= 30.0 * 0.7 + 1e-6 and moved[:, knee].mean() > 1.0
+    step = np.degrees(geodesic_angle(out.local_rot[1:], out.local_rot[:-1]) -
+                      geodesic_angle(clip.local_rot[1:], clip.local_rot[:-1]))
+    assert np.abs(step).max() < 3.0  # slow: a few degrees a frame at most on top of the motion's own
+    again = with_pose_offsets(clip, np.random.default_rng(0), degrees=30.0)
+    np.testing.assert_allclose(again.local_rot, out.local_rot)

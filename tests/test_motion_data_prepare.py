@@ -111,6 +111,24 @@ def test_prepare_speed_augmentation_only_on_the_training_split(tmp_path, capsys)
     assert "--speeds" in capsys.readouterr().err
 
 
+def test_prepare_pose_offsets_add_one_offset_copy_of_each_training_clip(tmp_path, capsys):
+    _amass_tree(tmp_path / "amass")
+    out = tmp_path / "o.npz"
+    assert main([str(tmp_path / "amass"), "-o", str(out), "--pose-offsets", "25", "--mirror", "--no-noise",
+                 "--test-subjects", "DS/sub2", "--jobs", "1", "--no-progress"]) == 0
+    seqs = {s.name: s for s in load_sequences(out)}
+    assert {n for n in seqs if n.startswith("DS/sub1/walk")} == {
+        "DS/sub1/walk", "DS/sub1/walk+offsets", "DS/sub1/walk~mirror", "DS/sub1/walk+offsets~mirror"}
+    assert {n for n in seqs if n.startswith("DS/sub2/run")} == {"DS/sub2/run", "DS/sub2/run~mirror"}  # test
+    walk, offset = seqs["DS/sub1/walk"], seqs["DS/sub1/walk+offsets"]
+    assert len(walk) == len(offset) and not np.allclose(walk.ori, offset.ori, atol=1e-3)
+    capsys.readouterr()
+    for bad in ("-5", "120"):
+        assert main([str(tmp_path / "amass"), "-o", str(out), "--pose-offsets", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--pose-offsets" in err[0], err
+
+
 def test_prepare_amass_with_an_smpl_file_uses_each_subjects_betas(tmp_path, capsys):
     from test_motion_data_smpl import _fake_smpl_arrays
 
