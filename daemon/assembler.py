@@ -38,6 +38,9 @@ from prosip.types import AccFrame, Frame, Sample
 
 _SNAP = 1e-3  # s: a sample this close to a tick is taken as on it (µs clock rounding, small jitter)
 _HISTORY = 16  # samples kept per slot: enough to bracket a tick for sensors up to ~16x the grid rate
+#: s of silence after which another sensor may take over a site (a tracker swapped, a device replugged);
+#: before that, a second sensor's samples for the site are a configuration error and are refused.
+TAKEOVER_AFTER = 2.0
 #: Ticks one sample may complete at most, beyond what the resync window allows (a guard: emission is
 #: bounded by the time the sample covers, and never loops when the grid cannot advance).
 _EMIT_SLACK = 4
@@ -79,7 +82,8 @@ def _plausible(sample: Sample) -> bool:
 class _SlotHistory:
     """The last few samples of one slot, preallocated."""
 
-    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id", "last_t")
+    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id", "last_t",
+                 "source", "last_arrival")
 
     def __init__(self) -> None:
         self.t = np.full(_HISTORY, -np.inf)
@@ -93,6 +97,8 @@ class _SlotHistory:
         self.acc_gravity = True
         self.sensor_id: str | None = None
         self.last_t = -math.inf  # time of the newest sample (a float: read for every slot on every sample)
+        self.source: tuple[int, str] | None = None  # (device index, sensor id) feeding the slot
+        self.last_arrival = -math.inf  # host time of the newest sample (kept across clear: identity, not data)
 
     def clear(self) -> None:
         self.t[:] = -np.inf
@@ -107,6 +113,7 @@ class _SlotHistory:
         self.quat[self.head] = sample.quat
         self.acc[self.head] = sample.acc
         self.arrival[self.head] = sample.host_time
+        self.last_arrival = float(sample.host_time)
         self.count = min(self.count + 1, _HISTORY)
         self.acc_world = sample.acc_frame == AccFrame.WORLD or sample.acc_frame == "world"
         self.acc_gravity = bool(sample.acc_includes_gravity)
@@ -181,6 +188,8 @@ class FrameAssembler:
         self.dropped = np.zeros(NUM_SENSORS, dtype=np.int64)
         self.stale_frames = np.zeros(NUM_SENSORS, dtype=np.int64)
         self.rejected = np.zeros(NUM_SENSORS, dtype=np.int64)
+        self.conflicts = np.zeros(NUM_SENSORS, dtype=np.int64)  # samples refused: the site has another sensor
+        self._rivals: list[tuple[int, str] | None] = [None] * NUM_SENSORS  # the latest refused source per slot
         self.unmapped = 0
         self.resyncs = 0
         self._interval = np.full(NUM_SENSORS, np.nan)  # smoothed sample interval per slot (rate display)
@@ -208,8 +217,15 @@ class FrameAssembler:
         if not _plausible(sample) or time_problem(sample) is not None:
             self.rejected[slot] += 1  # NaN/Inf, a quaternion far from unit norm, an absurd time: never used
             return []
-        t = self._capture_time(sample)
         hist = self._slots[slot]
+        source = (device, sample.sensor_id)
+        if hist.source != source:
+            if hist.source is not None and sample.host_time - hist.last_arrival < TAKEOVER_AFTER:
+                self.conflicts[slot] += 1  # two sensors for one site would interleave two bodies' motions
+                self._rivals[slot] = source
+                return []
+            hist.source = source
+        t = self._capture_time(sample)
         if not math.isfinite(t):
             self.dropped[slot] += 1
             return []
@@ -305,6 +321,11 @@ class FrameAssembler:
         """The sensor id currently feeding each slot (None: never seen)."""
         return [h.sensor_id for h in self._slots]
 
+    def conflict(self, slot: int) -> tuple[tuple[int, str], tuple[int, str]] | None:
+        """((device, sensor id) kept, (device, sensor id) refused) when a second sensor fed the slot."""
+        rival, kept = self._rivals[slot], self._slots[slot].source
+        return None if rival is None or kept is None else (kept, rival)
+
     def status(self) -> dict[str, Any]:
         sensors = []
         for slot, hist in enumerate(self._slots):
@@ -319,6 +340,7 @@ class FrameAssembler:
                 "dropped": int(self.dropped[slot]),
                 "stale_frames": int(self.stale_frames[slot]),
                 "rejected": int(self.rejected[slot]),
+                "conflicts": int(self.conflicts[slot]),
             })
         return {"frames": self.frames, "unmapped": self.unmapped, "resyncs": self.resyncs,
                 "clock": self.clock, "sensors": sensors}

@@ -391,6 +391,38 @@ def validate(cfg: DaemonConfig) -> None:
     _check_range("publisher.wait_subscriber", cfg.wait_subscriber)
     _check_range("model.threads", cfg.threads)
     _check_range("publisher.sndhwm", cfg.sndhwm)
+    check_device_sites(cfg.devices)
+
+
+#: Device protocols that deliver all six sites themselves (every sample names its site).
+WHOLE_BODY_SCHEMES = ("hub", "hub-usb", "mock", "replay")
+
+
+def check_device_sites(devices: list[DeviceConfig]) -> None:
+    """Refuse what can only mix two sensors into one site: two whole-body devices, or SITE= on one.
+
+    Mixed set-ups (a whole-body device with a one-sensor device for a site it does not deliver) are
+    legitimate; a site fed by two sensors at run time is caught by the frame assembler instead.
+    """
+    from prosip.drivers.base import split_spec
+    from prosip.errors import DeviceError
+
+    whole_body = []
+    for dev in devices:
+        try:
+            scheme = split_spec(dev.spec)[0]
+        except DeviceError:
+            continue  # an unknown protocol: opening the device says so
+        if scheme not in WHOLE_BODY_SCHEMES:
+            continue
+        if dev.site is not None:
+            raise ConfigError(f"device {SENSOR_SITES[dev.site]}={dev.spec}: SITE= maps a one-sensor device, and "
+                              f"{scheme} delivers all six sites itself (give it without SITE=)")
+        whole_body.append(dev.spec)
+    if len(whole_body) > 1:
+        raise ConfigError(f"devices {whole_body[0]!r} and {whole_body[1]!r} both deliver all six sites: their "
+                          "samples would mix in every site (give one whole-body device, or one-sensor devices "
+                          "with SITE=)")
 
 
 # --- command line -------------------------------------------------------------------------------

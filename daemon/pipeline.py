@@ -250,6 +250,7 @@ class Pipeline:
         self._all_present = False
         self._missing_told: tuple[float, tuple[int, ...]] | None = None
         self._stale_slots: set[int] = set()
+        self._conflicts_told: set[tuple[int, tuple[int, str]]] = set()  # (slot, refused source) logged
         self._stalled_since: float | None = None
         self._rate_mark = (time.monotonic(), np.zeros(NUM_SENSORS, dtype=np.int64))
         self._rates: list[float | None] = [None] * NUM_SENSORS
@@ -455,10 +456,23 @@ class Pipeline:
             self._latency_ms_max = max(self._latency_ms_max, payload["latency_ms"])
 
     # --- what the sensors are doing -----------------------------------------------------------------
+    def _report_conflicts(self) -> None:
+        """One line per site and refused sensor: two sensors feeding one site is a set-up mistake."""
+        for slot in np.flatnonzero(self.assembler.conflicts):
+            pair = self.assembler.conflict(int(slot))
+            if pair is None or (int(slot), pair[1]) in self._conflicts_told:
+                continue
+            self._conflicts_told.add((int(slot), pair[1]))
+            (kept_dev, kept_id), (other_dev, other_id) = pair
+            log.error("site %s gets samples from two sensors: %s (%s) and %s (%s); using the first, ignoring the "
+                      "second (give each site one sensor: SITE= or [sites])", SENSOR_SITES[slot], kept_id,
+                      self.devices[kept_dev].name, other_id, self.devices[other_dev].name)
+
     def _check_sensors(self, now: float) -> None:
         """Name missing sites, log sites going stale or coming back, and set the state accordingly."""
         if self.state == "ended":
             return
+        self._report_conflicts()
         counts = self.assembler.samples
         if self._first_sample_at is None:
             self.state = "waiting for data"

@@ -97,3 +97,22 @@ def test_absurd_values_are_rejected_not_assembled():
     for s in bad:
         assert asm.add(s) == []
     assert asm.rejected[1] == 3 and asm.samples[1] == 0 and asm.status()["sensors"][1]["rejected"] == 3
+
+
+def test_a_second_sensor_for_a_site_is_refused_until_the_first_goes_quiet():
+    """Two sensors feeding one site would interleave two bodies: the second one's samples are refused and
+    counted (status 'conflicts'), the first stays; after TAKEOVER_AFTER s of silence the second takes over."""
+    from prosip.daemon.assembler import TAKEOVER_AFTER
+
+    asm = FrameAssembler()
+    for k in range(30):
+        t = k / 60
+        for slot in range(6):
+            asm.add(sample(slot, t), 0)
+        asm.add(sample(4, t + 0.001, sensor_id="other:head"), 1)  # a second device says it is the head too
+    assert asm.conflicts.tolist() == [0, 0, 0, 0, 30, 0] and asm.samples[4] == 30
+    assert asm.conflict(4) == ((0, "s:4"), (1, "other:head")) and asm.conflict(3) is None
+    assert asm.status()["sensors"][4]["conflicts"] == 30 and asm.sensor_ids()[4] == "s:4"
+    late = 29 / 60 + TAKEOVER_AFTER + 0.1  # the first head sensor went quiet: the other one takes the site
+    asm.add(sample(4, late, sensor_id="other:head"), 1)
+    assert asm.sensor_ids()[4] == "other:head" and asm.conflicts[4] == 30 and asm.samples[4] == 31

@@ -80,3 +80,24 @@ def test_bad_values_name_file_and_field(tmp_path, text, problem):
 def test_no_device_is_an_error():
     with pytest.raises(ConfigError, match="no device given"):
         build_config(args())
+
+
+@pytest.mark.parametrize(("devices", "problem"), [
+    (["mock", "replay:x.prosiprec"], "devices 'mock' and 'replay:x.prosiprec' both deliver all six sites"),
+    (["/dev/ttyUSB0", "hub-usb:1209:0001"], "both deliver all six sites"),
+    (["pelvis=mock"], "device pelvis=mock: SITE= maps a one-sensor device, and mock delivers all six sites"),
+])
+def test_devices_that_would_mix_two_sensors_into_one_site_are_refused(devices, problem, capsys):
+    from prosip.daemon.main import main
+
+    argv = [arg for d in devices for arg in ("--device", d)]
+    assert main([*argv, "--endpoint", "tcp://127.0.0.1:5599"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and problem in err[0], err
+
+
+def test_a_whole_body_device_with_a_one_sensor_device_is_accepted():
+    """A hub that lacks one site plus a WitMotion for it is a legitimate set-up (checked at run time)."""
+    from prosip.daemon.config import check_device_sites
+
+    check_device_sites([parse_device_arg("/dev/ttyUSB0"), parse_device_arg("head=witmotion:/dev/ttyUSB1")])

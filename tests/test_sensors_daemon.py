@@ -141,3 +141,46 @@ def test_body_sensor_sim_is_physically_consistent() -> None:
         assert np.allclose(quat_to_matrix(still.quat), rot_z(math.radians(35)) @ rot_x(math.radians(90)), atol=1e-4)
     finally:
         sim.stop()
+
+
+@pytest.mark.slow
+def test_a_one_sensor_device_on_a_site_the_mock_delivers_is_named_and_refused(tmp_path, tiny_model_path) -> None:
+    """A whole-body device plus a WitMotion given for its head: one error line names the site and both
+    sensors, the first sensor keeps the site, and the status counts the refused samples."""
+    sim = BodySensorSim(mounting_deg=0.0)
+    sim.__enter__()
+    endpoint = f"tcp://127.0.0.1:{_free_port()}"
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"status")
+    sub.connect(endpoint)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "prosip.daemon.main", "--device", "mock", "--device",
+         f"head=witmotion:{sim.path}@115200", "--model", str(tiny_model_path), "--endpoint", endpoint,
+         "--log-level", "warning"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    head = None
+    try:
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            if sub.poll(200):
+                status = msgpack.unpackb(sub.recv_multipart()[1])
+                head = next(s for s in status["sensors"] if s["site"] == "head")
+                if head["conflicts"] > 20:
+                    break
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            _, stderr = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, stderr = proc.communicate()
+        sub.close(0)
+        ctx.term()
+        sim.stop()
+    text = stderr.decode()
+    lines = [line for line in text.splitlines() if "gets samples from two sensors" in line]
+    assert len(lines) == 1, text[-2000:]
+    assert "site head" in lines[0] and "witmotion" in lines[0] and "mock" in lines[0], lines[0]
+    assert head is not None and head["conflicts"] > 20, head
