@@ -89,6 +89,29 @@ def pose_payload_from_graph(seq: int, t: float, axis_angle: np.ndarray, joints: 
     return payload
 
 
+def check_client_keys(folder: Path) -> int:
+    """The number of client public keys in `folder`; a one-line EndpointError for a missing folder, one
+    without keys (every subscriber would be refused) or a `.key` file that is not a CURVE public key
+    (ZeroMQ's authenticator would only log it and refuse that client)."""
+    import zmq.auth
+
+    if not folder.is_dir():
+        raise EndpointError(f"{folder}: CURVE client key directory not found")
+    keys = sorted(folder.glob("*.key"))
+    if not keys:
+        raise EndpointError(f"{folder}: no client .key files (make them with prosip-keys and copy the public "
+                            "halves here); every subscriber would be refused")
+    for key in keys:
+        try:
+            public, _ = zmq.auth.load_certificate(str(key))
+        except (OSError, ValueError) as exc:
+            raise EndpointError(f"{key}: not a CURVE public key ({' '.join(str(exc).split())}; make keys with "
+                                "prosip-keys)") from None
+        if not public:
+            raise EndpointError(f"{key}: not a CURVE public key (make keys with prosip-keys)")
+    return len(keys)
+
+
 class Publisher:
     """Binds the endpoint and sends pose/status messages without ever blocking."""
 
@@ -144,9 +167,9 @@ class Publisher:
         self._auth = ThreadAuthenticator(self.context)
         self._auth.start()
         if clients is not None:
-            if not Path(clients).is_dir():
-                raise EndpointError(f"{clients}: CURVE client key directory not found")
+            count = check_client_keys(Path(clients))
             self._auth.configure_curve(domain="*", location=str(clients))
+            log.info("CURVE on: %d authorised client key(s) from %s", count, clients)
         else:
             log.warning("CURVE without an authorised-keys folder (publisher.curve_clients / --curve-clients): the "
                         "stream is encrypted, but any client that knows this server's public key can subscribe")

@@ -115,6 +115,27 @@ def test_curve_lets_an_authorised_client_in_and_keeps_others_out(tmp_path: Path,
     assert plain.statuses == [] and plain.seqs == []  # no encryption at all
 
 
+@pytest.mark.parametrize("problem", ["not a key", "no keys"])
+def test_an_unusable_client_key_folder_stops_the_daemon_with_one_line(tmp_path: Path, tiny_model_path: Path,
+                                                                       problem: str) -> None:
+    """ZeroMQ's authenticator only logs a bad key file and refuses that client; an empty folder refuses
+    everyone. Both are set-up mistakes: prosipd says which file or folder, and exits 2."""
+    keys, clients = tmp_path / "keys", tmp_path / "clients"
+    run = subprocess.run([console_script("prosip-keys"), "server", "--dir", str(keys)], capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    clients.mkdir()
+    if problem == "not a key":
+        (clients / "stage-pc.key").write_text("garbage\n")
+        (clients / "other.key").write_bytes((keys / "server.key").read_bytes())
+    proc = _prosipd(tiny_model_path, "--endpoint", free_tcp_endpoint(), "--curve-secret-key",
+                    str(keys / "server.key_secret"), "--curve-clients", str(clients))
+    err = proc.communicate(timeout=60)[1].strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1, err
+    expected = "stage-pc.key: not a CURVE public key" if problem == "not a key" else "no client .key files"
+    assert expected in err[0], err
+
+
 # --- pickles -----------------------------------------------------------------------------------------------
 class _Exploit:
     """Unpickling this runs a shell command (the classic pickle attack)."""
