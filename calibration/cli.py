@@ -29,10 +29,11 @@ from prosip.calibration.tpose import (
     parse_held_orientation,
     resolve_method,
 )
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, float_in, non_negative_int
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
-from prosip.daemon.config import DeviceConfig, load_config_file, parse_device_arg, share_device_context
+from prosip.daemon.config import RANGES, DeviceConfig, load_config_file, parse_device_arg, share_device_context
 from prosip.errors import ProsipError, cli_entry
+from prosip.outputs import check_output_file
 from prosip.skeleton import FPS, SENSOR_SITES, site_index
 from prosip.types import Frame
 
@@ -165,8 +166,11 @@ def main(argv: list[str] | None = None) -> int:
                              "sensor held at once, all aligned the same way (6-axis sensors: one R_MI each)")
     parser.add_argument("--held-orientation", default="left,up,forward",
                         help="held: where the held sensor's x,y,z axes point (default left,up,forward)")
-    parser.add_argument("--seconds", type=float, default=2.0, help="length of each still capture (default 2 s)")
-    parser.add_argument("--countdown", type=int, default=3, help="countdown before each capture (seconds)")
+    low, high = RANGES["calibration.capture_seconds"]  # what prosipd accepts for the same capture
+    parser.add_argument("--seconds", type=float_in(low, high, "s"), default=2.0,
+                        help=f"length of each still capture ({low:g}..{high:g} s, default 2 s)")
+    parser.add_argument("--countdown", type=non_negative_int, default=3,
+                        help="countdown before each capture (seconds, default 3; 0: none)")
     parser.add_argument("--no-acc-offset", action="store_true", help="do not subtract the T-pose acceleration")
     parser.add_argument("--non-interactive", action="store_true", help="no prompts or countdowns (scripts, tests)")
     parser.add_argument("--no-wait", action="store_true",
@@ -190,8 +194,6 @@ def main(argv: list[str] | None = None) -> int:
             sensor_axes[site_index(site.strip())] = parse_axis(axis)
         except ValueError as exc:
             raise ProsipError(f"--sensor-axis: {exc}") from None
-    if not args.seconds > 0:
-        raise ProsipError(f"--seconds must be positive, got {args.seconds}")
     held_slot: int | None = None
     r_ms = None
     if args.method == "held":
@@ -204,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     if interactive and not _stdin_is_terminal():
         raise ProsipError("stdin is not a terminal, so nobody can press Enter for the prompts: "
                           "run with --non-interactive (the captures then start at once)")
+    check_output_file(args.out, "a calibration")  # now: the T-pose the person stands for must not be lost
     n = max(1, round(args.seconds * FPS))
     source = FrameSource(devices, wait=not args.no_wait)
     try:

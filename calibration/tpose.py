@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from prosip.errors import ContractError, InputFileError, ProsipError
+from prosip.outputs import write_text
 from prosip.rotations import geodesic_angle, project_to_so3, quat_to_matrix
 from prosip.skeleton import GRAVITY_M, NUM_SENSORS, ROOT_SENSOR, SENSOR_SITES
 from prosip.types import CalibratedFrame, Frame
@@ -195,11 +196,8 @@ class Calibration:
         }
 
     def save(self, path: str | Path) -> None:
-        """Write the JSON atomically (a crash never leaves a half-written calibration)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        tmp.replace(path)
+        """Write the JSON atomically (prosip.outputs: a crash or a full disk never leaves half a calibration)."""
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n", "a calibration")
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "calibration") -> Calibration:

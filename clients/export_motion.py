@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_float, positive_int
 from prosip.clients.posestream import (
     CAPTURE_SUFFIX,
     CaptureWriter,
@@ -57,6 +57,7 @@ from prosip.clients.posestream import (
     standing_pelvis_height,
 )
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.outputs import atomic_output, check_output_file, write_text
 from prosip.rotations import matrix_to_axis_angle, matrix_to_euler
 from prosip.skeleton import FPS, JOINT_NAMES, NUM_JOINTS, PARENTS
 from prosip.types import MotionClip
@@ -65,6 +66,8 @@ log = logging.getLogger("prosip-export-motion")
 
 UNITS = {"m": 1.0, "cm": 100.0}
 BVH_ORDERS = ("ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX")
+#: The output types by suffix, as error messages name them.
+OUTPUT_KINDS = {".bvh": "a BVH file", ".npz": "a motion .npz"}
 #: .npz layouts: AMASS's SMPL+H files (the default) or plain SMPL.
 NPZ_LAYOUTS = ("smplh", "smpl")
 SMPLH_JOINTS = 52
@@ -200,7 +203,7 @@ def write_bvh(clip: MotionClip, path: str | Path, offsets: np.ndarray, units: st
     lines += ["MOTION", f"Frames: {len(clip)}", f"Frame Time: {1.0 / clip.fps:.9f}"]
     for i in range(len(clip)):
         lines.append(fmt(root[i]) + " " + fmt(euler[i].ravel()))
-    _write_text(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n", OUTPUT_KINDS[".bvh"])
 
 
 # --- AMASS-style npz -------------------------------------------------------------------------------
@@ -231,20 +234,10 @@ def write_amass_npz(clip: MotionClip, path: str | Path, offsets: np.ndarray, gen
     if clip.betas is not None:
         given = np.asarray(clip.betas, dtype=np.float64).ravel()[: betas.size]
         betas[: given.size] = given
-    try:
-        with Path(path).open("wb") as fh:
-            np.savez(fh, poses=poses, trans=trans, betas=betas, mocap_framerate=np.float64(clip.fps),
-                     gender=np.str_(gender), surface_model_type=np.str_(layout),
-                     trans_convention=np.str_("pelvis"), **arrays)
-    except OSError as exc:
-        raise InputFileError(path, f"cannot write: {exc.strerror}") from None
-
-
-def _write_text(path: str | Path, text: str) -> None:
-    try:
-        Path(path).write_text(text)
-    except OSError as exc:
-        raise InputFileError(path, f"cannot write: {exc.strerror}") from None
+    with atomic_output(path, OUTPUT_KINDS[".npz"]) as tmp, tmp.open("wb") as fh:
+        np.savez(fh, poses=poses, trans=trans, betas=betas, mocap_framerate=np.float64(clip.fps),
+                 gender=np.str_(gender), surface_model_type=np.str_(layout),
+                 trans_convention=np.str_("pelvis"), **arrays)
 
 
 # --- inputs ----------------------------------------------------------------------------------------
@@ -281,9 +274,9 @@ def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
     """
     if not is_recording_file(path):
         raise InputFileError(path, "neither a pose-stream capture nor a prosip recording")
-    from prosip.recording import read_recording
+    from prosip.recording import damage_summary, read_recording
 
-    read_recording(path)  # a damaged file fails here, with its name, before the daemon starts
+    recording = read_recording(path)  # a damaged file fails here, with its name, before the daemon starts
     with tempfile.TemporaryDirectory(prefix="prosip-export-") as tmp:
         endpoint = f"ipc://{tmp}/poses"
         capture_path = Path(tmp) / "poses.posestream"
@@ -314,6 +307,7 @@ def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
         clip = capture_to_clip(capture_path)
     clip.name = path.stem
     clip.source = f"recording:{path.name}"
+    clip.meta["damage"] = damage_summary(recording.skipped, recording.torn, recording.size)
     return clip
 
 
@@ -345,7 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="translation model for recordings (default: the daemon's; root translation in the export)")
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
     parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
-    parser.add_argument("--gender", default="neutral", help="gender field of the .npz")
+    parser.add_argument("--gender", choices=("female", "male", "neutral"), default="neutral",
+                        help="gender field of the .npz (the SMPL body models'; default neutral)")
     parser.add_argument("--npz-layout", choices=NPZ_LAYOUTS, default="smplh",
                         help="smplh: AMASS's SMPL+H layout, poses (N, 156), hands zero (default); "
                              "smpl: poses (N, 72)")
@@ -353,9 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
     grab.add_argument("--capture", type=Path, metavar="FILE",
                       help=f"subscribe to the daemon and write its pose stream to FILE ({CAPTURE_SUFFIX})")
     add_stream_arguments(grab)
-    grab.add_argument("--frames", type=int, help="stop the capture after this many poses")
-    grab.add_argument("--duration", type=float, help="stop the capture after this many seconds")
-    grab.add_argument("--idle-timeout", type=float, default=5.0, help="stop after this many silent seconds")
+    grab.add_argument("--frames", type=positive_int, help="stop the capture after this many poses")
+    grab.add_argument("--duration", type=positive_float, help="stop the capture after this many seconds")
+    grab.add_argument("--idle-timeout", type=positive_float, default=5.0,
+                      help="stop after this many silent seconds (default 5)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -365,9 +361,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
+    if args.capture is not None and args.input is not None:
+        raise ProsipError("give either --capture FILE or an INPUT to export, not both")
+    for out in args.output:  # before the capture or the replay, not after them
+        if out.suffix.lower() not in OUTPUT_KINDS:
+            raise ProsipError(f"{out}: unknown output type {out.suffix or '(none)'!r} (expected .bvh or .npz)")
+        check_output_file(out, OUTPUT_KINDS[out.suffix.lower()])
     if args.capture is not None:
-        if args.input is not None:
-            raise ProsipError("give either --capture FILE or an INPUT to export, not both")
         count = capture(args.endpoint, args.capture, frames=args.frames, duration_s=args.duration,
                         idle_timeout_s=args.idle_timeout, curve=curve_from_args(args))
         if count == 0:
@@ -381,9 +381,6 @@ def main(argv: list[str] | None = None) -> int:
         raise ProsipError("nothing to export: give INPUT (or --capture FILE)")
     if not args.output:
         raise ProsipError("give at least one output with -o FILE.bvh or -o FILE.npz")
-    for out in args.output:
-        if out.suffix.lower() not in (".bvh", ".npz"):
-            raise ProsipError(f"{out}: unknown output type {out.suffix or '(none)'!r} (expected .bvh or .npz)")
     clip = load_input(args.input, args.model, args.calibration, args.translation_model)
     if abs(clip.fps - FPS) > 1e-6:
         raise ProsipError(f"{args.input}: {clip.fps:g} fps, the exporter expects prosip's {FPS} fps")
@@ -394,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             write_amass_npz(clip, out, offsets, gender=args.gender, layout=args.npz_layout)
         print(f"wrote {out} ({len(clip)} frames, {clip.fps:g} fps)")
+    damage = clip.meta.get("damage")
+    if damage:  # as prosip-replay reports it: a damaged input must not pass for a complete one
+        log.warning("%s: exported the intact part; %s", args.input, damage)
     filled = clip.meta.get("filled", 0)
     if filled:
         log.info("%d dropped frames were filled by interpolation", filled)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,6 +29,8 @@ import zmq
 
 from prosip.errors import ContractError, InputFileError
 from prosip.features import local_to_global
+from prosip.outputs import OutputPathError, check_output_file
+from prosip.recording import SkippedRegion, TornTail, damage_summary
 from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, slerp
 from prosip.skeleton import FPS, NUM_JOINTS, NUM_SENSORS, PARENTS
 from prosip.types import MotionClip, PoseFrame
@@ -43,6 +46,12 @@ SCHEMA_VERSIONS = (1, 2)
 CAPTURE_FORMAT = "prosip-posestream"
 CAPTURE_VERSION = 1
 CAPTURE_SUFFIX = ".posestream"
+#: How every record of a capture starts (CaptureWriter packs the map {"topic", "recv", "msg"} in this order):
+#: where a reader that met damage picks up again, since a msgpack stream has no sync marker of its own.
+CAPTURE_RECORD_START = b"\x83\xa5topic"
+#: A record larger than this is damage (a pose message is about 2 kB, a status a few kB).
+MAX_CAPTURE_RECORD_BYTES = 1 << 20
+_EXISTS = "already exists; refusing to overwrite it (choose another file name or remove it)"
 
 
 def decode_pose(msg: dict) -> PoseFrame:
@@ -200,30 +209,47 @@ def iter_messages(sock: zmq.Socket, timeout_s: float | None = None) -> Iterator[
 
 
 class CaptureWriter:
-    """Appends received messages to a capture file; the header is written on open."""
+    """Appends received messages to a new capture file; the header is written on open.
+
+    An existing file is never truncated (an earlier capture, a recording: what the user recorded), as
+    ``prosipd --record`` refuses too; a write that fails (a full disk) raises one line and keeps what was
+    written before it.
+    """
 
     def __init__(self, path: str | Path, endpoint: str = "") -> None:
         self.path = Path(path)
         try:
-            self._file = self.path.open("wb")
+            self._file = self.path.open("xb" if not self.path.exists() or self.path.is_file() else "wb")
+        except FileExistsError:
+            raise OutputPathError(self.path, _EXISTS) from None
         except OSError as exc:
-            raise InputFileError(self.path, f"cannot write capture: {exc.strerror}") from None
+            raise OutputPathError(self.path, f"cannot write capture ({exc.strerror or exc})") from None
         header = {
             "format": CAPTURE_FORMAT,
             "version": CAPTURE_VERSION,
             "endpoint": endpoint,
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
-        self._file.write(msgpack.packb(header))
         self.poses = 0
+        self._write(msgpack.packb(header))
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._file.write(data)
+        except OSError as exc:
+            raise OutputPathError(self.path, f"cannot write capture ({exc.strerror or exc}); the {self.poses} "
+                                             "poses before it are kept") from None
 
     def write(self, topic: str, payload: dict, recv_time: float | None = None) -> None:
         recv = time.time() if recv_time is None else recv_time
-        self._file.write(msgpack.packb({"topic": topic, "recv": recv, "msg": payload}))
+        self._write(msgpack.packb({"topic": topic, "recv": recv, "msg": payload}))
         self.poses += topic == "pose"
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError as exc:
+            raise OutputPathError(self.path, f"cannot write capture ({exc.strerror or exc})") from None
 
     def __enter__(self) -> CaptureWriter:
         return self
@@ -241,6 +267,13 @@ class CapturedStream:
     trans: list[np.ndarray | None] = field(default_factory=list)
     payloads: list[dict] = field(default_factory=list)  # the pose messages as the daemon sent them
     statuses: list[dict] = field(default_factory=list)
+    skipped: list[SkippedRegion] = field(default_factory=list)  # damaged records, the intact ones after kept
+    torn: TornTail | None = None  # an incomplete last record (a capture killed mid-write, a partial copy)
+    size: int = 0  # file size in bytes
+
+    def damage(self) -> str | None:
+        """One line on what the reader had to skip, worded as for recordings; None when nothing was."""
+        return damage_summary(self.skipped, self.torn, self.size)
 
 
 def is_capture_file(path: str | Path) -> bool:
@@ -254,15 +287,40 @@ def is_capture_file(path: str | Path) -> bool:
     return isinstance(header, dict) and header.get("format") == CAPTURE_FORMAT
 
 
+def _unpacker(fh) -> msgpack.Unpacker:
+    return msgpack.Unpacker(fh, raw=False, max_buffer_size=MAX_CAPTURE_RECORD_BYTES)
+
+
+def _find(fh, pattern: bytes, pos: int) -> int:
+    """The first offset >= pos where `pattern` starts in the file; -1 if none."""
+    chunk = 1 << 20
+    while True:
+        fh.seek(pos)
+        data = fh.read(chunk + len(pattern) - 1)
+        k = data.find(pattern)
+        if k >= 0:
+            return pos + k
+        if len(data) < chunk + len(pattern) - 1:
+            return -1
+        pos += chunk
+
+
 def read_capture(path: str | Path) -> CapturedStream:
-    """Read a capture file; InputFileError naming the file and the problem when it is not one."""
+    """Read a capture file; InputFileError naming the file and the problem when it is not one.
+
+    Damage is skipped as prosip.recording's reader skips it, so the intact poses before and after it stay
+    usable: a record that does not decode (or is no pose or status record) starts a damaged region that
+    ends where the next record starts (CAPTURE_RECORD_START), a pose message that fails its checks is
+    skipped alone, and an incomplete last record is a torn tail; `CapturedStream.damage()` says what was
+    lost. Only a file without one intact pose is an error.
+    """
     path = Path(path)
     try:
         fh = path.open("rb")
     except OSError as exc:
         raise InputFileError(path, f"cannot read: {exc.strerror}") from None
     with fh:
-        unpacker = msgpack.Unpacker(fh, raw=False)
+        unpacker = _unpacker(fh)
         try:
             header = next(unpacker)
         except StopIteration:
@@ -273,26 +331,48 @@ def read_capture(path: str | Path) -> CapturedStream:
             raise InputFileError(path, f"not a pose-stream capture (header format is not {CAPTURE_FORMAT!r})")
         if header.get("version") != CAPTURE_VERSION:
             raise InputFileError(path, f"capture version {header.get('version')!r} is not supported")
-        stream = CapturedStream(header=header)
-        index = 0
-        try:
-            for index, record in enumerate(unpacker, start=1):
-                topic = record.get("topic") if isinstance(record, dict) else None
-                if topic == "pose":
-                    try:
-                        stream.poses.append(decode_pose(record["msg"]))
-                        stream.trans.append(message_trans(record["msg"]))
-                        stream.payloads.append(record["msg"])
-                    except ContractError as exc:
-                        raise InputFileError(path, f"record {index}: {exc}") from None
-                elif topic == "status":
-                    stream.statuses.append(record.get("msg"))
-                else:
-                    raise InputFileError(path, f"record {index} has no topic 'pose' or 'status'")
-        except (ValueError, msgpack.UnpackException) as exc:
-            raise InputFileError(path, f"record {index + 1} is corrupt ({exc})") from None
+        stream = CapturedStream(header=header, size=os.fstat(fh.fileno()).st_size)
+        base, index = 0, 0  # base: the file offset the current unpacker started at
+        while True:
+            start = base + unpacker.tell()
+            index += 1
+            problem = None
+            try:
+                record = unpacker.unpack()
+                if not isinstance(record, dict) or record.get("topic") not in ("pose", "status"):
+                    problem = "no topic 'pose' or 'status'"
+            except msgpack.OutOfData:
+                if start >= stream.size:
+                    break
+                problem = f"incomplete ({stream.size - start} bytes)"
+            except (ValueError, msgpack.UnpackException) as exc:
+                problem = f"corrupt ({' '.join(str(exc).split())[:80] or type(exc).__name__})"
+            if problem is None:
+                try:
+                    msg = record.get("msg")
+                    if record["topic"] == "pose":
+                        pose, trans = decode_pose(msg), message_trans(msg)
+                        stream.poses.append(pose)
+                        stream.trans.append(trans)
+                        stream.payloads.append(msg)
+                    else:
+                        stream.statuses.append(msg)
+                except ContractError as exc:  # the framing is intact: skip exactly this record
+                    stream.skipped.append(SkippedRegion(offset=start, length=base + unpacker.tell() - start,
+                                                        problem=f"record {index}: {exc}"))
+                continue
+            resume = _find(fh, CAPTURE_RECORD_START, start + 1)
+            if resume < 0:
+                stream.torn = TornTail(offset=start, dropped_bytes=stream.size - start,
+                                       problem=f"record {index} is {problem}")
+                break
+            stream.skipped.append(SkippedRegion(offset=start, length=resume - start,
+                                                problem=f"record {index} is {problem}"))
+            fh.seek(resume)
+            base, unpacker = resume, _unpacker(fh)
     if not stream.poses:
-        raise InputFileError(path, "capture holds no pose messages")
+        damage = stream.damage()
+        raise InputFileError(path, "capture holds no pose messages" + (f" ({damage})" if damage else ""))
     return stream
 
 
@@ -385,9 +465,11 @@ def standing_pelvis_height(offsets: np.ndarray) -> float:
 
 
 def capture_to_clip(path: str | Path) -> MotionClip:
-    """Read a capture file straight into a MotionClip."""
+    """Read a capture file straight into a MotionClip; what the reader skipped is in `meta["damage"]`."""
     stream = read_capture(path)
-    return poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+    clip = poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+    clip.meta["damage"] = stream.damage()
+    return clip
 
 
 def capture(endpoint: str, path: str | Path, *, frames: int | None = None, duration_s: float | None = None,
@@ -396,31 +478,47 @@ def capture(endpoint: str, path: str | Path, *, frames: int | None = None, durat
     """Subscribe and write everything received to `path` until `frames` poses, `duration_s`, or silence.
 
     Returns the number of poses written; `idle_timeout_s` without any message ends the capture
-    (without error), so a capture of a replay ends by itself when the replay does.
+    (without error), so a capture of a replay ends by itself when the replay does. `path` must not exist
+    (CaptureWriter) and is created only when the first pose arrives: a capture that gets nothing leaves
+    no file behind; the status messages before that pose are kept and written first.
     """
+    check_output_file(path, "a pose-stream capture")  # before subscribing: a folder that cannot be written
+    if Path(path).is_file():
+        raise OutputPathError(path, _EXISTS)
     ctx = context or zmq.Context.instance()
     sock = open_subscriber(ctx, endpoint, curve, rcvhwm=100_000)  # a capture keeps bursts, not just 2 s
     poller = zmq.Poller()
     poller.register(sock, zmq.POLLIN)
     deadline = None if duration_s is None else time.monotonic() + duration_s
+    writer: CaptureWriter | None = None
+    early: list[tuple[dict, float]] = []  # status messages before the first pose
     try:
-        with CaptureWriter(path, endpoint) as writer:
-            while frames is None or writer.poses < frames:
-                wait_s = idle_timeout_s if deadline is None else min(idle_timeout_s, deadline - time.monotonic())
-                if wait_s <= 0 or not poller.poll(int(wait_s * 1000)):
-                    break
-                message = split_message(sock.recv_multipart())
-                if message is None:
+        while frames is None or (0 if writer is None else writer.poses) < frames:
+            wait_s = idle_timeout_s if deadline is None else min(idle_timeout_s, deadline - time.monotonic())
+            if wait_s <= 0 or not poller.poll(int(wait_s * 1000)):
+                break
+            message = split_message(sock.recv_multipart())
+            if message is None:
+                continue
+            topic, payload = message
+            if topic == "pose":
+                try:
+                    decode_pose(payload)
+                except ContractError as exc:
+                    log.warning("skipping a malformed pose message: %s", exc)
                     continue
-                topic, payload = message
-                if topic == "pose":
-                    try:
-                        decode_pose(payload)
-                    except ContractError as exc:
-                        log.warning("skipping a malformed pose message: %s", exc)
-                        continue
-                if topic in ("pose", "status"):
+                if writer is None:
+                    writer = CaptureWriter(path, endpoint)
+                    for status, recv in early:
+                        writer.write("status", status, recv)
+                writer.write(topic, payload)
+            elif topic == "status":
+                if writer is None:
+                    early.append((payload, time.time()))
+                else:
                     writer.write(topic, payload)
-            return writer.poses
+        return 0 if writer is None else writer.poses
     finally:
         sock.close()
+        if writer is not None:
+            writer.close()

@@ -428,7 +428,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ProsipError(f"--allow-origin {origin!r}: expected http://HOST:PORT or https://HOST")
     policy = AccessPolicy(tuple(args.allow_host), tuple(args.allow_origin))
     if args.play is not None:
-        read_capture(args.play)  # fail now, with the file's name, rather than inside the event loop
+        damage = read_capture(args.play).damage()  # fail now, with the file's name, not inside the event loop
+        if damage:
+            log.warning("%s: playing the intact poses; %s", args.play, damage)
         messages, source = capture_messages(args.play), f"capture {args.play}"
     else:
         messages, source = zmq_messages(args.endpoint, curve_from_args(args)), args.endpoint

@@ -35,7 +35,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.udp_client import UDPClient
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_float, positive_int
 from prosip.clients.posestream import (
     CurveKeys,
     add_stream_arguments,
@@ -208,8 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_version_argument(parser)
     add_stream_arguments(parser)
     parser.add_argument("--target", default=DEFAULT_TARGET, help="VMC receiver HOST:PORT (UDP)")
-    parser.add_argument("--frames", type=int, default=None, help="stop after this many frames (default: run)")
-    parser.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+    parser.add_argument("--frames", type=positive_int, default=None, help="stop after this many frames (default: run)")
+    parser.add_argument("--idle-timeout", type=positive_float, default=None, metavar="S",
                         help="stop after S seconds without a pose (default: wait for the daemon forever)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
@@ -225,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     log.info("relaying %s -> VMC %s:%d", args.endpoint, host, port)
     sent = relay(args.endpoint, sender, max_frames=args.frames, idle_timeout_s=args.idle_timeout,
                  curve=curve)
+    if sent == 0 and args.idle_timeout is not None:  # as prosip-export-motion: a script must see the failure
+        raise ProsipError(f"no pose arrived from {args.endpoint} within {args.idle_timeout:g} s (is prosipd running?)")
     log.info("sent %d frames", sent)
     return 0
 

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, non_negative_float
 from prosip.daemon.config import DaemonConfig, DeviceConfig, add_arguments, build_config, parse_device_arg
 from prosip.errors import InputFileError, cli_entry
 from prosip.skeleton import NUM_SENSORS
@@ -103,6 +103,7 @@ def replay_report(path: Path, pipeline: Pipeline) -> int:
 
     A recording cut short (a crash, a full disk, a partial copy) is replayed up to its last whole
     record; the rest is named here, on stderr, so a short replay never passes for a complete one.
+    Likewise a ``--record`` that stopped early (a full disk) exits 1 once the replay has ended.
     """
     from prosip.drivers.replay import ReplayDevice
 
@@ -126,6 +127,10 @@ def replay_report(path: Path, pipeline: Pipeline) -> int:
         else:
             why = f"its {samples} samples (about {seconds:.1f} s) are too few for one pose"
         raise InputFileError(path, f"nothing to replay: no pose was published ({why})")
+    if pipeline.recording_error is not None:  # the stream went on, but a script must see the short recording
+        print(f"prosip-replay: error: {pipeline.cfg.record} is incomplete: {pipeline.recording_error}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -161,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="list serial ports, HID and USB devices with the protocol each likely speaks, then exit")
     parser.add_argument("--probe", action="store_true",
                         help="with --list-devices: also listen on each serial port (nothing is written)")
-    parser.add_argument("--listen", type=float, default=2.0, metavar="SECONDS",
+    parser.add_argument("--listen", type=non_negative_float, default=2.0, metavar="SECONDS",
                         help="with --list-devices: listen this long for SlimeVR trackers announcing themselves on "
                              "UDP (the --device slimevr-udp addresses, default 127.0.0.1:6969; 0 skips it)")
     args = parser.parse_args(argv)

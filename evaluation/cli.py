@@ -15,13 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.cli import add_version_argument
-from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.cli import add_version_argument, non_negative_int, positive_int
+from prosip.errors import InputFileError, ProsipError, cli_entry, refuse_directory
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import check_protocol, evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
 from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged
 from prosip.evaluation.report import ModelEvaluation, full_report, write_outputs
+from prosip.outputs import check_output_folder
 from prosip.types import ImuSequence
 
 
@@ -43,14 +44,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for results.md, results.json and the figures")
     p.add_argument("--label", action="append", default=None,
                    help="name of each model in tables and plots (repeat once per MODEL; default: file name)")
-    p.add_argument("--threads", type=int, default=1, help="CPU threads per model (default 1)")
+    p.add_argument("--threads", type=positive_int, default=1, help="CPU threads per model (default 1)")
     p.add_argument("--sequence", help="sequence for the error-over-time and skeleton figures (default: longest)")
     p.add_argument("--only", action="store_true", help="evaluate only the --sequence (quick figures of one motion)")
     p.add_argument("--histogram", metavar="LABEL,LABEL",
                    help="models (by label) in the error histogram, e.g. learned vs fixed prior (default: all)")
-    p.add_argument("--render-frames", type=int, default=5, help="frames in the skeleton figure (default 5)")
-    p.add_argument("--prior-samples", type=int, default=0, metavar="S",
-                   help="also draw S poses from the learned prior of the first model (checkpoint only; Fig. 7)")
+    p.add_argument("--render-frames", type=positive_int, default=5, help="frames in the skeleton figure (default 5)")
+    p.add_argument("--prior-samples", type=non_negative_int, default=0, metavar="S",
+                   help="also draw S poses from the learned prior of the first model (a checkpoint, not an .onnx; "
+                        "needs --out; Fig. 7; default 0: none)")
     p.add_argument("--mirror-average", action="store_true",
                    help="test-time augmentation: every model also on the left/right mirrored input, the two poses "
                         "averaged (twice the inference; not what the daemon runs)")
@@ -62,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out the reference rows (sensor copy, mean pose of the cache's train split)")
     p.add_argument("--no-static", action="store_true", help="leave out the static-pose check")
     p.add_argument("--no-per-trial", action="store_true", help="leave the per-trial table out of stdout")
-    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N sequences (quick checks)")
+    p.add_argument("--limit", type=non_negative_int, default=0,
+                   help="evaluate only the first N sequences (quick checks; default 0: all)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -80,6 +83,7 @@ def load_split(cache: str, split: str, limit: int = 0) -> list[ImuSequence]:
     from prosip.motion.cache import load_sequences
 
     path = Path(cache)
+    refuse_directory(path, "prosip cache")
     if not path.is_file():
         raise InputFileError(path, "cache file not found (build one with prosip-prepare)")
     try:
@@ -190,8 +194,13 @@ def reference_evaluations(args: argparse.Namespace, sequences: list[ImuSequence]
 @cli_entry("prosip-eval")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads < 1:
-        raise ProsipError(f"--threads must be at least 1 (got {args.threads})")
+    if args.prior_samples > 0 and Path(args.models[0]).suffix == ".onnx":
+        raise ProsipError(f"--prior-samples needs a training checkpoint as the first MODEL; {args.models[0]} is an "
+                          "ONNX export, which has no prior to sample")
+    if args.prior_samples > 0 and (not args.out or args.no_plots):
+        raise ProsipError("--prior-samples draws a figure: give --out DIR (and leave out --no-plots)")
+    if args.out:
+        check_output_folder(args.out, "the evaluation results")  # before evaluating, not after it
     labels = _labels(args)
     histogram = [h.strip() for h in args.histogram.split(",")] if args.histogram else None
     unknown = sorted(set(histogram or []) - set(labels))

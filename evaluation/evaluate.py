@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.errors import InputFileError, ProsipError
+from prosip.errors import InputFileError, ProsipError, refuse_directory
 from prosip.evaluation.metrics import BodyLike, frame_errors, sequence_metrics
 from prosip.evaluation.protocol import WindowModel, predict_pose
 from prosip.evaluation.report import ModelEvaluation, SequenceResult
@@ -25,6 +25,7 @@ CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 def load_model(path: str | Path, threads: int = 1) -> WindowModel:
     """An ONNX export or a training checkpoint, by suffix; a one-line error for anything else."""
     path = Path(path)
+    refuse_directory(path, "model file")
     if not path.is_file():
         raise InputFileError(path, "model file not found")
     if path.suffix == ".onnx":

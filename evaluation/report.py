@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.evaluation.metrics import JITTER_UNIT, METRICS, aggregate
+from prosip.outputs import make_output_folder, write_text
 from prosip.skeleton import JOINT_NAMES, REDUCED_JOINTS, SENSOR_JOINTS, SIP_JOINTS
 
 #: Joint groups of the per-group table: the bones that carry a sensor, the other reduced joints the
@@ -242,10 +243,10 @@ def full_report(evaluations: list[ModelEvaluation], per_trial: bool = True) -> s
 
 
 def write_outputs(evaluations: list[ModelEvaluation], out_dir: Path) -> dict[str, Path]:
-    """results.md and results.json into out_dir; returns the paths written."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """results.md and results.json into out_dir, atomically (prosip.outputs); returns the paths written."""
+    make_output_folder(out_dir, "the evaluation results")
     md = out_dir / "results.md"
-    md.write_text(full_report(evaluations))
+    write_text(md, full_report(evaluations), "an evaluation table")
     js = out_dir / "results.json"
-    js.write_text(json.dumps({"models": [ev.to_json() for ev in evaluations]}, indent=1))
+    write_text(js, json.dumps({"models": [ev.to_json() for ev in evaluations]}, indent=1), "evaluation results")
     return {"table": md, "json": js}

@@ -44,9 +44,10 @@ from typing import Any
 
 import numpy as np
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_int
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import local_to_global
+from prosip.outputs import check_figure_file, check_output_folder, make_output_folder, save_figure, write_text
 from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
@@ -305,10 +306,10 @@ def topdown_plot(results: list[SequenceResult], path: Path, count: int = 4) -> P
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("z (m)")
     axes[0][0].legend(fontsize=7, loc="best")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    try:
+        return save_figure(fig, path, dpi=110, bbox_inches="tight")
+    finally:
+        plt.close(fig)
 
 
 @dataclass
@@ -395,27 +396,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subjects", default="", help="only these subjects (comma-separated), e.g. validation ones")
     p.add_argument("--plot-subject", default=None, help="subject whose walks the top-down figure shows (default: all)")
     p.add_argument("--figure", type=Path, help="where the top-down figure goes (default OUT/translation_topdown.png)")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=positive_int, default=1, help="CPU threads (default 1)")
     p.add_argument("--max-flight", type=_max_flight, default=MAX_FLIGHT_S, metavar="S",
                    help=f"seconds with no contact before the lower foot is taken as planted, or 'none' "
                         f"(default {MAX_FLIGHT_S}, what the daemon uses)")
     p.add_argument("--lock-pose-contact", type=_pose_contact, default=None, metavar="H,V",
                    help="experiment: the foot lock also pins a foot whose sole the pose puts below H m and whose "
                         "toe moves slower than V m/s (docs/RESULTS.md, 'After v6'; the daemon does not)")
-    p.add_argument("--every", type=_positive_int, default=1, metavar="N",
+    p.add_argument("--every", type=positive_int, default=1, metavar="N",
                    help="experiment: the translation network's outputs of every Nth frame only, held between "
                         "(docs/PERFORMANCE.md; the daemon runs it on every frame)")
     return p
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be 1 or more")
-    return value
 
 
 def _pose_contact(text: str) -> tuple[float, float]:
@@ -440,20 +431,39 @@ def _max_flight(text: str) -> float | None:
     return value
 
 
+def _check_plot_subject(cache: str, split: str, subjects: tuple[str, ...], plot_subject: str) -> None:
+    """Refuse a --plot-subject that is not evaluated, before the run (the figure would show nobody)."""
+    from prosip.motion.cache import cache_summary
+
+    part = cache_summary(cache)["splits"].get(split)
+    if part is None:
+        return  # run() names the missing split
+    shown = [s for s in part["subjects"] if not subjects or s in subjects]
+    if plot_subject not in shown:
+        raise ProsipError(f"--plot-subject {plot_subject}: not among the evaluated subjects "
+                          f"({', '.join(shown) or 'none'})")
+
+
 @cli_entry("prosip-eval-translation")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.model is not None and not args.model.is_file():
         raise InputFileError(args.model, "translation model file not found")
     subjects = tuple(s for s in args.subjects.split(",") if s)
+    if args.plot_subject is not None:
+        _check_plot_subject(args.cache, args.split, subjects, args.plot_subject)
+    if args.out is not None:  # before evaluating, not after it
+        check_output_folder(args.out, "the evaluation results")
+    if args.figure is not None:
+        check_figure_file(args.figure)
     report, results = run(args.cache, args.split, args.model, args.pose_model, args.true_pose, args.threads, subjects,
                           args.max_flight, args.lock_pose_contact, args.every)
     text = markdown(report)
     print(text)
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "translation.md").write_text(text + "\n")
-        (args.out / "translation.json").write_text(json.dumps(report, indent=1) + "\n")
+        make_output_folder(args.out, "the evaluation results")
+        write_text(args.out / "translation.md", text + "\n", "an evaluation table")
+        write_text(args.out / "translation.json", json.dumps(report, indent=1) + "\n", "evaluation results")
         shown = [r for r in results if args.plot_subject is None or r.subject == args.plot_subject] or results
         figure = topdown_plot(shown, args.figure or args.out / "translation_topdown.png")
         print(f"wrote {args.out}/translation.md, translation.json and {figure}")

@@ -9,23 +9,32 @@ A checkpoint is a dict of tensors, numbers, strings, lists and dicts only, so th
 
 from __future__ import annotations
 
-import os
+import io
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from prosip.errors import InputFileError
+from prosip.errors import InputFileError, refuse_directory
 from prosip.models.network import ModelConfig, ProSIP
+from prosip.outputs import write_bytes
 
 CHECKPOINT_FORMAT = "prosip-checkpoint"
 CHECKPOINT_VERSION = 1
 
 
+def save_state(path: str | Path, state: dict[str, Any], what: str = "a checkpoint") -> None:
+    """torch.save `state` atomically (prosip.outputs): a full disk or Ctrl-C never leaves half a file.
+
+    Serialised in memory first: torch reports a failed write as a RuntimeError, the file write as an OSError.
+    """
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_bytes(path, buffer.getbuffer(), what)
+
+
 def save_checkpoint(path: str | Path, model: ProSIP, **extra: Any) -> None:
-    """Write atomically (temporary file + rename) so an interrupted run never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write the model and `extra` atomically (save_state)."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
@@ -34,9 +43,14 @@ def save_checkpoint(path: str | Path, model: ProSIP, **extra: Any) -> None:
         "model_state": model.state_dict(),
         **extra,
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_state(path, state)
+
+
+def _looks_like_onnx(path: Path) -> bool:
+    """An ONNX file (a protobuf ModelProto: ir_version then producer_name), not a torch zip: a hint, not a check."""
+    with path.open("rb") as handle:
+        head = handle.read(4)
+    return path.suffix.lower() == ".onnx" or (len(head) >= 3 and head[0] == 0x08 and head[2] == 0x12)
 
 
 def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT, version: int = CHECKPOINT_VERSION,
@@ -46,12 +60,18 @@ def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT, version: int
     `fmt`/`version`/`kind` let other networks' checkpoints (the translation stage's) share the checks.
     """
     path = Path(path)
+    refuse_directory(path, "checkpoint file")
     if not path.is_file():
         raise InputFileError(path, "checkpoint file not found")
+    if path.stat().st_size == 0:
+        raise InputFileError(path, "empty file, not a checkpoint")
+    if _looks_like_onnx(path):
+        raise InputFileError(path, "an ONNX export, not a training checkpoint (.pt)")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises pickle, zip and runtime errors for damaged files
-        raise InputFileError(path, f"not a readable checkpoint ({str(exc).splitlines()[0][:160]})") from None
+        problem = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+        raise InputFileError(path, f"not a readable checkpoint ({problem})") from None
     if not isinstance(state, dict) or state.get("format") != fmt:
         raise InputFileError(path, f"not a {kind} checkpoint (no format={fmt!r} entry)")
     if state.get("format_version") != version:

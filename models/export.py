@@ -43,6 +43,7 @@ from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import ACC_SCALE
 from prosip.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from prosip.models.network import ANCHORED_OUTPUTS, ModelConfig, ProSIP
+from prosip.outputs import atomic_output, check_output_file
 
 __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MODEL_CONFIG"]
 
@@ -190,7 +191,6 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         # Measured on torch 2.13: torch.export specialises the LSTMs' time axis to the example length.
         raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tensors = None
     if exporter == "nodes" and pose_outputs:  # (the streaming graph is written node by node too)
         from prosip.models.deploy_graph import POSE_TENSORS
@@ -206,32 +206,33 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
     contract.validate(str(path))
     model = model.eval()
     window = contract.window_length
-    if graph == "stream":
-        from prosip.models.stream_graph import build_stream_graph
+    with atomic_output(path, "an ONNX model") as tmp:  # a full disk keeps the previous export
+        if graph == "stream":
+            from prosip.models.stream_graph import build_stream_graph
 
-        proto = build_stream_graph(model, pose_outputs=tensors is not None)
-    elif exporter == "nodes":
-        from prosip.models.deploy_graph import build_deploy_graph
+            proto = build_stream_graph(model, pose_outputs=tensors is not None)
+        elif exporter == "nodes":
+            from prosip.models.deploy_graph import build_deploy_graph
 
-        proto = build_deploy_graph(model, contract.input_name, contract.output_name, contract.output_time_index,
-                                   window, pose_outputs=tensors is not None)
-    else:
-        _torch_export(DeployGraph(model) if graph == "deploy" else FullGraph(model), path, contract, exporter,
-                      graph, model.cfg.input_features)
-        proto = onnx.load(str(path))
-    if precision == "int8":
-        from prosip.models.deploy_graph import quantize_int8
+            proto = build_deploy_graph(model, contract.input_name, contract.output_name, contract.output_time_index,
+                                       window, pose_outputs=tensors is not None)
+        else:
+            _torch_export(DeployGraph(model) if graph == "deploy" else FullGraph(model), tmp, contract, exporter,
+                          graph, model.cfg.input_features)
+            proto = onnx.load(str(tmp))
+        if precision == "int8":
+            from prosip.models.deploy_graph import quantize_int8
 
-        proto = quantize_int8(proto)
-    elif precision == "int8-reverse":
-        from prosip.models.deploy_graph import quantize_lstms_per_channel
+            proto = quantize_int8(proto)
+        elif precision == "int8-reverse":
+            from prosip.models.deploy_graph import quantize_lstms_per_channel
 
-        proto = quantize_lstms_per_channel(proto, ("reverse",))
-    del proto.metadata_props[:]
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, contract.to_json()
-    proto.producer_name = "prosip-export"
-    onnx.save(proto, str(path))
+            proto = quantize_lstms_per_channel(proto, ("reverse",))
+        del proto.metadata_props[:]
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = METADATA_KEY, contract.to_json()
+        proto.producer_name = "prosip-export"
+        onnx.save(proto, str(tmp))
     return contract
 
 
@@ -310,6 +311,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="multiply the sensored bones' predicted corrections (6D offsets from the identity) by "
                              "S in 0 … 1, folded into the weights (docs/RESULTS.md); default 1: as trained")
     args = parser.parse_args(argv)
+    check_output_file(args.output, "an ONNX model")
+    if args.weights is not None:
+        check_output_file(args.weights, "a checkpoint")
     state = read_checkpoint(args.checkpoint)
     model, _ = load_checkpoint(args.checkpoint)
     summary = checkpoint_training_summary(state, args.checkpoint)
@@ -320,22 +324,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.anchor_correction_scale is not None:
         scale_anchor_corrections(model, args.anchor_correction_scale, args.checkpoint)
         summary["anchor_correction_scale_at_export"] = args.anchor_correction_scale
-    try:
-        precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph != "full" else "fp32")
-        contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
-                               training=summary, pose_outputs=not args.no_pose_outputs)
-    except OSError as exc:
-        raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    precision = args.precision or (DEFAULT_DEPLOY_PRECISION if args.graph != "full" else "fp32")
+    contract = export_onnx(model, args.output, graph=args.graph, exporter=args.exporter, precision=precision,
+                           training=summary, pose_outputs=not args.no_pose_outputs)
     if precision == "int8" and args.graph == "stream":
         print("warning: int8 with the streaming graph is not recommended: for the shipped network it cost 3° of "
               "JAE on the CMU validation split and 10° on HDM05's (docs/PERFORMANCE.md)", file=sys.stderr)
     if args.weights is not None:
-        try:
-            kept = ("step", "frames", "elapsed_s", "best_val", "best_step", "best_val_angle_deg")
-            save_checkpoint(args.weights, model, config=state.get("config", {}), summary=summary,
-                            trainer={k: v for k, v in (state.get("trainer") or {}).items() if k in kept})
-        except OSError as exc:
-            raise InputFileError(args.weights, f"cannot write ({exc.strerror})") from None
+        kept = ("step", "frames", "elapsed_s", "best_val", "best_step", "best_val_angle_deg")
+        save_checkpoint(args.weights, model, config=state.get("config", {}), summary=summary,
+                        trainer={k: v for k, v in (state.get("trainer") or {}).items() if k in kept})
         print(f"wrote {args.weights}: model weights of {args.checkpoint} (no optimiser state)")
     index = contract.output_time_index
     out_time = "time" if index is None else f"1 (window index {index})"

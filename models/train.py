@@ -39,8 +39,8 @@ import torch
 from torch import distributed as dist
 from torch import nn
 
-from prosip.cli import add_version_argument, progress_bar
-from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.cli import add_version_argument, non_negative_float, non_negative_int, positive_int, progress_bar
+from prosip.errors import InputFileError, ProsipError, cli_entry, refuse_directory
 from prosip.models.checkpoint import read_checkpoint, save_checkpoint
 from prosip.models.data import (
     DEFAULT_WINDOW,
@@ -52,6 +52,7 @@ from prosip.models.data import (
 )
 from prosip.models.network import ModelConfig, ProSIP, joint_positions, reconstruction_error
 from prosip.models.rotations import geodesic_angle
+from prosip.outputs import check_output_folder
 from prosip.skeleton import WINDOW_LENGTH, WINDOW_PAST
 from prosip.types import ImuSequence
 
@@ -141,6 +142,32 @@ def _build(cls: type, data: Any, where: str, path: Path) -> Any:
     return obj
 
 
+def out_of_range(cfg: TrainConfig) -> str | None:
+    """The first field of `cfg` out of range, else None: the config's own checks, and again after the
+    command line's --max-steps / --max-minutes changed it (an override must not skip them)."""
+    model, data_cfg, train = cfg.model, cfg.data, cfg.train
+    checks = [("data.window", data_cfg.window >= 2), ("train.batch_size", train.batch_size >= 1),
+              ("train.eval_every", train.eval_every >= 1), ("train.patience", train.patience >= 1),
+              ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
+                             and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
+              ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0),
+              ("train.max_minutes", math.isfinite(train.max_minutes) and train.max_minutes >= 0),
+              ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto")),
+              ("train.lr_schedule (constant or cosine)", train.lr_schedule in ("constant", "cosine")),
+              ("train.lr_schedule = cosine needs train.max_steps",
+               train.lr_schedule == "constant" or train.max_steps > 0),
+              ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1),
+              ("data.augment_rotation_deg / augment_acc_std (>= 0, prosip60 inputs only)",
+               data_cfg.augment_rotation_deg >= 0 and data_cfg.augment_acc_std >= 0
+               and (model.input_layout == "prosip60"
+                    or data_cfg.augment_rotation_deg == 0 == data_cfg.augment_acc_std)),
+              ("train.select_on (val_loss or val_online_loss)", train.select_on in ("val_loss", "val_online_loss")),
+              (f"data.window (the online terms and val_online_loss need >= {WINDOW_LENGTH} frames)",
+               data_cfg.window >= WINDOW_LENGTH or (train.select_on == "val_loss" and model.lambda_online <= 0
+                                                     and model.lambda_online_velocity <= 0))]
+    return next((name for name, ok in checks if not ok), None)
+
+
 def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
     unknown = sorted(set(data) - {"model", "data", "train"})
     if unknown:
@@ -158,32 +185,16 @@ def parse_config(data: dict[str, Any], path: Path) -> TrainConfig:
     for i, src in enumerate([*sources, *validation]):
         if (src.path is None) == (src.generated is None):
             raise InputFileError(path, f"data source {src.name!r} (#{i}) needs exactly one of path or generated")
-    checks = [("data.window", data_cfg.window >= 2), ("train.batch_size", train.batch_size >= 1),
-              ("train.eval_every", train.eval_every >= 1), ("train.patience", train.patience >= 1),
-              ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
-                             and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
-              ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0),
-              ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto")),
-              ("train.lr_schedule (constant or cosine)", train.lr_schedule in ("constant", "cosine")),
-              ("train.lr_schedule = cosine needs train.max_steps",
-               train.lr_schedule == "constant" or train.max_steps > 0),
-              ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1),
-              ("data.augment_rotation_deg / augment_acc_std (>= 0, prosip60 inputs only)",
-               data_cfg.augment_rotation_deg >= 0 and data_cfg.augment_acc_std >= 0
-               and (model.input_layout == "prosip60"
-                    or data_cfg.augment_rotation_deg == 0 == data_cfg.augment_acc_std)),
-              ("train.select_on (val_loss or val_online_loss)", train.select_on in ("val_loss", "val_online_loss")),
-              (f"data.window (the online terms and val_online_loss need >= {WINDOW_LENGTH} frames)",
-               data_cfg.window >= WINDOW_LENGTH or (train.select_on == "val_loss" and model.lambda_online <= 0
-                                                     and model.lambda_online_velocity <= 0))]
-    for name, ok in checks:
-        if not ok:
-            raise InputFileError(path, f"field {name} is out of range")
-    return TrainConfig(model=model, data=data_cfg, train=train, source_file=str(path))
+    cfg = TrainConfig(model=model, data=data_cfg, train=train, source_file=str(path))
+    bad = out_of_range(cfg)
+    if bad:
+        raise InputFileError(path, f"field {bad} is out of range")
+    return cfg
 
 
 def load_config(path: str | Path) -> TrainConfig:
     path = Path(path)
+    refuse_directory(path, "config file")
     if not path.is_file():
         raise InputFileError(path, "config file not found")
     try:
@@ -525,10 +536,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--init", type=Path, metavar="CHECKPOINT",
                         help="start from CHECKPOINT's weights (fine-tuning, e.g. on other data): new optimiser, "
                              "step 0, fresh early stopping")
-    parser.add_argument("--max-steps", type=int, help="stop after this many steps in total (overrides config)")
-    parser.add_argument("--max-minutes", type=float, help="stop cleanly after this wall time (overrides config)")
+    parser.add_argument("--max-steps", type=non_negative_int,
+                        help="stop after this many steps in total (overrides train.max_steps; 0: no limit, "
+                             "until early stopping)")
+    parser.add_argument("--max-minutes", type=non_negative_float,
+                        help="stop cleanly after this wall time of this invocation (overrides train.max_minutes; "
+                             "0: no cap)")
     parser.add_argument("--seed", type=int, help="seed of the weights and batches (overrides train.seed)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads per process")
+    parser.add_argument("--threads", type=positive_int, help="torch CPU threads per process (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     cfg = load_config(args.config)
@@ -538,6 +553,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg.train.max_steps = args.max_steps
     if args.max_minutes is not None:
         cfg.train.max_minutes = args.max_minutes
+    bad = out_of_range(cfg)
+    if bad:  # e.g. --max-steps 0 (no limit) with a cosine schedule, which needs one
+        given = [f"{opt} {value:g}" for opt, value in (("--max-steps", args.max_steps),
+                                                      ("--max-minutes", args.max_minutes)) if value is not None]
+        raise ProsipError(f"{' '.join(given)} with {args.config}: field {bad} is out of range")
     if args.seed is not None:
         cfg.train.seed = args.seed
     if args.threads:
@@ -547,6 +567,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ProsipError("--resume continues a run and --init starts a new one from weights: give one of them")
     if args.resume is not None:
         resume = Path(cfg.train.out_dir) / "last.pt" if args.resume == "last" else Path(args.resume)
+    check_output_folder(cfg.train.out_dir, "the training run")  # before training, not after it
     summary = train(cfg, resume=resume, progress=not args.no_progress, init=args.init)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"prosip-train: {summary['stop_reason']} after {summary['steps']} steps; best val_loss "

@@ -14,8 +14,9 @@ Sequences without a trajectory (DIP-IMU: all zeros) are left out.
 
 Training is on CPU in minutes: random windows of 26 frames, a random heading per window (a turn about
 y changes only R_5 among the features, never the targets), AdamW with a cosine schedule. Batches are a
-pure function of (seed, step), checkpoints are written atomically every ``--checkpoint-every`` steps and
-at the wall-time cap, and ``--resume`` continues exactly where the run stopped.
+pure function of (seed, step), ``last.pt`` is written atomically every 250 steps (TrainOptions.checkpoint_every),
+at the end, at the wall-time cap (``--minutes``) and on Ctrl-C, and ``--resume`` continues exactly where the
+run stopped.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import argparse
 import datetime as _dt
 import json
 import math
-import os
+import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass
@@ -36,10 +37,11 @@ import torch
 from torch import nn
 
 from prosip import skeleton
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_float, positive_int
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import normalize_imu, num_features
 from prosip.models.export import checkpoint_training_summary
+from prosip.outputs import atomic_output, check_output_file, check_output_folder
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     TRANSLATION_METADATA_KEY,
@@ -278,12 +280,12 @@ def validate(net: TranslationNet, batches: tuple[np.ndarray, np.ndarray, np.ndar
 
 # --- checkpoints -----------------------------------------------------------------------------------
 def save_checkpoint(path: Path, net: TranslationNet, **extra: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write the network and `extra` atomically (the pose checkpoints' save_state)."""
+    from prosip.models.checkpoint import save_state
+
     state = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "model_config": net.cfg.to_dict(),
              "model_state": net.state_dict(), **extra}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    save_state(path, state, "a translation checkpoint")
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
@@ -313,7 +315,6 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     if graph not in ("window", "stream"):
         raise ProsipError(f"unknown translation graph {graph!r} (expected window or stream)")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     stream = None
     if graph == "stream":
         stream = {"states": [{"input": name, "output": f"{name}_out", "shape": shape, "init": "zeros"}
@@ -326,24 +327,22 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     contract.validate(str(path))
     if graph == "stream":
         proto = build_translation_stream_graph(net)
+    with atomic_output(path, "an ONNX model") as tmp:  # a full disk keeps the previous export
+        if graph == "window":
+            wrapper = DeployTranslation(net.eval(), contract.output_time_index)
+            example = torch.zeros(1, contract.window_length, net.cfg.input_features)
+            names = [contract.contact_name, contract.velocity_name]
+            axes = {contract.input_name: {0: "batch"}, **{n: {0: "batch"} for n in names}}
+            with warnings.catch_warnings(), torch.no_grad():
+                warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per call
+                torch.onnx.export(wrapper, (example,), str(tmp), opset_version=OPSET, dynamo=False,
+                                  dynamic_axes=axes, input_names=[contract.input_name], output_names=names)
+            proto = onnx.load(str(tmp))
+            del proto.metadata_props[:]
+            proto.producer_name = "prosip-export-translation"
         entry = proto.metadata_props.add()
         entry.key, entry.value = TRANSLATION_METADATA_KEY, contract.to_json()
-        onnx.save(proto, str(path))
-        return contract
-    wrapper = DeployTranslation(net.eval(), contract.output_time_index)
-    example = torch.zeros(1, contract.window_length, net.cfg.input_features)
-    names = [contract.contact_name, contract.velocity_name]
-    axes = {contract.input_name: {0: "batch"}, **{n: {0: "batch"} for n in names}}
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per call
-        torch.onnx.export(wrapper, (example,), str(path), opset_version=OPSET, dynamo=False, dynamic_axes=axes,
-                          input_names=[contract.input_name], output_names=names)
-    proto = onnx.load(str(path))
-    del proto.metadata_props[:]
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = TRANSLATION_METADATA_KEY, contract.to_json()
-    proto.producer_name = "prosip-export-translation"
-    onnx.save(proto, str(path))
+        onnx.save(proto, str(tmp))
     return contract
 
 
@@ -490,12 +489,19 @@ def _lr(options: TrainOptions, step: int) -> float:
 def load_training_data(options: TrainOptions) -> tuple[list[TranslationExamples], TranslationExamples, dict[str, Any]]:
     """Train examples per cache; validation (pooled) from each cache's `val_split`, else held-out subjects."""
     from prosip.models.data import split_by_subject
-    from prosip.motion.cache import load_sequences
+    from prosip.motion.cache import cache_summary, load_sequences
 
     window = options.window_past + 1 + skeleton.WINDOW_FUTURE
     if options.weights is not None and len(options.weights) != len(options.caches):
         raise ProsipError(f"{len(options.weights)} weights for {len(options.caches)} caches: give one per cache")
     train_parts, val_seqs, per_cache = [], [], {}
+    if options.val_subjects:  # a typo would validate on a random share instead, without a word
+        subjects = {s for cache in options.caches
+                    for s in cache_summary(cache)["splits"].get("train", {}).get("subjects", [])}
+        unknown = [s for s in options.val_subjects if s not in subjects]
+        if unknown:
+            raise ProsipError(f"--val-subjects: subject(s) {', '.join(unknown)} not in the train split of "
+                              f"{', '.join(options.caches)} (subjects: {', '.join(sorted(subjects)) or 'none'})")
     for cache in options.caches:
         sequences = load_sequences(cache, split="train")
         if options.val_split is not None:
@@ -530,6 +536,8 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     torch.use_deterministic_algorithms(True)
     out_dir = Path(options.out_dir)
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
+    if resume and not last_path.is_file():  # before loading the data: a mistyped -o fails at once
+        raise InputFileError(last_path, "checkpoint file not found (nothing to resume)")
     train_parts, val_data, data_summary = load_training_data(options)
     train_data = merged(train_parts)
     cfg = TranslationNetConfig(window_past=options.window_past, width=options.width, hidden=options.hidden)
@@ -539,7 +547,7 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     net = TranslationNet(cfg)
     optimizer = torch.optim.AdamW(net.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     trainer: dict[str, Any] = {"step": 0, "best_val": math.inf, "best_step": 0, "elapsed_s": 0.0, "best_metrics": {}}
-    if resume and last_path.is_file():
+    if resume:
         state = read_checkpoint(last_path)
         if state.get("model_config") != net.cfg.to_dict():
             raise InputFileError(last_path, "checkpoint network differs from this run's")
@@ -607,6 +615,9 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
                                           **{k: round(val, 6) for k, val in metrics.items()}}) + "\n")
             if trainer["step"] % options.checkpoint_every == 0:
                 save(last_path, "checkpoint")
+    except KeyboardInterrupt:  # keep every step done so far: --resume continues from here
+        save(last_path, "interrupted")
+        raise
     finally:
         bar.close()
     save(last_path, reason)
@@ -622,25 +633,32 @@ def train_main(argv: list[str] | None = None) -> int:
     add_version_argument(p)
     p.add_argument("cache", nargs="+", help="prepared cache(s) (prosip-prepare); their train splits are pooled")
     p.add_argument("-o", "--out", default="runs/translation", help="run folder (checkpoints, log.jsonl)")
-    p.add_argument("--steps", type=int, default=TrainOptions.steps)
-    p.add_argument("--batch", type=int, default=TrainOptions.batch)
-    p.add_argument("--lr", type=float, default=TrainOptions.lr)
+    p.add_argument("--steps", type=positive_int, default=TrainOptions.steps,
+                   help=f"training steps in total (default {TrainOptions.steps})")
+    p.add_argument("--batch", type=positive_int, default=TrainOptions.batch,
+                   help=f"windows per step (default {TrainOptions.batch})")
+    p.add_argument("--lr", type=positive_float, default=TrainOptions.lr,
+                   help=f"peak learning rate (default {TrainOptions.lr:g})")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--window-past", type=int, default=skeleton.WINDOW_PAST,
+    p.add_argument("--window-past", type=positive_int, default=skeleton.WINDOW_PAST,
                    help="past frames the network sees (default 20, as the pose model; the future is always 5)")
     p.add_argument("--width", type=int, default=TrainOptions.width,
                    help=f"input layer width (default {TrainOptions.width})")
     p.add_argument("--hidden", type=int, default=TrainOptions.hidden,
                    help=f"LSTM hidden size per direction (default {TrainOptions.hidden})")
-    p.add_argument("--val-subjects", default="", help="comma-separated validation subjects (default: 15 %% of them)")
+    p.add_argument("--val-subjects", default="",
+                   help="comma-separated validation subjects, each in some cache's train split "
+                        "(default: 15 %% of them)")
     p.add_argument("--val-split", default=None,
                    help="validate on this split of every cache instead (e.g. val: prosip-prepare's per-dataset split)")
     p.add_argument("--weights", default=None,
                    help="comma-separated share of each cache in every batch, e.g. 0.45,0.25,0.15,0.15 "
                         "(default: in proportion to their sizes)")
-    p.add_argument("--minutes", type=float, default=None, help="wall-time cap of this invocation (resume later)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--minutes", type=positive_float, default=None,
+                   help="wall-time cap of this invocation (resume later; default: none)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/last.pt (kept every 250 steps, at the end and on Ctrl-C)")
     p.add_argument("--export", type=Path, default=None, help="also export OUT/best.pt to this ONNX file at the end")
     args = p.parse_args(argv)
     if args.width < 1 or args.hidden < 1:
@@ -651,12 +669,24 @@ def train_main(argv: list[str] | None = None) -> int:
             weights = tuple(float(w) for w in args.weights.split(","))
         except ValueError:
             raise ProsipError(f"--weights {args.weights!r}: expected comma-separated numbers") from None
+    if args.val_subjects and args.val_split is not None:
+        raise ProsipError("--val-subjects and --val-split both choose the validation data: give one of them")
     options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, weights=weights,
                            steps=args.steps, batch=args.batch, lr=args.lr,
                            seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
                            width=args.width, hidden=args.hidden,
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
-    result = train(options, resume=args.resume)
+    check_output_folder(args.out, "the training run")  # before training, not after it
+    if args.export is not None:
+        check_output_file(args.export, "an ONNX model")
+    try:
+        result = train(options, resume=args.resume)
+    except KeyboardInterrupt:  # train() kept last.pt
+        last = Path(args.out) / "last.pt"
+        done = f"at step {read_checkpoint(last)['trainer']['step']}; {last} kept, resume with --resume" \
+            if last.is_file() else "before the first step"
+        print(f"prosip-train-translation: interrupted {done}", file=sys.stderr)
+        return 130
     print(f"{args.out}: {result['steps']} steps ({result['stop_reason']}), best step {result['best_step']}: "
           f"{json.dumps(result['best_val'])}")
     if args.export is not None:
@@ -678,12 +708,10 @@ def export_main(argv: list[str] | None = None) -> int:
                    help="window: a 26-frame window per call (default); stream: one frame and the kept LSTM states "
                         "(docs/TRANSLATION.md)")
     args = p.parse_args(argv)
+    check_output_file(args.output, "an ONNX model")
     net, state = load_net(args.checkpoint)
-    try:
-        contract = export_translation(net, args.output, training=checkpoint_training_summary(state, args.checkpoint),
-                                      graph=args.graph)
-    except OSError as exc:
-        raise InputFileError(args.output, f"cannot write ({exc.strerror})") from None
+    contract = export_translation(net, args.output, training=checkpoint_training_summary(state, args.checkpoint),
+                                  graph=args.graph)
     frames = f"frames, 1, {net.cfg.input_features}] and {len(contract.stream['states'])} kept state tensors" \
         if contract.stream else f"batch, {contract.window_length}, {net.cfg.input_features}]"
     print(f"wrote {args.output}: {contract.graph}, input {contract.input_name}[{frames}, outputs "

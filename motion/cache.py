@@ -15,8 +15,9 @@ holds no pickled objects (it is read with ``allow_pickle=False``).
 
 from __future__ import annotations
 
+import bisect
 import json
-import os
+import math
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -24,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from prosip.errors import InputFileError
+from prosip.errors import InputFileError, refuse_directory
+from prosip.outputs import atomic_output
 from prosip.rotations import matrix_to_quat, quat_to_matrix
 from prosip.types import ImuSequence
 
@@ -82,21 +84,15 @@ def save_cache(path: str | Path, sequences: Sequence[ImuSequence], splits: Mappi
         "trans": cat(lambda s: s.trans, (3,)),
         "index": np.array(json.dumps(index, default=_jsonable)),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with tmp.open("wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_output(path, "a prosip cache") as tmp, tmp.open("wb") as f:
+        np.savez(f, **arrays)
     return path
 
 
 def _read(path: Path, with_arrays: bool) -> tuple[dict, dict[str, np.ndarray]]:
     """Open and validate a cache; every failure is a one-line InputFileError naming the file."""
     if not path.is_file():
+        refuse_directory(path, "prosip cache")
         raise InputFileError(path, "cache file not found" if not path.exists() else "not a file")
     from prosip.npz_limits import check_npz
 
@@ -121,17 +117,74 @@ def _read(path: Path, with_arrays: bool) -> tuple[dict, dict[str, np.ndarray]]:
     entries = index.get("sequences")
     if not isinstance(entries, list):
         raise InputFileError(path, "corrupt prosip cache: sequence index missing")
-    total = sum(int(e.get("length", 0)) for e in entries)
+    total = _check_entries(path, entries)
     for name, width in _ARRAYS.items():
         if with_arrays and arrays[name].shape != (total, *width):
             raise InputFileError(path, f"corrupt prosip cache: {name} has shape {arrays[name].shape}, "
                                        f"expected {(total, *width)}")
-    expected_start = 0
-    for e in entries:
-        if e.get("start") != expected_start or int(e.get("length", -1)) < 0:
-            raise InputFileError(path, f"corrupt prosip cache: bad offsets for sequence {e.get('name')!r}")
-        expected_start += int(e["length"])
+    if with_arrays:
+        _check_values(path, entries, arrays)
     return index, arrays
+
+
+#: Fields of every sequence entry of the index and their JSON types (meta may also be null).
+_ENTRY_TYPES: dict[str, type | tuple[type, ...]] = {"name": str, "subject": str, "source": str, "split": str,
+                                                   "start": int, "length": int, "fps": (int, float)}
+#: A stored quaternion shorter than this (|q|² below it) holds no rotation; normalising it gives garbage.
+_MIN_QUAT_NORM2 = 1e-4
+#: Frames per block of the quaternion-length check (bounds its temporary array on GB-sized caches).
+_CHECK_BLOCK_FRAMES = 1 << 18
+
+
+def _check_entries(path: Path, entries: list) -> int:
+    """Every index entry typed and in order (one line naming the sequence otherwise); returns the total frames."""
+    expected_start = 0
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise InputFileError(path, f"corrupt prosip cache: sequence #{i} of the index is not an object")
+        label = repr(e["name"]) if isinstance(e.get("name"), str) else f"#{i}"
+        for key, kind in _ENTRY_TYPES.items():
+            if key not in e:
+                raise InputFileError(path, f"corrupt prosip cache: sequence {label} has no {key}")
+            if not isinstance(e[key], kind) or isinstance(e[key], bool):
+                raise InputFileError(path, f"corrupt prosip cache: sequence {label} has {key} {e[key]!r} "
+                                           "of the wrong type")
+        if not (math.isfinite(e["fps"]) and e["fps"] > 0):
+            raise InputFileError(path, f"corrupt prosip cache: sequence {label} has fps {e['fps']!r} "
+                                       "(must be positive)")
+        if not isinstance(e.get("meta") or {}, dict):
+            raise InputFileError(path, f"corrupt prosip cache: sequence {label} has a meta that is not an object")
+        if e["start"] != expected_start or e["length"] < 0:
+            raise InputFileError(path, f"corrupt prosip cache: bad offsets for sequence {label}")
+        expected_start += e["length"]
+    return expected_start
+
+
+def _check_values(path: Path, entries: list[dict], arrays: dict[str, np.ndarray]) -> None:
+    """No NaN/inf in any array and no zero-length quaternion: else metrics come out as silent garbage.
+
+    One float64 sum per array finds any non-finite value without a temporary array (finite float32 values
+    cannot overflow it); only a failing array is searched for its first bad frame.
+    """
+    starts = [e["start"] for e in entries]
+
+    def where(frame: int) -> str:
+        e = entries[bisect.bisect_right(starts, frame) - 1]
+        return f"sequence {e['name']!r}, frame {frame - e['start']}"
+
+    for name, values in arrays.items():
+        if not math.isfinite(float(values.sum(dtype=np.float64))):
+            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            raise InputFileError(path, f"corrupt prosip cache: {name} holds non-finite values "
+                                       f"({where(int(np.flatnonzero(bad)[0]))})")
+    for name in ("pose_quat", "ori_quat"):
+        quats = arrays[name]
+        for first in range(0, len(quats), _CHECK_BLOCK_FRAMES):
+            block = quats[first:first + _CHECK_BLOCK_FRAMES]
+            short = (np.einsum("...i,...i->...", block, block) < _MIN_QUAT_NORM2).any(axis=-1)
+            if short.any():
+                raise InputFileError(path, f"corrupt prosip cache: {name} holds a zero-length quaternion "
+                                           f"({where(first + int(np.flatnonzero(short)[0]))})")
 
 
 def load_sequences(path: str | Path, split: str | None = None) -> list[ImuSequence]:

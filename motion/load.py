@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import csv
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
 
-from prosip.errors import InputFileError
+from prosip.errors import InputFileError, refuse_directory
 from prosip.features import local_to_global
 from prosip.motion.asf import read_amc, read_asf
 from prosip.motion.bvh import SourceMotion, read_bvh
@@ -30,6 +31,11 @@ SUFFIXES = (".bvh", ".amc")
 FOOT_JOINTS = tuple(JOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle", "left_foot", "right_foot"))
 
 
+#: How to prepare a folder of motion files: what a user is told when its index.tsv is missing.
+INDEX_HINT = ("a folder of motion files needs an index.tsv (tab-separated, columns file, subject, fps; "
+              "docs/DATA.md §5), or give prosip-prepare one .bvh file at a time")
+
+
 def load_cmu_index(cmu_dir: str | Path) -> list[dict]:
     """Rows of a CMU folder's index.tsv, typed: fps float, frames int, first_frame_is_rest_pose bool.
 
@@ -37,17 +43,23 @@ def load_cmu_index(cmu_dir: str | Path) -> list[dict]:
     """
     cmu_dir = Path(cmu_dir)
     index = cmu_dir / "index.tsv"
+    if not index.exists() and cmu_dir.is_dir():
+        raise InputFileError(index, f"not found: {INDEX_HINT}")
     try:
         with index.open(newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh, delimiter="\t"))
     except OSError as exc:
         raise InputFileError(index, f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputFileError(index, f"not UTF-8 text (byte {exc.start})") from None
     out = []
     for line, row in enumerate(rows, start=2):
         try:
             rel = row["file"]
             typed = dict(row)
             typed["fps"] = float(row["fps"])
+            if not (math.isfinite(typed["fps"]) and typed["fps"] > 0):
+                raise InputFileError(index, f"line {line}: fps must be positive (got {row['fps']!r})")
             typed["frames"] = int(row["frames"]) if row.get("frames") else None
             typed["first_frame_is_rest_pose"] = str(row.get("first_frame_is_rest_pose", "0")).strip() == "1"
         except (KeyError, ValueError, TypeError) as exc:
@@ -140,6 +152,7 @@ def read_source(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
                 max_frames: int | None = None) -> tuple[SourceMotion, RigMap, float, dict | None]:
     """The file as its rig has it (before retargeting): motion, rig table, metres per unit, index row."""
     path = Path(path)
+    refuse_directory(path, "motion file")
     suffix = motion_suffix(path)
     if suffix not in SUFFIXES:
         raise InputFileError(path, f"unsupported motion file type {suffix or '(none)'!r} "

@@ -19,6 +19,7 @@ the same whatever the number of workers. A bad file is reported by name and skip
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import re
@@ -32,13 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.cli import add_version_argument, progress_bar
+from prosip.cli import add_version_argument, float_in, progress_bar
+from prosip.daemon.config import RANGES
 from prosip.errors import ProsipError, cli_entry
 from prosip.motion.augment import change_speed, mirror, resample, with_pose_offsets, with_still_segments
 from prosip.motion.body import BodyModel, load_body
 from prosip.motion.cache import cache_summary, save_cache
 from prosip.motion.imu import synthesize
 from prosip.motion.sensor_noise import SensorNoise
+from prosip.outputs import check_output_file
 from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS
 from prosip.types import ImuSequence, MotionClip
@@ -150,6 +153,11 @@ def detect_format(src: Path) -> str:
     pkls = sorted(src.rglob("*.pkl"))
     if pkls:
         return "dip" if any(re.fullmatch(r"s_\d+", p.parent.name) for p in pkls) else "totalcapture"
+    from prosip.motion.load import INDEX_HINT, SUFFIXES
+    from prosip.motion.textfile import motion_suffix
+
+    if any(motion_suffix(p) in SUFFIXES for p in src.rglob("*") if p.is_file()):
+        raise ProsipError(f"{src}: no index.tsv; {INDEX_HINT}")
     raise ProsipError(f"{src}: no index.tsv, *.npz or *.pkl found; give --format or a data folder")
 
 
@@ -348,6 +356,37 @@ def run_items(items: list[WorkItem], options: Options, jobs: int, progress: bool
         bar.close()
 
 
+@contextlib.contextmanager
+def _pool(jobs: int, options: Options) -> Iterator[ProcessPoolExecutor]:
+    """A worker pool that Ctrl-C (or closing the results early) stops at once.
+
+    ``with ProcessPoolExecutor()`` waits for its workers on the way out; after a SIGINT that reached only
+    this process (``kill -INT``, a supervisor's stop) a worker can block on its pipe for ever, and so did
+    prosip-prepare. Here queued files are cancelled and the workers terminated instead.
+    """
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(options,))
+    try:
+        yield pool
+    except BaseException as exc:
+        if not isinstance(exc, Exception):  # KeyboardInterrupt, GeneratorExit, SystemExit
+            _stop_now(pool)
+        raise
+    finally:
+        pool.shutdown()  # a no-op after _stop_now
+
+
+def _stop_now(pool: ProcessPoolExecutor) -> None:
+    workers = list((pool._processes or {}).values())  # no public way to stop the workers before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        process.terminate()
+    for process in workers:
+        process.join(timeout=5)
+        if process.is_alive():
+            process.kill()
+            process.join(timeout=5)
+
+
 def _crash_result(item: WorkItem) -> ItemResult:
     return ItemResult(item.index, [], [(item.path, "the worker process died reading this file (a crash or out of "
                                                    "memory); skipped")])
@@ -375,7 +414,7 @@ def _isolated_pool_results(items: list[WorkItem], options: Options, jobs: int,
     while queue:
         in_flight: dict[Future, WorkItem] = {}
         try:
-            with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(options,)) as pool:
+            with _pool(jobs, options) as pool:
                 while queue or in_flight:
                     while queue and len(in_flight) < jobs:
                         item = queue.pop()
@@ -394,10 +433,19 @@ def _isolated_pool_results(items: list[WorkItem], options: Options, jobs: int,
 
 def _run_alone(item: WorkItem, options: Options, worker: Callable[[WorkItem], ItemResult]) -> ItemResult:
     try:
-        with ProcessPoolExecutor(max_workers=1, initializer=_init_worker, initargs=(options,)) as pool:
+        with _pool(1, options) as pool:
             return pool.submit(worker, item).result()
     except BrokenProcessPool:
         return _crash_result(item)
+
+
+def check_subjects(options: Options, subjects: set[str]) -> None:
+    """--test-subjects / --val-subjects must name subjects of the data: a typo would silently empty a split."""
+    for option, chosen in (("--test-subjects", options.test_subjects), ("--val-subjects", options.val_subjects)):
+        unknown = [s for s in chosen or () if s not in subjects]
+        if unknown:
+            raise ProsipError(f"{option}: subject(s) {', '.join(unknown)} not in the data (subjects: "
+                              f"{', '.join(sorted(subjects))})")
 
 
 def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1,
@@ -410,6 +458,9 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
     items = discover(src, options)
     if not items:
         raise ProsipError(f"{src}: no {options.fmt} files found")
+    subjects_known = all(item.subject for item in items)  # TotalCapture's come from inside its files
+    if subjects_known:
+        check_subjects(options, {item.subject for item in items})
     sequences: list[ImuSequence] = []
     skipped: list[tuple[str, str]] = []
     rigs: dict[str, int] = {}
@@ -423,6 +474,8 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
     if not sequences:
         detail = f"; first problem: {skipped[0][0]}: {skipped[0][1]}" if skipped else ""
         raise ProsipError(f"{src}: no usable sequences ({len(skipped)} files skipped){detail}")
+    if not subjects_known:
+        check_subjects(options, {seq.subject for seq in sequences})
     info = {
         "format": options.fmt, "src": str(src), "body": sequences[0].meta.get("body", "real"),
         "noise": bool(options.noise and options.fmt in ("cmu", "amass")), "mirror": options.mirror,
@@ -460,7 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="cache file to write (.npz)")
     p.add_argument("--format", choices=("auto", *FORMATS), default="auto")
     p.add_argument("--smpl", help="SMPL model file (.pkl/.npz); default: the built-in skeleton")
-    p.add_argument("--height", type=float, help="body height in metres for the built-in skeleton")
+    low, high = RANGES["body_height"]  # the range prosipd accepts for its body_height
+    p.add_argument("--height", type=float_in(low, high, "m"), metavar="METRES",
+                   help=f"body height in metres for the built-in skeleton ({low:g}..{high:g}, as prosipd's "
+                        "body_height)")
     p.add_argument("--noise", action=argparse.BooleanOptionalAction, default=True,
                    help="apply the sensor error model to synthetic IMUs (default: on)")
     p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
@@ -471,8 +527,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motion capture only: also add each training clip played F times as fast (e.g. 0.8,1.25)")
     p.add_argument("--jobs", type=int, default=min(4, os.cpu_count() or 1), help="worker processes")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-subjects", help="comma-separated subjects for the test split (overrides the default)")
-    p.add_argument("--val-subjects", help="comma-separated subjects for the validation split (overrides the default)")
+    p.add_argument("--test-subjects", help="comma-separated subjects for the test split (overrides the default; "
+                                           "each must be in the data; \"\" for no test split)")
+    p.add_argument("--val-subjects", help="comma-separated subjects for the validation split (overrides the default; "
+                                          "each must be in the data; \"\" for none)")
     p.add_argument("--still", action="store_true",
                    help="motion capture only: also add each training clip with a still calibration T-pose "
                         "before it and a held pose inside it")
@@ -537,7 +595,12 @@ def main(argv: list[str] | None = None) -> int:
                       noise_params=noise_params)
     if args.smpl:
         load_body(args.smpl)  # fail early, with one line, on a bad model file
-    summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)
+    check_output_file(args.output, "a prosip cache")  # before preparing, not after it
+    try:
+        summary = prepare(src, args.output, options, jobs=args.jobs, progress=not args.no_progress)
+    except KeyboardInterrupt:  # the workers are stopped already (_pool); no cache was written
+        print("prosip-prepare: interrupted", file=sys.stderr)
+        return 130
     print(format_summary(summary))
     return 0
 

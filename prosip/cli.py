@@ -2,6 +2,8 @@
 
 * ``add_version_argument(parser)``: ``--version`` prints the package version and the model contract
   version (the ONNX metadata this build reads and writes, prosip.contract).
+* ``positive_int``, ``non_negative_int``, ``finite_float``, ``positive_float``, ``non_negative_float``,
+  ``float_in(low, high)``: argparse ``type=`` checks, so every command refuses a nonsense number alike.
 * The console scripts of pyproject.toml point at the launchers below, not at each ``main``: a launcher
   imports its command inside a ``KeyboardInterrupt`` guard, so Ctrl-C while a command is still
   starting up (``prosip-train`` importing torch, say) exits 130 with one line instead of a traceback.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -37,6 +40,79 @@ def add_version_argument(parser: argparse.ArgumentParser) -> None:
     """Give a command's parser ``--version`` (package version + model contract version)."""
     parser.add_argument("--version", action="version", version=version_text(parser.prog),
                         help="print the prosip version and the model contract version, then exit")
+
+
+# --- option values ---------------------------------------------------------------------------
+# ``type=`` functions shared by the commands, so a nonsense number ("--batch 0", "--fps nan") is refused by
+# argparse in one line naming the option, and every command words the same check the same way.
+
+
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1 (counts, sizes, threads)."""
+    value = _whole(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """A whole number >= 0 (for options whose help says what 0 means)."""
+    value = _whole(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be 0 or more")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """Any finite number (no nan, no inf)."""
+    return _finite(text)
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (rates, learning rates, durations)."""
+    value = _finite(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (for options whose help says what 0 means)."""
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number >= 0")
+    return value
+
+
+def float_in(low: float, high: float, unit: str = "") -> Callable[[str], float]:
+    """A ``type=`` for a finite number in low..high (inclusive), e.g. a body height in metres."""
+    suffix = f" {unit}" if unit else ""
+
+    def parse(text: str) -> float:
+        value = _finite(text)
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {low:g}..{high:g}{suffix}")
+        return value
+
+    parse.__name__ = f"number in {low:g}..{high:g}"
+    return parse
 
 
 # --- progress ----------------------------------------------------------------------------------

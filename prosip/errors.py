@@ -30,6 +30,12 @@ class InputFileError(ProsipError):
         self.problem = problem
 
 
+def refuse_directory(path: str | Path, what: str) -> None:
+    """Raise "PATH: is a directory, not a WHAT" for a folder given as a file ("not found" would mislead)."""
+    if Path(path).is_dir():
+        raise InputFileError(path, f"is a directory, not a {what}")
+
+
 class ContractError(ProsipError):
     """A model or calibration does not match what the pipeline was configured for."""
 

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from prosip.contract import METADATA_KEY, ModelContract
-from prosip.errors import ContractError, InputFileError
+from prosip.errors import ContractError, InputFileError, refuse_directory
 from prosip.features import FeatureRing, normalize_imu, num_features, reduced_to_full_local
 from prosip.rotations import matrix_to_sixd, sixd_to_matrix, smooth_rotations, triangular_weights
 from prosip.skeleton import NUM_SENSORS, ROOT_SENSOR
@@ -179,6 +179,7 @@ class OnnxPoser(SlidingWindowModel):
 
     def __init__(self, model_path: str | Path, threads: int = 1) -> None:
         self.path = Path(model_path)
+        refuse_directory(self.path, "model file")
         if not self.path.is_file():
             raise InputFileError(self.path, "model file not found")
         try:
@@ -190,7 +191,11 @@ class OnnxPoser(SlidingWindowModel):
         self._default_offsets: np.ndarray | None = None
         meta = self.session.get_modelmeta().custom_metadata_map
         if METADATA_KEY not in meta:
-            raise InputFileError(self.path, f"ONNX metadata has no '{METADATA_KEY}' entry (not a prosip export?)")
+            from prosip.translation import TRANSLATION_METADATA_KEY  # here: prosip.translation imports this module
+
+            hint = ("a translation model? give it as --translation-model, or to prosip-eval-translation as --model"
+                    if TRANSLATION_METADATA_KEY in meta else "not a prosip export?")
+            raise InputFileError(self.path, f"ONNX metadata has no '{METADATA_KEY}' entry ({hint})")
         self.contract: ModelContract = ModelContract.from_json(meta[METADATA_KEY], source=str(self.path))
         self.threads = max(1, int(threads))
         self.num_features = num_features(self.contract.input_layout)

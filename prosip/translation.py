@@ -193,7 +193,8 @@ class OnnxTranslator(SlidingWindowModel):
             raise InputFileError(self.path, f"not a loadable ONNX model ({problem})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         if TRANSLATION_METADATA_KEY not in meta:
-            hint = " (a pose model? give it as --model)" if "prosip_contract" in meta else ""
+            hint = (" (a pose model? give it as --model, or to prosip-eval-translation as --pose-model)"
+                    if "prosip_contract" in meta else "")
             raise InputFileError(self.path, f"ONNX metadata has no '{TRANSLATION_METADATA_KEY}' entry{hint}")
         self.contract = TranslationContract.from_json(meta[TRANSLATION_METADATA_KEY], source=str(self.path))
         self.num_features = num_features(self.contract.input_layout)

@@ -44,8 +44,9 @@ from typing import Any
 import numpy as np
 
 from prosip import skeleton
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, non_negative_int, positive_float, positive_int
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.outputs import check_output_file, write_text
 from prosip.translation import default_translation_path
 
 #: Graph variants, in table order; "deploy_fp32" is what prosip-export writes for the daemon by default.
@@ -932,10 +933,13 @@ def main(argv: list[str] | None = None) -> int:
                                               "build with prosip-prepare ../shared/data/cmu -o FILE)")
     p.add_argument("--out", type=Path, default=Path("runs/bench/bench.json"), help="JSON file to write")
     p.add_argument("--tiny", action="store_true", help="tiny model and short runs (smoke test)")
-    p.add_argument("--iterations", type=int, help="timed calls per graph and thread count (default 2000)")
-    p.add_argument("--seconds", type=float, help="daemon streaming time (default 60)")
-    p.add_argument("--rss-after", type=float, help="seconds after start to read the daemon's RSS (default 60)")
-    p.add_argument("--limit", type=int, default=0, help="evaluate only the first N test sequences")
+    p.add_argument("--iterations", type=positive_int,
+                   help="timed calls per graph and thread count (default 2000; --tiny: 50)")
+    p.add_argument("--seconds", type=positive_float, help="daemon streaming time (default 60; --tiny: 3)")
+    p.add_argument("--rss-after", type=positive_float,
+                   help="seconds after start to read the daemon's RSS (default: --seconds, at most 60)")
+    p.add_argument("--limit", type=non_negative_int, default=0,
+                   help="evaluate only the first N test sequences (default 0: all)")
     p.add_argument("--skip", default="",
                    help="comma list of sections to skip: inference,options,stages,daemon,baseline,translation,"
                         "stream,eval (baseline: the daemon run with numpy post-processing; translation: the runs "
@@ -945,7 +949,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = skip - {"inference", "options", "stages", "daemon", "baseline", "translation", "stream", "eval"}
     if unknown:
         raise ProsipError(f"--skip: unknown section(s) {', '.join(sorted(unknown))}")
-    iterations = args.iterations or (50 if args.tiny else 2000)
+    iterations = args.iterations if args.iterations is not None else (50 if args.tiny else 2000)
     seconds = args.seconds if args.seconds is not None else (3.0 if args.tiny else 60.0)
     rss_after = args.rss_after if args.rss_after is not None else min(seconds, 60.0)
     cache = args.cache or default_cache()
@@ -957,6 +961,9 @@ def main(argv: list[str] | None = None) -> int:
         args.checkpoint = default_checkpoint()
     if args.checkpoint is not None and not args.checkpoint.is_file():
         raise InputFileError(args.checkpoint, "checkpoint file not found")
+    report = args.out.with_suffix(".md")
+    check_output_file(args.out, "a benchmark result")  # before the benchmark (minutes to hours), not after it
+    check_output_file(report, "a benchmark report")
 
     results: dict[str, Any] = {"created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
                                "command": " ".join(["prosip-bench", *(argv if argv is not None else sys.argv[1:])]),
@@ -1008,11 +1015,10 @@ def main(argv: list[str] | None = None) -> int:
             results["cache"] = str(cache)
             results["throughput"], results["accuracy"] = bench_eval(paths, cache, args.limit, folder / "eval")
     results["machine"]["load_average_end"] = list(os.getloadavg())
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(markdown(results))
-    print(table(results), end="")
-    print(f"wrote {args.out} and {args.out.with_suffix('.md')}", file=sys.stderr)
+    print(table(results), end="")  # first: a disk that filled up during the run still leaves the table
+    write_text(args.out, json.dumps(results, indent=2) + "\n", "a benchmark result")
+    write_text(report, markdown(results), "a benchmark report")
+    print(f"wrote {args.out} and {report}", file=sys.stderr)
     return 0
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, non_negative_float, positive_int
 from prosip.drivers.hub import FORMAT_F32, FORMAT_I16, HubReading, encode_frame
 from prosip.drivers.mock import MockDevice
 from prosip.errors import DeviceError, ProsipError, cli_entry
@@ -190,21 +190,23 @@ def _parser() -> argparse.ArgumentParser:
     src.add_argument("--mock", action="store_true", help="the mock device's bundled motion")
     src.add_argument("--clip", type=Path, help="a motion file (BVH/AMC or clip .npz) through the mock's IMU synthesis")
     src.add_argument("--recording", type=Path, help="a prosip recording")
-    p.add_argument("--rate", type=float, default=float(FPS), help="frames per second (0 = as fast as possible)")
+    p.add_argument("--rate", type=non_negative_float, default=float(FPS),
+                   help="frames per second (0 = as fast as possible)")
     p.add_argument("--loop", action="store_true", help="start over at the end")
     p.add_argument("--format", choices=sorted(FORMATS), default="float32", help="record format (default float32)")
     p.add_argument("--no-gyro", action="store_true", help="leave the gyro out of the records")
     p.add_argument("--seed", type=int, default=0, help="mock seed (mounting rotations, heading)")
-    p.add_argument("--frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument("--baud", type=int, default=115200, help="baud rate when PORT is a serial device")
+    p.add_argument("--frames", type=positive_int, default=None, help="stop after this many frames (default: all)")
+    p.add_argument("--baud", type=positive_int, default=None,
+                   help="baud rate when PORT is a serial device (default 115200; not for pty)")
     return p
 
 
 @cli_entry("prosip-hub-sim")
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.rate < 0:
-        raise ProsipError(f"--rate {args.rate}: must be >= 0")
+    if args.port == "pty" and args.baud is not None:
+        raise ProsipError("--baud is for a serial device; a pty has no baud rate")
     fmt, gyro = FORMATS[args.format], not args.no_gyro
     if args.recording is not None:
         header = iter_records(args.recording)
@@ -229,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
             import serial
 
             try:
-                port = serial.Serial(args.port, args.baud, write_timeout=1.0)
+                port = serial.Serial(args.port, args.baud or 115200, write_timeout=1.0)
             except (serial.SerialException, OSError, ValueError) as exc:
                 raise DeviceError(f"serial port {args.port}: cannot open ({exc})") from None
             stack.callback(port.close)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import tempfile
 from pathlib import Path
 
 import zmq
@@ -17,23 +18,35 @@ import zmq.auth
 
 from prosip.cli import add_version_argument
 from prosip.errors import ProsipError, cli_entry
+from prosip.outputs import OutputPathError, make_output_folder
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
 def make_keypair(directory: Path, name: str) -> tuple[Path, Path]:
-    """Write NAME.key (public) and NAME.key_secret (owner-only) into directory."""
+    """Write NAME.key (public) and NAME.key_secret (owner-only) into directory.
+
+    The pair is made in a private temporary folder inside `directory` and moved into place only when both
+    files are complete: a full disk must not leave an empty key that every later run refuses to overwrite.
+    """
     if not _NAME.match(name):
         raise ProsipError(f"key name {name!r}: use letters, digits, '.', '_' or '-' only")
     if not zmq.has("curve"):
         raise ProsipError("this libzmq was built without CURVE support")
-    directory.mkdir(parents=True, exist_ok=True)
-    for suffix in (".key", ".key_secret"):
-        if (directory / f"{name}{suffix}").exists():
-            raise ProsipError(f"{directory / (name + suffix)}: already exists (refusing to overwrite a key)")
-    public, secret = zmq.auth.create_certificates(str(directory), name)
-    os.chmod(secret, 0o600)
-    return Path(public), Path(secret)
+    make_output_folder(directory, "the keys")
+    targets = (directory / f"{name}.key", directory / f"{name}.key_secret")
+    for target in targets:
+        if target.exists():
+            raise ProsipError(f"{target}: already exists (refusing to overwrite a key)")
+    try:
+        with tempfile.TemporaryDirectory(dir=directory, prefix=".prosip-keys-") as tmp:
+            public, secret = zmq.auth.create_certificates(tmp, name)
+            os.chmod(secret, 0o600)
+            for made, target in zip((public, secret), targets, strict=True):
+                os.replace(made, target)
+    except OSError as exc:
+        raise OutputPathError(directory, f"cannot write the keys ({exc.strerror or exc})") from None
+    return targets
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_float
 from prosip.errors import ProsipError, cli_entry
 from prosip.features import local_to_global
+from prosip.outputs import check_figure_file, save_figure
 from prosip.skeleton import JOINT_NAMES, PARENTS
 from prosip.types import MotionClip
 
@@ -137,10 +138,10 @@ def render(clip: MotionClip, out: Path, frames: list[int] | None = None, title: 
                 ax.set_title(f"frame {f}  t={f / clip.fps:.2f}s", fontsize=8)
     fig.suptitle(title or f"{clip.name}  ({clip.source}, {n} frames @ {clip.fps:g} Hz)", fontsize=9)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=72)
-    plt.close(fig)
-    return out
+    try:
+        return save_figure(fig, out, "a picture", dpi=72)
+    finally:
+        plt.close(fig)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -151,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frames", type=int, nargs="+", help="frame indices at 60 Hz (default: four spread out)")
     parser.add_argument("--rig", help="rig table name (default: detected from the joint names)")
     parser.add_argument("--skeleton", type=Path, help="ASF skeleton of an AMC file")
-    parser.add_argument("--fps", type=float, help="true capture rate if the header is wrong")
+    parser.add_argument("--fps", type=positive_float,
+                        help="true capture rate in frames per second, if the header is wrong (default: the header's)")
     parser.add_argument("--source", action="store_true",
                         help="also draw the file's own skeleton above its SMPL-24 retarget")
     parser.add_argument("--keep-rest-frame", action="store_true",
@@ -164,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     from prosip.motion.load import load_motion
 
     args = build_parser().parse_args(argv)
+    check_figure_file(args.output, "a picture")  # before loading and drawing
     clip = load_motion(args.clip, rig=args.rig, skeleton=args.skeleton, fps=args.fps,
                        drop_rest_frame=False if args.keep_rest_frame else None)
     source = source_view(args.clip, args.rig, args.skeleton) if args.source else None
