@@ -38,20 +38,25 @@ class WindowModel(Protocol):
 MIRROR_REDUCED: tuple[int, ...] = tuple(REDUCED_JOINTS.index(MIRROR_JOINTS[j]) for j in REDUCED_JOINTS)
 
 
-class MirrorAveraged:
+class WrappedModel:
+    """A WindowModel that changes another's estimate; everything else (full_sequence, path, ...) is the
+    wrapped model's."""
+
+    def __init__(self, model: WindowModel) -> None:
+        self.model = model
+        self.contract = model.contract
+
+    def __getattr__(self, name: str):
+        return getattr(self.model, name)
+
+
+class MirrorAveraged(WrappedModel):
     """Left/right test-time augmentation of a WindowModel (`prosip-eval --mirror-average`).
 
     The model runs on the readings and on their mirror image (`prosip.motion.augment.mirror_readings`: sensor
     slots swapped, R -> P R P, a -> P a), the second result is mirrored back and the two are averaged
     (their mean matrix, back onto SO(3) by Gram-Schmidt). Twice the inference; the daemon does not run it.
     """
-
-    def __init__(self, model: WindowModel) -> None:
-        self.model = model
-        self.contract = model.contract
-
-    def __getattr__(self, name: str):  # full_sequence, path, ... of the wrapped model
-        return getattr(self.model, name)
 
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
         direct = np.asarray(self.model.predict_reduced(ori, acc, online=online), dtype=np.float64)
@@ -67,7 +72,7 @@ KNEE_PAIRS: tuple[tuple[int, int], ...] = tuple((REDUCED_JOINTS.index(hip), REDU
 KNEE_HINGE_KEEPS = ("shin", "thigh")
 
 
-class KneeHinged:
+class KneeHinged(WrappedModel):
     """Each predicted knee made a pure hinge about the knee's x axis (`prosip-eval --knee-hinge KEEP`).
 
     Every dataset's true knees are such hinges (docs/RESULTS.md, "After v7"). The knee's local rotation
@@ -79,12 +84,8 @@ class KneeHinged:
     def __init__(self, model: WindowModel, keep: str = "shin") -> None:
         if keep not in KNEE_HINGE_KEEPS:
             raise ValueError(f"keep must be one of {', '.join(KNEE_HINGE_KEEPS)}, got {keep!r}")
-        self.model = model
+        super().__init__(model)
         self.keep = keep
-        self.contract = model.contract
-
-    def __getattr__(self, name: str):  # full_sequence, path, ... of the wrapped model
-        return getattr(self.model, name)
 
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
         reduced = np.array(self.model.predict_reduced(ori, acc, online=online), dtype=np.float64)

@@ -13,7 +13,9 @@ import contextlib
 import math
 import os
 import select
+import signal
 import struct
+import subprocess
 import termios
 import threading
 import time
@@ -278,3 +280,13 @@ def collect(device, seconds: float, min_samples: int = 0) -> list:
     while time.monotonic() < deadline and (not min_samples or len(samples) < min_samples):
         samples.extend(device.read(0.05))
     return samples
+
+
+def stop_daemon(proc: subprocess.Popen) -> bytes:
+    """SIGINT a prosipd started by a test (as a user's Ctrl-C), kill it if it will not end; its stderr."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=10)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()[1]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -14,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from sensors_support import WitMotionSim
+from sensors_support import WitMotionSim, stop_daemon
 
 from prosip.drivers import witmotion
 from prosip.rotations import matrix_to_quat, quat_to_matrix, rot_x, rot_z
@@ -96,12 +95,7 @@ def test_six_witmotion_ptys_stream_poses_through_prosipd(tmp_path, tiny_model_pa
                 (poses if topic == b"pose" else statuses).append(msgpack.unpackb(body))
         assert proc.poll() is None, proc.stderr.read().decode()
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            _, stderr = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, stderr = proc.communicate()
+        stderr = stop_daemon(proc)
         sub.close(0)
         ctx.term()
         for sim in sims:
@@ -170,12 +164,7 @@ def test_a_one_sensor_device_on_a_site_the_mock_delivers_is_named_and_refused(tm
                 if head["conflicts"] > 20:
                     break
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            _, stderr = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, stderr = proc.communicate()
+        stderr = stop_daemon(proc)
         sub.close(0)
         ctx.term()
         sim.stop()

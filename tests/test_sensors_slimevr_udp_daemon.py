@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from sensors_support import stop_daemon
 
 from prosip.calibration.cli import main as calibrate_main
 from prosip.calibration.tpose import Calibration
@@ -88,12 +89,7 @@ def test_six_simulated_trackers_stream_poses_through_prosipd(tmp_path, tiny_mode
         assert proc.poll() is None, proc.stderr.read().decode()
     finally:
         sim.stop()
-        proc.send_signal(signal.SIGINT)
-        try:
-            _, stderr = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, stderr = proc.communicate()
+        stderr = stop_daemon(proc)
         sub.close(0)
         ctx.term()
     log = stderr.decode()
