@@ -13,6 +13,7 @@ import argparse
 import logging
 import queue
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prosip.calibration.tpose import (
+    Calibration,
     CalibrationError,
     CaptureLimits,
     HeldCapture,
@@ -33,7 +35,7 @@ from prosip.cli import add_version_argument, float_in, non_negative_int
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
 from prosip.daemon.config import RANGES, DeviceConfig, load_config_file, parse_device_arg, share_device_context
 from prosip.errors import ProsipError, cli_entry
-from prosip.outputs import check_output_file
+from prosip.outputs import OutputPathError, check_output_file
 from prosip.skeleton import FPS, SENSOR_SITES, site_index
 from prosip.types import Frame
 
@@ -250,11 +252,25 @@ def main(argv: list[str] | None = None) -> int:
             raise CalibrationError(f"capture refused: {exc}") from None
     finally:
         source.close()
-    cal.save(args.out)
+    save_or_keep(cal, Path(args.out))
     spread = ", ".join(f"{site} {deg:.1f}°" for site, deg in zip(SENSOR_SITES, cal.quality["rotation_spread_deg"],
                                                                  strict=True))
     print(f"calibration written to {args.out} ({cal.method}; sensor stillness: {spread})")
     return 0
+
+
+def save_or_keep(cal: Calibration, out: Path) -> None:
+    """Save the calibration; when `out` fails now (the disk filled during the capture), keep it in the
+    temporary folder and say where, since the person stood for it."""
+    try:
+        cal.save(out)
+    except OutputPathError as exc:
+        kept = Path(tempfile.gettempdir()) / f"prosip-calibration-{time.strftime('%Y%m%d-%H%M%S')}.json"
+        try:
+            cal.save(kept)
+        except OutputPathError:
+            raise exc from None
+        raise ProsipError(f"{exc}; the calibration was kept in {kept} (copy it where you want it)") from None
 
 
 if __name__ == "__main__":

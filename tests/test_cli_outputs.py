@@ -416,3 +416,32 @@ def test_viewer_plays_the_intact_poses_of_a_damaged_capture(tmp_path):
         return [msg["seq"] async for _, msg in capture_messages(capture, loop_forever=False)]
 
     assert asyncio.run(collect()) == [s for s in range(45) if s not in (40, 41)]
+
+
+def test_a_calibration_that_cannot_be_written_after_the_t_pose_is_kept(tmp_path, monkeypatch, capsys):
+    """The disk fills while the person stands: the calibration is kept in the temporary folder, and the
+    one error line says where."""
+    import tempfile
+
+    from prosip.calibration.cli import main
+    from prosip.calibration.tpose import Calibration
+
+    config = tmp_path / "devices.toml"
+    config.write_text('[[devices]]\nspec = "mock"\noptions = { fast = true, analytic = true }\n')
+    out, spare = tmp_path / "out", tmp_path / "tmp"
+    out.mkdir()
+    spare.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(spare))
+    real_fsync = os.fsync
+
+    def full_disk_in_out(fd: int) -> None:
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(out)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full_disk_in_out)
+    assert main(["--config", str(config), "--out", str(out / "cal.json"), "--non-interactive"]) == 2
+    line = one_error_line(capsys.readouterr().err, "prosip-calibrate", out / "cal.json")
+    (kept,) = spare.glob("prosip-calibration-*.json")
+    assert "No space left on device" in line and f"the calibration was kept in {kept}" in line
+    assert Calibration.load(kept).method and leftovers(out, set()) == []
