@@ -408,17 +408,24 @@ def test_prepare_pool_stops_its_workers_on_ctrl_c(tmp_path):
     items = [WorkItem(i, str(tmp_path / f"pid{i}"), f"item{i}", "s") for i in range(4)]
     pid_files = [Path(item.path) for item in items[:2]]
 
+    running = threading.Event()  # a SIGINT outside run_items would stop the whole test session
+
     def interrupt_when_both_workers_run() -> None:
         deadline = time.monotonic() + 30
         while not all(p.exists() and p.read_text() for p in pid_files) and time.monotonic() < deadline:
             time.sleep(0.02)
-        os.kill(os.getpid(), signal.SIGINT)  # to this process only, as `kill -INT` or a supervisor sends it
+        if running.is_set():
+            os.kill(os.getpid(), signal.SIGINT)  # to this process only, as `kill -INT` or a supervisor sends it
 
     trigger = threading.Thread(target=interrupt_when_both_workers_run, daemon=True)
-    trigger.start()
     started = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
-        list(run_items(items, Options(fmt="dip"), jobs=2, progress=False, worker=_stuck_worker))
+        running.set()
+        trigger.start()
+        try:
+            list(run_items(items, Options(fmt="dip"), jobs=2, progress=False, worker=_stuck_worker))
+        finally:
+            running.clear()
     assert time.monotonic() - started < 20  # the workers sleep 120 s: nothing waited for them
     trigger.join(timeout=5)
     for pid in (int(p.read_text()) for p in pid_files):
