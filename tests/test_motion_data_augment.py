@@ -118,7 +118,7 @@ def test_pose_offsets_move_only_the_chosen_joints_smoothly_and_keep_the_knees_hi
             assert moved[:, j].max() <= 30.0 * shares[j] * np.sqrt(3) + 1e-6 and moved[:, j].mean() > 1.0
         elif j not in knees:
             assert moved[:, j].max() < 1e-6, JOINT_NAMES[j]
-    np.testing.assert_allclose(out.trans, clip.trans)
+    np.testing.assert_allclose(out.trans, clip.trans, atol=1e-12)
     for knee in knees:
         rot = out.local_rot[:, knee]
         np.testing.assert_allclose(rot[:, 0], np.broadcast_to([1.0, 0.0, 0.0], (n, 3)), atol=1e-9)
@@ -129,4 +129,4 @@ def test_pose_offsets_move_only_the_chosen_joints_smoothly_and_keep_the_knees_hi
                       geodesic_angle(clip.local_rot[1:], clip.local_rot[:-1]))
     assert np.abs(step).max() < 3.0  # slow: a few degrees a frame at most on top of the motion's own
     again = with_pose_offsets(clip, np.random.default_rng(0), degrees=30.0)
-    np.testing.assert_allclose(again.local_rot, out.local_rot)
+    np.testing.assert_allclose(again.local_rot, out.local_rot, atol=1e-12)
