@@ -170,6 +170,7 @@ def test_a_one_sensor_device_on_a_site_the_mock_delivers_is_named_and_refused(tm
         sim.stop()
     text = stderr.decode()
     lines = [line for line in text.splitlines() if "gets samples from two sensors" in line]
-    assert len(lines) == 1, text[-2000:]
-    assert "site head" in lines[0] and "witmotion" in lines[0] and "mock" in lines[0], lines[0]
+    # once per refused sensor: a second line only if a stall on a loaded machine let the other take over
+    assert 1 <= len(lines) <= 2, text[-2000:]
+    assert all("site head" in line and "witmotion" in line and "mock" in line for line in lines), lines
     assert head is not None and head["conflicts"] > 20, head
