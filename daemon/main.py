@@ -95,7 +95,18 @@ def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = Non
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     _report_replays(pipeline, log, stopped=bool(signals))
-    return 0 if report is None else report(pipeline)
+    if report is not None:
+        return report(pipeline)
+    return recording_exit_code(pipeline, "prosipd")
+
+
+def recording_exit_code(pipeline: Pipeline, prog: str) -> int:
+    """1, with one line, when `--record` stopped early (a full disk, its folder removed): the stream went
+    on, but a script or a service manager must see that the recording it asked for is incomplete."""
+    if pipeline.recording_error is None:
+        return 0
+    print(f"{prog}: error: {pipeline.cfg.record} is incomplete: {pipeline.recording_error}", file=sys.stderr)
+    return 1
 
 
 def replay_report(path: Path, pipeline: Pipeline) -> int:
@@ -103,7 +114,8 @@ def replay_report(path: Path, pipeline: Pipeline) -> int:
 
     A recording cut short (a crash, a full disk, a partial copy) is replayed up to its last whole
     record; the rest is named here, on stderr, so a short replay never passes for a complete one.
-    Likewise a ``--record`` that stopped early (a full disk) exits 1 once the replay has ended.
+    Likewise a ``--record`` that stopped early (a full disk) exits 1 once the replay has ended
+    (`recording_exit_code`, as prosipd's).
     """
     from prosip.drivers.replay import ReplayDevice
 
@@ -127,11 +139,7 @@ def replay_report(path: Path, pipeline: Pipeline) -> int:
         else:
             why = f"its {samples} samples (about {seconds:.1f} s) are too few for one pose"
         raise InputFileError(path, f"nothing to replay: no pose was published ({why})")
-    if pipeline.recording_error is not None:  # the stream went on, but a script must see the short recording
-        print(f"prosip-replay: error: {pipeline.cfg.record} is incomplete: {pipeline.recording_error}",
-              file=sys.stderr)
-        return 1
-    return 0
+    return recording_exit_code(pipeline, "prosip-replay")
 
 
 def _report_replays(pipeline, log: logging.Logger, stopped: bool) -> None:

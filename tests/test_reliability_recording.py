@@ -84,8 +84,10 @@ def test_full_disk_stops_the_recording_and_the_stream_goes_on(tmp_path: Path, ti
         assert proc.poll() is None
     finally:
         err = stop(proc, collector)
-    assert proc.returncode == 0 and "Traceback" not in err
+    # the stream went on to the end; the exit status says the recording is incomplete
+    assert proc.returncode == 1 and "Traceback" not in err
     assert f"recording stopped: writing recording {record} failed: File too large" in err
+    assert f"prosipd: error: {record} is incomplete: " in err.strip().splitlines()[-1]
     rec = read_recording(record)
     assert len(rec.samples) > 100 and record.stat().st_size <= 120_000
     assert collector.gaps() == 0
@@ -106,8 +108,9 @@ def test_vanished_recording_folder_stops_the_recording_and_the_stream_goes_on(tm
         assert "vanished" in collector.statuses[-1]["recording"]["error"] and proc.poll() is None
     finally:
         err = stop(proc, collector)
-    assert proc.returncode == 0 and "Traceback" not in err
+    assert proc.returncode == 1 and "Traceback" not in err
     assert f"recording stopped: recording {record} vanished" in err
+    assert f"prosipd: error: {record} is incomplete: " in err.strip().splitlines()[-1]
 
 
 def test_an_existing_recording_is_never_overwritten(tmp_path: Path, tiny_model_path: Path) -> None:
