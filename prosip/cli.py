@@ -64,41 +64,27 @@ def _finite(text: str) -> float:
     return value
 
 
-def positive_int(text: str) -> int:
-    """A whole number >= 1 (counts, sizes, threads)."""
-    value = _whole(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
-    return value
+def _bounded(parse: Callable[[str], float], ok: Callable[[float], bool], rule: str, doc: str) -> Callable[[str], Any]:
+    """A ``type=`` that parses with `parse` and refuses values failing `ok` with "TEXT: must be RULE"."""
+    def check(text: str):
+        value = parse(text)
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {rule}")
+        return value
+
+    check.__doc__ = doc
+    check.__name__ = f"number that is {rule}"
+    return check
 
 
-def non_negative_int(text: str) -> int:
-    """A whole number >= 0 (for options whose help says what 0 means)."""
-    value = _whole(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be 0 or more")
-    return value
-
-
-def finite_float(text: str) -> float:
-    """Any finite number (no nan, no inf)."""
-    return _finite(text)
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0 (rates, learning rates, durations)."""
-    value = _finite(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive number")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    """A finite number >= 0 (for options whose help says what 0 means)."""
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number >= 0")
-    return value
+positive_int = _bounded(_whole, lambda v: v >= 1, "at least 1", "A whole number >= 1 (counts, sizes, threads).")
+non_negative_int = _bounded(_whole, lambda v: v >= 0, "0 or more",
+                            "A whole number >= 0 (for options whose help says what 0 means).")
+finite_float = _bounded(_finite, lambda v: True, "finite", "Any finite number (no nan, no inf).")
+positive_float = _bounded(_finite, lambda v: v > 0, "a positive number",
+                          "A finite number > 0 (rates, learning rates, durations).")
+non_negative_float = _bounded(_finite, lambda v: v >= 0, "a finite number >= 0",
+                              "A finite number >= 0 (for options whose help says what 0 means).")
 
 
 def float_in(low: float, high: float, unit: str = "") -> Callable[[str], float]:
