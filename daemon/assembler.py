@@ -82,8 +82,8 @@ def _plausible(sample: Sample) -> bool:
 class _SlotHistory:
     """The last few samples of one slot, preallocated."""
 
-    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "sensor_id", "last_t",
-                 "source", "last_arrival")
+    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "last_t", "source",
+                 "last_arrival")
 
     def __init__(self) -> None:
         self.t = np.full(_HISTORY, -np.inf)
@@ -95,10 +95,14 @@ class _SlotHistory:
         self.head = -1  # index of the newest sample
         self.acc_world = False
         self.acc_gravity = True
-        self.sensor_id: str | None = None
         self.last_t = -math.inf  # time of the newest sample (a float: read for every slot on every sample)
         self.source: tuple[int, str] | None = None  # (device index, sensor id) feeding the slot
         self.last_arrival = -math.inf  # host time of the newest sample (kept across clear: identity, not data)
+
+    @property
+    def sensor_id(self) -> str | None:
+        """The sensor feeding the slot (None: never seen)."""
+        return None if self.source is None else self.source[1]
 
     def clear(self) -> None:
         self.t[:] = -np.inf
@@ -117,7 +121,6 @@ class _SlotHistory:
         self.count = min(self.count + 1, _HISTORY)
         self.acc_world = sample.acc_frame == AccFrame.WORLD or sample.acc_frame == "world"
         self.acc_gravity = bool(sample.acc_includes_gravity)
-        self.sensor_id = sample.sensor_id
 
     def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray, max_gap: float) -> tuple[bool, float]:
         """Write the value at time t; return (fresh, arrival).
