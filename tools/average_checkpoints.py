@@ -58,13 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ProsipError("give at least two checkpoints to average")
     if args.output.resolve() in {p.resolve() for p in args.checkpoints}:
         raise ProsipError(f"{args.output}: would overwrite one of the checkpoints being averaged")
-    import torch
+    from prosip.models.checkpoint import save_state
 
-    state = average_checkpoints(args.checkpoints)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.output.with_name(args.output.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(args.output)
+    save_state(args.output, average_checkpoints(args.checkpoints))
     print(f"average_checkpoints: {len(args.checkpoints)} checkpoints -> {args.output}")
     return 0
 
