@@ -219,7 +219,8 @@ class CaptureWriter:
     def __init__(self, path: str | Path, endpoint: str = "") -> None:
         self.path = Path(path)
         try:
-            self._file = self.path.open("xb" if not self.path.exists() or self.path.is_file() else "wb")
+            device = self.path.exists() and not self.path.is_file()  # /dev/null, a FIFO: written in place
+            self._file = self.path.open("wb" if device else "xb")
         except FileExistsError:
             raise OutputPathError(self.path, _EXISTS) from None
         except OSError as exc:
