@@ -168,6 +168,13 @@ class Calibration:
                 raise ContractError(f"{source}: slot {slot} ({SENSOR_SITES[slot]}) was calibrated for sensor "
                                     f"{cal_id!r} but sensor {live_id!r} is connected there; recalibrate")
 
+    def calibrates_like(self, other: Calibration) -> bool:
+        """True when `other` turns every frame into the same calibrated frame (when and where it was made aside):
+        a recording's calibration record read back is this calibration, not a new one."""
+        return (self.method == other.method and self.apply_acc_offset == other.apply_acc_offset
+                and np.array_equal(self.r_mi, other.r_mi) and np.array_equal(self.r_sb, other.r_sb)
+                and np.array_equal(self.acc_offset, other.acc_offset))
+
     def summary(self) -> dict[str, Any]:
         return {"method": self.method, "created": self.created, "source": self.source,
                 "sensor_ids": list(self.sensor_ids), "apply_acc_offset": self.apply_acc_offset}

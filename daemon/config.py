@@ -28,6 +28,7 @@ Example (every key optional; `prosipd --help` lists the command-line equivalents
     status_interval = 1.0
     curve_secret_key = "server.key_secret"   # optional CURVE encryption (prosip-keys)
     curve_clients = "authorized_keys/"        # allowed client public keys (absent: any CURVE client)
+    control = "tcp://127.0.0.1:5556"          # command socket (reset, calibrate, status); false: none
 
     [recording]
     path = "session.prosiprec"
@@ -115,6 +116,9 @@ class DaemonConfig:
     status_interval: float = 1.0
     curve_secret_key: Path | None = None
     curve_clients: Path | None = None
+    #: The command socket (prosip.control): "auto" = beside the pose stream, one port up (skipped with a warning
+    #: when that is taken); an endpoint (refused at start when it cannot be bound); None: no command socket.
+    control: str | None = "auto"
     record: Path | None = None
     fps: float = FPS
     late_tolerance: float = 0.05
@@ -251,7 +255,7 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
     if "publisher" in top:
         t = _check_keys(top["publisher"], {"endpoint", "allow_remote", "sndhwm", "status_interval",
                                            "curve_secret_key", "curve_clients", "wait_subscriber",
-                                           "schema_version"}, "[publisher]")
+                                           "schema_version", "control"}, "[publisher]")
         if "schema_version" in t:
             cfg.schema_version = _typed(t, "schema_version", int, "publisher")
         if "endpoint" in t:
@@ -266,6 +270,11 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
             cfg.curve_secret_key = Path(_typed(t, "curve_secret_key", str, "publisher"))
         if "curve_clients" in t:
             cfg.curve_clients = Path(_typed(t, "curve_clients", str, "publisher"))
+        if "control" in t:
+            control = _typed(t, "control", (str, bool), "publisher")
+            if control is True:
+                raise ConfigError("publisher.control: give an endpoint, \"auto\" or false")
+            cfg.control = control or None
         if "wait_subscriber" in t:
             cfg.wait_subscriber = float(_typed(t, "wait_subscriber", (int, float), "publisher"))
     if "recording" in top:
@@ -383,6 +392,12 @@ def validate(cfg: DaemonConfig) -> None:
     problem = endpoint_problem(cfg.endpoint or "")
     if problem:
         raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} {problem}")
+    if cfg.control not in (None, "auto"):
+        problem = endpoint_problem(cfg.control)
+        if problem:
+            raise ConfigError(f"publisher.control {cfg.control!r} {problem}")
+        if cfg.control == cfg.endpoint:
+            raise ConfigError(f"publisher.control {cfg.control!r} is the pose stream's endpoint: give another")
     _check_range("body_height", cfg.body_height)
     _check_range("calibration.capture_seconds", cfg.capture_seconds)
     _check_range("assembler.fps", cfg.fps)
@@ -452,6 +467,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="encrypt the stream with CURVE: the server's .key_secret file (from prosip-keys)")
     parser.add_argument("--curve-clients", type=Path, metavar="DIR",
                         help="with --curve-secret-key: folder of authorised client .key files (others are refused)")
+    parser.add_argument("--control", metavar="ENDPOINT",
+                        help="command socket for reset / calibrate / status (default: the pose endpoint's port + 1)")
+    parser.add_argument("--no-control", action="store_true", help="no command socket")
     parser.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default 1)")
     parser.add_argument("--sndhwm", type=int, help="ZeroMQ send high-water mark per subscriber (messages)")
     parser.add_argument("--wait-subscriber", type=float, metavar="SECONDS",
@@ -476,6 +494,7 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         "curve_clients": getattr(args, "curve_clients", None),
         "translation": getattr(args, "translation_model", None),
         "schema_version": getattr(args, "schema_version", None),
+        "control": getattr(args, "control", None),
     }  # fmt: skip
     for key, value in overrides.items():
         if value is not None:
@@ -490,6 +509,8 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         cfg.foot_lock = False
     if args.allow_remote:
         cfg.allow_remote = True
+    if getattr(args, "no_control", False):
+        cfg.control = None
     if getattr(args, "no_wait", False):
         cfg.wait_for_devices = False
     if getattr(args, "no_skip", False):

@@ -33,9 +33,11 @@ import numpy as np
 
 from prosip import skeleton
 from prosip.calibration.tpose import Calibration, CalibrationError, calibrate_tpose, parse_axis, resolve_method
+from prosip.control import control_endpoint_for
 from prosip.daemon.assembler import FrameAssembler, SiteMapping
 from prosip.daemon.config import DaemonConfig
-from prosip.daemon.publisher import Publisher, pose_payload, pose_payload_from_graph
+from prosip.daemon.control import ControlServer
+from prosip.daemon.publisher import EndpointError, Publisher, pose_payload, pose_payload_from_graph
 from prosip.daemon.reader import END as _END
 from prosip.daemon.reader import FAILED as _FAILED
 from prosip.daemon.reader import DeviceReader, missing_path
@@ -225,6 +227,7 @@ class Pipeline:
         self.readers = [DeviceReader(i, d, dev, self.queue, self.stop_event)
                         for i, (d, dev) in enumerate(zip(cfg.devices, self.devices, strict=True))]
         self.publisher: Publisher | None = None
+        self.control: ControlServer | None = None
         self.recorder = None
         self.recording_error: str | None = None
         self.seq = 0
@@ -232,6 +235,12 @@ class Pipeline:
         self._capture: list[Frame] = []
         self._capture_needed = max(1, round(cfg.capture_seconds * cfg.fps))
         self.calibration_error: str | None = None
+        self._recapture: list[Frame] | None = None  # a T-pose being captured on command (the `calibrate` command)
+        self._new_calibration: Calibration | None = None  # captured; switched to at the end of the pass
+        self.recalibrations = 0  # calibrations switched to while streaming (commands, or recorded ones replayed)
+        # a replay's calibration records, applied where they are in the stream (per device: samples taken)
+        self._taken = [0] * len(self.devices)
+        self._marks = [getattr(dev, "calibration_marks", None) for dev in self.devices]
         self._ids_checked = False
         self._resyncs_seen = 0
         self._infer_ms_sum = 0.0
@@ -309,8 +318,36 @@ class Pipeline:
             self.recorder = None
 
     # --- per sample / per frame -------------------------------------------------------------------
+    def _on_read(self, device: int, samples: list[Sample]) -> None:
+        """One read of a device; a replay's calibration records take effect between the samples around them."""
+        marks = self._marks[device]
+        while marks:
+            at, data = marks[0]
+            cut = at - self._taken[device]
+            if cut > len(samples):
+                break
+            self._on_samples(device, samples[:cut])
+            samples = samples[cut:]
+            self._process_pending()  # the frames before the record: with the calibration they were made with
+            marks.popleft()
+            self._apply_recorded_calibration(data)
+        self._on_samples(device, samples)
+
+    def _apply_recorded_calibration(self, data: dict[str, Any]) -> None:
+        if self.cfg.calibration is not None or self.cfg.calibrate_on_start:
+            return  # the user chose the calibration to replay with
+        try:
+            cal = Calibration.from_dict(data, source="a calibration recorded in the stream")
+        except InputFileError as exc:
+            log.warning("%s; keeping the calibration in use", exc)
+            return
+        if self.calibration is not None and self.calibration.calibrates_like(cal):
+            return  # the calibration in use (a recording's first record, a looped replay's next pass)
+        self._switch_calibration(cal, "recording (a calibration in the stream)")
+
     def _on_samples(self, device: int, samples: list[Sample]) -> None:
         """Record and assemble; the frames completed wait in `_pending` for `_process_pending`."""
+        self._taken[device] += len(samples)
         for sample in samples:
             slot = self.assembler._slot_of(device, sample)
             if self.recorder is not None:
@@ -341,6 +378,10 @@ class Pipeline:
             infer = (i == last or not self.skip_allowed or not math.isfinite(frame.arrival)
                      or time.monotonic() - frame.arrival <= self.max_lag)
             self._on_frame(frame, infer)
+        if self._new_calibration is not None:  # at the end of the pass, so that a replay switches where it did
+            cal, self._new_calibration = self._new_calibration, None
+            self._switch_calibration(cal, "T-pose on command")
+            self._record(lambda r: r.write_calibration(cal.to_dict()))
 
     def _on_frame(self, frame: Frame, infer: bool = True) -> None:
         if not self._all_present:
@@ -354,15 +395,11 @@ class Pipeline:
         if not self._ids_checked and not frame.stale.any():
             self.calibration.check_sensor_ids(self.assembler.sensor_ids(), self.calibration_source)
             self._ids_checked = True
-        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped (device reset, replay loop):
-            self._resyncs_seen = self.assembler.resyncs  # finish the old stretch, start a fresh window
-            self._flush_window()
-            self.window.reset()
-            if self.translation is not None:
-                self.translation.reset()
-                self.fuser.restart()
-                if self.foot_lock is not None:
-                    self.foot_lock.reset()
+        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped (device reset, replay loop)
+            self._resyncs_seen = self.assembler.resyncs
+            self._restart_window()
+        if self._recapture is not None:
+            self._recapture_frame(frame)
         cal = self.calibration.apply(frame)
         tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=self._slot_flags.copy())
         out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
@@ -396,6 +433,80 @@ class Pipeline:
         self._ids_checked = True
         log.info("calibrated from a %d-frame T-pose; streaming poses", len(frames))
         self._record(lambda r: r.write_calibration(cal.to_dict()))
+
+    def _restart_window(self) -> None:
+        """Finish the old stretch (its poses still owed) and start a fresh window; the root stays where it is."""
+        self._flush_window()
+        self.window.reset()
+        if self.translation is not None:
+            self.translation.reset()
+            self.fuser.restart()
+            if self.foot_lock is not None:
+                self.foot_lock.reset()
+
+    def _recapture_frame(self, frame: Frame) -> None:
+        """One frame of a T-pose captured on command; the poses go on with the calibration in use meanwhile."""
+        assert self._recapture is not None
+        self._recapture.append(frame)
+        if len(self._recapture) < self._capture_needed:
+            return
+        frames, self._recapture = self._recapture, None
+        try:
+            self._new_calibration = calibrate_tpose(
+                frames, method=self.capture_method, heading_axis=self.heading_axis, sensor_axes=self.sensor_axes,
+                sensor_ids=self.assembler.sensor_ids(), source="prosipd T-pose on command")
+        except CalibrationError as exc:
+            self.calibration_error = str(exc)
+            log.warning("new T-pose refused, keeping the calibration in use: %s", exc)
+
+    def _switch_calibration(self, cal: Calibration, source: str) -> None:
+        """Stream on with another calibration: a fresh window, since the old frames were calibrated otherwise."""
+        self._restart_window()
+        self.calibration, self.calibration_source, self.calibration_error = cal, source, None
+        self._ids_checked = True
+        self.recalibrations += 1
+        log.info("calibration switched (%s); streaming poses", source)
+
+    # --- commands (prosip.control) ------------------------------------------------------------------
+    def _serve_commands(self) -> None:
+        """Answer every command waiting on the command socket; one that cannot be done now gets its reason."""
+        if self.control is None:
+            return
+        while (request := self.control.take()) is not None:
+            name = request["command"]
+            try:
+                answer = {"ok": True, "command": name, **self.command(name)}
+            except ProsipError as exc:
+                answer = {"ok": False, "command": name, "error": str(exc)}
+            self.control.reply(answer)
+
+    def command(self, name: str) -> dict[str, Any]:
+        """Do one command of prosip.control.COMMANDS; a ProsipError says why it cannot be done now."""
+        if name == "status":
+            return {"status": self.status()}
+        if name == "reset":
+            if self.translator is None:
+                raise ProsipError("no translation stage: the poses are root-relative, there is no position to reset")
+            self.reset_translation()
+            return {}
+        if name == "calibrate":
+            return self.request_calibration()
+        raise ProsipError(f"unknown command {name!r}")
+
+    def request_calibration(self) -> dict[str, Any]:
+        """Capture a new T-pose from the next frames and switch to it (the `calibrate` command)."""
+        if not self._all_present:
+            missing = [SENSOR_SITES[i] for i in range(NUM_SENSORS) if not self.assembler.samples[i]]
+            raise ProsipError(f"waiting for sensors ({', '.join(missing) or 'no data yet'}): nothing to calibrate")
+        if self.calibration is None:
+            raise ProsipError("the start T-pose is being captured already: stand still in a T-pose")
+        if self._recapture is not None:
+            raise ProsipError(f"a T-pose is being captured already ({len(self._recapture)} of "
+                              f"{self._capture_needed} frames)")
+        self._recapture = []
+        seconds = self._capture_needed / self.cfg.fps
+        log.info("calibrate command: stand still in a T-pose — capturing %.1f s", seconds)
+        return {"frames_needed": self._capture_needed, "seconds": round(seconds, 3)}
 
     def reset_translation(self) -> None:
         """Put the body back at the origin with the next pose (SIGUSR1; safe to call from a signal handler)."""
@@ -542,7 +653,10 @@ class Pipeline:
         asm = self.assembler.status()
         cal: dict[str, Any]
         if self.calibration is not None:
-            cal = {"state": "calibrated", "from": self.calibration_source, **self.calibration.summary()}
+            cal = {"state": "calibrated", "from": self.calibration_source, **self.calibration.summary(),
+                   "recalibrations": self.recalibrations, "last_error": self.calibration_error,
+                   "capturing": None if self._recapture is None else {"frames": len(self._recapture),
+                                                                        "needed": self._capture_needed}}
         else:
             cal = {"state": "capturing", "frames": len(self._capture), "needed": self._capture_needed,
                    "last_error": self.calibration_error}
@@ -571,6 +685,7 @@ class Pipeline:
             "calibration": cal,
             "recording": rec,
             "publisher": self.publisher.status() if self.publisher is not None else None,
+            "control": self.control.status() if self.control is not None else None,
         }
 
     def translation_status(self) -> dict[str, Any] | None:
@@ -593,12 +708,33 @@ class Pipeline:
             cfg = self.cfg
             self.publisher = Publisher(cfg.endpoint, sndhwm=cfg.sndhwm, allow_remote=cfg.allow_remote,
                                        curve_secret_key=cfg.curve_secret_key, curve_clients=cfg.curve_clients)
+            try:
+                self.control = self._open_control(self.publisher)
+            except BaseException:
+                self.publisher.close()
+                self.publisher = None
+                raise
         return self.publisher
+
+    def _open_control(self, publisher: Publisher) -> ControlServer | None:
+        """The command socket: the configured endpoint (it must bind), or beside the pose stream when free."""
+        cfg = self.cfg
+        if cfg.control is None:
+            return None
+        if cfg.control != "auto":
+            return ControlServer(cfg.control, publisher, cfg.allow_remote)
+        try:
+            return ControlServer(control_endpoint_for(cfg.endpoint), publisher, cfg.allow_remote)
+        except EndpointError as exc:
+            log.warning("no command socket (reset, calibrate and status by command are off): %s", exc)
+            return None
 
     def run(self) -> None:
         cfg = self.cfg
         publisher = self.open_sockets()
         log.info("publishing on %s (topics pose, status)", publisher.bound_endpoint)
+        if self.control is not None:
+            log.info("commands on %s (reset, calibrate, status: prosip-control)", self.control.bound_endpoint)
         log.info("model %s (%s, %s, threads %d)", self.poser.path, self.poser.contract.graph,
                  self.poser.contract.input_layout, self.poser.threads)
         log.info("calibration: %s", self.calibration_source if self.calibration else "T-pose capture at start")
@@ -644,7 +780,7 @@ class Pipeline:
                     reader = self.readers[device]
                     raise DeviceError(f"device {reader.spec.spec}: {reader.failed}")
                 elif samples:
-                    self._on_samples(device, samples)
+                    self._on_read(device, samples)
             self._process_pending()
             if ended:
                 self._flush_window()
@@ -652,8 +788,9 @@ class Pipeline:
                 self.state = "ended"
                 break
             now = time.monotonic()
-            if now >= next_check:  # 20 times a second is plenty to tell a stale site or a stall
+            if now >= next_check:  # 20 times a second is plenty to tell a stale site or a stall, or to answer
                 self._check_sensors(now)
+                self._serve_commands()
                 next_check = now + 0.05
             if now >= next_status:
                 self.publisher.publish_status(self.status())
@@ -677,6 +814,9 @@ class Pipeline:
             try:
                 self.publisher.publish_status(self.status())
             finally:
+                if self.control is not None:
+                    self.control.close()
+                    self.control = None
                 self.publisher.close()
                 self.publisher = None
         if self.recorder is not None:

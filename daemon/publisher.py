@@ -112,28 +112,35 @@ def check_client_keys(folder: Path) -> int:
     return len(keys)
 
 
+def check_endpoint(endpoint: str, allow_remote: bool, encrypted: bool, what: str = "endpoint") -> None:
+    """Refuse (EndpointError, one line) a malformed endpoint, or one other machines reach without
+    `allow_remote`; warn when another machine may reach it."""
+    from prosip.daemon.config import endpoint_problem
+
+    problem = endpoint_problem(endpoint)
+    if problem:
+        raise EndpointError(f"{what} {endpoint[:200]}: {problem}")
+    if not is_loopback_endpoint(endpoint):
+        if not allow_remote:
+            raise EndpointError(f"{what} {endpoint}: not a loopback address; binding other interfaces "
+                                "needs --allow-remote (or publisher.allow_remote = true)")
+        log.warning("binding %s: reachable from other machines%s", endpoint,
+                    "" if encrypted else " without encryption (set publisher.curve_secret_key)")
+
+
 class Publisher:
     """Binds the endpoint and sends pose/status messages without ever blocking."""
 
     def __init__(self, endpoint: str, sndhwm: int = 1000, allow_remote: bool = False,
                  curve_secret_key: Path | None = None, curve_clients: Path | None = None,
                  context: zmq.Context | None = None) -> None:
-        from prosip.daemon.config import endpoint_problem
-
-        problem = endpoint_problem(endpoint)
-        if problem:
-            raise EndpointError(f"endpoint {endpoint[:200]}: {problem}")
-        if not is_loopback_endpoint(endpoint):
-            if not allow_remote:
-                raise EndpointError(f"endpoint {endpoint}: not a loopback address; binding other interfaces "
-                                    "needs --allow-remote (or publisher.allow_remote = true)")
-            log.warning("binding %s: reachable from other machines%s", endpoint,
-                        "" if curve_secret_key else " without encryption (set publisher.curve_secret_key)")
+        check_endpoint(endpoint, allow_remote, curve_secret_key is not None)
         self.endpoint = endpoint
         self.sndhwm = int(sndhwm)
         self._own_context = context is None
         self.context = context or zmq.Context()
         self._auth = None
+        self._keys: tuple[bytes, bytes] | None = None  # CURVE (public, secret) of the server, when encrypted
         self.socket = self.context.socket(zmq.XPUB)
         self.socket.setsockopt(zmq.SNDHWM, self.sndhwm)
         self.socket.setsockopt(zmq.LINGER, 200)  # ms: flush briefly on close, never hang at exit
@@ -174,9 +181,15 @@ class Publisher:
             log.warning("CURVE without an authorised-keys folder (publisher.curve_clients / --curve-clients): the "
                         "stream is encrypted, but any client that knows this server's public key can subscribe")
             self._auth.configure_curve(domain="*", location=zmq.auth.CURVE_ALLOW_ANY)
-        self.socket.curve_secretkey = secret
-        self.socket.curve_publickey = public
-        self.socket.curve_server = True
+        self._keys = (public, secret)
+        self.secure(self.socket)
+
+    def secure(self, socket: zmq.Socket) -> None:
+        """Put `socket` (this publisher's or the command socket) under the stream's CURVE keys, if any."""
+        if self._keys is None:
+            return
+        socket.curve_publickey, socket.curve_secretkey = self._keys
+        socket.curve_server = True
 
     def _send(self, topic: bytes, payload: dict[str, Any], name: str) -> bool:
         try:

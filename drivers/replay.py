@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -59,6 +60,10 @@ class ReplayDevice(Device):
         self.name = f"replay:{self.path}"
         self.metadata: dict[str, Any] = {}
         self.calibration: dict[str, Any] | None = None  # the last calibration seen in the stream so far
+        #: Every calibration record met and not yet taken, with the number of samples delivered before it: the
+        #: daemon applies each at that point of the stream (and takes it off the left of this thread-safe deque),
+        #: so a T-pose re-captured during the session replays as it ran.
+        self.calibration_marks: deque[tuple[int, dict[str, Any]]] = deque()
         self.events: list[dict[str, Any]] = []
         self.torn: TornTail | None = None
         self.skipped: list[SkippedRegion] = []  # damaged regions skipped (first pass only)
@@ -110,6 +115,7 @@ class ReplayDevice(Device):
                 continue
             if kind == "calibration":
                 self.calibration = item
+                self.calibration_marks.append((self.samples_delivered, item))
             elif kind == "event":
                 self.events.append(item)
             elif kind == "skipped":

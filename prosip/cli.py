@@ -191,6 +191,7 @@ COMMANDS: dict[str, str] = {
     "prosip-train-translation": "prosip.models.translation:train_main",
     "prosip-export-translation": "prosip.models.translation:export_main",
     "prosip-eval-translation": "prosip.evaluation.translation:main",
+    "prosip-control": "prosip.clients.control:main",
 }
 
 prosipd = _launcher("prosipd", COMMANDS["prosipd"])
@@ -210,3 +211,4 @@ export_motion = _launcher("prosip-export-motion", COMMANDS["prosip-export-motion
 train_translation = _launcher("prosip-train-translation", COMMANDS["prosip-train-translation"])
 export_translation = _launcher("prosip-export-translation", COMMANDS["prosip-export-translation"])
 eval_translation = _launcher("prosip-eval-translation", COMMANDS["prosip-eval-translation"])
+control = _launcher("prosip-control", COMMANDS["prosip-control"])

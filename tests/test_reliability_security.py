@@ -77,7 +77,7 @@ def test_binding_other_interfaces_needs_allow_remote_and_is_logged(tiny_model_pa
     assert err.strip().splitlines()[-1].startswith("prosipd: error: endpoint tcp://0.0.0.0:") and "allow-remote" in err
     time.sleep(1.0)
     err = _stop(allowed)
-    assert allowed.returncode == 0
+    assert allowed.returncode == 0, err
     assert "WARNING" in err and "reachable from other machines without encryption" in err
 
 

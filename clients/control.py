@@ -1,0 +1,94 @@
+"""prosip-control: send the daemon a command (protocol: prosip.control; docs/PROTOCOL.md, "Commands").
+
+    prosip-control reset                 # the body back at the origin (translation stage)
+    prosip-control calibrate             # stand in a T-pose: a new calibration from the next seconds
+    prosip-control status                # the daemon's status message, as JSON
+
+The daemon's command socket is beside its pose stream, one port up; `--endpoint` is the pose stream's (as for
+every client), `--control` the command socket's when it was moved. Exit 0 when the daemon did it, 1 when it
+answered that it cannot (the reason on one line), 2 when no daemon answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import msgpack
+import zmq
+
+from prosip.cli import add_version_argument, positive_float
+from prosip.clients.posestream import CurveKeys, add_stream_arguments, curve_from_args
+from prosip.control import COMMANDS, REPLY_TIMEOUT_S, control_endpoint_for
+from prosip.errors import ProsipError, cli_entry
+
+
+class NoDaemonError(ProsipError):
+    """No answer on the command endpoint (no daemon there, or one without a command socket)."""
+
+
+def send_command(endpoint: str, command: str, curve: CurveKeys | None = None,
+                 timeout_s: float = REPLY_TIMEOUT_S, context: zmq.Context | None = None) -> dict[str, Any]:
+    """One request, one answer (the daemon's map: `ok`, `command`, `error` or the command's fields)."""
+    ctx = context or zmq.Context.instance()
+    sock = ctx.socket(zmq.REQ)
+    sock.setsockopt(zmq.LINGER, 0)
+    if curve is not None:
+        sock.curve_serverkey = curve.server_public
+        sock.curve_publickey = curve.client_public
+        sock.curve_secretkey = curve.client_secret
+    try:
+        sock.connect(endpoint)
+        sock.send(msgpack.packb({"command": command}, use_bin_type=True))
+        if not sock.poll(int(timeout_s * 1000), zmq.POLLIN):
+            raise NoDaemonError(f"no answer from {endpoint} within {timeout_s:g} s (is prosipd running, with its "
+                                "command socket there? see --control)")
+        answer = msgpack.unpackb(sock.recv(), raw=False)
+    except zmq.ZMQError as exc:
+        raise NoDaemonError(f"{endpoint}: {exc}") from None
+    finally:
+        sock.close()
+    if not isinstance(answer, dict) or "ok" not in answer:
+        raise ProsipError(f"{endpoint}: the answer is not a prosip command reply")
+    return answer
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prosip-control", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="commands:\n" + "\n".join(f"  {k:10s} {v}" for k, v in COMMANDS.items()))
+    add_version_argument(parser)
+    parser.add_argument("command", choices=list(COMMANDS), help="what the daemon should do")
+    add_stream_arguments(parser)
+    parser.add_argument("--control", metavar="ENDPOINT",
+                        help="the daemon's command socket (default: the --endpoint's port + 1, as prosipd binds it)")
+    parser.add_argument("--timeout", type=positive_float, default=REPLY_TIMEOUT_S, metavar="SECONDS",
+                        help=f"how long to wait for the answer (default {REPLY_TIMEOUT_S:g})")
+    return parser
+
+
+@cli_entry("prosip-control")
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    endpoint = args.control or control_endpoint_for(args.endpoint)
+    try:
+        answer = send_command(endpoint, args.command, curve_from_args(args), args.timeout)
+    except NoDaemonError as exc:
+        print(f"prosip-control: error: {exc}", file=sys.stderr)
+        return 2
+    if not answer.get("ok"):
+        print(f"prosip-control: {args.command}: {answer.get('error', 'refused')}", file=sys.stderr)
+        return 1
+    if args.command == "status":
+        print(json.dumps(answer.get("status"), indent=2, default=str))
+    elif args.command == "calibrate":
+        print(f"calibrating: stand still in a T-pose for {answer.get('seconds', 0):g} s")
+    else:
+        print("reset: the body is back at the origin")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
