@@ -7,6 +7,13 @@ skips frames instead of building a backlog, so the view never lags behind the bo
 With ``--play FILE`` the bridge replays a captured pose stream (prosip-export-motion --capture)
 instead of subscribing, looping, at the rate it was recorded.
 
+The page's **Reset position** and **Calibrate (T-pose)** buttons send ``{"type": "command", "command":
+"reset"|"calibrate"}`` over the same WebSocket; the bridge forwards it to the daemon's command socket
+(prosip.control, ``--control``; beside the stream by default) off the event loop, so a slow daemon never
+stalls the stream, and answers that page alone with ``{"type": "command_result", ...}`` (the daemon's
+answer, or ``ok: false`` with the reason: no daemon answered, a command the page may not send, or no
+daemon at all when a capture file plays).
+
 Privacy: the stream (poses, and a status that names the model and recording paths) is for this
 machine's user only. Every HTTP request must name a loopback host in its ``Host`` header (127.0.0.1,
 localhost, [::1]; DNS-rebinding pages send their own name and are refused with 403), and a WebSocket
@@ -30,6 +37,7 @@ import sys
 import tempfile
 import time
 from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -41,7 +49,8 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from prosip.cli import add_version_argument
+from prosip.cli import add_version_argument, positive_float
+from prosip.clients.control import send_command
 from prosip.clients.posestream import (
     DEFAULT_ENDPOINT,
     CurveKeys,
@@ -53,6 +62,7 @@ from prosip.clients.posestream import (
     read_capture,
     split_message,
 )
+from prosip.control import REPLY_TIMEOUT_S, control_endpoint_for
 from prosip.errors import ContractError, ProsipError, cli_entry
 from prosip.features import local_to_global
 from prosip.rotations import matrix_to_quat
@@ -69,6 +79,21 @@ _STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/c
 #: Longest request path served (anything longer is a 414, never a traceback).
 MAX_PATH_LENGTH = 1024
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+#: The daemon commands the page may send (prosip.control.COMMANDS has more; `status` reaches the page anyway).
+PAGE_COMMANDS = ("reset", "calibrate")
+#: Why the page's command buttons are off when the viewer plays a capture file.
+NO_DAEMON_CAPTURE = "no daemon: this viewer plays a capture file"
+NO_CONTROL = "no daemon command socket for this viewer"
+
+
+@dataclass(frozen=True)
+class ControlTarget:
+    """The daemon's command socket the page's buttons reach: its endpoint, the stream's CURVE keys, how long
+    to wait for an answer."""
+
+    endpoint: str
+    curve: CurveKeys | None = None
+    timeout_s: float = REPLY_TIMEOUT_S
 
 
 def is_loopback_host(host: str) -> bool:
@@ -194,12 +219,17 @@ def json_safe(value):
     return value
 
 
-def hello_message(source: str, mesh: bool = False) -> dict:
-    """What the page needs to build the body: the skeleton and sensor layout, from prosip.skeleton."""
+def hello_message(source: str, mesh: bool = False, control: bool = False, control_note: str | None = None) -> dict:
+    """What the page needs to build the body: the skeleton and sensor layout, from prosip.skeleton.
+
+    `control`: whether its command buttons reach a daemon; `control_note` says why not when they do not.
+    """
     return {
         "type": "hello",
         "source": source,
         "mesh": mesh,
+        "control": control,
+        "control_note": None if control else (control_note or NO_CONTROL),
         "joint_names": list(JOINT_NAMES),
         "parents": list(PARENTS),
         "sensor_sites": list(SENSOR_SITES),
@@ -208,14 +238,23 @@ def hello_message(source: str, mesh: bool = False) -> dict:
 
 
 class Bridge:
-    """Fans messages from one pose source out to every connected page."""
+    """Fans messages from one pose source out to every connected page, and forwards the pages' commands.
 
-    def __init__(self, source: str, mesh: bytes | None = None) -> None:
+    `control`: the daemon's command socket (None: the buttons are off, and a command is answered with
+    `no_control`, the reason).
+    """
+
+    def __init__(self, source: str, mesh: bytes | None = None, control: ControlTarget | None = None,
+                 no_control: str = NO_CONTROL) -> None:
         self.source = source
         self.mesh = mesh
+        self.control = control
+        self.no_control = no_control
         self.clients: set[ServerConnection] = set()
         self.forwarded = 0
         self.rejected = 0
+        self.ignored = 0  # page messages that are not commands
+        self.commands: dict[str, int] = {}  # commands forwarded to the daemon, by name
         self.last_status: dict | None = None
 
     def publish(self, topic: str, payload: dict) -> None:
@@ -247,15 +286,61 @@ class Bridge:
     async def handle(self, connection: ServerConnection) -> None:
         self.clients.add(connection)
         try:
-            await connection.send(json.dumps(hello_message(self.source, mesh=self.mesh is not None)))
+            hello = hello_message(self.source, mesh=self.mesh is not None, control=self.control is not None,
+                                  control_note=self.no_control)
+            await connection.send(json.dumps(hello))
             if self.last_status is not None:
                 await connection.send(json.dumps(self.last_status, default=str))
-            async for _ in connection:  # the page sends nothing we need; wait for it to close
-                pass
+            async for raw in connection:  # one command at a time per page; other pages are not held up
+                result = await self.page_message(raw)
+                if result is not None:
+                    await connection.send(json.dumps(result, default=str, allow_nan=False))
         except ConnectionClosed:
             pass
         finally:
             self.clients.discard(connection)
+
+    def _ignore(self, why: str) -> None:
+        self.ignored += 1
+        (log.warning if self.ignored == 1 else log.debug)(
+            "ignoring a page message (%d so far; only commands are read): %s", self.ignored, why)
+
+    async def page_message(self, raw: str | bytes) -> dict | None:
+        """A message from the page -> the `command_result` to send it back (None: ignored, not a command)."""
+        if not isinstance(raw, str):
+            self._ignore("a binary message")
+            return None
+        try:
+            message = json.loads(raw)
+        except ValueError:
+            self._ignore(f"not JSON: {raw[:40]!r}")
+            return None
+        if not isinstance(message, dict) or message.get("type") != "command":
+            self._ignore(f"not a command: {raw[:40]!r}")
+            return None
+        command = message.get("command")
+        name = command[:40] if isinstance(command, str) else None
+        if command not in PAGE_COMMANDS:
+            return {"type": "command_result", "ok": False, "command": name,
+                    "error": f"the page may send only these commands: {', '.join(PAGE_COMMANDS)}"}
+        return {**(await self.forward(command)), "type": "command_result"}
+
+    async def forward(self, command: str) -> dict:
+        """The daemon's answer to `command`, or ok: false with why there is none (never raises)."""
+        if self.control is None:
+            return {"ok": False, "command": command, "error": self.no_control}
+        target = self.control
+        try:
+            answer = await asyncio.to_thread(send_command, target.endpoint, command, target.curve, target.timeout_s)
+        except ProsipError as exc:  # NoDaemonError: nobody answered within the timeout
+            return {"ok": False, "command": command, "error": str(exc)}
+        except Exception as exc:  # an odd answer must not end the page's connection
+            log.warning("%s from %s: unreadable answer: %s", command, target.endpoint, exc)
+            return {"ok": False, "command": command, "error": f"{target.endpoint}: unreadable answer ({exc})"}
+        self.commands[command] = self.commands.get(command, 0) + 1
+        answer = json_safe(answer)
+        answer.setdefault("command", command)
+        return answer
 
 
 async def zmq_messages(endpoint: str, curve: CurveKeys | None = None) -> AsyncIterator[tuple[str, dict]]:
@@ -329,13 +414,15 @@ def static_response(request: Request, root: Path, mesh: bytes | None = None) -> 
 
 async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, dict]], source: str,
                      on_ready: Callable[[str], None] | None = None, mesh: bytes | None = None,
-                     policy: AccessPolicy | None = None) -> None:
+                     policy: AccessPolicy | None = None, control: ControlTarget | None = None,
+                     no_control: str = NO_CONTROL) -> None:
     """Serve the page and bridge `messages` to it until cancelled; `on_ready` gets the page's URL.
 
     `mesh` (from `mesh_payload`) makes the page draw the skinned SMPL mesh over the skeleton. `policy`
     decides which Host headers and Origins are served (default: loopback names and the page's own origin).
+    `control`: the daemon's command socket for the page's buttons (None: they are off; `no_control` says why).
     """
-    bridge = Bridge(source, mesh)
+    bridge = Bridge(source, mesh, control, no_control)
     root = static_dir()
     policy = policy or AccessPolicy()
 
@@ -365,13 +452,20 @@ async def run_viewer(host: str, port: int, messages: AsyncIterator[tuple[str, di
 
 
 def launch(endpoint: str = DEFAULT_ENDPOINT, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-           timeout_s: float = 30.0, play: Path | None = None) -> tuple[subprocess.Popen, str]:
+           timeout_s: float = 30.0, play: Path | None = None, control: str | None = None,
+           commands: bool = True) -> tuple[subprocess.Popen, str]:
     """Start `prosip-view` as a child process (e.g. next to the daemon in `make run`); returns it and its URL.
 
-    `play`: a captured pose stream to play in a loop instead of subscribing to `endpoint`. The child's output
-    goes to a temporary file (a pipe nobody reads would stall it once full).
+    `play`: a captured pose stream to play in a loop instead of subscribing to `endpoint`. `control`: the
+    daemon's command socket for the page's buttons (default: beside `endpoint`, one port up; pass the
+    daemon's bound one when it may be elsewhere); `commands=False`: the daemon has none, the buttons are off.
+    The child's output goes to a temporary file (a pipe nobody reads would stall it once full).
     """
     source = ["--play", str(play)] if play is not None else ["--endpoint", endpoint]
+    if play is None and not commands:
+        source.append("--no-control")
+    elif play is None and control is not None:
+        source += ["--control", control]
     log_file = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (the child writes to it for its whole life)
     proc = subprocess.Popen([sys.executable, "-m", "prosip.clients.viewer", *source, "--host", host,
                              "--port", str(port)], stdout=log_file, stderr=subprocess.STDOUT, text=True)
@@ -406,8 +500,26 @@ def build_parser() -> argparse.ArgumentParser:
                         help="SMPL model file (.pkl or .npz): draw the skinned mesh instead of capsules")
     parser.add_argument("--play", type=Path, metavar="CAPTURE",
                         help="replay a captured pose stream (.posestream) in a loop instead of subscribing")
+    parser.add_argument("--control", metavar="ENDPOINT",
+                        help="the daemon's command socket, for the page's Reset position and Calibrate buttons "
+                             "(default: the --endpoint's port + 1, as prosipd binds it; same CURVE keys)")
+    parser.add_argument("--no-control", action="store_true",
+                        help="no commands: the page's Reset position and Calibrate buttons are off")
+    parser.add_argument("--control-timeout", type=positive_float, default=REPLY_TIMEOUT_S, metavar="SECONDS",
+                        help=f"how long a command waits for the daemon's answer (default {REPLY_TIMEOUT_S:g})")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
+
+
+def control_from_args(args: argparse.Namespace, curve: CurveKeys | None) -> tuple[ControlTarget | None, str]:
+    """Where the page's commands go (None: nowhere) and, when nowhere, why."""
+    if args.play is not None:
+        if args.control is not None:
+            log.warning("--control %s: unused, a capture file plays (no daemon to command)", args.control)
+        return None, NO_DAEMON_CAPTURE
+    if args.no_control:
+        return None, "commands are off (prosip-view --no-control)"
+    return ControlTarget(args.control or control_endpoint_for(args.endpoint), curve, args.control_timeout), ""
 
 
 @cli_entry("prosip-view")
@@ -431,11 +543,14 @@ def main(argv: list[str] | None = None) -> int:
         damage = read_capture(args.play).damage()  # fail now, with the file's name, not inside the event loop
         if damage:
             log.warning("%s: playing the intact poses; %s", args.play, damage)
-        messages, source = capture_messages(args.play), f"capture {args.play}"
+        messages, source, curve = capture_messages(args.play), f"capture {args.play}", None
     else:
-        messages, source = zmq_messages(args.endpoint, curve_from_args(args)), args.endpoint
+        curve = curve_from_args(args)  # the stream's keys serve the command socket too
+        messages, source = zmq_messages(args.endpoint, curve), args.endpoint
+    control, no_control = control_from_args(args, curve)
     mesh = mesh_payload(args.smpl) if args.smpl is not None else None
-    asyncio.run(run_viewer(args.host, args.port, messages, source, mesh=mesh, policy=policy))
+    asyncio.run(run_viewer(args.host, args.port, messages, source, mesh=mesh, policy=policy, control=control,
+                           no_control=no_control or NO_CONTROL))
     return 0
 
 

@@ -34,8 +34,9 @@ from prosip.tools.browser import DevTools, find_chromium, open_page
 class ViewerThread:
     """prosip-view's server and bridge in a background event loop, on a free port."""
 
-    def __init__(self, messages_factory, source: str = "test", mesh: bytes | None = None) -> None:
+    def __init__(self, messages_factory, source: str = "test", mesh: bytes | None = None, **viewer_kwargs) -> None:
         self._mesh = mesh
+        self._kwargs = viewer_kwargs  # more run_viewer arguments (control=..., no_control=...)
         self.url: str | None = None
         self._ready = threading.Event()
         self._loop = asyncio.new_event_loop()
@@ -52,7 +53,7 @@ class ViewerThread:
             self._ready.set()
 
         self._task = self._loop.create_task(run_viewer("127.0.0.1", 0, self._factory(), self._source, ready,
-                                                       mesh=self._mesh))
+                                                       mesh=self._mesh, **self._kwargs))
         with contextlib.suppress(asyncio.CancelledError):
             self._loop.run_until_complete(self._task)
 

@@ -14,6 +14,7 @@ can connect at the same time.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 import time
@@ -107,6 +108,11 @@ def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float
     return received
 
 
+def _interrupt(signum: int, _frame) -> None:
+    """SIGTERM as Ctrl-C: through the clean stop below, not Python's default exit that would orphan the viewer."""
+    raise KeyboardInterrupt
+
+
 @cli_entry("prosip-demo")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m prosip.tools.demo", description=__doc__.splitlines()[0])
@@ -152,10 +158,13 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_viewer:
         from prosip.clients.viewer import launch
 
-        viewer, url = launch(endpoint, port=args.viewer_port)
+        control = pipeline.control  # the page's Reset/Calibrate buttons reach it where it is bound (or are off)
+        viewer, url = launch(endpoint, port=args.viewer_port, control=control.bound_endpoint if control else None,
+                             commands=control is not None)
         print(f"prosip demo: live 3D view at {url} (prosip-view)")
     thread = threading.Thread(target=run, name="prosipd", daemon=True)
     thread.start()
+    signal.signal(signal.SIGTERM, _interrupt)  # `timeout 60 make run`, systemd: stop the viewer child too
     try:
         received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration)
     except KeyboardInterrupt:

@@ -346,12 +346,74 @@ function showStatus(status) {
   el("status-extra").textContent = extra.join("\n");
 }
 
+// --- daemon commands (prosip-view forwards them to the daemon's command socket) -------------------
+// The buttons are on when the viewer reaches a daemon (hello.control); Reset position also needs a
+// translation in the stream. One command at a time; its answer shows for a few seconds.
+let socket = null;
+let pending = null; // {command, timer} while a command waits for its answer
+let resultTimer = null;
+state.control = false;
+state.hasTrans = false;
+state.commandResult = null; // the last command_result (for tests and the console)
+
+function updateCommandButtons() {
+  const note = state.hello && state.hello.control_note;
+  const off = !state.control || !state.connected || pending !== null;
+  const reset = el("reset"), calibrate = el("calibrate");
+  reset.disabled = off || !state.hasTrans;
+  calibrate.disabled = off;
+  reset.title = !state.control ? note || "no daemon" : !state.hasTrans
+    ? "the stream carries no translation: nothing to reset" : "put the body back at the origin";
+  calibrate.title = !state.control ? note || "no daemon" : "stand still in a T-pose: a new calibration";
+}
+
+function showCommandResult(text, kind, seconds) {
+  const out = el("command-result");
+  out.textContent = text;
+  out.className = kind;
+  clearTimeout(resultTimer);
+  resultTimer = setTimeout(() => { out.textContent = ""; out.className = ""; }, seconds * 1000);
+}
+
+function sendCommand(command) {
+  if (!socket || socket.readyState !== WebSocket.OPEN || pending) return;
+  socket.send(JSON.stringify({ type: "command", command }));
+  // the viewer always answers (within the daemon's reply timeout); this only frees the buttons if it did not
+  pending = { command, timer: setTimeout(() => { pending = null; updateCommandButtons(); }, 10000) };
+  showCommandResult(command === "calibrate" ? "calibrate: asking the daemon…" : "reset: asking the daemon…", "", 10);
+  updateCommandButtons();
+}
+
+function commandResult(msg) {
+  state.commandResult = msg;
+  if (pending) { clearTimeout(pending.timer); pending = null; }
+  if (!msg.ok) {
+    showCommandResult(`${msg.command || "command"}: ${msg.error || "refused"}`, "err", 8);
+  } else if (msg.command === "calibrate") {
+    const seconds = typeof msg.seconds === "number" ? msg.seconds : 0;
+    showCommandResult(`calibrating: stand still in a T-pose for ${seconds.toFixed(seconds % 1 ? 1 : 0)} s`, "ok",
+      seconds + 3);
+  } else {
+    showCommandResult("reset: the body is back at the origin", "ok", 4);
+  }
+  updateCommandButtons();
+}
+
+el("reset").addEventListener("click", () => sendCommand("reset"));
+el("calibrate").addEventListener("click", () => sendCommand("calibrate"));
+
 // --- stream --------------------------------------------------------------------------------------
 function connect() {
   const ws = new WebSocket(`ws://${location.host}/ws`);
-  ws.onopen = () => { state.connected = true; el("conn").textContent = "connected"; el("conn").className = "up"; };
+  socket = ws;
+  ws.onopen = () => {
+    state.connected = true; el("conn").textContent = "connected"; el("conn").className = "up";
+    updateCommandButtons();
+  };
   ws.onclose = () => {
     state.connected = false;
+    if (pending) { clearTimeout(pending.timer); pending = null; }
+    updateCommandButtons();
     el("conn").textContent = "reconnecting…";
     el("conn").className = "down";
     setTimeout(connect, 1000);
@@ -366,6 +428,8 @@ function connect() {
       }
       buildSensorTable(msg);
       document.title = `prosip viewer · ${msg.source}`;
+      state.control = Boolean(msg.control);
+      updateCommandButtons();
     } else if (msg.type === "pose" && state.hello) {
       const now = performance.now();
       state.frames += 1;
@@ -380,8 +444,11 @@ function connect() {
       el("delivery").textContent = Math.max(0, Date.now() - msg.sent_ms).toFixed(0) + " ms";
       updateSensors(msg.stale);
       document.title = `prosip viewer · ${state.frames} frames`;
+      if (Boolean(msg.trans) !== state.hasTrans) { state.hasTrans = Boolean(msg.trans); updateCommandButtons(); }
     } else if (msg.type === "status") {
       showStatus(msg.status);
+    } else if (msg.type === "command_result") {
+      commandResult(msg);
     }
   };
 }
