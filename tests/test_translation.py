@@ -527,12 +527,12 @@ def test_evaluation_every_option_holds_the_network_outputs_between_frames(tmp_pa
 def test_fusion_variants_tool_scores_the_shipped_fusion_as_the_evaluation_does(tmp_path, tiny_model_path,
                                                                              tiny_translation_path, capsys):
     """prosip.tools.fusion_variants (the not-kept fusion rules of docs/RESULTS.md): its "shipped" row is
-    prosip-eval-translation's fused root on the same outputs, every variant gets a row, and --strides and
-    --plot produce their table and figure."""
+    prosip-eval-translation's fused root on the same outputs, every variant gets a row, --strides, --sources
+    and --plot produce their tables and figure."""
     import json
 
     from prosip.evaluation.translation import main as evaluate
-    from prosip.tools.fusion_variants import VARIANTS
+    from prosip.tools.fusion_variants import SOURCES, VARIANTS
     from prosip.tools.fusion_variants import main as variants
 
     cache = walking_cache(tmp_path / "walk.npz", sequences=2, frames=700, straight=True)
@@ -547,7 +547,15 @@ def test_fusion_variants_tool_scores_the_shipped_fusion_as_the_evaluation_does(t
     assert float(rows["shipped"][0]) == pytest.approx(fused["1s"], abs=0.01)
     assert float(rows["shipped"][1]) == pytest.approx(fused["2s"], abs=0.01)
     assert variants([*common, "--pose-model", str(tiny_model_path), "--strides"]) == 0
-    assert "| **all** |" in capsys.readouterr().out  # the walks go somewhere in a straight line
+    pooled = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| **all** |")]
+    assert pooled  # the walks go somewhere in a straight line
+    assert variants([*common, "--pose-model", str(tiny_model_path), "--sources"]) == 0
+    shares = {line.split("|")[1].strip(): float(line.split("|")[2]) for line in capsys.readouterr().out.splitlines()
+              if line.startswith("| ") and not line.startswith("| the fusion")}
+    assert set(shares) == set(SOURCES)
+    fused_share = float(pooled[0].split("|")[3].strip(" *"))  # the same fused root, pooled the same way
+    assert shares["pose model, network contact, network velocity (shipped)"] == pytest.approx(fused_share, abs=1e-3)
+    assert all(np.isfinite(v) for v in shares.values())  # (these generated walks glide: no row is near 1)
     from prosip.motion.cache import load_sequences
 
     name = next(iter(load_sequences(cache, split="test"))).name

@@ -2,13 +2,15 @@
 
     python -m prosip.tools.fusion_variants --cache cache/cmu_eval.npz --split val [--pose-model M.onnx] [--model T.onnx]
     python -m prosip.tools.fusion_variants --cache cache/cmu_eval.npz --split test --subjects 08 --strides
+    python -m prosip.tools.fusion_variants --cache cache/cmu_eval.npz --split val --sources
     python -m prosip.tools.fusion_variants --cache cache/cmu_eval.npz --split test --plot cmu/02/02_07 --figure F.png
 
 The networks (pose model online, translation model) run once per sequence; every variant then fuses the same
 outputs, so the table compares fusion rules only. Root error after first-frame alignment over 1 / 2 / 5 /
 10 s windows and drift per metre are `prosip-eval-translation`'s definitions (`prosip.evaluation.translation`).
 `--strides` prints instead how far each root travels along the true path, on sequences that go somewhere in
-a nearly straight line: the fused root, the network's velocity integrated, and the fusion on the true pose.
+a nearly straight line: the fused root, the network's velocity integrated, and the fusion on the true pose;
+`--sources` the same share pooled, with the fusion's inputs (pose, contact, velocity) replaced by the mocap's.
 The variants live here, not in `prosip.translation`, because none of them was better on the validation splits.
 """
 
@@ -30,7 +32,7 @@ from prosip.evaluation.translation import (
     window_errors,
 )
 from prosip.evaluation.translation import network_outputs as evaluation_outputs
-from prosip.translation import RootFuser, floor_height, fuse_sequence, integrate_velocity
+from prosip.translation import RootFuser, contact_labels, floor_height, fuse_sequence, integrate_velocity
 
 #: A sequence counts as "nearly straight" when its end-to-end distance is at least this share of its path.
 STRAIGHT_SHARE = 0.7
@@ -174,20 +176,62 @@ def score(outputs: list[Outputs], make: Callable[[float], RootFuser]) -> tuple[l
     return means, (100 * end / distance if distance else None)
 
 
+def straight_walks(outputs: list[Outputs]) -> list[tuple[Outputs, float, np.ndarray]]:
+    """(sequence, distance from start to end, unit vector along it) of the sequences that go somewhere in a
+    nearly straight line."""
+    walks = []
+    for o in outputs:
+        length, ends = path_length(o.truth), (o.truth[-1] - o.truth[0])[[0, 2]]
+        if length >= MIN_DISTANCE_M and np.linalg.norm(ends) >= STRAIGHT_SHARE * length:
+            walks.append((o, float(np.linalg.norm(ends)), ends / np.linalg.norm(ends)))
+    return walks
+
+
+def _share(root: np.ndarray, distance: float, along: np.ndarray) -> float:
+    return float(((root[-1] - root[0])[[0, 2]] @ along) / distance)
+
+
 def strides(outputs: list[Outputs]) -> list[tuple[str, float, float, float, float]]:
     """(name, true distance, along-track share of: fused, network velocity, fused on the true pose)."""
     rows = []
-    for o in outputs:
-        length, ends = path_length(o.truth), (o.truth[-1] - o.truth[0])[[0, 2]]
-        if length < MIN_DISTANCE_M or np.linalg.norm(ends) < STRAIGHT_SHARE * length:
-            continue
-        along = ends / np.linalg.norm(ends)
+    for o, distance, along in straight_walks(outputs):
         fused = fuse_sequence(o.joints, o.contact, o.velocity, o.fps, RootFuser(o.fps))
         network = integrate_velocity(o.velocity, fused[0], o.fps)
         true_pose = fuse_sequence(o.true_joints, o.contact, o.velocity, o.fps, RootFuser(o.fps))
-        shares = [float(((p[-1] - p[0])[[0, 2]] @ along) / np.linalg.norm(ends)) for p in (fused, network, true_pose)]
-        rows.append((o.name, float(np.linalg.norm(ends)), *shares))
+        rows.append((o.name, distance, *(_share(p, distance, along) for p in (fused, network, true_pose))))
     return rows
+
+
+#: What the fusion is given, (pose, contact, velocity): the networks' ("model", "network") or the mocap's own
+#: ("true": the true pose, the contact labels the translation network is trained on, the mocap root's velocity).
+SOURCES: dict[str, tuple[str, str, str]] = {
+    "pose model, network contact, network velocity (shipped)": ("model", "network", "network"),
+    "true pose, network contact, network velocity": ("true", "network", "network"),
+    "pose model, true contact, network velocity": ("model", "true", "network"),
+    "pose model, network contact, true velocity": ("model", "network", "true"),
+    "true pose, true contact, network velocity": ("true", "true", "network"),
+    "true pose, true contact, true velocity": ("true", "true", "true"),
+    "true pose, true contact, zero velocity": ("true", "true", "zero"),
+}
+
+
+def sources(outputs: list[Outputs]) -> dict[str, float | None]:
+    """The pooled along-track share of the straight walks for each SOURCES combination: which input of the
+    fusion costs the distance."""
+    walks = straight_walks(outputs)
+    total = sum(distance for _, distance, _ in walks)
+    shares: dict[str, float | None] = {}
+    for label, (pose, contact, velocity) in SOURCES.items():
+        covered = 0.0
+        for o, distance, along in walks:
+            world = o.true_joints + o.truth[:, None, :]
+            given = (o.joints if pose == "model" else o.true_joints,
+                     o.contact if contact == "network" else contact_labels(world, o.fps).astype(np.float64),
+                     {"network": o.velocity, "zero": np.zeros_like(o.velocity),
+                      "true": np.gradient(o.truth, axis=0) * o.fps}[velocity])
+            covered += distance * _share(fuse_sequence(*given, o.fps, RootFuser(o.fps)), distance, along)
+        shares[label] = covered / total if total else None
+    return shares
 
 
 def plot(outputs: list[Outputs], name: str, path: Path) -> Path:
@@ -265,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", help="translation model .onnx (default: the packaged one)")
     parser.add_argument("--subjects", default="", help="comma-separated subjects (default: all)")
     parser.add_argument("--strides", action="store_true", help="along-track shares instead of the variants")
+    parser.add_argument("--sources", action="store_true",
+                        help="along-track shares with the fusion's inputs replaced by the mocap's, one at a time")
     parser.add_argument("--plot", metavar="SEQUENCE", help="plot this sequence (with --figure)")
     parser.add_argument("--figure", type=Path, default=Path("runs/fusion_variants.png"), help="PNG for --plot")
     args = parser.parse_args(argv)
@@ -273,6 +319,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         print(f"wrote {plot(outputs, args.plot, args.figure)}")
         print(excursions(next(o for o in outputs if o.name == args.plot)))
+        return 0
+    if args.sources:
+        print("| the fusion given | along-track share of the straight walks |\n|---|---|")
+        for label, share in sources(outputs).items():
+            print(f"| {label} | {'—' if share is None else f'{share:.3f}'} |")
         return 0
     if args.strides:
         print("| sequence | true distance (m) | fused | network velocity | fused, true pose |\n|---|---|---|---|---|")
