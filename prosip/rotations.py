@@ -70,27 +70,45 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return (products @ _QUAT_PRODUCTS_TO_MATRIX / norm2).reshape(*batch, 3, 3)
 
 
+def _shepperd_rows() -> np.ndarray:
+    """(10, 16): [1, m00, m01, …, m22] -> the four candidate rows of `matrix_to_quat`, each entry a sum of ±1
+    times these (row c, component k at column 4c + k)."""
+    index = {name: 1 + i for i, name in enumerate(("00", "01", "02", "10", "11", "12", "20", "21", "22"))}
+    rows = [
+        ["1 + 00 + 11 + 22", "21 - 12", "02 - 20", "10 - 01"],
+        ["21 - 12", "1 + 00 - 11 - 22", "01 + 10", "02 + 20"],
+        ["02 - 20", "01 + 10", "1 + 11 - 00 - 22", "12 + 21"],
+        ["10 - 01", "02 + 20", "12 + 21", "1 + 22 - 00 - 11"],
+    ]
+    table = np.zeros((10, 16))
+    for c, row in enumerate(rows):
+        for k, entry in enumerate(row):
+            sign = 1.0
+            for token in entry.split():
+                if token in "+-":
+                    sign = 1.0 if token == "+" else -1.0
+                else:
+                    table[0 if token == "1" else index[token], 4 * c + k] += sign
+    return table
+
+
+_SHEPPERD_ROWS = _shepperd_rows()
+
+
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method).
 
-    Each of the four rows below is the quaternion times 4·q_k (k = w, x, y, z); the row with the largest
+    Each of the four candidate rows is the quaternion times 4·q_k (k = w, x, y, z); the row with the largest
     diagonal entry (1 + trace, 1 + 2·m_kk − trace) divides by the largest |q_k|, hence is the stable one.
-    All four are computed for every matrix and one is picked: no masks, few numpy calls (the daemon
-    converts every published pose).
+    All four come from one matrix product (every entry is a signed sum of matrix entries) and one is picked:
+    no masks, few numpy calls (the daemon converts the poses the foot lock bends).
     """
     r = np.asarray(r, dtype=np.float64)
     batch = r.shape[:-2]
-    m = r.reshape(-1, 9).T
-    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
-    tr = m00 + m11 + m22
-    rows = np.array([
-        [1.0 + tr, m21 - m12, m02 - m20, m10 - m01],
-        [m21 - m12, 1.0 + m00 - m11 - m22, m01 + m10, m02 + m20],
-        [m02 - m20, m01 + m10, 1.0 + m11 - m00 - m22, m12 + m21],
-        [m10 - m01, m02 + m20, m12 + m21, 1.0 + m22 - m00 - m11],
-    ])  # (candidate, component, matrix)  # fmt: skip
-    choice = np.argmax(rows[[0, 1, 2, 3], [0, 1, 2, 3]], axis=0)
-    q = rows[choice, :, np.arange(choice.size)]
+    flat = r.reshape(-1, 9)
+    rows = (np.concatenate([np.ones((len(flat), 1)), flat], axis=1) @ _SHEPPERD_ROWS).reshape(-1, 4, 4)
+    choice = np.argmax(rows[:, [0, 1, 2, 3], [0, 1, 2, 3]], axis=1)
+    q = rows[np.arange(len(flat)), choice]
     q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
     return q.reshape(*batch, 4)
 

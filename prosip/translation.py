@@ -45,6 +45,7 @@ TRANSLATION_METADATA_KEY = "prosip_translation_contract"
 FOOT_JOINTS: tuple[tuple[int, int], ...] = ((7, 10), (8, 11))
 #: The toe joints anchor the body while a foot is planted (TransPose uses the same joints).
 ANCHOR_JOINTS: tuple[int, int] = (10, 11)
+_FOOT_ROWS = [FOOT_JOINTS[0][0], ANCHOR_JOINTS[0], FOOT_JOINTS[1][0], ANCHOR_JOINTS[1]]  # ankle, toe; left, right
 #: Ground-truth contact: the foot's lowest point within this height of the floor ...
 CONTACT_HEIGHT_M = 0.10
 #: ... and its toe joint slower than this (TransPose: 0.008 m per 60 Hz frame).
@@ -388,7 +389,7 @@ class RootFuser:
     def reset(self) -> None:
         """Back to the origin: the next frame stands at x = z = 0 with its lowest foot on the floor."""
         self.position: np.ndarray | None = None
-        self._prev_anchor: np.ndarray | None = None
+        self._prev_anchor: tuple[list[float], list[float]] | None = None  # the toes' positions of the last frame
         self.distance = 0.0
         self.flight = 0
         self.resets += 1
@@ -399,9 +400,10 @@ class RootFuser:
         self.flight = 0  # a flight does not go on across the gap
 
     def anchor_weight(self, contact: np.ndarray) -> tuple[int, float]:
-        """The anchor foot (0 left, 1 right) and how much the root follows it (0 … 1)."""
-        foot = int(np.argmax(contact))
-        return foot, self.contact_weight(float(contact[foot]))
+        """The anchor foot (0 left, 1 right: the more probable, left on a tie) and how much the root follows it
+        (0 … 1)."""
+        left, right = float(contact[0]), float(contact[1])
+        return (0, self.contact_weight(left)) if left >= right else (1, self.contact_weight(right))
 
     def contact_weight(self, probability: float) -> float:
         """How much the root follows a foot with this contact probability: 0 below `blend_low`, 1 above
@@ -409,36 +411,38 @@ class RootFuser:
         w = (probability - self.blend_low) / (self.blend_high - self.blend_low)
         return min(1.0, max(0.0, w))
 
-    def _flight_fallback(self, foot: int, w: float, soles: np.ndarray) -> tuple[int, float]:
+    def _flight_fallback(self, foot: int, w: float, soles: tuple[float, float]) -> tuple[int, float]:
         """Count this frame's flight; after `max_flight` frames with no contact, ease the anchor onto the lower
         foot (and count the frame in `long_flight_frames`)."""
         self.flight = self.flight + 1 if w <= 0.0 else 0
         if self.max_flight is None or self.flight <= self.max_flight:
             return foot, w
         self.long_flight_frames += 1
-        return int(np.argmin(soles)), min(1.0, (self.flight - self.max_flight) / self.flight_ramp)
+        return 0 if soles[0] <= soles[1] else 1, min(1.0, (self.flight - self.max_flight) / self.flight_ramp)
 
     def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """Root-relative joints (24, 3) in M, contact probabilities (2,), velocity (3,) m/s in M -> position (3,)."""
-        joints = np.asarray(joints, dtype=np.float64)
-        soles = sole_heights(joints)
-        anchors = joints[list(ANCHOR_JOINTS)]
-        floor_height = -float(soles.min())  # pelvis height that puts the lower foot on the floor
+        """Root-relative joints (24, 3) in M, contact probabilities (2,), velocity (3,) m/s in M -> position (3,).
+
+        Plain float arithmetic on the four foot joints (the daemon calls it on every frame, where a numpy call
+        on a 3-vector costs more than its arithmetic); the same operations in the same order as array code."""
+        ankle_l, toe_l, ankle_r, toe_r = np.asarray(joints, dtype=np.float64)[_FOOT_ROWS].tolist()
+        soles = (min(ankle_l[1], toe_l[1]), min(ankle_r[1], toe_r[1]))
+        anchors = (toe_l, toe_r)  # ANCHOR_JOINTS
+        floor_height = -min(soles)  # pelvis height that puts the lower foot on the floor
         if self.position is None:
-            position = np.array([0.0, floor_height, 0.0])
+            position = [0.0, floor_height, 0.0]
         elif self._prev_anchor is None:  # after restart(): where we were, standing on the floor
-            position = np.array([self.position[0], floor_height, self.position[2]])
+            position = [float(self.position[0]), floor_height, float(self.position[2])]
         else:
-            foot, w = self._flight_fallback(*self.anchor_weight(np.asarray(contact, dtype=np.float64)), soles)
-            step_net = np.asarray(velocity, dtype=np.float64) / self.fps
-            step_foot = self._prev_anchor[foot] - anchors[foot]
-            position = self.position + w * step_foot + (1.0 - w) * step_net
-            position[1] = w * -float(soles[foot]) + (1.0 - w) * position[1]
-            position[1] = max(position[1], floor_height)
-            self.distance += float(np.hypot(*(position - self.position)[[0, 2]]))
-        self.position = position
+            foot, w = self._flight_fallback(*self.anchor_weight(contact), soles)
+            before, prev = self.position.tolist(), self._prev_anchor[foot]
+            now, fps = anchors[foot], self.fps
+            position = [before[i] + w * (prev[i] - now[i]) + (1.0 - w) * (float(velocity[i]) / fps) for i in range(3)]
+            position[1] = max(w * -soles[foot] + (1.0 - w) * position[1], floor_height)
+            self.distance += math.hypot(position[0] - before[0], position[2] - before[2])
+        self.position = np.array(position)
         self._prev_anchor = anchors
-        return position.copy()
+        return self.position.copy()
 
 
 class FootLock:
