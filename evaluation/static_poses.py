@@ -55,22 +55,45 @@ STATIC_POSES: dict[str, np.ndarray] = {
 }
 
 
-def static_pose_sequences(seconds: float = HOLD_SECONDS, names: Sequence[str] | None = None) -> list[ImuSequence]:
-    """Each static pose held `seconds`, with its exact virtual IMUs on the built-in body."""
+def static_pose_sequences(seconds: float = HOLD_SECONDS, names: Sequence[str] | None = None,
+                          transition: float = 0.0) -> list[ImuSequence]:
+    """Each static pose held `seconds`, with its exact virtual IMUs on the built-in body.
+
+    `transition` > 0: the body first stands in the T-pose for 1 s and eases into the pose over `transition`
+    seconds (the lowest foot kept on the floor), then holds it: a pose reached as a user reaches it, so that a
+    model with a memory could know a pose its sensors cannot tell at rest (sitting). `HELD_FROM` in the
+    sequence's meta says where the hold begins."""
     from prosip.motion.body import builtin_body
     from prosip.motion.imu import synthesize
+    from prosip.rotations import matrix_to_quat, quat_to_matrix, slerp
 
     body = builtin_body()
     frames = max(2, int(round(seconds * FPS)))
+    lead, ease = (int(round(FPS)), max(2, int(round(transition * FPS)))) if transition > 0 else (0, 0)
     out = []
     for name in names or STATIC_POSES:
-        local = np.broadcast_to(STATIC_POSES[name], (frames, NUM_JOINTS, 3, 3)).copy()
-        clip = MotionClip(name=f"static/{name}", local_rot=local, trans=np.tile([0.0, 0.95, 0.0], (frames, 1)),
-                          subject="static", source="static")
+        target = STATIC_POSES[name]
+        rest = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3))
+        weights = 0.5 - 0.5 * np.cos(np.pi * np.arange(ease) / max(ease - 1, 1))
+        eased = [quat_to_matrix(slerp(matrix_to_quat(rest), matrix_to_quat(target), float(w))) for w in weights]
+        local = np.concatenate([np.broadcast_to(rest, (lead, NUM_JOINTS, 3, 3)),
+                                np.array(eased).reshape(-1, NUM_JOINTS, 3, 3),
+                                np.broadcast_to(target, (frames, NUM_JOINTS, 3, 3))])
+        _, joints = body.forward(local)
+        lowest = joints[:, [7, 8, 10, 11], 1].min(axis=1)
+        trans = np.zeros((len(local), 3))
+        trans[:, 1] = 0.95 - (lowest - lowest[0])  # the held pose of a cold start stands where the T-pose does
+        prefix = "transition" if transition > 0 else "static"
+        clip = MotionClip(name=f"{prefix}/{name}", local_rot=local, trans=trans, subject="static", source="static")
         seq = synthesize(clip, body, None)
         seq.meta["split"] = "static"
+        seq.meta[HELD_FROM] = lead + ease
         out.append(seq)
     return out
+
+
+#: Meta key of a static-pose sequence: the first frame of the hold.
+HELD_FROM = "held_from"
 
 
 @dataclass
@@ -101,5 +124,44 @@ def render_static_poses(out: str = "docs/figures/static_poses.png") -> None:
     render(clip, Path(out), frames=list(range(len(local))), title="the static-pose check: " + ", ".join(STATIC_POSES))
 
 
-if __name__ == "__main__":  # python -m prosip.evaluation.static_poses
-    render_static_poses()
+def main(argv: list[str] | None = None) -> int:
+    """`python -m prosip.evaluation.static_poses`: draw the figure, or (--model) print a model's errors."""
+    import argparse
+
+    from prosip.cli import non_negative_float
+    from prosip.errors import cli_entry
+
+    parser = argparse.ArgumentParser(prog="python -m prosip.evaluation.static_poses", description=main.__doc__)
+    parser.add_argument("--model", help="print this model's per-joint errors on the held poses instead of drawing")
+    parser.add_argument("--transition", type=non_negative_float, default=0.0, metavar="SECONDS",
+                        help="reach each pose from a standing T-pose over SECONDS instead of holding it cold")
+    parser.add_argument("--out", default="docs/figures/static_poses.png", help="the figure (without --model)")
+
+    @cli_entry("static_poses")
+    def run(args: argparse.Namespace) -> int:
+        if args.model is None:
+            render_static_poses(args.out)
+            return 0
+        from prosip.evaluation.evaluate import load_model
+        from prosip.evaluation.metrics import frame_errors
+        from prosip.evaluation.protocol import predict_pose
+        from prosip.motion.body import builtin_body
+
+        model, body = load_model(args.model), builtin_body()
+        how = f"reached over {args.transition:g} s from a standing T-pose" if args.transition else "held from the start"
+        print(f"{args.model}: still poses {how}; global angular error per joint over the second half of the "
+              f"{HOLD_SECONDS:g} s hold (deg)\n\n| pose | worst joint | next | mean of 24 |\n|---|---|---|---|")
+        for seq in static_pose_sequences(transition=args.transition):
+            angles = frame_errors(predict_pose(model, seq, "online"), seq.pose, body, fps=seq.fps,
+                                  with_mesh=False).angle_deg
+            held = angles[seq.meta[HELD_FROM] + int(HOLD_SECONDS * FPS) // 2:].mean(axis=0)
+            worst = np.argsort(-held)[:2]
+            print(f"| {seq.name.split('/')[1]} | {JOINT_NAMES[worst[0]]} {held[worst[0]]:.1f} | "
+                  f"{JOINT_NAMES[worst[1]]} {held[worst[1]]:.1f} | {held.mean():.1f} |")
+        return 0
+
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

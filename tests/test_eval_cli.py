@@ -149,6 +149,32 @@ def test_static_poses_are_the_poses_they_are_named_after():
     assert np.degrees(geodesic_angle(arms, np.eye(3))) == pytest.approx(45.0, abs=1e-6)
 
 
+def test_static_poses_reached_by_a_transition(tiny_model_path, capsys):
+    """--transition: stand in the T-pose 1 s, ease into the pose, hold it; the feet stay on the floor."""
+    import numpy as np
+
+    from prosip.evaluation.static_poses import HELD_FROM, STATIC_POSES, static_pose_sequences
+    from prosip.evaluation.static_poses import main as static_main
+    from prosip.motion.body import builtin_body
+
+    cold = {s.name: s for s in static_pose_sequences(seconds=0.5)}
+    assert all(s.meta[HELD_FROM] == 0 for s in cold.values())
+    reached = {s.name: s for s in static_pose_sequences(seconds=0.5, transition=0.5)}
+    squat = reached["transition/squat"]
+    assert squat.meta[HELD_FROM] == 60 + 30 and len(squat) == 90 + 30
+    np.testing.assert_allclose(squat.pose[:60], np.broadcast_to(np.eye(3), squat.pose[:60].shape), atol=1e-12)
+    np.testing.assert_allclose(squat.pose[90:], np.broadcast_to(STATIC_POSES["squat"], squat.pose[90:].shape),
+                               atol=1e-9)
+    assert np.abs(squat.acc[:55]).max() < 1e-9 and np.abs(squat.acc[65:85]).max() > 0.1  # still, then moving
+    _, world = builtin_body().forward(squat.pose, squat.trans)
+    lowest = world[:, [7, 8, 10, 11], 1].min(axis=1)
+    np.testing.assert_allclose(lowest, lowest[0], atol=1e-9)  # the lowest foot point never leaves the floor
+    np.testing.assert_allclose(cold["static/squat"].ori, squat.ori[90:], atol=1e-9)  # the same held pose
+    assert static_main(["--model", str(tiny_model_path), "--transition", "0.5"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "worst" not in line]
+    assert [r.split("|")[1].strip() for r in rows] == list(STATIC_POSES)
+
+
 def test_training_curves_figure(tmp_path):
     from prosip.evaluation.plots import training_curves
 
