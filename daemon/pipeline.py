@@ -323,7 +323,7 @@ class Pipeline:
         marks = self._marks[device]
         while marks:
             at, data = marks[0]
-            cut = at - self._taken[device]
+            cut = max(0, at - self._taken[device])
             if cut > len(samples):
                 break
             self._on_samples(device, samples[:cut])
@@ -478,6 +478,9 @@ class Pipeline:
                 answer = {"ok": True, "command": name, **self.command(name)}
             except ProsipError as exc:
                 answer = {"ok": False, "command": name, "error": str(exc)}
+            except Exception as exc:  # a bug in a command must not stop the stream, nor leave the client waiting
+                log.exception("command %s failed", name)
+                answer = {"ok": False, "command": name, "error": f"internal error ({type(exc).__name__}: {exc})"}
             self.control.reply(answer)
 
     def command(self, name: str) -> dict[str, Any]:
