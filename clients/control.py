@@ -3,6 +3,8 @@
     prosip-control reset                 # the body back at the origin (translation stage)
     prosip-control calibrate             # stand in a T-pose: a new calibration from the next seconds
     prosip-control status                # the daemon's status message, as JSON
+    prosip-control record [NAME]         # record the raw samples from now on (into the daemon's folder)
+    prosip-control stop_recording        # close that recording
 
 The daemon's command socket is beside its pose stream, one port up; `--endpoint` is the pose stream's (as for
 every client), `--control` the command socket's when it was moved. Exit 0 when the daemon did it, 1 when it
@@ -30,8 +32,10 @@ class NoDaemonError(ProsipError):
 
 
 def send_command(endpoint: str, command: str, curve: CurveKeys | None = None,
-                 timeout_s: float = REPLY_TIMEOUT_S, context: zmq.Context | None = None) -> dict[str, Any]:
-    """One request, one answer (the daemon's map: `ok`, `command`, `error` or the command's fields)."""
+                 timeout_s: float = REPLY_TIMEOUT_S, context: zmq.Context | None = None,
+                 **fields: Any) -> dict[str, Any]:
+    """One request (`fields` beside the command, e.g. a recording's `name`), one answer (the daemon's map:
+    `ok`, `command`, `error` or the command's fields)."""
     ctx = context or zmq.Context.instance()
     sock = ctx.socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
@@ -41,7 +45,7 @@ def send_command(endpoint: str, command: str, curve: CurveKeys | None = None,
         sock.curve_secretkey = curve.client_secret
     try:
         sock.connect(endpoint)
-        sock.send(msgpack.packb({"command": command}, use_bin_type=True))
+        sock.send(msgpack.packb({"command": command, **fields}, use_bin_type=True))
         if not sock.poll(int(timeout_s * 1000), zmq.POLLIN):
             raise NoDaemonError(f"no answer from {endpoint} within {timeout_s:g} s (is prosipd running, with its "
                                 "command socket there? see --control)")
@@ -61,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="commands:\n" + "\n".join(f"  {k:10s} {v}" for k, v in COMMANDS.items()))
     add_version_argument(parser)
     parser.add_argument("command", choices=list(COMMANDS), help="what the daemon should do")
+    parser.add_argument("name", nargs="?", help="record: the recording's file name (default: from the date and time)")
     add_stream_arguments(parser)
     parser.add_argument("--control", metavar="ENDPOINT",
                         help="the daemon's command socket (default: the --endpoint's port + 1, as prosipd binds it)")
@@ -73,8 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     endpoint = args.control or control_endpoint_for(args.endpoint)
+    if args.name is not None and args.command != "record":
+        raise ProsipError(f"{args.command} takes no name (only record does)")
+    fields = {"name": args.name} if args.name is not None else {}
     try:
-        answer = send_command(endpoint, args.command, curve_from_args(args), args.timeout)
+        answer = send_command(endpoint, args.command, curve_from_args(args), args.timeout, **fields)
     except NoDaemonError as exc:
         print(f"prosip-control: error: {exc}", file=sys.stderr)
         return 2
@@ -85,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(answer.get("status"), indent=2, default=str))
     elif args.command == "calibrate":
         print(f"calibrating: stand still in a T-pose for {answer.get('seconds', 0):g} s")
+    elif args.command == "record":
+        print(f"recording to {answer.get('path')} (the daemon's machine; prosip-control stop_recording ends it)")
+    elif args.command == "stop_recording":
+        print(f"recording {answer.get('path')} closed: {answer.get('records')} records")
     else:
         print("reset: the body is back at the origin")
     return 0

@@ -32,6 +32,7 @@ Example (every key optional; `prosipd --help` lists the command-line equivalents
 
     [recording]
     path = "session.prosiprec"
+    folder = "takes/"              # where the record command writes (default: the working directory)
 
     [assembler]
     fps = 60
@@ -120,6 +121,7 @@ class DaemonConfig:
     #: when that is taken); an endpoint (refused at start when it cannot be bound); None: no command socket.
     control: str | None = "auto"
     record: Path | None = None
+    record_dir: Path | None = None  # where the `record` command writes (None: the working directory)
     fps: float = FPS
     late_tolerance: float = 0.05
     clock: str = "auto"
@@ -278,7 +280,9 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> DaemonConf
         if "wait_subscriber" in t:
             cfg.wait_subscriber = float(_typed(t, "wait_subscriber", (int, float), "publisher"))
     if "recording" in top:
-        t = _check_keys(top["recording"], {"path"}, "[recording]")
+        t = _check_keys(top["recording"], {"path", "folder"}, "[recording]")
+        if "folder" in t:
+            cfg.record_dir = Path(_typed(t, "folder", str, "recording"))
         if "path" in t:
             cfg.record = Path(_typed(t, "path", str, "recording"))
     if "assembler" in top:
@@ -392,6 +396,8 @@ def validate(cfg: DaemonConfig) -> None:
     problem = endpoint_problem(cfg.endpoint or "")
     if problem:
         raise ConfigError(f"publisher.endpoint {cfg.endpoint!r} {problem}")
+    if cfg.record_dir is not None and not cfg.record_dir.is_dir():
+        raise ConfigError(f"recording.folder {str(cfg.record_dir)!r} is not a directory")
     if cfg.control not in (None, "auto"):
         problem = endpoint_problem(cfg.control)
         if problem:
@@ -460,6 +466,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="capture a T-pose when the stream starts (even if a calibration file is set)")
     parser.add_argument("--heading-axis", help="pelvis sensor axis pointing forward, e.g. +z or 0,0,1")
     parser.add_argument("--record", type=Path, help="record raw samples + calibration to this file")
+    parser.add_argument("--record-dir", type=Path, metavar="DIR",
+                        help="where the record command writes its recordings (default: the working directory)")
     parser.add_argument("--endpoint", help=f"ZeroMQ PUB endpoint to bind (default {DEFAULT_ENDPOINT})")
     parser.add_argument("--allow-remote", action="store_true",
                         help="allow binding an endpoint other than loopback (logged)")
@@ -495,6 +503,7 @@ def build_config(args: argparse.Namespace, devices: list[DeviceConfig] | None = 
         "translation": getattr(args, "translation_model", None),
         "schema_version": getattr(args, "schema_version", None),
         "control": getattr(args, "control", None),
+        "record_dir": getattr(args, "record_dir", None),
     }  # fmt: skip
     for key, value in overrides.items():
         if value is not None:

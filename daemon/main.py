@@ -101,12 +101,12 @@ def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = Non
 
 
 def recording_exit_code(pipeline: Pipeline, prog: str) -> int:
-    """1, with one line, when `--record` stopped early (a full disk, its folder removed): the stream went
-    on, but a script or a service manager must see that the recording it asked for is incomplete."""
-    if pipeline.recording_error is None:
-        return 0
-    print(f"{prog}: error: {pipeline.cfg.record} is incomplete: {pipeline.recording_error}", file=sys.stderr)
-    return 1
+    """1, with one line, when a recording stopped early (a full disk, its folder removed; `--record` or the
+    `record` command): the stream went on, but a script or a service manager must see that the recording it
+    asked for is incomplete."""
+    for path, error in pipeline.incomplete_recordings:
+        print(f"{prog}: error: {path} is incomplete: {error}", file=sys.stderr)
+    return 1 if pipeline.incomplete_recordings else 0
 
 
 def replay_report(path: Path, pipeline: Pipeline) -> int:

@@ -51,6 +51,7 @@ from prosip.types import Frame, PoseFrame, Sample, SampleFlag
 log = logging.getLogger("prosip.daemon")
 
 DEFAULT_MODEL_NAME = "default.onnx"
+RECORDING_SUFFIX = ".prosiprec"
 #: Reads (sample lists) queued between the device threads and the main loop. Bounded so that a source faster
 #: than the pipeline (a replay --fast, or a pipeline that fell behind) waits instead of growing memory.
 QUEUE_LIMIT = 256
@@ -229,7 +230,9 @@ class Pipeline:
         self.publisher: Publisher | None = None
         self.control: ControlServer | None = None
         self.recorder = None
-        self.recording_error: str | None = None
+        self.recording_path: Path | None = None  # the recording being written, or the last one
+        self.recording_error: str | None = None  # why the last recording stopped early (None: it did not)
+        self.incomplete_recordings: list[tuple[Path, str]] = []  # every recording that stopped early, and why
         self.seq = 0
         self.state = "starting"
         self._capture: list[Frame] = []
@@ -288,7 +291,7 @@ class Pipeline:
                     self.calibration_source = f"recording {address}"
                     return
 
-    def _start_recording(self) -> None:
+    def _start_recording(self, path: Path) -> None:
         from prosip.recording import RecordingWriter
 
         meta = {
@@ -300,8 +303,9 @@ class Pipeline:
             "translation": self.translator.summary() if self.translator is not None else None,
             "heading_axis": [float(v) for v in self.heading_axis],
         }
-        self.recorder = RecordingWriter(self.cfg.record, meta)
-        log.info("recording raw samples to %s", self.cfg.record)
+        self.recorder = RecordingWriter(path, meta)
+        self.recording_path, self.recording_error = path, None
+        log.info("recording raw samples to %s", path)
         if self.calibration is not None:
             self._record(lambda r: r.write_calibration(self.calibration.to_dict()))
 
@@ -312,6 +316,7 @@ class Pipeline:
             action(self.recorder)
         except ProsipError as exc:  # RecordingError: disk full, path vanished — stop recording, keep streaming
             self.recording_error = str(exc)
+            self.incomplete_recordings.append((self.recorder.path, str(exc)))
             log.error("recording stopped: %s", exc)
             with contextlib.suppress(ProsipError):
                 self.recorder.close()
@@ -475,7 +480,7 @@ class Pipeline:
         while (request := self.control.take()) is not None:
             name = request["command"]
             try:
-                answer = {"ok": True, "command": name, **self.command(name)}
+                answer = {"ok": True, "command": name, **self.command(name, request)}
             except ProsipError as exc:
                 answer = {"ok": False, "command": name, "error": str(exc)}
             except Exception as exc:  # a bug in a command must not stop the stream, nor leave the client waiting
@@ -483,8 +488,9 @@ class Pipeline:
                 answer = {"ok": False, "command": name, "error": f"internal error ({type(exc).__name__}: {exc})"}
             self.control.reply(answer)
 
-    def command(self, name: str) -> dict[str, Any]:
+    def command(self, name: str, request: dict[str, Any] | None = None) -> dict[str, Any]:
         """Do one command of prosip.control.COMMANDS; a ProsipError says why it cannot be done now."""
+        request = request or {}
         if name == "status":
             return {"status": self.status()}
         if name == "reset":
@@ -494,7 +500,39 @@ class Pipeline:
             return {}
         if name == "calibrate":
             return self.request_calibration()
+        if name == "record":
+            return self.start_recording(request.get("name"))
+        if name == "stop_recording":
+            return self.stop_recording()
         raise ProsipError(f"unknown command {name!r}")
+
+    def start_recording(self, name: Any = None) -> dict[str, Any]:
+        """Record from now on into the recordings folder (the `record` command): `name` a plain file name
+        (".prosiprec" added when it has no suffix), or none for a name from the date and time."""
+        if self.recorder is not None:
+            raise ProsipError(f"already recording to {self.recording_path} (stop_recording first)")
+        folder = self.cfg.record_dir or Path.cwd()
+        if not folder.is_dir():
+            raise ProsipError(f"recording folder {folder} does not exist (recording.folder / --record-dir)")
+        if name is None:
+            name = time.strftime("prosip-%Y%m%d-%H%M%S") + RECORDING_SUFFIX
+        if not isinstance(name, str) or not name or Path(name).name != name or name.startswith(".") or "\0" in name:
+            raise ProsipError(f"recording name {str(name)[:60]!r} is not a plain file name (it is written into "
+                              f"the recordings folder {folder})")
+        path = folder / (name if Path(name).suffix else name + RECORDING_SUFFIX)
+        self._start_recording(path)  # a RecordingError (an existing file, a read-only folder) is the answer
+        return {"path": str(path)}
+
+    def stop_recording(self) -> dict[str, Any]:
+        """Close the recording being written (the `stop_recording` command); it stays a complete file."""
+        if self.recorder is None:
+            raise ProsipError("not recording" + (f" (the last recording, {self.recording_path}, stopped: "
+                                                 f"{self.recording_error})" if self.recording_error else ""))
+        records = self.recorder.records_written
+        self._record(lambda r: r.close())
+        self.recorder = None
+        log.info("recording %s closed (%d records)", self.recording_path, records)
+        return {"path": str(self.recording_path), "records": records}
 
     def request_calibration(self) -> dict[str, Any]:
         """Capture a new T-pose from the next frames and switch to it (the `calibrate` command)."""
@@ -663,7 +701,7 @@ class Pipeline:
         else:
             cal = {"state": "capturing", "frames": len(self._capture), "needed": self._capture_needed,
                    "last_error": self.calibration_error}
-        rec = {"active": self.recorder is not None, "path": str(self.cfg.record) if self.cfg.record else None,
+        rec = {"active": self.recorder is not None, "path": str(self.recording_path) if self.recording_path else None,
                "records": self.recorder.records_written if self.recorder is not None else None,
                "error": self.recording_error}
         return {
@@ -747,7 +785,7 @@ class Pipeline:
             log.info("no translation stage: root-relative poses")
         try:
             if cfg.record is not None:
-                self._start_recording()
+                self._start_recording(cfg.record)
             if cfg.wait_subscriber > 0 and not publisher.wait_for_subscriber(cfg.wait_subscriber):
                 log.warning("no subscriber after %.1f s; starting anyway", cfg.wait_subscriber)
             self.state = "waiting for data"
@@ -825,4 +863,4 @@ class Pipeline:
         if self.recorder is not None:
             self._record(lambda r: r.close())
             self.recorder = None
-            log.info("recording %s closed", self.cfg.record)
+            log.info("recording %s closed", self.recording_path)

@@ -8,7 +8,9 @@ Beside its pose stream the daemon binds a ZeroMQ REP socket. A client sends one 
   from any client and on every platform);
 * ``calibrate``: capture a new T-pose now (the user stands in it for `capture_seconds`) and switch to it; the
   poses go on with the old calibration meanwhile, and a refused capture keeps the old one;
-* ``status``: the daemon's status message, as the `status` topic carries it.
+* ``status``: the daemon's status message, as the `status` topic carries it;
+* ``record`` (optional ``"name"``: a plain file name) and ``stop_recording``: a recording of the raw samples
+  from now on, into the daemon's recordings folder (never over an existing file), and its end.
 
 The socket is bound where the pose stream is, one port up (`control_endpoint_for`), with the same rules: loopback
 only unless remote access is allowed, and the same CURVE keys when the stream is encrypted.
@@ -23,6 +25,8 @@ COMMANDS: dict[str, str] = {
     "reset": "put the body back at the origin (translation stage)",
     "calibrate": "capture a new T-pose now and switch to it",
     "status": "the daemon's status message",
+    "record": "record from now on into the recordings folder (optional 'name': a file name)",
+    "stop_recording": "close the recording being written",
 }
 #: How long a client waits for the daemon's answer before it says the daemon is not there.
 REPLY_TIMEOUT_S = 3.0

@@ -276,3 +276,49 @@ def test_prosip_control_exit_codes(tiny_model_path, capsys):
         assert '"state"' in capsys.readouterr().out
     finally:
         run.finish(timeout=0)
+
+
+def test_recording_started_and_stopped_by_command(tiny_model_path, tmp_path, capsys):
+    takes = tmp_path / "takes"
+    takes.mkdir()
+    (takes / "kept.prosiprec").write_bytes(b"someone's take")
+    cfg = DaemonConfig(devices=[DeviceConfig("mock", options={"loop": True})], model=tiny_model_path,
+                       capture_seconds=1.0, record_dir=takes)
+    run = Running(cfg)
+    try:
+        assert not send_command(run.control, "stop_recording")["ok"]
+        for bad in ("../escape", "sub/dir.prosiprec", ".hidden", ""):
+            answer = send_command(run.control, "record", name=bad)
+            assert not answer["ok"] and "not a plain file name" in answer["error"], bad
+        taken = send_command(run.control, "record", name="kept")
+        assert not taken["ok"] and "already exists; refusing to overwrite it" in taken["error"]
+        assert (takes / "kept.prosiprec").read_bytes() == b"someone's take"
+        assert control_main(["record", "take1", "--control", run.control]) == 0
+        assert "take1.prosiprec" in capsys.readouterr().out
+        again = send_command(run.control, "record")
+        assert not again["ok"] and "already recording to" in again["error"]
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:  # until the start T-pose is captured and poses flow
+            run.take(0.1)
+            if send_command(run.control, "status")["status"]["recording"]["records"] > 400:
+                break
+        status = send_command(run.control, "status")["status"]["recording"]
+        assert status["active"] and status["path"] == str(takes / "take1.prosiprec")
+        stopped = send_command(run.control, "stop_recording")
+        assert stopped["ok"] and stopped["records"] > 400
+        auto = send_command(run.control, "record")  # no name: one from the date and time
+        assert auto["ok"] and Path(auto["path"]).parent == takes and auto["path"].endswith(".prosiprec")
+        assert control_main(["stop_recording", "--control", run.control]) == 0
+        assert control_main(["status", "take2", "--control", run.control]) == 2
+        assert "takes no name" in capsys.readouterr().err
+    finally:
+        run.finish(timeout=0)
+    rec = read_recording(takes / "take1.prosiprec")
+    assert rec.torn is None and rec.metadata["created_by"] == "prosipd" and len(rec.samples) > 400
+    assert rec.calibration is not None  # the calibration in use when the recording started, or captured in it
+    assert Path(auto["path"]).is_file()
+
+
+def test_recording_folder_must_exist(tmp_path):
+    with pytest.raises(ConfigError, match="recording.folder .* is not a directory"):
+        config("--record-dir", str(tmp_path / "missing"))
