@@ -41,7 +41,8 @@ TPOSE_S = 2.5  # the mock's opening still T-pose
 class Running:
     """A pipeline on a thread, its poses collected by a subscriber on this one."""
 
-    def __init__(self, cfg: DaemonConfig) -> None:
+    def __init__(self, cfg: DaemonConfig, wait_subscriber: float = 10.0) -> None:
+        """`wait_subscriber`: how long the pipeline waits for this subscriber (0 when it cannot subscribe)."""
         cfg.endpoint = "tcp://127.0.0.1:*"
         cfg.control = "tcp://127.0.0.1:*"
         cfg.sndhwm = 100_000
@@ -52,7 +53,7 @@ class Running:
         self.sub = zmq.Context.instance().socket(zmq.SUB)
         self.sub.setsockopt(zmq.SUBSCRIBE, b"pose")
         self.sub.connect(endpoint)
-        cfg.wait_subscriber = 10.0
+        cfg.wait_subscriber = wait_subscriber
         self.errors: list[BaseException] = []
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -322,3 +323,37 @@ def test_recording_started_and_stopped_by_command(tiny_model_path, tmp_path, cap
 def test_recording_folder_must_exist(tmp_path):
     with pytest.raises(ConfigError, match="recording.folder .* is not a directory"):
         config("--record-dir", str(tmp_path / "missing"))
+
+
+def test_command_socket_under_curve_answers_authorised_clients_only(tiny_model_path, tmp_path):
+    import zmq.auth
+
+    from prosip.clients.control import NoDaemonError
+    from prosip.clients.posestream import CurveKeys
+    from prosip.models.translation import build_tiny_translation_onnx
+
+    translation = tmp_path / "translation.onnx"
+    build_tiny_translation_onnx(translation, seed=0)
+
+    keys, authorised = tmp_path / "keys", tmp_path / "authorised"
+    keys.mkdir()
+    authorised.mkdir()
+    server_public, server_secret = zmq.auth.create_certificates(str(keys), "server")
+    client_public, client_secret = zmq.auth.create_certificates(str(keys), "client")
+    zmq.auth.create_certificates(str(keys), "stranger")
+    Path(client_public).rename(authorised / "client.key")
+    cfg = DaemonConfig(devices=[DeviceConfig("mock", options={"loop": True})], model=tiny_model_path,
+                       translation=translation, curve_secret_key=Path(server_secret),
+                       curve_clients=authorised)
+    run = Running(cfg, wait_subscriber=0.0)  # this test's plaintext subscriber is (rightly) not let in
+    try:
+        client = CurveKeys.load(server_public, client_secret)
+        assert send_command(run.control, "status", curve=client)["ok"]
+        assert send_command(run.control, "reset", curve=client)["ok"]  # a translation stage: reset is done
+        stranger = CurveKeys.load(server_public, keys / "stranger.key_secret")
+        for curve in (stranger, None):  # a valid key pair that is not authorised, and no encryption at all
+            with pytest.raises(NoDaemonError, match="no answer"):
+                send_command(run.control, "reset", curve=curve, timeout_s=0.5)
+        assert run.pipeline.control.served == {"status": 1, "reset": 1}  # neither other reset reached it
+    finally:
+        run.finish(timeout=0)
