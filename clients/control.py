@@ -40,9 +40,7 @@ def send_command(endpoint: str, command: str, curve: CurveKeys | None = None,
     sock = ctx.socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
     if curve is not None:
-        sock.curve_serverkey = curve.server_public
-        sock.curve_publickey = curve.client_public
-        sock.curve_secretkey = curve.client_secret
+        curve.secure(sock)
     try:
         sock.connect(endpoint)
         sock.send(msgpack.packb({"command": command, **fields}, use_bin_type=True))

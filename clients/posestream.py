@@ -136,6 +136,12 @@ class CurveKeys:
         assert client_secret is not None
         return cls(server_public, client_public, client_secret)
 
+    def secure(self, sock: zmq.Socket) -> None:
+        """Make `sock` (before it connects) a CURVE client of the daemon with these keys."""
+        sock.curve_serverkey = self.server_public
+        sock.curve_publickey = self.client_public
+        sock.curve_secretkey = self.client_secret
+
 
 def add_stream_arguments(parser: argparse.ArgumentParser) -> None:
     """The pose-stream options every client shares: endpoint and the optional CURVE keys."""
@@ -164,9 +170,7 @@ def open_subscriber(context: zmq.Context, endpoint: str, curve: CurveKeys | None
     sock = context.socket(zmq.SUB)
     sock.setsockopt(zmq.LINGER, 0)
     if curve is not None:
-        sock.curve_serverkey = curve.server_public
-        sock.curve_publickey = curve.client_public
-        sock.curve_secretkey = curve.client_secret
+        curve.secure(sock)
     sock.setsockopt(zmq.RCVHWM, rcvhwm)
     for topic in (POSE_TOPIC, STATUS_TOPIC):
         sock.setsockopt(zmq.SUBSCRIBE, topic)
