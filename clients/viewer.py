@@ -7,8 +7,10 @@ skips frames instead of building a backlog, so the view never lags behind the bo
 With ``--play FILE`` the bridge replays a captured pose stream (prosip-export-motion --capture)
 instead of subscribing, looping, at the rate it was recorded.
 
-The page's **Reset position** and **Calibrate (T-pose)** buttons send ``{"type": "command", "command":
-"reset"|"calibrate"}`` over the same WebSocket; the bridge forwards it to the daemon's command socket
+The page's **Reset position**, **Calibrate (T-pose)** and **Record** / **Stop recording** buttons send
+``{"type": "command", "command": "reset"|"calibrate"|"record"|"stop_recording"}`` over the same WebSocket;
+the bridge forwards the command alone (any other field the page sends is dropped: a page never names a
+recording, so it cannot choose a path on the daemon's machine) to the daemon's command socket
 (prosip.control, ``--control``; beside the stream by default) off the event loop, so a slow daemon never
 stalls the stream, and answers that page alone with ``{"type": "command_result", ...}`` (the daemon's
 answer, or ``ok: false`` with the reason: no daemon answered, a command the page may not send, or no
@@ -80,7 +82,8 @@ _STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/c
 MAX_PATH_LENGTH = 1024
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 #: The daemon commands the page may send (prosip.control.COMMANDS has more; `status` reaches the page anyway).
-PAGE_COMMANDS = ("reset", "calibrate")
+#: Each is forwarded without fields: `record` never carries a page's `name` (the daemon names the file).
+PAGE_COMMANDS = ("reset", "calibrate", "record", "stop_recording")
 #: Why the page's command buttons are off when the viewer plays a capture file.
 NO_DAEMON_CAPTURE = "no daemon: this viewer plays a capture file"
 NO_CONTROL = "no daemon command socket for this viewer"
@@ -306,7 +309,10 @@ class Bridge:
             "ignoring a page message (%d so far; only commands are read): %s", self.ignored, why)
 
     async def page_message(self, raw: str | bytes) -> dict | None:
-        """A message from the page -> the `command_result` to send it back (None: ignored, not a command)."""
+        """A message from the page -> the `command_result` to send it back (None: ignored, not a command).
+
+        Only the command's name is forwarded; every other field of the page's message is dropped.
+        """
         if not isinstance(raw, str):
             self._ignore("a binary message")
             return None
@@ -323,10 +329,14 @@ class Bridge:
         if command not in PAGE_COMMANDS:
             return {"type": "command_result", "ok": False, "command": name,
                     "error": f"the page may send only these commands: {', '.join(PAGE_COMMANDS)}"}
+        extra = sorted(str(k)[:40] for k in message if k not in ("type", "command"))
+        if extra:
+            log.debug("%s from the page: not forwarding its fields %s", command, ", ".join(extra))
         return {**(await self.forward(command)), "type": "command_result"}
 
     async def forward(self, command: str) -> dict:
-        """The daemon's answer to `command`, or ok: false with why there is none (never raises)."""
+        """The daemon's answer to `command` (sent with no fields), or ok: false with why there is none (never
+        raises)."""
         if self.control is None:
             return {"ok": False, "command": command, "error": self.no_control}
         target = self.control
@@ -501,10 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--play", type=Path, metavar="CAPTURE",
                         help="replay a captured pose stream (.posestream) in a loop instead of subscribing")
     parser.add_argument("--control", metavar="ENDPOINT",
-                        help="the daemon's command socket, for the page's Reset position and Calibrate buttons "
-                             "(default: the --endpoint's port + 1, as prosipd binds it; same CURVE keys)")
+                        help="the daemon's command socket, for the page's Reset position, Calibrate and Record "
+                             "buttons (default: the --endpoint's port + 1, as prosipd binds it; same CURVE keys)")
     parser.add_argument("--no-control", action="store_true",
-                        help="no commands: the page's Reset position and Calibrate buttons are off")
+                        help="no commands: the page's Reset position, Calibrate and Record buttons are off")
     parser.add_argument("--control-timeout", type=positive_float, default=REPLY_TIMEOUT_S, metavar="SECONDS",
                         help=f"how long a command waits for the daemon's answer (default {REPLY_TIMEOUT_S:g})")
     parser.add_argument("-v", "--verbose", action="store_true")

@@ -154,6 +154,19 @@ def test_a_slow_daemon_does_not_stall_the_stream():
         assert next_result(page) == {"type": "command_result", "ok": True, "command": "calibrate"}
 
 
+def test_record_and_stop_recording_are_forwarded_without_the_pages_fields():
+    """The page never names a recording (nor anything else): only the command reaches the daemon."""
+    started = {"ok": True, "command": "record", "path": "/tmp/rec/prosip-20250101-120000.prosiprec"}
+    closed = {"ok": True, "command": "stop_recording", "path": started["path"], "records": 1234}
+    with FakeControl(answers=[started, closed]) as daemon, live_viewer(ControlTarget(daemon.endpoint)) as viewer, \
+            page_socket(viewer.url) as page:
+        page.send(json.dumps({"type": "command", "command": "record", "name": "../../etc/x"}))
+        assert next_result(page) == {"type": "command_result", **started}
+        page.send(json.dumps({"type": "command", "command": "stop_recording", "name": "x", "path": "/etc/passwd"}))
+        assert next_result(page) == {"type": "command_result", **closed}
+    assert daemon.requests == [{"command": "record"}, {"command": "stop_recording"}]
+
+
 def _drain(ws: ClientConnection) -> list[str]:
     """The messages already waiting on `ws`."""
     out = []
@@ -163,7 +176,7 @@ def _drain(ws: ClientConnection) -> list[str]:
     return out
 
 
-def test_page_may_send_only_reset_and_calibrate_and_odd_messages_are_ignored(caplog):
+def test_page_may_send_only_its_commands_and_odd_messages_are_ignored(caplog):
     caplog.set_level(logging.DEBUG, logger="prosip-view")
     with FakeControl() as daemon, live_viewer(ControlTarget(daemon.endpoint)) as viewer, \
             page_socket(viewer.url) as page:
@@ -279,7 +292,8 @@ async def walking_poses():
         await asyncio.sleep(1 / 60.0)
 
 
-BUTTONS = "['reset', 'calibrate'].map(id => [document.getElementById(id).disabled, document.getElementById(id).title])"
+BUTTONS = ("['reset', 'calibrate', 'record']"
+           ".map(id => [document.getElementById(id).disabled, document.getElementById(id).title])")
 
 
 @pytest.mark.slow
@@ -313,6 +327,94 @@ def test_buttons_in_headless_chromium(tmp_path):
     assert daemon.requests == [{"command": "reset"}, {"command": "calibrate"}]
     # no translation in the stream: nothing to reset, calibrate still on
     assert seen["standing"][0][0] is True and "no translation" in seen["standing"][0][1]
-    assert seen["standing"][1][0] is False
-    # a capture plays: both off, the reason as their tooltip
-    assert seen["playing"] == [[True, NO_DAEMON_CAPTURE], [True, NO_DAEMON_CAPTURE]]
+    assert seen["standing"][1][0] is False and seen["standing"][2][0] is False
+    # a capture plays: all off, the reason as their tooltip
+    assert seen["playing"] == [[True, NO_DAEMON_CAPTURE]] * 3
+
+
+class ScriptedStatus:
+    """Poses at 60 Hz plus, every 0.1 s, the status the test set last (`status`; None: no status yet)."""
+
+    def __init__(self) -> None:
+        self.status: dict | None = None
+
+    async def messages(self):
+        seq = 0
+        while True:
+            yield "pose", pose_message(seq, seq / 60.0, wave_pose(seq / 60.0))
+            if seq % 6 == 0 and self.status is not None:
+                yield "status", self.status
+            seq += 1
+            await asyncio.sleep(1 / 60.0)
+
+
+def daemon_status(recording: dict | None = None, **calibration) -> dict:
+    """The parts of prosipd's status the page's commands follow (calibrated, not recording, by default)."""
+    cal = {"state": "calibrated", "from": "T-pose at start", "recalibrations": 0, "last_error": None,
+           "capturing": None, **calibration}
+    rec = {"active": False, "path": None, "records": None, "error": None, **(recording or {})}
+    return {"state": "streaming", "calibration": cal, "recording": rec}
+
+
+REC_PATH = "/tmp/rec/prosip-20250101-120000.prosiprec"
+PANEL = ("(() => { const r = document.getElementById('record'), rec = document.getElementById('rec'); return "
+         "[r.textContent, r.disabled, rec.hidden, getComputedStyle(rec).display !== 'none', rec.textContent, "
+         "rec.title]; })()")
+
+
+@pytest.mark.slow
+def test_record_button_and_calibration_progress_in_headless_chromium(tmp_path):
+    started = {"ok": True, "command": "record", "path": REC_PATH}
+    closed = {"ok": True, "command": "stop_recording", "path": REC_PATH, "records": 1234}
+    script = ScriptedStatus()
+    script.status = daemon_status()
+    shown = "document.getElementById('command-result').textContent"
+    with FakeControl(answers=[started, closed]) as daemon, \
+            ViewerThread(script.messages, control=ControlTarget(daemon.endpoint)) as viewer, \
+            page(viewer.url, tmp_path / "profile") as tools:
+        def panel_becomes(*expected) -> None:
+            """Wait until the panel's first entries are `expected` (the status comes every 0.1 s)."""
+            shown_now = f"JSON.stringify({PANEL}.slice(0, {len(expected)}))"
+            want = json.dumps(list(expected), separators=(",", ":"), ensure_ascii=False)
+            tools.wait_for(f"{shown_now} === {json.dumps(want)}", timeout=15)
+
+        recording = ("Stop recording", False, False, True, "● REC")
+        stopped = ("Record", False, True, False)
+
+        tools.wait_for("window.prosip.frames > 5 && window.prosip.recording && "
+                       "!document.getElementById('record').disabled", timeout=60)
+        panel_becomes(*stopped)
+        tools.click("#record")  # not recording: record, with no name
+        assert tools.wait_for(f"window.prosip.commandResult && {shown}", timeout=15) == f"recording to {REC_PATH}"
+        script.status = daemon_status({"active": True, "path": REC_PATH, "records": 300})
+        panel_becomes(*recording, "recording to prosip-20250101-120000.prosiprec (300 records)")
+        script.status = daemon_status()  # the label follows the status (here: stopped elsewhere)
+        panel_becomes(*stopped)
+        script.status = daemon_status({"active": True, "path": REC_PATH, "records": 900})
+        panel_becomes(*recording, "recording to prosip-20250101-120000.prosiprec (900 records)")
+        tools.click("#record")  # recording: stop_recording
+        assert tools.wait_for(f"{shown}.includes('closed') && {shown}", timeout=15) == \
+            "recording prosip-20250101-120000.prosiprec closed: 1234 records"
+        script.status = daemon_status()
+        panel_becomes(*stopped)
+        assert daemon.requests == [{"command": "record"}, {"command": "stop_recording"}]
+
+        progress = f"{shown}.startsWith('T-pose:') && {shown}"
+        script.status = daemon_status(capturing={"frames": 30, "needed": 120})
+        assert tools.wait_for(progress, timeout=15) == "T-pose: 30 / 120 frames — stand still"
+        script.status = daemon_status(recalibrations=1)  # the capture ended with a new calibration
+        assert tools.wait_for(f"{shown}.startsWith('calibrated') && {shown}", timeout=15) == \
+            "calibrated (T-pose on command)"
+        script.status = daemon_status(recalibrations=1, capturing={"frames": 60, "needed": 120})
+        assert tools.wait_for(progress, timeout=15) == "T-pose: 60 / 120 frames — stand still"
+        script.status = daemon_status(recalibrations=1, last_error="the sensors moved during the T-pose")
+        assert tools.wait_for(f"{shown}.includes('moved') && {shown}", timeout=15) == \
+            "T-pose refused: the sensors moved during the T-pose"
+        script.status = {"state": "calibrating", "calibration": {"state": "capturing", "frames": 12, "needed": 120,
+                                                                 "last_error": None}}  # at start-up
+        assert tools.wait_for(f"{shown}.includes('12 /') && {shown}", timeout=15) == \
+            "T-pose: 12 / 120 frames — stand still"
+        script.status = daemon_status()  # the start T-pose taken: calibrated (no recalibration counted)
+        assert tools.wait_for(f"{shown}.startsWith('calibrated') && {shown}", timeout=15) == \
+            "calibrated (T-pose at start)"
+        assert tools.evaluate("window.prosip.errors") == []

@@ -327,12 +327,11 @@ function showStatus(status) {
     });
   }
   const extra = [];
-  const baseName = (p) => String(p).split(/[\\/]/).pop();
   const model = pick(status, ["model", "model_name"]);
   if (model !== undefined) {
     const name = typeof model === "object" ? (pick(model, ["name", "path"]) ?? "?") : model;
     const graph = typeof model === "object" ? pick(model, ["input_layout"]) : undefined;
-    extra.push("model: " + baseName(name) + (graph ? ` (${graph})` : ""));
+    extra.push("model: " + fileName(name) + (graph ? ` (${graph})` : ""));
   }
   const calib = pick(status, ["calibration", "calibrated"]);
   if (calib !== undefined) {
@@ -344,17 +343,26 @@ function showStatus(status) {
   const daemonState = pick(status, ["state"]);
   if (typeof daemonState === "string") extra.push("daemon: " + daemonState);
   el("status-extra").textContent = extra.join("\n");
+  if (calib && typeof calib === "object") showCalibration(calib);
+  const recording = pick(status, ["recording"]);
+  if (recording && typeof recording === "object") showRecording(recording);
 }
+
+function fileName(path) { return String(path).split(/[\\/]/).pop(); }
 
 // --- daemon commands (prosip-view forwards them to the daemon's command socket) -------------------
 // The buttons are on when the viewer reaches a daemon (hello.control); Reset position also needs a
-// translation in the stream. One command at a time; its answer shows for a few seconds.
+// translation in the stream. One command at a time; its answer shows for a few seconds. Record toggles:
+// it sends `record` (never a name: the daemon names the file) or, while the status says a recording is
+// being written, `stop_recording`. A T-pose capture's progress (status.calibration) shows on the same line.
 let socket = null;
 let pending = null; // {command, timer} while a command waits for its answer
 let resultTimer = null;
 state.control = false;
 state.hasTrans = false;
 state.commandResult = null; // the last command_result (for tests and the console)
+state.recording = null; // status.recording ({active, path, records, error}), or what a record answer implied
+state.capturing = null; // a T-pose capture in progress: {frames, needed, recalibrations, start}
 
 function updateCommandButtons() {
   const note = state.hello && state.hello.control_note;
@@ -365,6 +373,53 @@ function updateCommandButtons() {
   reset.title = !state.control ? note || "no daemon" : !state.hasTrans
     ? "the stream carries no translation: nothing to reset" : "put the body back at the origin";
   calibrate.title = !state.control ? note || "no daemon" : "stand still in a T-pose: a new calibration";
+  const record = el("record"), rec = el("rec");
+  const active = Boolean(state.recording && state.recording.active);
+  const path = active && state.recording.path ? state.recording.path : null;
+  record.disabled = off;
+  record.textContent = active ? "Stop recording" : "Record";
+  record.title = !state.control ? note || "no daemon" : active
+    ? `close the recording${path ? " " + path : ""} (on the daemon's machine)`
+    : "record the raw sensor samples on the daemon's machine (named from the date and time)";
+  rec.hidden = !active;
+  const records = active && typeof state.recording.records === "number" ? ` (${state.recording.records} records)` : "";
+  rec.title = active ? `recording to ${path ? fileName(path) : "?"}${records}` : "";
+}
+
+let recordingAnswered = -Infinity; // when a record/stop_recording answer last set state.recording (ms)
+function showRecording(recording) {
+  const was = state.recording;
+  // a status sent before that answer may still say otherwise: the next one (within a second) is current
+  if (was && Boolean(was.active) !== Boolean(recording.active) && performance.now() - recordingAnswered < 1500) return;
+  state.recording = recording;
+  if (was && was.active && !recording.active && recording.error) {
+    showCommandResult(`recording stopped: ${recording.error}`, "err", 10); // not by our stop_recording
+  }
+  updateCommandButtons();
+}
+
+function showCalibration(calib) {
+  // start-up: {state: "capturing", frames, needed}; calibrated: {..., capturing: null | {frames, needed}}
+  const start = calib.state === "capturing";
+  const capture = start ? calib : calib.capturing;
+  if (capture && typeof capture.frames === "number" && typeof capture.needed === "number") {
+    const recalibrations = state.capturing ? state.capturing.recalibrations : calib.recalibrations;
+    state.capturing = { frames: capture.frames, needed: capture.needed, recalibrations, start };
+    const retry = start && calib.last_error ? `\nlast try refused: ${calib.last_error}` : "";
+    showCommandResult(`T-pose: ${capture.frames} / ${capture.needed} frames — stand still${retry}`, "", 3);
+    return;
+  }
+  const was = state.capturing;
+  if (!was) return;
+  state.capturing = null; // the capture ended: a new calibration, or the reason there is none
+  if (was.start && calib.state === "calibrated") {
+    showCommandResult("calibrated (T-pose at start)", "ok", 8);
+  } else if (!was.start && typeof calib.recalibrations === "number"
+      && (typeof was.recalibrations !== "number" || calib.recalibrations > was.recalibrations)) {
+    showCommandResult("calibrated (T-pose on command)", "ok", 8);
+  } else {
+    showCommandResult(`T-pose refused: ${calib.last_error || "no new calibration"}`, "err", 10);
+  }
 }
 
 function showCommandResult(text, kind, seconds) {
@@ -380,7 +435,7 @@ function sendCommand(command) {
   socket.send(JSON.stringify({ type: "command", command }));
   // the viewer always answers (within the daemon's reply timeout); this only frees the buttons if it did not
   pending = { command, timer: setTimeout(() => { pending = null; updateCommandButtons(); }, 10000) };
-  showCommandResult(command === "calibrate" ? "calibrate: asking the daemon…" : "reset: asking the daemon…", "", 10);
+  showCommandResult(`${command}: asking the daemon…`, "", 10);
   updateCommandButtons();
 }
 
@@ -393,6 +448,15 @@ function commandResult(msg) {
     const seconds = typeof msg.seconds === "number" ? msg.seconds : 0;
     showCommandResult(`calibrating: stand still in a T-pose for ${seconds.toFixed(seconds % 1 ? 1 : 0)} s`, "ok",
       seconds + 3);
+  } else if (msg.command === "record") {
+    // the label turns at once; the next status (within a second) confirms
+    state.recording = { ...(state.recording || {}), active: true, path: msg.path ?? null, records: 0, error: null };
+    recordingAnswered = performance.now();
+    showCommandResult(`recording to ${msg.path}`, "ok", 6);
+  } else if (msg.command === "stop_recording") {
+    state.recording = { ...(state.recording || {}), active: false, path: msg.path ?? null, records: msg.records ?? null };
+    recordingAnswered = performance.now();
+    showCommandResult(`recording ${msg.path ? fileName(msg.path) + " " : ""}closed: ${msg.records} records`, "ok", 6);
   } else {
     showCommandResult("reset: the body is back at the origin", "ok", 4);
   }
@@ -401,6 +465,8 @@ function commandResult(msg) {
 
 el("reset").addEventListener("click", () => sendCommand("reset"));
 el("calibrate").addEventListener("click", () => sendCommand("calibrate"));
+el("record").addEventListener("click", () =>
+  sendCommand(state.recording && state.recording.active ? "stop_recording" : "record"));
 
 // --- stream --------------------------------------------------------------------------------------
 function connect() {
