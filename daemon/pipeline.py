@@ -231,7 +231,6 @@ class Pipeline:
         self.control: ControlServer | None = None
         self.recorder = None
         self.recording_path: Path | None = None  # the recording being written, or the last one
-        self.recording_error: str | None = None  # why the last recording stopped early (None: it did not)
         self.incomplete_recordings: list[tuple[Path, str]] = []  # every recording that stopped early, and why
         self.seq = 0
         self.state = "starting"
@@ -304,10 +303,17 @@ class Pipeline:
             "heading_axis": [float(v) for v in self.heading_axis],
         }
         self.recorder = RecordingWriter(path, meta)
-        self.recording_path, self.recording_error = path, None
+        self.recording_path = path
         log.info("recording raw samples to %s", path)
         if self.calibration is not None:
             self._record(lambda r: r.write_calibration(self.calibration.to_dict()))
+
+    @property
+    def recording_error(self) -> str | None:
+        """Why the last recording stopped early (None: it did not, or none was made)."""
+        if self.incomplete_recordings and self.incomplete_recordings[-1][0] == self.recording_path:
+            return self.incomplete_recordings[-1][1]
+        return None
 
     def _record(self, action) -> None:
         if self.recorder is None:
@@ -315,7 +321,6 @@ class Pipeline:
         try:
             action(self.recorder)
         except ProsipError as exc:  # RecordingError: disk full, path vanished — stop recording, keep streaming
-            self.recording_error = str(exc)
             self.incomplete_recordings.append((self.recorder.path, str(exc)))
             log.error("recording stopped: %s", exc)
             with contextlib.suppress(ProsipError):

@@ -159,7 +159,6 @@ class Publisher:
         self.dropped = 0
         self.subscriptions = 0
         self.unsubscriptions = 0
-        self.curve = curve_secret_key is not None
 
     def _setup_curve(self, secret_file: Path, clients: Path | None) -> None:
         import zmq.auth
@@ -183,6 +182,11 @@ class Publisher:
             self._auth.configure_curve(domain="*", location=zmq.auth.CURVE_ALLOW_ANY)
         self._keys = (public, secret)
         self.secure(self.socket)
+
+    @property
+    def curve(self) -> bool:
+        """Whether the stream (and the command socket) is encrypted."""
+        return self._keys is not None
 
     def secure(self, socket: zmq.Socket) -> None:
         """Put `socket` (this publisher's or the command socket) under the stream's CURVE keys, if any."""
