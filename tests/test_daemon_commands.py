@@ -131,7 +131,7 @@ def test_protocol_names_endpoints_and_requests():
     assert "map" in request_problem([1, 2])
 
 
-def test_commands_answered_while_streaming(tiny_model_path):
+def test_commands_answered_while_streaming(tiny_model_path, capsys):
     """status, reset without a translation stage, a calibrate refused while another runs, malformed requests."""
     cfg = DaemonConfig(devices=[DeviceConfig("mock", options={"loop": True})], model=tiny_model_path,
                        capture_seconds=1.0)
@@ -168,26 +168,29 @@ def test_commands_answered_while_streaming(tiny_model_path):
             run.take(0.1)
         assert cal["capturing"] is None and cal["recalibrations"] == 0 and "moved" in cal["last_error"]
         assert cal["from"] == "T-pose at start"
+        assert control_main(["calibrate", "--control", run.control]) == 1  # waits, and says why it was refused
+        assert "T-pose refused, the calibration in use is kept" in capsys.readouterr().err
     finally:
         run.finish(timeout=0)
     assert run.pipeline.control is None  # closed with the publisher
 
 
-def test_recalibration_on_command_is_recorded_and_replays_as_it_ran(tiny_model_path, tmp_path):
+def test_recalibration_on_command_is_recorded_and_replays_as_it_ran(tiny_model_path, tmp_path, capsys):
     source = tmp_path / "session.prosiprec"
     truth = tpose_twice_recording(source)
     recorded = tmp_path / "again.prosiprec"
     cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{source}", options={"speed": 1.0})], model=tiny_model_path,
                        capture_seconds=1.0, record=recorded, skip_frames=False)
     run = Running(cfg)
-    answer = None
+    code = None
     deadline = time.monotonic() + 30
-    while answer is None and time.monotonic() < deadline:
+    while code is None and time.monotonic() < deadline:
         run.take(0.05)
         if run.poses and run.poses[-1]["t"] >= 4.3:  # inside the second still T-pose (4.0 … 6.5 s)
-            answer = send_command(run.control, "calibrate")
+            code = control_main(["calibrate", "--control", run.control])  # waits for the outcome
     live = run.finish()
-    assert answer is not None and answer["ok"], answer
+    out = capsys.readouterr().out
+    assert code == 0 and "calibrated (T-pose on command)" in out, out
     pipeline = run.pipeline
     assert pipeline.recalibrations == 1 and pipeline.calibration_source == "T-pose on command"
     rec = read_recording(recorded)
