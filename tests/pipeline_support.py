@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 
 import msgpack
 import zmq
@@ -64,3 +66,28 @@ def mock_config(model, translation=None, device_options: dict | None = None, **e
     options = {"fast": True, "loop": False, **(device_options or {})}
     return DaemonConfig(devices=[DeviceConfig("mock", options=options)], model=model, translation=translation,
                         capture_seconds=2.0, **extra)
+
+
+@dataclass
+class CurveSetup:
+    """CURVE key files for a daemon and two clients: `client` authorised (its public key in `authorised`),
+    `stranger` with valid keys of its own that are not."""
+
+    server_public: Path
+    server_secret: Path
+    authorised: Path
+    client_secret: Path
+    stranger_secret: Path
+
+
+def curve_keys(folder: Path) -> CurveSetup:
+    import zmq.auth
+
+    keys, authorised = folder / "keys", folder / "authorised"
+    keys.mkdir()
+    authorised.mkdir()
+    server_public, server_secret = zmq.auth.create_certificates(str(keys), "server")
+    client_public, client_secret = zmq.auth.create_certificates(str(keys), "client")
+    _, stranger_secret = zmq.auth.create_certificates(str(keys), "stranger")
+    (authorised / "client.key").write_text(Path(client_public).read_text())
+    return CurveSetup(Path(server_public), Path(server_secret), authorised, Path(client_secret), Path(stranger_secret))

@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from pipeline_support import run_pipeline
+from pipeline_support import curve_keys, run_pipeline
 
 from prosip.calibration.tpose import Calibration
 from prosip.clients.control import main as control_main
@@ -329,8 +329,6 @@ def test_recording_folder_must_exist(tmp_path):
 
 
 def test_command_socket_under_curve_answers_authorised_clients_only(tiny_model_path, tmp_path):
-    import zmq.auth
-
     from prosip.clients.control import NoDaemonError
     from prosip.clients.posestream import CurveKeys
     from prosip.models.translation import build_tiny_translation_onnx
@@ -338,22 +336,15 @@ def test_command_socket_under_curve_answers_authorised_clients_only(tiny_model_p
     translation = tmp_path / "translation.onnx"
     build_tiny_translation_onnx(translation, seed=0)
 
-    keys, authorised = tmp_path / "keys", tmp_path / "authorised"
-    keys.mkdir()
-    authorised.mkdir()
-    server_public, server_secret = zmq.auth.create_certificates(str(keys), "server")
-    client_public, client_secret = zmq.auth.create_certificates(str(keys), "client")
-    zmq.auth.create_certificates(str(keys), "stranger")
-    Path(client_public).rename(authorised / "client.key")
+    keys = curve_keys(tmp_path)
     cfg = DaemonConfig(devices=[DeviceConfig("mock", options={"loop": True})], model=tiny_model_path,
-                       translation=translation, curve_secret_key=Path(server_secret),
-                       curve_clients=authorised)
+                       translation=translation, curve_secret_key=keys.server_secret, curve_clients=keys.authorised)
     run = Running(cfg, wait_subscriber=0.0)  # this test's plaintext subscriber is (rightly) not let in
     try:
-        client = CurveKeys.load(server_public, client_secret)
+        client = CurveKeys.load(keys.server_public, keys.client_secret)
         assert send_command(run.control, "status", curve=client)["ok"]
         assert send_command(run.control, "reset", curve=client)["ok"]  # a translation stage: reset is done
-        stranger = CurveKeys.load(server_public, keys / "stranger.key_secret")
+        stranger = CurveKeys.load(keys.server_public, keys.stranger_secret)
         for curve in (stranger, None):  # a valid key pair that is not authorised, and no encryption at all
             with pytest.raises(NoDaemonError, match="no answer"):
                 send_command(run.control, "reset", curve=curve, timeout_s=0.5)

@@ -13,6 +13,7 @@ import msgpack
 import pytest
 import zmq
 import zmq.auth
+from pipeline_support import curve_keys
 
 from prosip.daemon.config import DaemonConfig, DeviceConfig
 from prosip.daemon.pipeline import Pipeline
@@ -103,21 +104,16 @@ def test_only_loopback_without_allow_remote():
 
 @pytest.mark.timeout(60)
 def test_curve_allows_a_known_client_and_refuses_others(tiny_model_path, tmp_path):
-    keys, allowed = tmp_path / "keys", tmp_path / "allowed"
-    keys.mkdir()
-    allowed.mkdir()
-    _, server_secret = zmq.auth.create_certificates(str(keys), "server")
-    good_public, good_secret = zmq.auth.create_certificates(str(keys), "good")
-    zmq.auth.create_certificates(str(keys), "bad")
-    (allowed / "good.key").write_text(Path(good_public).read_text())
-    server_public_key, _ = zmq.auth.load_certificate(str(keys / "server.key"))
+    keys = curve_keys(tmp_path)
+    server_public_key, _ = zmq.auth.load_certificate(str(keys.server_public))
     cfg = mock_cfg(tiny_model_path)
-    cfg.curve_secret_key = Path(server_secret)
-    cfg.curve_clients = allowed
+    cfg.curve_secret_key = keys.server_secret
+    cfg.curve_clients = keys.authorised
     ctx = zmq.Context.instance()
+    secrets = {"good": keys.client_secret, "bad": keys.stranger_secret}
 
     def client(name: str) -> zmq.Socket:
-        public, secret = zmq.auth.load_certificate(str(keys / f"{name}.key_secret"))
+        public, secret = zmq.auth.load_certificate(str(secrets[name]))
         sub = ctx.socket(zmq.SUB)
         sub.curve_publickey, sub.curve_secretkey, sub.curve_serverkey = public, secret, server_public_key
         sub.setsockopt(zmq.SUBSCRIBE, b"pose")
