@@ -151,7 +151,9 @@ class Publisher:
             self.socket.bind(endpoint)
         except zmq.ZMQError as exc:
             self.close()
-            raise EndpointError(f"endpoint {endpoint}: cannot bind ({exc.strerror})") from None
+            hint = ("; another prosipd may publish there, or use it for its command socket, which is its own "
+                    "port + 1 unless --control moves it" if exc.errno == zmq.EADDRINUSE else "")
+            raise EndpointError(f"endpoint {endpoint}: cannot bind ({exc.strerror}{hint})") from None
         # the endpoint actually bound (resolves tcp://127.0.0.1:* to a port)
         self.bound_endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT) or endpoint
         self._packer = msgpack.Packer(use_bin_type=True)

@@ -351,3 +351,16 @@ def test_command_socket_under_curve_answers_authorised_clients_only(tiny_model_p
         assert run.pipeline.control.served == {"status": 1, "reset": 1}  # neither other reset reached it
     finally:
         run.finish(timeout=0)
+
+
+def test_a_pose_endpoint_taken_by_a_command_socket_says_so():
+    """Two daemons on neighbouring ports: the second's pose port may be the first's command socket."""
+    from prosip.daemon.publisher import Publisher
+
+    other = zmq.Context.instance().socket(zmq.REP)
+    port = other.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        with pytest.raises(EndpointError, match="Address already in use; another prosipd .* command socket"):
+            Publisher(f"tcp://127.0.0.1:{port}")
+    finally:
+        other.close(linger=0)
