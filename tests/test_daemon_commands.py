@@ -360,7 +360,7 @@ def test_a_pose_endpoint_taken_by_a_command_socket_says_so():
     other = zmq.Context.instance().socket(zmq.REP)
     port = other.bind_to_random_port("tcp://127.0.0.1")
     try:
-        with pytest.raises(EndpointError, match="Address already in use; another prosipd .* command socket"):
+        with pytest.raises(EndpointError, match=r"Address already in use.*; another prosipd .* command socket"):
             Publisher(f"tcp://127.0.0.1:{port}")
     finally:
         other.close(linger=0)
