@@ -77,6 +77,10 @@ class SerialTransport(Transport):
                     self.port_name, baudrate=self.baudrate, timeout=0, exclusive=self.exclusive
                 )
         except (serial.SerialException, OSError, ValueError) as exc:
+            if "exclusively lock" in str(exc):  # pyserial's words for a port another process holds
+                raise DeviceError(f"serial port {self.port_name}: in use by another program (another prosipd or "
+                                  "prosip-calibrate? a running prosipd takes a new T-pose with `prosip-control "
+                                  "calibrate`)") from None
             raise DeviceError(f"serial port {self.port_name}: cannot open ({_reason(exc)})") from None
 
     def _port(self):

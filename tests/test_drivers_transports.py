@@ -114,6 +114,18 @@ def test_serial_baud_in_address_and_open_errors(pty_pair) -> None:
         SerialTransport("/dev/x").read(0.01)
 
 
+def test_a_serial_port_another_program_holds_is_named_as_such(pty_pair) -> None:
+    """Two readers of one port would split its bytes: the second is refused, and told what to do instead."""
+    _, path = pty_pair
+    first = SerialTransport(path)
+    first.open()
+    try:
+        with pytest.raises(DeviceError, match="in use by another program .*prosip-control calibrate"):
+            SerialTransport(path).open()
+    finally:
+        first.close()
+
+
 def test_serial_url_loopback() -> None:
     t = SerialTransport("loop://")
     t.open()
