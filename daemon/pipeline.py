@@ -785,7 +785,7 @@ class Pipeline:
                  self.poser.contract.input_layout, self.poser.threads)
         log.info("calibration: %s", self.calibration_source if self.calibration else "T-pose capture at start")
         if self.translator is not None:
-            log.info("translation %s (reset to the origin: SIGUSR1)", self.translator.path)
+            log.info("translation %s (reset to the origin: prosip-control reset, or SIGUSR1)", self.translator.path)
         else:
             log.info("no translation stage: root-relative poses")
         try:
