@@ -430,9 +430,7 @@ class Pipeline:
             return
         frames, self._capture = self._capture, []
         try:
-            cal = calibrate_tpose(frames, method=self.capture_method, heading_axis=self.heading_axis,
-                                  sensor_axes=self.sensor_axes,
-                                  sensor_ids=self.assembler.sensor_ids(), source="prosipd T-pose at start")
+            cal = self._calibrate(frames, "prosipd T-pose at start")
         except CalibrationError as exc:
             self.calibration_error = str(exc)
             log.warning("calibration refused, trying again: %s", exc)
@@ -443,6 +441,11 @@ class Pipeline:
         self._ids_checked = True
         log.info("calibrated from a %d-frame T-pose; streaming poses", len(frames))
         self._record(lambda r: r.write_calibration(cal.to_dict()))
+
+    def _calibrate(self, frames: list[Frame], source: str) -> Calibration:
+        """A T-pose capture -> its calibration, with this daemon's method and axes (CalibrationError: refused)."""
+        return calibrate_tpose(frames, method=self.capture_method, heading_axis=self.heading_axis,
+                               sensor_axes=self.sensor_axes, sensor_ids=self.assembler.sensor_ids(), source=source)
 
     def _restart_window(self) -> None:
         """Finish the old stretch (its poses still owed) and start a fresh window; the root stays where it is."""
@@ -462,9 +465,7 @@ class Pipeline:
             return
         frames, self._recapture = self._recapture, None
         try:
-            self._new_calibration = calibrate_tpose(
-                frames, method=self.capture_method, heading_axis=self.heading_axis, sensor_axes=self.sensor_axes,
-                sensor_ids=self.assembler.sensor_ids(), source="prosipd T-pose on command")
+            self._new_calibration = self._calibrate(frames, "prosipd T-pose on command")
         except CalibrationError as exc:
             self.calibration_error = str(exc)
             log.warning("new T-pose refused, keeping the calibration in use: %s", exc)
