@@ -247,3 +247,81 @@ def with_pose_offsets(clip: MotionClip, rng: np.random.Generator, degrees: float
         local[:, knee] = rot @ axis_angle_to_matrix(np.multiply.outer(target - bend, [1.0, 0.0, 0.0]))
     return dataclasses.replace(clip, name=f"{clip.name}+offsets", local_rot=local,
                                meta=dict(clip.meta, pose_offsets_deg=float(degrees)))
+
+
+#: The crouch a `with_crouch_hold` copy holds, by depth d in [0, 1] (degrees about the body's x axis: a
+#: positive angle tilts the pelvis forward or bends a knee, a negative one flexes a hip): knee bend
+#: 35 + 105 d, shin 8 + 27 d forward of the vertical, pelvis 5 + 30 d forward, the feet flat.
+CROUCH_DEPTH = (0.2, 1.0)
+CROUCH_HOLD_SECONDS = (1.0, 3.0)
+CROUCH_EASE_SECONDS = (0.4, 1.2)
+CROUCH_AFTER_SECONDS = 3.0  # of the clip itself after the crouch, so that it also eases out into motion
+_FOOT_JOINTS = [JOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle", "left_foot", "right_foot")]
+
+
+def _rot(axis: str, degrees: float) -> np.ndarray:
+    vec = np.zeros(3)
+    vec["xyz".index(axis)] = np.radians(degrees)
+    return axis_angle_to_matrix(vec)
+
+
+def crouch_pose(first: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Local rotations (24, 3, 3) of a random crouch, with the heading of `first` (a clip's first frame).
+
+    The arms keep `first`'s pose or reach forward for balance; the knees may turn out a little."""
+    depth = rng.uniform(*CROUCH_DEPTH)
+    local = np.array(first, dtype=np.float64, copy=True)
+    pelvis = 5.0 + 30.0 * depth + rng.uniform(-8.0, 8.0)
+    local[0] = _yaw_only(first[0]) @ _rot("x", pelvis)
+    lean = 0.0
+    for name in ("spine1", "spine2", "spine3"):
+        bend = rng.uniform(0.0, 15.0 * depth)
+        local[JOINT_NAMES.index(name)] = _rot("x", bend)
+        lean += bend
+    local[JOINT_NAMES.index("neck")] = _rot("x", -rng.uniform(0.3, 0.8) * (pelvis + lean))
+    knee_common, shin_common = 35.0 + 105.0 * depth, 8.0 + 27.0 * depth + rng.uniform(-5.0, 5.0)
+    turn_out = rng.uniform(0.0, 20.0)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        knee = float(np.clip(knee_common + rng.uniform(-6.0, 6.0), 0.0, 150.0))
+        shin = shin_common + rng.uniform(-3.0, 3.0)
+        local[JOINT_NAMES.index(f"{side}_hip")] = _rot("y", sign * turn_out) @ _rot("x", shin - knee - pelvis)
+        local[JOINT_NAMES.index(f"{side}_knee")] = _rot("x", knee)
+        local[JOINT_NAMES.index(f"{side}_ankle")] = _rot("x", -shin + rng.uniform(-5.0, 5.0))
+        local[JOINT_NAMES.index(f"{side}_foot")] = np.eye(3)
+        if rng.random() < 0.5:  # reach forward, as the static-pose check's squat does
+            local[JOINT_NAMES.index(f"{side}_shoulder")] = _rot("y", -sign * rng.uniform(60.0, 95.0))
+            local[JOINT_NAMES.index(f"{side}_elbow")] = _rot("y", -sign * rng.uniform(0.0, 30.0))
+    return local
+
+
+def with_crouch_hold(clip: MotionClip, rng: np.random.Generator) -> MotionClip:
+    """The clip's first frame held, easing down into a random crouch held 1-3 s and back up, then the
+    clip's first 3 s: a crouch or squat held still, which no dataset here holds.
+
+    Six IMUs can see a squat at rest (the pelvis and shins tilt, the trunk leans), but the network had only
+    seen squats in motion and drew a held one standing (docs/RESULTS.md, "Still poses"). The feet stay
+    planted: the root moves so that the feet's midpoint and the lower foot's height stay where they were.
+    """
+    from prosip.motion.body import builtin_body
+
+    fps = clip.fps
+    local = np.asarray(clip.local_rot, dtype=np.float64)
+    trans = np.asarray(clip.trans, dtype=np.float64)
+    crouch = crouch_pose(local[0], rng)
+    lead = int(rng.uniform(0.3, 1.0) * fps)
+    down, up = (int(rng.uniform(*CROUCH_EASE_SECONDS) * fps) for _ in range(2))
+    hold = int(rng.uniform(*CROUCH_HOLD_SECONDS) * fps)
+    down_rot, _ = _blend(local[0], crouch, trans[0], trans[0], down)
+    up_rot, _ = _blend(crouch, local[0], trans[0], trans[0], up)
+    still = np.concatenate([np.broadcast_to(local[0], (lead + 1, *crouch.shape)), down_rot,
+                            np.broadcast_to(crouch, (hold, *crouch.shape)), up_rot])
+    _, joints = builtin_body().forward(still)
+    feet = joints[:, _FOOT_JOINTS]
+    anchor = np.concatenate([feet[..., [0, 2]].mean(axis=1), feet[..., 1].min(axis=1, keepdims=True)], axis=1)
+    anchor = anchor[:, [0, 2, 1]]  # x, y, z
+    still_trans = trans[0] + anchor[0] - anchor
+    after = min(len(clip), int(CROUCH_AFTER_SECONDS * fps) + 1)
+    rot = np.concatenate([still, local[1:after]])
+    pos = np.concatenate([still_trans, trans[1:after]])
+    meta = dict(clip.meta, crouch={"hold_at": lead + 1 + down, "hold_frames": hold})
+    return dataclasses.replace(clip, name=f"{clip.name}+crouch", local_rot=rot, trans=pos, meta=meta)

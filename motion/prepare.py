@@ -1,8 +1,8 @@
 """prosip-prepare: a folder of motion or IMU data -> one cache file for training and evaluation.
 
     prosip-prepare SRC -o cache.npz [--format auto|cmu|amass|dip|totalcapture] [--smpl PATH]
-                   [--noise/--no-noise] [--mirror] [--speeds F,F] [--still] [--pose-offsets DEG] [--jobs N]
-                   [--seed S] [--test-subjects A,B]
+                   [--noise/--no-noise] [--mirror] [--speeds F,F] [--still] [--pose-offsets DEG] [--crouch]
+                   [--jobs N] [--seed S] [--test-subjects A,B]
 
 * cmu: a folder with ``index.tsv`` (../shared/data/cmu); motions via prosip.motion.load, virtual IMUs
   synthesised. Default split: test = subjects 02, 05, 08, 13 (the CMU README's suggestion).
@@ -36,7 +36,14 @@ import numpy as np
 from prosip.cli import add_version_argument, float_in, progress_bar
 from prosip.daemon.config import RANGES
 from prosip.errors import ProsipError, cli_entry
-from prosip.motion.augment import change_speed, mirror, resample, with_pose_offsets, with_still_segments
+from prosip.motion.augment import (
+    change_speed,
+    mirror,
+    resample,
+    with_crouch_hold,
+    with_pose_offsets,
+    with_still_segments,
+)
 from prosip.motion.body import BodyModel, load_body
 from prosip.motion.cache import cache_summary, save_cache
 from prosip.motion.imu import synthesize
@@ -114,6 +121,7 @@ class Options:
     val_subjects: tuple[str, ...] | None = None
     still: bool = False
     pose_offsets_deg: float = 0.0  # > 0: also each training clip with random pose offsets of this size
+    crouch: bool = False  # also each training clip easing into a held crouch (`with_crouch_hold`)
     tc_positions: str | None = None
     #: SensorNoise fields changed from their defaults (`--noise-param NAME=VALUE`), as (name, value) pairs.
     noise_params: tuple[tuple[str, float], ...] = ()
@@ -309,6 +317,9 @@ def process_item(item: WorkItem) -> ItemResult:
                 if options.pose_offsets_deg > 0:
                     rng = np.random.default_rng([options.seed, item.index, 98])
                     clips += [with_pose_offsets(clip, rng, options.pose_offsets_deg)]
+                if options.crouch:
+                    rng = np.random.default_rng([options.seed, item.index, 97])
+                    clips += [with_crouch_hold(clip, rng)]
             if options.mirror:
                 clips += [mirror(c) for c in clips]
             shaped = _body_for(clip, options, body)
@@ -482,6 +493,7 @@ def prepare(src: str | Path, output: str | Path, options: Options, jobs: int = 1
         "speeds": list(options.speeds), "seed": options.seed, "files": len(items),
         "skipped": [{"file": f, "reason": r} for f, r in skipped], "rigs": rigs, "still": options.still,
         **({"pose_offsets_deg": options.pose_offsets_deg} if options.pose_offsets_deg else {}),
+        **({"crouch": True} if options.crouch else {}),
         **({"noise_params": dict(options.noise_params)} if options.noise_params else {}),
     }
     save_cache(output, sequences, {}, info=info)
@@ -537,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-offsets", type=float, default=0.0, metavar="DEG",
                    help="motion capture only: also add each training clip with slowly changing random offsets "
                         "of up to DEG degrees on the hips, shoulders, spine and knees (docs/DATA.md)")
+    p.add_argument("--crouch", action="store_true",
+                   help="motion capture only: also add each training clip easing from its first frame into a "
+                        "random crouch held 1-3 s and back (docs/DATA.md)")
     p.add_argument("--tc-positions", help="TotalCapture root with S1..S5/<motion>/gt_skel_gbl_pos.txt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -591,8 +606,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ProsipError("--noise-param changes the sensor error model, which --no-noise turns off")
     options = Options(fmt=fmt, smpl=args.smpl, height=args.height, noise=args.noise, mirror=args.mirror,
                       speeds=speeds, seed=args.seed, test_subjects=test_subjects, val_subjects=val_subjects,
-                      still=args.still, pose_offsets_deg=args.pose_offsets, tc_positions=args.tc_positions,
-                      noise_params=noise_params)
+                      still=args.still, pose_offsets_deg=args.pose_offsets, crouch=args.crouch,
+                      tc_positions=args.tc_positions, noise_params=noise_params)
     if args.smpl:
         load_body(args.smpl)  # fail early, with one line, on a bad model file
     check_output_file(args.output, "a prosip cache")  # before preparing, not after it

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prosip.motion.augment import KNEE_RANGE_RAD, POSE_OFFSET_SHARES, change_speed, mirror, resample, with_pose_offsets
+from prosip.motion.augment import (
+    KNEE_RANGE_RAD,
+    POSE_OFFSET_SHARES,
+    change_speed,
+    mirror,
+    resample,
+    with_crouch_hold,
+    with_pose_offsets,
+)
 from prosip.motion.body import BodyModel, builtin_body
 from prosip.motion.imu import synthesize
 from prosip.rotations import axis_angle_to_matrix, geodesic_angle, rot_x, rot_y, rot_z
@@ -130,3 +138,39 @@ def test_pose_offsets_move_only_the_chosen_joints_smoothly_and_keep_the_knees_hi
     assert np.abs(step).max() < 3.0  # slow: a few degrees a frame at most on top of the motion's own
     again = with_pose_offsets(clip, np.random.default_rng(0), degrees=30.0)
     np.testing.assert_allclose(again.local_rot, out.local_rot, atol=1e-12)
+
+
+def test_crouch_hold_eases_into_a_held_crouch_with_the_feet_planted_then_goes_on_with_the_clip():
+    """--crouch: the first frame held, a crouch (knees bent, shins forward, feet flat) held still with the
+    feet where they stood and the lower foot on its floor, then the clip from its second frame on."""
+    clip = _clip(400, seed=5)
+    body = builtin_body()
+    for seed in range(6):
+        out = with_crouch_hold(clip, np.random.default_rng(seed))
+        assert out.name == "c+crouch"
+        at, frames = out.meta["crouch"]["hold_at"], out.meta["crouch"]["hold_frames"]
+        assert 55 <= frames <= 180
+        lead = len(out) - (3 * 60)  # the copy ends with the clip's frames 1..180
+        np.testing.assert_allclose(out.local_rot[lead:], clip.local_rot[1:181], atol=1e-12)
+        np.testing.assert_allclose(out.trans[lead:], clip.trans[1:181], atol=1e-12)
+        held = out.local_rot[at : at + frames]
+        np.testing.assert_allclose(held, np.broadcast_to(held[0], held.shape), atol=1e-12)
+        glob, joints = body.forward(out.local_rot[:lead], out.trans[:lead])
+        feet = joints[:, [7, 8, 10, 11]]
+        np.testing.assert_allclose(feet[..., [0, 2]].mean(axis=1), np.broadcast_to(feet[0][:, [0, 2]].mean(axis=0),
+                                   (lead, 2)), atol=1e-9)
+        np.testing.assert_allclose(feet[..., 1].min(axis=1), feet[0, :, 1].min(), atol=1e-9)
+        for side in ("left", "right"):
+            knee = np.degrees(geodesic_angle(held[0, JOINT_NAMES.index(f"{side}_knee")], np.eye(3)))
+            shin_axis = glob[at, JOINT_NAMES.index(f"{side}_knee")] @ np.array([0.0, -1.0, 0.0])
+            shin_tilt = np.degrees(np.arccos(-shin_axis[1]))
+            foot_up = glob[at, JOINT_NAMES.index(f"{side}_ankle")] @ np.array([0.0, 1.0, 0.0])
+            assert 29.0 <= knee <= 150.0 and 0.0 < shin_tilt < 45.0
+            assert np.degrees(np.arccos(np.clip(foot_up[1], -1, 1))) < 15.0  # the feet flat on the floor
+        heading = glob[at, 0] @ np.array([0.0, 0.0, 1.0])
+        first = clip.local_rot[0, 0] @ np.array([0.0, 0.0, 1.0])
+        assert np.degrees(abs(np.arctan2(heading[0], heading[2]) - np.arctan2(first[0], first[2]))) < 1e-6
+        seq = synthesize(out, body, None)
+        assert np.abs(seq.acc[at + 5 : at + frames - 5]).max() < 1e-9  # still inside the hold
+    again = with_crouch_hold(clip, np.random.default_rng(0))
+    np.testing.assert_allclose(again.local_rot, with_crouch_hold(clip, np.random.default_rng(0)).local_rot, atol=1e-12)

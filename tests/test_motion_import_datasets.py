@@ -251,14 +251,15 @@ def test_prepare_splits_each_dataset_and_says_which_rig(tmp_path: Path, capsys) 
     _copy_dataset(DATA / "bandai", bandai, ["dataset-1/dataset-1_bye_normal_001.bvh.xz",
                                             "dataset-1/dataset-1_bye_old_001.bvh.xz"], rig="someone's label")
     assert prepare_main([str(bandai), "-o", str(tmp_path / "b.npz"), "--jobs", "1", "--no-progress",
-                         "--still"]) == 0
+                         "--still", "--crouch"]) == 0
     printed = capsys.readouterr().out
     assert "bandai (detected from the joint names): 2 file(s)" in printed
     seqs = load_sequences(tmp_path / "b.npz")
     assert {s.name: s.meta["split"] for s in seqs} == {
         "bandai/dataset-1/dataset-1_bye_normal_001": "train",
         "bandai/dataset-1/dataset-1_bye_normal_001+still": "train",
-        "bandai/dataset-1/dataset-1_bye_old_001": "val"}  # a held-out style; no still copy outside train
+        "bandai/dataset-1/dataset-1_bye_normal_001+crouch": "train",
+        "bandai/dataset-1/dataset-1_bye_old_001": "val"}  # a held-out style; no still or crouch copy outside train
 
 
 def test_still_segments_hold_a_tpose_then_a_rest_stance_then_ease_into_the_motion() -> None:
