@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from prosip.cli import add_version_argument, non_negative_int, positive_int
+from prosip.cli import add_version_argument, non_negative_int, positive_float, positive_int
 from prosip.errors import InputFileError, ProsipError, cli_entry, refuse_directory
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import check_protocol, evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
-from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged
+from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged, SensorCapped
 from prosip.evaluation.report import ModelEvaluation, full_report, write_outputs
 from prosip.outputs import check_output_folder
 from prosip.types import ImuSequence
@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--knee-hinge", choices=KNEE_HINGE_KEEPS,
                    help="experiment: every predicted knee made a pure hinge, keeping the shin or the thigh as "
                         "predicted (not what the daemon runs)")
+    p.add_argument("--sensor-cap", type=positive_float, metavar="DEG",
+                   help="experiment: every sensored bone kept within DEG degrees of its calibrated sensor "
+                        "(not what the daemon runs)")
     p.add_argument("--no-plots", action="store_true", help="write only the table and the JSON")
     p.add_argument("--no-references", action="store_true",
                    help="leave out the reference rows (sensor copy, mean pose of the cache's train split)")
@@ -212,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         models = [MirrorAveraged(m) for m in models]
     if args.knee_hinge:
         models = [KneeHinged(m, args.knee_hinge) for m in models]
+    if args.sensor_cap:
+        models = [SensorCapped(m, args.sensor_cap) for m in models]
     sequences = load_split(args.cache, args.split, args.limit)
     body, body_name = load_body(args.smpl)
     if args.sequence:

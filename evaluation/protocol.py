@@ -15,9 +15,10 @@ from typing import Protocol
 import numpy as np
 
 from prosip.contract import ModelContract
+from prosip.evaluation.references import SENSORED_OUTPUTS
 from prosip.features import normalize_imu, reduced_to_full_local
 from prosip.motion.augment import mirror_readings, mirror_rotations
-from prosip.rotations import matrix_to_sixd, rot_x, sixd_to_matrix
+from prosip.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_sixd, rot_x, sixd_to_matrix
 from prosip.skeleton import MIRROR_JOINTS, REDUCED_JOINTS, ROOT_SENSOR
 from prosip.types import ImuSequence
 
@@ -98,6 +99,46 @@ class KneeHinged(WrappedModel):
             else:
                 reduced[:, shin] = upper @ hinge
         return reduced.astype(np.float32)
+
+
+def sensor_copy(ori: np.ndarray) -> np.ndarray:
+    """(N, 5, 3, 3) the five sensored bones as their calibrated sensors say: R_5ᵀR_i (root-relative)."""
+    ori = np.asarray(ori, dtype=np.float64)
+    return np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)[:, None] @ ori[:, :ROOT_SENSOR]
+
+
+def cap_sensored_bones(reduced: np.ndarray, ori: np.ndarray, degrees: float) -> np.ndarray:
+    """`reduced` (N, 15, 3, 3) with each sensored bone turned back to at most `degrees` from its sensor copy,
+    about the same axis (float64)."""
+    if not degrees > 0:
+        raise ValueError(f"the cap must be positive degrees, got {degrees!r}")
+    reduced = np.array(reduced, dtype=np.float64)
+    copy, slots = sensor_copy(ori), list(SENSORED_OUTPUTS)
+    offset = matrix_to_axis_angle(np.swapaxes(copy, -1, -2) @ reduced[:, slots])
+    angle = np.linalg.norm(offset, axis=-1, keepdims=True)
+    scale = np.minimum(1.0, np.radians(float(degrees)) / np.maximum(angle, 1e-12))
+    reduced[:, slots] = copy @ axis_angle_to_matrix(offset * scale)
+    return reduced
+
+
+class SensorCapped(WrappedModel):
+    """Each sensored bone kept within `degrees` of its calibrated sensor (`prosip-eval --sensor-cap DEG`).
+
+    The network corrects each sensored bone's measured orientation (the mounting error, the filter's lag);
+    on motion unlike its training data it may correct a bone away from its sensor. An experiment, measured
+    and not kept (docs/RESULTS.md, "After v7"; `python -m prosip.tools.sensor_caps` sweeps the cap); the
+    daemon does not run it.
+    """
+
+    def __init__(self, model: WindowModel, degrees: float) -> None:
+        if not degrees > 0:
+            raise ValueError(f"the cap must be positive degrees, got {degrees!r}")
+        super().__init__(model)
+        self.degrees = float(degrees)
+
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
+        reduced = self.model.predict_reduced(ori, acc, online=online)
+        return cap_sensored_bones(reduced, ori, self.degrees).astype(np.float32)
 
 
 def online_window_indices(num_frames: int, past: int, future: int) -> np.ndarray:

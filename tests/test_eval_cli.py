@@ -208,3 +208,33 @@ def test_results_tool_writes_a_report_per_evaluation_and_the_summary(tiny_cache,
     a, b = ([float(v) for v in row.split("|")[5:8]] for row in rows[:2])
     np.testing.assert_allclose(a, b, atol=0.02, err_msg="the same model gives the same figures (JAE, JPE, SIP)")
     assert (tmp_path / "out" / "tiny_test" / "results.md").is_file() and summary in capsys.readouterr().out
+
+
+def test_sensor_caps_tool_gives_the_evaluations_sensored_bones_and_the_cap_flag_agrees(tiny_model_path, tiny_cache,
+                                                                                       tmp_path, capsys):
+    """python -m prosip.tools.sensor_caps: its model and sensor-copy rows are prosip-eval's "sensored bones" of the
+    model and of the sensor-copy reference; a cap row is what `prosip-eval --sensor-cap` reports; a cap wider
+    than any correction leaves the model as it is."""
+    from prosip.tools.sensor_caps import main as caps
+
+    common = ["--cache", tiny_cache, "--quiet", "--no-plots", "--no-static"]
+    assert _run(capsys, tiny_model_path, *common, "--out", tmp_path / "plain")[0] == 0
+    assert _run(capsys, tiny_model_path, *common, "--no-references", "--out", tmp_path / "capped",
+                "--sensor-cap", "5")[0] == 0
+    plain = json.loads((tmp_path / "plain" / "results.json").read_text())["models"]
+    capped = json.loads((tmp_path / "capped" / "results.json").read_text())["models"][0]
+    group = {m["label"]: m["joint_groups_deg"]["sensored bones"] for m in plain}
+    assert caps(["--cache", str(tiny_cache), "--model", str(tiny_model_path), "--caps", "5,180"]) == 0
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and not line.startswith("| estimate")}
+    mean = {label: float(cells[5].strip(" *")) for label, cells in rows.items()}
+    assert set(mean) == {"sensor copy", "model", "cap 5°", "cap 180°"}
+    model_label = next(label for label in group if label not in ("sensor copy", "mean pose"))
+    assert mean["model"] == pytest.approx(group[model_label], abs=2e-3)
+    assert mean["sensor copy"] == pytest.approx(group["sensor copy"], abs=2e-3)
+    assert mean["cap 5°"] == pytest.approx(capped["joint_groups_deg"]["sensored bones"], abs=2e-3)
+    assert mean["cap 180°"] == pytest.approx(mean["model"], abs=2e-3)
+    assert mean["cap 5°"] != pytest.approx(mean["model"], abs=1e-3)  # the tiny model strays further than 5°
+    with pytest.raises(SystemExit):
+        caps(["--cache", str(tiny_cache), "--caps", "0"])
+    assert "each cap must be positive" in capsys.readouterr().err

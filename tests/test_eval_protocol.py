@@ -150,3 +150,47 @@ def test_knee_hinge_leaves_a_hinge_knee_alone_and_makes_every_knee_a_hinge(tiny_
                                    direct[:, thigh] if keep == "shin" else direct[:, shin], atol=1e-3)
     with pytest.raises(ValueError, match="keep must be one of"):
         KneeHinged(fixed, "hip")
+
+
+def test_sensor_cap_keeps_each_sensored_bone_within_the_cap_of_its_sensor(tiny_model_path):
+    """--sensor-cap: an estimate within the cap is unchanged, one beyond it is turned back onto the cap about the
+    same axis, and no other joint moves."""
+    from prosip.evaluation.protocol import SensorCapped
+    from prosip.evaluation.references import SENSORED_OUTPUTS as SENSORED_SLOTS
+    from prosip.rotations import axis_angle_to_matrix, geodesic_angle
+    from prosip.skeleton import ROOT_SENSOR
+
+    rng = np.random.default_rng(11)
+    poser = OnnxPoser(tiny_model_path)
+    seq = _sequence(30, 3)
+    frames = len(seq)
+    axes = rng.normal(size=(frames, 5, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    angles = rng.uniform(0.0, np.radians(40.0), size=(frames, 5, 1))
+    others = axis_angle_to_matrix(rng.normal(scale=0.5, size=(frames, 15, 3)))
+
+    class Fixed:  # the sensored bones off their sensors by a known rotation, random elsewhere
+        contract = poser.contract
+
+        def predict_reduced(self, ori, acc, online=True):
+            out = others.copy()
+            copy = np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)[:, None] @ ori[:, :ROOT_SENSOR]
+            out[:, list(SENSORED_SLOTS)] = copy @ axis_angle_to_matrix(axes * angles)
+            return out
+
+    direct = Fixed().predict_reduced(seq.ori, seq.acc)
+    out = SensorCapped(Fixed(), 12.0).predict_reduced(seq.ori, seq.acc).astype(np.float64)
+    ori = np.asarray(seq.ori, np.float64)
+    copy = np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)[:, None] @ ori[:, :ROOT_SENSOR]
+    off = np.degrees(geodesic_angle(copy, out[:, list(SENSORED_SLOTS)]))
+    expected = np.minimum(np.degrees(angles[..., 0]), 12.0)
+    np.testing.assert_allclose(off, expected, atol=1e-3)
+    inside = np.degrees(angles[..., 0]) < 12.0
+    np.testing.assert_allclose(out[:, list(SENSORED_SLOTS)][inside], direct[:, list(SENSORED_SLOTS)][inside], atol=1e-5)
+    beyond = ~inside  # on the arc from the sensor to the estimate: the rest of the way is the estimate's own
+    rest = np.degrees(geodesic_angle(out[:, list(SENSORED_SLOTS)], direct[:, list(SENSORED_SLOTS)]))
+    np.testing.assert_allclose(rest[beyond], np.degrees(angles[..., 0])[beyond] - 12.0, atol=1e-3)
+    unsensored = [j for j in range(15) if j not in SENSORED_SLOTS]
+    np.testing.assert_allclose(out[:, unsensored], direct[:, unsensored], atol=1e-6)
+    with pytest.raises(ValueError, match="must be positive"):
+        SensorCapped(Fixed(), 0.0)
