@@ -52,6 +52,7 @@ from prosip.rotations import geodesic_angle
 from prosip.skeleton import FPS, ROOT_SENSOR
 from prosip.translation import (
     ANCHOR_JOINTS,
+    LOCK_POSE_CONTACT,
     MAX_FLIGHT_S,
     FootLock,
     OnnxTranslator,
@@ -140,7 +141,7 @@ class SequenceResult:
 
 def evaluate_sequence(seq: ImuSequence, local_rot: np.ndarray, contact: np.ndarray, velocity: np.ndarray,
                       body, fps: float = FPS, max_flight_s: float | None = MAX_FLIGHT_S,
-                      lock_pose_contact: tuple[float, float] | None = None) -> SequenceResult:
+                      lock_pose_contact: tuple[float, float] | None = LOCK_POSE_CONTACT) -> SequenceResult:
     """All metrics of one sequence; `local_rot` (N, 24, 3, 3) is the pose being evaluated."""
     local_rot = np.asarray(local_rot, dtype=np.float64)
     _, joints = body.forward(local_rot)
@@ -354,8 +355,9 @@ def network_outputs(cache: str, split: str = "test", model: str | Path | None = 
 
 def run(cache: str, split: str = "test", model: str | Path | None = None, pose_model: str | Path | None = None,
         true_pose: bool = False, threads: int = 1, subjects: tuple[str, ...] = (),
-        max_flight_s: float | None = MAX_FLIGHT_S, lock_pose_contact: tuple[float, float] | None = None,
-        every: int = 1) -> tuple[dict[str, Any], list[SequenceResult]]:
+        max_flight_s: float | None = MAX_FLIGHT_S,
+        lock_pose_contact: tuple[float, float] | None = LOCK_POSE_CONTACT, every: int = 1
+        ) -> tuple[dict[str, Any], list[SequenceResult]]:
     """`every` > 1, an experiment (docs/PERFORMANCE.md): the translation network's outputs of every `every`-th
     frame only, held over the frames between (what running it at a lower rate would give; the daemon runs it
     on every frame)."""
@@ -374,7 +376,7 @@ def run(cache: str, split: str = "test", model: str | Path | None = None, pose_m
     report: dict[str, Any] = {
         "cache": Path(cache).name, "split": split, "translation_model": translation_path,
         "pose": pose_path, "max_flight_s": max_flight_s, "overall": summarise(results),
-        **({"lock_pose_contact": list(lock_pose_contact)} if lock_pose_contact else {}),
+        "lock_pose_contact": list(lock_pose_contact) if lock_pose_contact else None,
         **({"translation_every": every} if every > 1 else {}),
         "per_subject": {s: summarise([r for r in results if r.subject == s])
                         for s in sorted({r.subject for r in results})},
@@ -400,16 +402,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-flight", type=_max_flight, default=MAX_FLIGHT_S, metavar="S",
                    help=f"seconds with no contact before the lower foot is taken as planted, or 'none' "
                         f"(default {MAX_FLIGHT_S}, what the daemon uses)")
-    p.add_argument("--lock-pose-contact", type=_pose_contact, default=None, metavar="H,V",
-                   help="experiment: the foot lock also pins a foot whose sole the pose puts below H m and whose "
-                        "toe moves slower than V m/s (docs/RESULTS.md, 'After v6'; the daemon does not)")
+    p.add_argument("--lock-pose-contact", type=_pose_contact, default=LOCK_POSE_CONTACT, metavar="H,V",
+                   help="the foot lock also pins a foot whose sole the pose puts below H m and whose toe moves "
+                        "slower than V m/s, or 'none' for the network's contacts only (default "
+                        f"{LOCK_POSE_CONTACT[0]:g},{LOCK_POSE_CONTACT[1]:g}, what the daemon uses)")
     p.add_argument("--every", type=positive_int, default=1, metavar="N",
                    help="experiment: the translation network's outputs of every Nth frame only, held between "
                         "(docs/PERFORMANCE.md; the daemon runs it on every frame)")
     return p
 
 
-def _pose_contact(text: str) -> tuple[float, float]:
+def _pose_contact(text: str) -> tuple[float, float] | None:
+    if text.strip().lower() == "none":
+        return None
     try:
         height, speed = (float(v) for v in text.split(","))
     except ValueError:

@@ -70,6 +70,11 @@ LOCK_OFF = 0.3
 LOCK_MAX_OFFSET_M = 0.15
 #: After a foot is let go, what is left of its correction fades with this time constant (no pop).
 LOCK_FADE_S = 0.1
+#: A foot whose sole the pose puts below this height (m) and whose toe moves slower than this (m/s) is pinned
+#: too, whatever the network's contact: the network misses contacts on motion it has not seen (a dancer on her
+#: toes). It lowered skating on every validation split for at most 0.1° more leg error (docs/RESULTS.md,
+#: "The foot lock on the pose's own contacts").
+LOCK_POSE_CONTACT: tuple[float, float] = (0.03, 0.4)
 
 
 # --- geometry shared by training, fusion and evaluation ----------------------------------------------
@@ -460,9 +465,9 @@ class FootLock:
 
     def __init__(self, fps: float = FPS, on: float = LOCK_ON, off: float = LOCK_OFF,
                  max_offset_m: float = LOCK_MAX_OFFSET_M, fade_s: float = LOCK_FADE_S,
-                 pose_contact: tuple[float, float] | None = None) -> None:
-        """`pose_contact` (height m, speed m/s), an experiment (docs/RESULTS.md, "After v6"): also treat as in
-        contact a foot whose sole the pose puts below that height and whose toe moves slower than that."""
+                 pose_contact: tuple[float, float] | None = LOCK_POSE_CONTACT) -> None:
+        """`pose_contact` (height m, speed m/s; None: the network's contacts only): also treat as in contact a
+        foot whose sole the pose puts below that height and whose toe moves slower than that."""
         if not 0.0 <= off <= on <= 1.0:
             raise ValueError(f"foot lock thresholds must satisfy 0 <= off <= on <= 1, got {off}, {on}")
         if pose_contact is not None and not (pose_contact[0] > 0 and pose_contact[1] > 0):

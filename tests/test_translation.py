@@ -13,6 +13,7 @@ from prosip.translation import (
     LEG_CHAINS,
     LOCK_FADE_S,
     LOCK_MAX_OFFSET_M,
+    LOCK_POSE_CONTACT,
     FootLock,
     OnnxTranslator,
     RootFuser,
@@ -154,9 +155,10 @@ def test_foot_lock_pins_the_second_foot_of_a_double_support():
 def test_foot_lock_lets_go_without_a_jump_and_the_correction_fades():
     n, lifted = 60, 30
     local, joints, contact = sliding_double_support(n)
-    contact[lifted:, 1] = 0.05  # the right foot leaves the floor
+    contact[lifted:, 1] = 0.05  # the network says the right foot leaves the floor ...
     root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
-    _, locked = lock_feet_sequence(local, joints, root, contact, FPS)
+    # ... though this pose keeps it low and slow, which the default lock would take as a contact of its own
+    _, locked = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=None))
     correction = np.linalg.norm(locked[:, ANCHOR_JOINTS[1]] - joints[:, ANCHOR_JOINTS[1]], axis=-1)
     assert correction[lifted - 1] > 0.02, "held while planted"
     decay = np.exp(-1.0 / (LOCK_FADE_S * FPS))
@@ -186,15 +188,17 @@ def test_foot_lock_never_holds_a_foot_far_from_the_pose_and_resets():
 
 
 def test_foot_lock_on_the_pose_contact_pins_a_low_slow_foot_the_network_missed():
-    """pose_contact (the experiment of docs/RESULTS.md "After v6"): the sliding right foot is on the floor and
-    slow, so it is pinned although the network gives it no contact; fast or lifted, it is not."""
+    """pose_contact (on by default since docs/RESULTS.md "The foot lock on the pose's own contacts"): the sliding
+    right foot is on the floor and slow, so it is pinned although the network gives it no contact; fast or
+    lifted, it is not; with pose_contact=None only the network's contacts pin."""
     n = 40
     local, joints, contact = sliding_double_support(n)  # the right toe slides ~0.1 m/s
     contact[:, 1] = 0.0  # the network missed the right foot's contact
     root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
-    _, plain = lock_feet_sequence(local, joints, root, contact, FPS)
-    np.testing.assert_allclose(plain, joints, atol=1e-12)  # no contact: no pin
-    _, locked = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=(0.03, 0.4)))
+    _, plain = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=None))
+    np.testing.assert_allclose(plain, joints, atol=1e-12)  # no contact from the network, none asked of the pose
+    assert FootLock(FPS).pose_contact == LOCK_POSE_CONTACT == (0.03, 0.4)
+    _, locked = lock_feet_sequence(local, joints, root, contact, FPS)
     pinned = root + locked[:, ANCHOR_JOINTS[1]]
     np.testing.assert_allclose(pinned[1:], np.repeat(pinned[1:2], n - 1, axis=0), atol=1e-6)
     _, slow_only = lock_feet_sequence(local, joints, root, contact, FPS, FootLock(FPS, pose_contact=(0.03, 0.01)))
@@ -494,8 +498,11 @@ def test_evaluation_max_flight_and_lock_pose_contact_options(tmp_path, tiny_tran
         err = capsys.readouterr().err.strip().splitlines()
         assert "--max-flight" in err[-1] and bad in err[-1]
     assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
-                 "--out", str(out), "--lock-pose-contact", "0.03,0.4"]) == 0
-    assert json.loads((out / "translation.json").read_text())["lock_pose_contact"] == [0.03, 0.4]
+                 "--out", str(out)]) == 0
+    assert json.loads((out / "translation.json").read_text())["lock_pose_contact"] == [0.03, 0.4]  # the default
+    assert main(["--cache", str(cache), "--split", "test", "--model", str(tiny_translation_path), "--true-pose",
+                 "--out", str(out), "--lock-pose-contact", "none"]) == 0
+    assert json.loads((out / "translation.json").read_text())["lock_pose_contact"] is None
     capsys.readouterr()
     for bad in ("0.03", "0,0.4", "low,slow"):
         with pytest.raises(SystemExit):
