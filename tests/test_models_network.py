@@ -63,7 +63,9 @@ def test_inference_decodes_the_prior_mean_and_outputs_rotations() -> None:
     assert out.shape == (3, 26, 15, 3, 3)
     assert torch.allclose(out, model.decode(x, model.prior(x)[0]), rtol=1e-4, atol=1e-4)
     eye = torch.eye(3).expand_as(out)
-    assert torch.allclose(out @ out.transpose(-1, -2), eye, atol=1e-5)
+    # float32 Gram-Schmidt of the 6D outputs: orthonormal to some hundred ulps; one CPU gave 1.1e-5, so the
+    # bound leaves room for other instruction sets
+    assert torch.allclose(out @ out.transpose(-1, -2), eye, atol=1e-4)
 
 
 def test_sampling_from_the_prior() -> None:
