@@ -42,12 +42,17 @@ fuzz: $(STAMP)
 V1 := e86e9d1
 V5 := d7d337f
 V6 := 763551a
+V7 := d4f1a1b
 COMMERCIAL_V1 := b459197
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
 
 cache/%.npz: | $(STAMP)
 	$(BIN)/prosip-prepare ../shared/data/$* -o $@ --mirror --still $(if $(filter cmu,$*),--speeds 0.8$(comma)1.25) --jobs 2
+
+# CMU's training clips easing into a held crouch (stage 9, docs/DATA.md "Held crouches").
+cache/cmu_crouch.npz: | $(STAMP)
+	$(BIN)/prosip-prepare ../shared/data/cmu -o $@ --mirror --crouch --jobs 2
 
 comma := ,
 
@@ -66,6 +71,10 @@ runs/v6/default_v6.onnx:
 	mkdir -p runs/v6
 	git show $(V6):models/default.onnx > runs/v6/default_v6.onnx
 
+runs/v7/default_v7.onnx:
+	mkdir -p runs/v7
+	git show $(V7):models/default.onnx > runs/v7/default_v7.onnx
+
 runs/commercial_v1/commercial_v1.onnx:
 	mkdir -p runs/commercial_v1
 	git show $(COMMERCIAL_V1):models/commercial.onnx > runs/commercial_v1/commercial_v1.onnx
@@ -73,15 +82,15 @@ runs/commercial_v1/commercial_v1.onnx:
 # Fine-tunes the previous default (v1) on all four datasets in seven stages (models/configs/default_stage1.toml,
 # default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, default_stage5.toml: the
 # joint-position term, default_stage6.toml and default_stage7.toml: dropout), widens the result to the paper's
-# widths computing the same function and trains that (default_stage8.toml), and exports it as the streaming
-# graph with the sensored bones' anchor filtered over five frames (docs/RESULTS.md, "v7"); resumable: run it
-# again after a stop.
+# widths computing the same function and trains that (default_stage8.toml), fine-tunes that with held crouches
+# (default_stage9.toml), and exports its last checkpoint as the streaming graph with the sensored bones' anchor
+# filtered over five frames (docs/RESULTS.md, "v8"); resumable: run it again after a stop.
 # One resumable training stage: $(call train_stage,CONFIG,RUN_DIR[,INIT_CHECKPOINT]) resumes RUN_DIR/last.pt
 # when a stop left one, else starts (from INIT_CHECKPOINT when given).
 train_stage = if [ -f $(2)/last.pt ]; then $(BIN)/prosip-train --config $(1) --resume --threads 1; \
 	else $(BIN)/prosip-train --config $(1) $(if $(3),--init $(3)) --threads 1; fi
 
-model: $(CACHES) runs/v1/default_v1.pt
+model: $(CACHES) cache/cmu_crouch.npz runs/v1/default_v1.pt
 	$(call train_stage,models/configs/default_stage1.toml,runs/default_stage1,runs/v1/default_v1.pt)
 	$(call train_stage,models/configs/default.toml,runs/default,runs/default_stage1/best.pt)
 	$(call train_stage,models/configs/default_stage3.toml,runs/default_stage3,runs/default/best.pt)
@@ -92,8 +101,9 @@ model: $(CACHES) runs/v1/default_v1.pt
 	[ -f runs/default_stage8_init.pt ] || $(BIN)/python -m prosip.tools.widen_checkpoint runs/default_stage7/best.pt \
 	  -o runs/default_stage8_init.pt --width 256 --lstm-hidden 128 --latent 1024
 	$(call train_stage,models/configs/default_stage8.toml,runs/default_stage8,runs/default_stage8_init.pt)
-	$(BIN)/prosip-export runs/default_stage8/best.pt -o models/default.onnx --weights models/default.pt --anchor-smoothing 2 \
-	  --graph stream
+	$(call train_stage,models/configs/default_stage9.toml,runs/default_stage9,runs/default_stage8/best.pt)
+	$(BIN)/prosip-export runs/default_stage9/step1000.pt -o models/default.onnx --weights models/default.pt \
+	  --anchor-smoothing 2 --graph stream
 
 # The same network on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
 # Two stages: the paper's losses from scratch (models/configs/commercial.toml), then what the default's stages
@@ -111,9 +121,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v6/default_v6.onnx runs/commercial_v1/commercial_v1.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v7/default_v7.onnx runs/commercial_v1/commercial_v1.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v6=runs/v6/default_v6.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
+	  --model v7=runs/v7/default_v7.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 
