@@ -44,6 +44,7 @@ TAKEOVER_AFTER = 2.0
 #: Ticks one sample may complete at most, beyond what the resync window allows (a guard: emission is
 #: bounded by the time the sample covers, and never loops when the grid cannot advance).
 _EMIT_SLACK = 4
+_IDENTITY_QUATS = np.tile([1.0, 0.0, 0.0, 0.0], (NUM_SENSORS, 1))  # (6, 4): the quaternion of a slot never seen
 
 
 @dataclass
@@ -74,9 +75,9 @@ class SiteMapping:
 
 def _plausible(sample: Sample) -> bool:
     """Finite values and a quaternion within 10 % of unit norm (drivers check more; this is the last line)."""
-    q, a = sample.quat, sample.acc
-    norm2 = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return 0.81 < norm2 < 1.21 and math.isfinite(float(a[0]) + float(a[1]) + float(a[2]))
+    w, x, y, z = np.asarray(sample.quat, dtype=np.float64).tolist()  # one call, then float arithmetic
+    ax, ay, az = np.asarray(sample.acc, dtype=np.float64).tolist()
+    return 0.81 < w * w + x * x + y * y + z * z < 1.21 and math.isfinite(ax + ay + az)
 
 
 class _SlotHistory:
@@ -86,7 +87,7 @@ class _SlotHistory:
                  "last_arrival")
 
     def __init__(self) -> None:
-        self.t = np.full(_HISTORY, -np.inf)
+        self.t = [-math.inf] * _HISTORY  # a list: value_at reads single entries, where floats beat numpy scalars
         self.quat = np.zeros((_HISTORY, 4))
         self.quat[:, 0] = 1.0
         self.acc = np.zeros((_HISTORY, 3))
@@ -105,15 +106,14 @@ class _SlotHistory:
         return None if self.source is None else self.source[1]
 
     def clear(self) -> None:
-        self.t[:] = -np.inf
+        self.t[:] = [-math.inf] * _HISTORY
         self.count = 0
         self.head = -1
         self.last_t = -math.inf
 
     def push(self, t: float, sample: Sample) -> None:
         self.head = (self.head + 1) % _HISTORY
-        self.t[self.head] = t
-        self.last_t = float(t)
+        self.t[self.head] = self.last_t = float(t)
         self.quat[self.head] = sample.quat
         self.acc[self.head] = sample.acc
         self.arrival[self.head] = sample.host_time
@@ -195,7 +195,7 @@ class FrameAssembler:
         self._rivals: list[tuple[int, str] | None] = [None] * NUM_SENSORS  # the latest refused source per slot
         self.unmapped = 0
         self.resyncs = 0
-        self._interval = np.full(NUM_SENSORS, np.nan)  # smoothed sample interval per slot (rate display)
+        self._interval = [math.nan] * NUM_SENSORS  # smoothed sample interval per slot (rate display)
 
     # --- input ---------------------------------------------------------------------------------
     def _slot_of(self, device: int, sample: Sample) -> int:
@@ -281,6 +281,9 @@ class FrameAssembler:
         return int(max(span, 0.0) * self.fps) + _EMIT_SLACK
 
     def _emit_ready(self) -> list[Frame]:
+        t = self._next_time()
+        if self._newest < t + self.late_tolerance and any(h.last_t < t - _SNAP for h in self._slots):
+            return []  # the next tick waits for a slot (most samples end here: the loop's first test, cheaper)
         frames: list[Frame] = []
         limit = self._emit_limit()
         while len(frames) < limit:
@@ -299,16 +302,15 @@ class FrameAssembler:
         return frames
 
     def _make_frame(self, t: float) -> Frame:
-        quat = np.zeros((NUM_SENSORS, 4))
-        quat[:, 0] = 1.0
+        quat = _IDENTITY_QUATS.copy()  # a slot never seen: identity, zero, stale
         acc = np.zeros((NUM_SENSORS, 3))
         acc_world = np.zeros(NUM_SENSORS, dtype=bool)
         acc_gravity = np.ones(NUM_SENSORS, dtype=bool)
-        stale = np.ones(NUM_SENSORS, dtype=bool)
+        stale = acc_gravity.copy()
         arrival = -math.inf
         for slot, hist in enumerate(self._slots):
             if not hist.count:
-                continue  # never seen: identity, zero, stale
+                continue
             fresh, arr = hist.value_at(t, quat[slot], acc[slot], self.max_gap)
             stale[slot] = not fresh
             acc_world[slot] = hist.acc_world

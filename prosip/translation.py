@@ -35,7 +35,6 @@ from prosip.contract import check_stream_field, contract_fields
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import KeptStateCall, SlidingWindowModel, check_stream_tensors, cpu_session
-from prosip.rotations import matrix_to_axis_angle
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
 
 TRANSLATION_CONTRACT_VERSION = 1
@@ -306,6 +305,8 @@ class TranslationStream:
         self.ring = FeatureRing(self.length, c.input_layout, c.acc_scale)
         self.pushed = 0
         self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._outputs = [c.contact_name, c.velocity_name]
+        self._pick = 0 if c.output_time_index is not None else self.read_index  # as run_windows
 
     def reset(self) -> None:
         self.ring.clear()
@@ -318,9 +319,12 @@ class TranslationStream:
         self._last = (ori, acc)
 
     def _infer(self) -> TranslationOutput:
-        contact, velocity = self.translator.run_windows(self.ring.window())
+        """run_windows for the one window, without its batching (the ring's window is float32 and contiguous)."""
+        contact, velocity = self.translator.session.run(self._outputs,
+                                                        {self.translator.contract.input_name: self.ring.window()})
         root = self.ring.root(self.read_index)
-        return TranslationOutput(contact=contact[0].astype(np.float64), velocity=root @ velocity[0].astype(np.float64))
+        return TranslationOutput(contact=contact[0, self._pick].astype(np.float64),
+                                 velocity=root @ velocity[0, self._pick].astype(np.float64))
 
     def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
         self._append(ori, acc)
@@ -480,80 +484,94 @@ class FootLock:
 
     def reset(self) -> None:
         """Forget the pins (a reset of the root or a restarted stream: the old positions mean nothing)."""
-        self.pins: list[np.ndarray | None] = [None, None]
-        self.fade = [np.zeros(3), np.zeros(3)]
-        self._prev_toes: np.ndarray | None = None
+        self.pins: list[list[float] | None] = [None, None]  # world toe positions, per foot
+        self.fade: list[Vec] = [(0.0, 0.0, 0.0), (0.0, 0.0, 0.0)]
+        self._prev_toes: list[Vec] | None = None
 
-    def _with_pose_contact(self, joints: np.ndarray, root: np.ndarray, toes: np.ndarray,
-                           contact: np.ndarray) -> np.ndarray:
+    def _with_pose_contact(self, rows: list[list[float]], root_y: float, toes: list[Vec],
+                           contact: list[float]) -> list[float]:
         """Contact raised to 1 for a foot the pose itself keeps low and slow (`pose_contact`)."""
         height, speed = self.pose_contact  # type: ignore[misc]
         previous, self._prev_toes = self._prev_toes, toes
         if previous is None:
             return contact
-        soles = sole_heights(joints) + root[1]
-        moved = np.hypot(toes[:, 0] - previous[:, 0], toes[:, 2] - previous[:, 2]) * self.fps
-        return np.maximum(contact, ((soles < height) & (moved < speed)).astype(np.float64))
-
-    def offsets(self, toes_world: np.ndarray, contact: np.ndarray) -> list[np.ndarray]:
-        """World toe positions (2, 3) and contact (2,) -> the correction (3,) of each foot; updates the pins."""
         out = []
+        for foot in range(2):
+            ankle, toe = rows[2 * foot], rows[2 * foot + 1]
+            sole = min(ankle[1], toe[1]) + root_y
+            moved = math.hypot(toes[foot][0] - previous[foot][0], toes[foot][2] - previous[foot][2]) * self.fps
+            out.append(max(contact[foot], 1.0 if sole < height and moved < speed else 0.0))
+        return out
+
+    def offsets(self, toes_world: list[Vec], contact: list[float]) -> list[Vec]:
+        """World toe positions and contact, per foot -> the correction of each foot; updates the pins."""
+        out: list[Vec] = []
         for foot in range(2):
             toe, pin = toes_world[foot], self.pins[foot]
             if pin is None and contact[foot] >= self.on:  # pin the foot where it is drawn now
-                pin = self.pins[foot] = toe + self.fade[foot]
-                self.fade[foot] = np.zeros(3)
+                pin = self.pins[foot] = list(_add(toe, self.fade[foot]))
+                self.fade[foot] = (0.0, 0.0, 0.0)
             if pin is not None:
-                offset = pin - toe
-                distance = float(np.linalg.norm(offset))
+                offset = (pin[0] - toe[0], pin[1] - toe[1], pin[2] - toe[2])
+                distance = math.sqrt(_dot(offset, offset))
                 if distance > self.max_offset:  # drag the pin along: never hold a foot far from the pose
-                    offset *= self.max_offset / distance
-                    self.pins[foot] = toe + offset
+                    scale = self.max_offset / distance
+                    offset = (offset[0] * scale, offset[1] * scale, offset[2] * scale)
+                    self.pins[foot] = list(_add(toe, offset))
                 if contact[foot] < self.off:  # let go; the correction fades from here
                     self.pins[foot] = None
                     self.fade[foot] = offset
                 out.append(offset)
             else:
-                self.fade[foot] = self.fade[foot] * self.decay
+                fade, d = self.fade[foot], self.decay
+                self.fade[foot] = (fade[0] * d, fade[1] * d, fade[2] * d)
                 out.append(self.fade[foot])
         return out
+
+    def _lock(self, local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, list[int], list[Vec]]:
+        """`step`, and the axis-angle vector of each changed joint."""
+        rows = np.asarray(joints, dtype=np.float64)[_FOOT_ROWS].tolist()  # ankle, toe; left, right
+        rx, ry, rz = (float(v) for v in root)
+        toes = [(t[0] + rx, t[1] + ry, t[2] + rz) for t in (rows[1], rows[3])]
+        feet = [float(contact[0]), float(contact[1])]
+        if self.pose_contact is not None:
+            feet = self._with_pose_contact(rows, ry, toes, feet)
+        changed: list[int] = []
+        vectors: list[Vec] = []
+        for chain, offset in zip(LEG_CHAINS, self.offsets(toes, feet), strict=True):
+            if _dot(offset, offset) < 1e-8:  # under 0.1 mm: nothing to do
+                continue
+            if not changed:
+                local_rot = np.array(local_rot, dtype=np.float64)
+                joints = np.array(joints, dtype=np.float64)
+            vectors += _reach(local_rot, joints, chain, offset)
+            changed += list(chain[:3])
+        return local_rot, joints, changed, vectors
 
     def step(self, local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """Local rotations (24, 3, 3), root-relative joints (24, 3), root position (3,), contact (2,) ->
         the corrected local rotations and joints (copies when changed) and the joints whose rotation changed."""
-        root = np.asarray(root, dtype=np.float64)
-        toes = np.asarray(joints, dtype=np.float64)[list(ANCHOR_JOINTS)] + root
-        contact = np.asarray(contact, dtype=np.float64)
-        if self.pose_contact is not None:
-            contact = self._with_pose_contact(np.asarray(joints, dtype=np.float64), root, toes, contact)
-        offsets = self.offsets(toes, contact)
-        changed: list[int] = []
-        for chain, offset in zip(LEG_CHAINS, offsets, strict=True):
-            if float(offset @ offset) < 1e-8:  # under 0.1 mm: nothing to do
-                continue
-            if not changed:
-                local_rot = np.array(local_rot, dtype=np.float64)
-                joints = np.array(joints, dtype=np.float64)
-            _reach(local_rot, joints, chain, offset)
-            changed += list(chain[:3])
+        local_rot, joints, changed, _ = self._lock(local_rot, joints, root, contact)
         return local_rot, joints, changed
 
     def step_with_axis_angle(self, local_rot: np.ndarray, joints: np.ndarray, axis_angle: np.ndarray | None,
                              root: np.ndarray, contact: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[int]]:
         """`step`, and the pose message's axis-angle vectors (72,) to match: only the bent joints' recomputed."""
-        local_rot, joints, changed = self.step(local_rot, joints, root, contact)
+        local_rot, joints, changed, vectors = self._lock(local_rot, joints, root, contact)
         if changed and axis_angle is not None:
             axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
-            axis_angle[changed] = matrix_to_axis_angle(local_rot[changed])
+            axis_angle[changed] = vectors
             axis_angle = axis_angle.reshape(-1)
         return local_rot, joints, axis_angle, changed
 
 
-# Three-vectors as tuples of floats: the foot lock runs on the daemon's hot path, where one numpy call on a
-# 3-vector costs more than the arithmetic (the IK below takes a third of the time it takes in numpy).
+# Three-vectors as tuples of floats, 3 x 3 matrices as three rows: the foot lock runs on the daemon's hot path,
+# where one numpy call on a 3-vector or a 3 x 3 matrix costs more than its arithmetic.
 Vec = tuple[float, float, float]
+Mat = tuple[Vec, Vec, Vec] | list[list[float]]
 
 
 def _sub(a: Vec, b: Vec) -> Vec:
@@ -572,11 +590,31 @@ def _cross(a: Vec, b: Vec) -> Vec:
     return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
-def _apply(m: np.ndarray | tuple, v: Vec) -> Vec:
-    return tuple(r[0] * v[0] + r[1] * v[1] + r[2] * v[2] for r in m)  # type: ignore[return-value]
+def _apply(m: Mat, v: Vec) -> Vec:
+    (a, b, c), (d, e, f), (g, h, i) = m
+    x, y, z = v
+    return a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z
 
 
-def _rotation(axis: Vec, sin: float, cos: float) -> tuple[Vec, Vec, Vec]:
+def _mul(m: Mat, n: Mat) -> Mat:
+    """m @ n, written out (a generator per row costs more than the arithmetic)."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    (p, q, r), (s, t, u), (v, w, x) = n
+    return ((a * p + b * s + c * v, a * q + b * t + c * w, a * r + b * u + c * x),
+            (d * p + e * s + f * v, d * q + e * t + f * w, d * r + e * u + f * x),
+            (g * p + h * s + i * v, g * q + h * t + i * w, g * r + h * u + i * x))
+
+
+def _mul_t(m: Mat, n: Mat) -> Mat:
+    """m.T @ n."""
+    (a, d, g), (b, e, h), (c, f, i) = m
+    (p, q, r), (s, t, u), (v, w, x) = n
+    return ((a * p + b * s + c * v, a * q + b * t + c * w, a * r + b * u + c * x),
+            (d * p + e * s + f * v, d * q + e * t + f * w, d * r + e * u + f * x),
+            (g * p + h * s + i * v, g * q + h * t + i * w, g * r + h * u + i * x))
+
+
+def _rotation(axis: Vec, sin: float, cos: float) -> Mat:
     """Rodrigues: the rotation about the unit `axis` by the angle with this sine and cosine."""
     x, y, z = axis
     t = 1.0 - cos
@@ -585,15 +623,38 @@ def _rotation(axis: Vec, sin: float, cos: float) -> tuple[Vec, Vec, Vec]:
             (t * x * z - sin * y, t * y * z + sin * x, cos + t * z * z))
 
 
-def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: np.ndarray) -> None:
-    """Two-bone IK in place: bend the knee and swing the hip so the ankle (and the foot) moves by `offset`."""
+def _axis_angle(m: Mat) -> Vec:
+    """Rotation matrix -> rotation vector with angle in [0, π]: prosip.rotations.matrix_to_axis_angle (the same
+    Shepperd row, picked by the largest diagonal entry) for one matrix."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    trace = a + e + i
+    candidates = (1.0 + trace, 1.0 + 2.0 * a - trace, 1.0 + 2.0 * e - trace, 1.0 + 2.0 * i - trace)
+    k = candidates.index(max(candidates))
+    if k == 0:
+        q = (candidates[0], h - f, c - g, d - b)
+    elif k == 1:
+        q = (h - f, candidates[1], b + d, c + g)
+    elif k == 2:
+        q = (c - g, b + d, candidates[2], f + h)
+    else:
+        q = (d - b, c + g, f + h, candidates[3])
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = (v / norm for v in q) if q[0] >= 0.0 else (-v / norm for v in q)
+    sin_half = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 if sin_half < 1e-8 else 2.0 * math.atan2(sin_half, w) / sin_half
+    return x * scale, y * scale, z * scale
+
+
+def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: Vec) -> list[Vec]:
+    """Two-bone IK in place: bend the knee and swing the hip so the ankle (and the foot) moves by `offset`.
+    Returns the new axis-angle vectors of the hip, knee and ankle."""
     hip, knee, ankle, toe = chain
-    g_pelvis = local_rot[0]
-    g_hip = g_pelvis @ local_rot[hip]
-    g_knee = g_hip @ local_rot[knee]
-    g_ankle = g_knee @ local_rot[ankle]
-    h, k, a, t = (tuple(joints[j].tolist()) for j in (hip, knee, ankle, toe))
-    target = _add(a, tuple(offset.tolist()))
+    l_pelvis, l_hip, l_knee, l_ankle = local_rot[[0, hip, knee, ankle]].tolist()
+    g_hip = _mul(l_pelvis, l_hip)
+    g_knee = _mul(g_hip, l_knee)
+    g_ankle = _mul(g_knee, l_ankle)
+    h, k, a, t = joints[[hip, knee, ankle, toe]].tolist()
+    target = _add(a, offset)
     thigh, shin, to_target = _sub(h, k), _sub(a, k), _sub(target, h)
     la, lb = math.sqrt(_dot(thigh, thigh)), math.sqrt(_dot(shin, shin))
     reach = min(max(math.sqrt(_dot(to_target, to_target)), abs(la - lb) + 1e-6), (la + lb) * (1.0 - 1e-6))
@@ -602,7 +663,7 @@ def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int
     axis = _cross(thigh, shin)
     norm = math.sqrt(_dot(axis, axis))
     if norm < 1e-6 * la * lb:  # a straight leg: bend about the knee's own axis, the way a knee bends
-        axis, norm = tuple((-g_knee[:, 0]).tolist()), 1.0
+        axis, norm = (-g_knee[0][0], -g_knee[1][0], -g_knee[2][0]), 1.0
     bend = _rotation((axis[0] / norm, axis[1] / norm, axis[2] / norm), math.sin(wanted - now), math.cos(wanted - now))
     # the swing at the hip: the smallest rotation from where the bent leg points to the target
     leg = _sub(_add(k, _apply(bend, shin)), h)
@@ -611,16 +672,13 @@ def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int
     sin = math.sqrt(_dot(axis, axis))
     swing = _rotation((axis[0] / sin, axis[1] / sin, axis[2] / sin), sin / lengths, _dot(leg, to_target) / lengths) \
         if sin > 1e-9 * lengths else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-    swing_m = np.array(swing)
-    g_hip_new = swing_m @ g_hip
-    g_knee_new = swing_m @ np.array(bend) @ g_knee
-    local_rot[hip] = g_pelvis.T @ g_hip_new
-    local_rot[knee] = g_hip_new.T @ g_knee_new
-    local_rot[ankle] = g_knee_new.T @ g_ankle
+    g_hip_new = _mul(swing, g_hip)
+    g_knee_new = _mul(swing, _mul(bend, g_knee))
+    new = (_mul_t(l_pelvis, g_hip_new), _mul_t(g_hip_new, g_knee_new), _mul_t(g_knee_new, g_ankle))
+    local_rot[[hip, knee, ankle]] = new
     new_ankle = _add(h, _apply(swing, leg))
-    joints[toe] = _add(new_ankle, _sub(t, a))
-    joints[knee] = _add(h, _apply(swing, _sub(k, h)))
-    joints[ankle] = new_ankle
+    joints[[knee, ankle, toe]] = (_add(h, _apply(swing, _sub(k, h))), new_ankle, _add(new_ankle, _sub(t, a)))
+    return [_axis_angle(m) for m in new]
 
 
 def fuse_sequence(joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray, fps: float = FPS,

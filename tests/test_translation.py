@@ -152,6 +152,32 @@ def test_foot_lock_pins_the_second_foot_of_a_double_support():
     assert not np.allclose(g_after[-1, 2], g_before[-1, 2]), "the hip was bent to hold the foot"
 
 
+def test_foot_lock_axis_angle_matches_its_rotations_on_every_shepperd_branch():
+    """The message's axis-angle of the bent joints (plain floats) is matrix_to_axis_angle of the returned rotations."""
+    from prosip.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+    n = 40
+    local, joints, contact = sliding_double_support(n)
+    rng = np.random.default_rng(5)
+    ankles = rng.standard_normal((n, 3))  # right ankle turned by up to ~180° about random axes, some near 180°
+    ankles *= (np.linspace(0.2, np.pi - 1e-4, n) / np.linalg.norm(ankles, axis=-1))[:, None]
+    local[:, 8] = axis_angle_to_matrix(ankles)
+    _, joints = builtin_body().forward(local)
+    root = fuse_sequence(joints, contact, np.zeros((n, 3)), FPS)
+    lock, bent = FootLock(FPS), 0
+    for i in range(n):
+        axis_angle = matrix_to_axis_angle(local[i]).reshape(-1)
+        rot, _, vectors, changed = lock.step_with_axis_angle(local[i], joints[i], axis_angle, root[i], contact[i])
+        bent += bool(changed)
+        expected = matrix_to_axis_angle(rot)
+        got = vectors.reshape(24, 3)
+        # near 180° the vector's sign is a free choice: compare the rotations they stand for as well
+        np.testing.assert_allclose(axis_angle_to_matrix(got), rot, atol=1e-9)
+        far = np.linalg.norm(expected, axis=-1) < np.pi - 1e-3
+        np.testing.assert_allclose(got[far], expected[far], atol=1e-9)
+    assert bent > n // 2, "the lock bent the right leg on most frames"
+
+
 def test_foot_lock_lets_go_without_a_jump_and_the_correction_fades():
     n, lifted = 60, 30
     local, joints, contact = sliding_double_support(n)
