@@ -605,13 +605,9 @@ def _mul(m: Mat, n: Mat) -> Mat:
             (g * p + h * s + i * v, g * q + h * t + i * w, g * r + h * u + i * x))
 
 
-def _mul_t(m: Mat, n: Mat) -> Mat:
-    """m.T @ n."""
-    (a, d, g), (b, e, h), (c, f, i) = m
-    (p, q, r), (s, t, u), (v, w, x) = n
-    return ((a * p + b * s + c * v, a * q + b * t + c * w, a * r + b * u + c * x),
-            (d * p + e * s + f * v, d * q + e * t + f * w, d * r + e * u + f * x),
-            (g * p + h * s + i * v, g * q + h * t + i * w, g * r + h * u + i * x))
+def _transpose(m: Mat) -> Mat:
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return (a, d, g), (b, e, h), (c, f, i)
 
 
 def _rotation(axis: Vec, sin: float, cos: float) -> Mat:
@@ -674,7 +670,8 @@ def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int
         if sin > 1e-9 * lengths else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
     g_hip_new = _mul(swing, g_hip)
     g_knee_new = _mul(swing, _mul(bend, g_knee))
-    new = (_mul_t(l_pelvis, g_hip_new), _mul_t(g_hip_new, g_knee_new), _mul_t(g_knee_new, g_ankle))
+    new = (_mul(_transpose(l_pelvis), g_hip_new), _mul(_transpose(g_hip_new), g_knee_new),
+           _mul(_transpose(g_knee_new), g_ankle))
     local_rot[[hip, knee, ankle]] = new
     new_ankle = _add(h, _apply(swing, leg))
     joints[[knee, ankle, toe]] = (_add(h, _apply(swing, _sub(k, h))), new_ankle, _add(new_ankle, _sub(t, a)))
