@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -11,6 +12,25 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 #: ../shared beside the checkout (developers and CI); PROSIP_SHARED_DIR points elsewhere (a clone in /tmp).
 SHARED_DIR = Path(os.environ.get("PROSIP_SHARED_DIR") or REPO_ROOT.parent / "shared")
 CMU_DIR = SHARED_DIR / "data" / "cmu"
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_as_it_was():
+    """A command run in-process (`main([...])`) points the root logger at this test's captured stderr
+    (`logging.basicConfig`); once the test's capture is closed, a later record (from a thread still winding
+    down) would hit a closed stream and print a logging error into another test's output. Put back the
+    handlers and level the test found (pytest's own capture handlers come and go by themselves)."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    for handler in list(root.handlers):
+        if handler not in handlers and not type(handler).__module__.startswith("_pytest"):
+            root.removeHandler(handler)
+            handler.close()
+    for handler in handlers:
+        if handler not in root.handlers and not type(handler).__module__.startswith("_pytest"):
+            root.addHandler(handler)
+    root.setLevel(level)
 
 
 @pytest.fixture(scope="session")
