@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from prosip.contract import ModelContract
-from prosip.evaluation.references import SENSORED_OUTPUTS
+from prosip.evaluation.references import SENSORED_OUTPUTS, sensor_copy
 from prosip.features import normalize_imu, reduced_to_full_local
 from prosip.motion.augment import mirror_readings, mirror_rotations
 from prosip.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_sixd, rot_x, sixd_to_matrix
@@ -99,12 +99,6 @@ class KneeHinged(WrappedModel):
             else:
                 reduced[:, shin] = upper @ hinge
         return reduced.astype(np.float32)
-
-
-def sensor_copy(ori: np.ndarray) -> np.ndarray:
-    """(N, 5, 3, 3) the five sensored bones as their calibrated sensors say: R_5ᵀR_i (root-relative)."""
-    ori = np.asarray(ori, dtype=np.float64)
-    return np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)[:, None] @ ori[:, :ROOT_SENSOR]
 
 
 def cap_sensored_bones(reduced: np.ndarray, ori: np.ndarray, degrees: float) -> np.ndarray:

@@ -26,6 +26,12 @@ from prosip.types import ImuSequence
 SENSORED_OUTPUTS: tuple[int, ...] = tuple(REDUCED_JOINTS.index(SENSOR_JOINTS[i]) for i in range(ROOT_SENSOR))
 
 
+def sensor_copy(ori: np.ndarray) -> np.ndarray:
+    """(N, 5, 3, 3) the five sensored bones as their calibrated sensors say: R_5ᵀR_i (root-relative)."""
+    ori = np.asarray(ori, dtype=np.float64)
+    return np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)[:, None] @ ori[:, :ROOT_SENSOR]
+
+
 def mean_pose(sequences: Sequence[ImuSequence], max_frames: int = 200_000) -> np.ndarray:
     """(15, 3, 3) chordal mean of the reduced joints' root-relative rotations over (a stride of) the frames."""
     total = sum(len(s) for s in sequences)
@@ -57,8 +63,6 @@ class SensorCopyModel(MeanPoseModel):
         self.contract = ModelContract(graph="reference:sensor_copy")
 
     def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
-        ori = np.asarray(ori, dtype=np.float64)
         out = super().predict_reduced(ori, acc, online)
-        root_t = np.swapaxes(ori[:, ROOT_SENSOR], -1, -2)
-        out[:, list(SENSORED_OUTPUTS)] = root_t[:, None] @ ori[:, :ROOT_SENSOR]
+        out[:, list(SENSORED_OUTPUTS)] = sensor_copy(ori)
         return out

@@ -17,8 +17,8 @@ from collections import defaultdict
 import numpy as np
 
 from prosip.errors import cli_entry
-from prosip.evaluation.protocol import cap_sensored_bones, sensor_copy
-from prosip.evaluation.references import SENSORED_OUTPUTS
+from prosip.evaluation.protocol import cap_sensored_bones
+from prosip.evaluation.references import SENSORED_OUTPUTS, sensor_copy
 from prosip.features import pose_targets
 from prosip.rotations import geodesic_angle
 
