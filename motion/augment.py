@@ -18,7 +18,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, slerp
+from prosip.rotations import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix, rot_x, rot_y, slerp
 from prosip.skeleton import JOINT_NAMES, MIRROR_JOINTS, MIRROR_REFLECTION, MIRROR_SENSORS
 from prosip.types import ImuSequence, MotionClip
 
@@ -259,12 +259,6 @@ CROUCH_AFTER_SECONDS = 3.0  # of the clip itself after the crouch, so that it al
 _FOOT_JOINTS = [JOINT_NAMES.index(n) for n in ("left_ankle", "right_ankle", "left_foot", "right_foot")]
 
 
-def _rot(axis: str, degrees: float) -> np.ndarray:
-    vec = np.zeros(3)
-    vec["xyz".index(axis)] = np.radians(degrees)
-    return axis_angle_to_matrix(vec)
-
-
 def crouch_pose(first: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Local rotations (24, 3, 3) of a random crouch, with the heading of `first` (a clip's first frame).
 
@@ -272,25 +266,26 @@ def crouch_pose(first: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     depth = rng.uniform(*CROUCH_DEPTH)
     local = np.array(first, dtype=np.float64, copy=True)
     pelvis = 5.0 + 30.0 * depth + rng.uniform(-8.0, 8.0)
-    local[0] = _yaw_only(first[0]) @ _rot("x", pelvis)
+    local[0] = _yaw_only(first[0]) @ rot_x(np.radians(pelvis))
     lean = 0.0
     for name in ("spine1", "spine2", "spine3"):
         bend = rng.uniform(0.0, 15.0 * depth)
-        local[JOINT_NAMES.index(name)] = _rot("x", bend)
+        local[JOINT_NAMES.index(name)] = rot_x(np.radians(bend))
         lean += bend
-    local[JOINT_NAMES.index("neck")] = _rot("x", -rng.uniform(0.3, 0.8) * (pelvis + lean))
+    local[JOINT_NAMES.index("neck")] = rot_x(np.radians(-rng.uniform(0.3, 0.8) * (pelvis + lean)))
     knee_common, shin_common = 35.0 + 105.0 * depth, 8.0 + 27.0 * depth + rng.uniform(-5.0, 5.0)
     turn_out = rng.uniform(0.0, 20.0)
     for side, sign in (("left", 1.0), ("right", -1.0)):
         knee = float(np.clip(knee_common + rng.uniform(-6.0, 6.0), 0.0, 150.0))
         shin = shin_common + rng.uniform(-3.0, 3.0)
-        local[JOINT_NAMES.index(f"{side}_hip")] = _rot("y", sign * turn_out) @ _rot("x", shin - knee - pelvis)
-        local[JOINT_NAMES.index(f"{side}_knee")] = _rot("x", knee)
-        local[JOINT_NAMES.index(f"{side}_ankle")] = _rot("x", -shin + rng.uniform(-5.0, 5.0))
+        hip = rot_y(np.radians(sign * turn_out)) @ rot_x(np.radians(shin - knee - pelvis))
+        local[JOINT_NAMES.index(f"{side}_hip")] = hip
+        local[JOINT_NAMES.index(f"{side}_knee")] = rot_x(np.radians(knee))
+        local[JOINT_NAMES.index(f"{side}_ankle")] = rot_x(np.radians(-shin + rng.uniform(-5.0, 5.0)))
         local[JOINT_NAMES.index(f"{side}_foot")] = np.eye(3)
         if rng.random() < 0.5:  # reach forward, as the static-pose check's squat does
-            local[JOINT_NAMES.index(f"{side}_shoulder")] = _rot("y", -sign * rng.uniform(60.0, 95.0))
-            local[JOINT_NAMES.index(f"{side}_elbow")] = _rot("y", -sign * rng.uniform(0.0, 30.0))
+            local[JOINT_NAMES.index(f"{side}_shoulder")] = rot_y(np.radians(-sign * rng.uniform(60.0, 95.0)))
+            local[JOINT_NAMES.index(f"{side}_elbow")] = rot_y(np.radians(-sign * rng.uniform(0.0, 30.0)))
     return local
 
 
