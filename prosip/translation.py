@@ -528,9 +528,9 @@ class FootLock:
                 out.append(self.fade[foot])
         return out
 
-    def _lock(self, local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, list[int], list[Vec]]:
-        """`step`, and the axis-angle vector of each changed joint."""
+    def _lock(self, local_rot: np.ndarray, joints: np.ndarray, root: np.ndarray, contact: np.ndarray,
+              axis_angles: bool = False) -> tuple[np.ndarray, np.ndarray, list[int], list[Vec]]:
+        """`step`, and with `axis_angles` the axis-angle vector of each changed joint."""
         rows = np.asarray(joints, dtype=np.float64)[_FOOT_ROWS].tolist()  # ankle, toe; left, right
         rx, ry, rz = (float(v) for v in root)
         toes = [(t[0] + rx, t[1] + ry, t[2] + rz) for t in (rows[1], rows[3])]
@@ -545,7 +545,9 @@ class FootLock:
             if not changed:
                 local_rot = np.array(local_rot, dtype=np.float64)
                 joints = np.array(joints, dtype=np.float64)
-            vectors += _reach(local_rot, joints, chain, offset)
+            bent = _reach(local_rot, joints, chain, offset)
+            if axis_angles:
+                vectors += [_axis_angle(m) for m in bent]
             changed += list(chain[:3])
         return local_rot, joints, changed, vectors
 
@@ -560,7 +562,7 @@ class FootLock:
                              root: np.ndarray, contact: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[int]]:
         """`step`, and the pose message's axis-angle vectors (72,) to match: only the bent joints' recomputed."""
-        local_rot, joints, changed, vectors = self._lock(local_rot, joints, root, contact)
+        local_rot, joints, changed, vectors = self._lock(local_rot, joints, root, contact, axis_angles=True)
         if changed and axis_angle is not None:
             axis_angle = np.array(axis_angle, dtype=np.float64).reshape(-1, 3)
             axis_angle[changed] = vectors
@@ -641,9 +643,10 @@ def _axis_angle(m: Mat) -> Vec:
     return x * scale, y * scale, z * scale
 
 
-def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: Vec) -> list[Vec]:
+def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int, int], offset: Vec
+           ) -> tuple[Mat, Mat, Mat]:
     """Two-bone IK in place: bend the knee and swing the hip so the ankle (and the foot) moves by `offset`.
-    Returns the new axis-angle vectors of the hip, knee and ankle."""
+    Returns the new local rotations of the hip, knee and ankle."""
     hip, knee, ankle, toe = chain
     l_pelvis, l_hip, l_knee, l_ankle = local_rot[[0, hip, knee, ankle]].tolist()
     g_hip = _mul(l_pelvis, l_hip)
@@ -675,7 +678,7 @@ def _reach(local_rot: np.ndarray, joints: np.ndarray, chain: tuple[int, int, int
     local_rot[[hip, knee, ankle]] = new
     new_ankle = _add(h, _apply(swing, leg))
     joints[[knee, ankle, toe]] = (_add(h, _apply(swing, _sub(k, h))), new_ankle, _add(new_ankle, _sub(t, a)))
-    return [_axis_angle(m) for m in new]
+    return new
 
 
 def fuse_sequence(joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray, fps: float = FPS,
