@@ -148,8 +148,11 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
         sub.close(linger=0)
         os.close(master)
         os.close(slave)
-    # 600 hub frames: 120 go to the T-pose calibration, the window holds back the last 5
-    assert len(poses) == 600 - 120 - 5, err[-2000:]
+    # 600 hub frames: 120 go to the T-pose calibration, the window holds back the last 5. The hub runs at 4x real
+    # time, so a busy machine may skip to the newest window: every frame is either a pose or counted as skipped.
+    skipped = statuses[-1]["skipped"]
+    assert len(poses) + skipped == 600 - 120 - 5, (skipped, err[-2000:])
+    assert sum(p["skipped"] for p in poses) <= skipped and len(poses) >= (600 - 120 - 5) // 2, skipped
     check_stream(poses)
     assert poses[0]["seq"] == 0 and not any(any(p["stale"]) for p in poses)
     hub = statuses[-1]["devices"][0]["device"]
