@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import InputFileError
-from prosip.motion.smpl_file import float_array, safe_load_pickle
+from prosip.motion.smpl_file import numeric_fields, safe_load_pickle
 from prosip.rotations import axis_angle_to_matrix
 from prosip.skeleton import FPS
 from prosip.types import ImuSequence
@@ -52,15 +52,7 @@ def dip_split(subject: str) -> str:
 def load_dip(path: str | Path, subject: str | None = None, name: str | None = None) -> ImuSequence:
     """One DIP-IMU recording; raises DiscardedSequence when NaNs remain after filling and trimming."""
     path = Path(path)
-    data = safe_load_pickle(path)
-    if not isinstance(data, dict):
-        raise InputFileError(path, "not a DIP-IMU recording (expected a dict)")
-    missing = [k for k in ("imu_acc", "imu_ori", "gt") if k not in data]
-    if missing:
-        raise InputFileError(path, f"not a DIP-IMU recording: missing {', '.join(missing)}")
-    acc = float_array(data["imu_acc"], path, "imu_acc")
-    ori = float_array(data["imu_ori"], path, "imu_ori")
-    gt = float_array(data["gt"], path, "gt")
+    acc, ori, gt = numeric_fields(safe_load_pickle(path), path, ("imu_acc", "imu_ori", "gt"), "a DIP-IMU recording")
     n = len(acc) if acc.ndim else -1
     if acc.shape != (n, 17, 3) or ori.shape != (n, 17, 3, 3) or gt.shape != (n, 72):
         raise InputFileError(path, f"unexpected shapes imu_acc {acc.shape}, imu_ori {ori.shape}, gt {gt.shape} "

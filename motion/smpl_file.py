@@ -519,6 +519,17 @@ def _one_line(exc: BaseException) -> str:
     return text if len(text) <= 200 else text[:197] + "..."
 
 
+def numeric_fields(data: Any, path: str | Path, fields: tuple[str, ...], what: str) -> list[np.ndarray]:
+    """`fields` of a loaded dict as float64 arrays, in order; one-line InputFileErrors naming what the file is not
+    (`what`, e.g. "a DIP-IMU recording"), the missing keys or the unreadable field."""
+    if not isinstance(data, dict):
+        raise InputFileError(path, f"not {what} (expected a dict)")
+    missing = [k for k in fields if k not in data]
+    if missing:
+        raise InputFileError(path, f"not {what}: missing {', '.join(missing)}")
+    return [float_array(data[k], path, k) for k in fields]
+
+
 def float_array(value: Any, path: str | Path, field: str) -> np.ndarray:
     """A loaded field as a float64 array, or a one-line InputFileError naming the file and the field."""
     try:

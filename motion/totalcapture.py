@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import InputFileError
-from prosip.motion.smpl_file import float_array, safe_load_pickle
+from prosip.motion.smpl_file import numeric_fields, safe_load_pickle
 from prosip.rotations import axis_angle_to_matrix
 from prosip.skeleton import FPS
 from prosip.types import ImuSequence
@@ -70,15 +70,8 @@ def load_totalcapture(path: str | Path, positions_path: str | Path | None = None
                       name: str | None = None) -> ImuSequence:
     """One TotalCapture sequence in canonical sensor order; translation from the official file when given."""
     path = Path(path)
-    data = safe_load_pickle(path)
-    if not isinstance(data, dict):
-        raise InputFileError(path, "not a TotalCapture (DIP-format) file (expected a dict)")
-    missing = [k for k in ("ori", "acc", "gt") if k not in data]
-    if missing:
-        raise InputFileError(path, f"not a TotalCapture (DIP-format) file: missing {', '.join(missing)}")
-    ori = float_array(data["ori"], path, "ori")
-    acc = float_array(data["acc"], path, "acc")
-    gt = float_array(data["gt"], path, "gt")
+    ori, acc, gt = numeric_fields(safe_load_pickle(path), path, ("ori", "acc", "gt"),
+                                  "a TotalCapture (DIP-format) file")
     if gt.ndim < 1 or gt.size == 0 or gt.size % 72 or ori.ndim != 4 or acc.ndim != 3:
         raise InputFileError(path, f"unexpected shapes ori {ori.shape}, acc {acc.shape}, gt {gt.shape} "
                                    "(expected [N,6,3,3], [N,6,3], [N,72])")
