@@ -10,7 +10,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from prosip import skeleton
 from prosip.errors import ContractError, InputFileError
@@ -70,8 +70,35 @@ def check_stream_field(stream: Any, source: str, what: str) -> None:
         raise ContractError(f"{source}: {what} field stream {problem}")
 
 
+class JsonContract:
+    """What the pose model's contract and the translation stage's share: a window, JSON text in the ONNX
+    metadata, and a strict reading of it (contract_fields, then the subclass's `validate`). Subclasses are
+    dataclasses with window_past / window_future fields; KIND names them in messages."""
+
+    KIND: ClassVar[str]
+    VERSION: ClassVar[int]
+    window_past: int
+    window_future: int
+
+    @property
+    def window_length(self) -> int:
+        return self.window_past + 1 + self.window_future
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model"):
+        contract = cls(**contract_fields(text, source, cls.KIND, cls.VERSION, set(cls.__dataclass_fields__)))
+        contract.validate(source)
+        return contract
+
+    def validate(self, source: str = "model") -> None:
+        raise NotImplementedError
+
+
 @dataclass
-class ModelContract:
+class ModelContract(JsonContract):
     input_layout: str = DEFAULT_LAYOUT
     acc_scale: float = ACC_SCALE
     fps: int = skeleton.FPS
@@ -105,19 +132,8 @@ class ModelContract:
     model: dict[str, Any] = field(default_factory=dict)  # architecture hyper-parameters
     training: dict[str, Any] = field(default_factory=dict)  # data, steps, validation loss, date, …
     contract_version: int = CONTRACT_VERSION
-
-    @property
-    def window_length(self) -> int:
-        return self.window_past + 1 + self.window_future
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str, source: str = "model") -> ModelContract:
-        contract = cls(**contract_fields(text, source, "contract", CONTRACT_VERSION, set(cls.__dataclass_fields__)))
-        contract.validate(source)
-        return contract
+    KIND: ClassVar[str] = "contract"
+    VERSION: ClassVar[int] = CONTRACT_VERSION
 
     def validate(self, source: str = "model") -> None:
         """Reject contracts this build of prosip cannot serve, naming the field."""

@@ -22,16 +22,15 @@ body touches y = 0 (prosip.clients.posestream.standing_pelvis_height, prosip.mot
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from prosip import skeleton
-from prosip.contract import check_stream_field, contract_fields
+from prosip.contract import JsonContract, check_stream_field
 from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import KeptStateCall, SlidingWindowModel, check_stream_tensors, cpu_session
@@ -117,7 +116,7 @@ def root_velocity_targets(trans: np.ndarray, root_ori: np.ndarray, fps: float = 
 
 # --- the contract ----------------------------------------------------------------------------------
 @dataclass
-class TranslationContract:
+class TranslationContract(JsonContract):
     """What an exported translation model promises: its input, window and the meaning of its outputs."""
 
     input_layout: str = "transpose72"
@@ -146,20 +145,8 @@ class TranslationContract:
     model: dict[str, Any] = field(default_factory=dict)
     training: dict[str, Any] = field(default_factory=dict)
     contract_version: int = TRANSLATION_CONTRACT_VERSION
-
-    @property
-    def window_length(self) -> int:
-        return self.window_past + 1 + self.window_future
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str, source: str = "model") -> TranslationContract:
-        contract = cls(**contract_fields(text, source, "translation contract", TRANSLATION_CONTRACT_VERSION,
-                                         set(cls.__dataclass_fields__)))
-        contract.validate(source)
-        return contract
+    KIND: ClassVar[str] = "translation contract"
+    VERSION: ClassVar[int] = TRANSLATION_CONTRACT_VERSION
 
     def validate(self, source: str = "model") -> None:
         if self.input_layout not in LAYOUTS:
