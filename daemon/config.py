@@ -71,7 +71,7 @@ MAX_CONFIG_BYTES = 1 << 20
 #: Accepted ranges of the numeric settings (inclusive; every value must also be finite).
 RANGES: dict[str, tuple[float, float]] = {
     "body_height": (0.5, 3.0),  # metres
-    "calibration.capture_seconds": (0.1, 60.0),
+    "calibration.capture_seconds": (0.5, 60.0),  # the T-pose check needs 30 frames (0.5 s at 60 Hz)
     "assembler.fps": (1.0, 1000.0),
     "assembler.late_tolerance_ms": (0.0, 1000.0),
     "publisher.status_interval": (0.01, 3600.0),
@@ -407,6 +407,12 @@ def validate(cfg: DaemonConfig) -> None:
     _check_range("body_height", cfg.body_height)
     _check_range("calibration.capture_seconds", cfg.capture_seconds)
     _check_range("assembler.fps", cfg.fps)
+    from prosip.calibration.tpose import CaptureLimits
+
+    frames, needed = round(cfg.capture_seconds * cfg.fps), CaptureLimits().min_frames
+    if frames < needed:
+        raise ConfigError(f"calibration.capture_seconds {cfg.capture_seconds:g} s is {frames} frames at "
+                          f"{cfg.fps:g} Hz; the T-pose check needs at least {needed}")
     _check_range("assembler.late_tolerance_ms", cfg.late_tolerance * 1000.0)
     _check_range("publisher.status_interval", cfg.status_interval)
     _check_range("publisher.wait_subscriber", cfg.wait_subscriber)

@@ -105,7 +105,7 @@ BAD_OPTIONS = [
     ("eval", ["m.onnx", "--cache", "c.npz", "--limit", "-1"], "--limit", "0 or more"),
     ("eval", ["m.onnx", "--cache", "c.npz", "--threads", "0"], "--threads", "at least 1"),
     ("eval_translation", ["--cache", "c.npz", "--threads", "0"], "--threads", "at least 1"),
-    ("calibrate", ["--device", "mock", "--out", "c.json", "--seconds", "1e9"], "--seconds", "0.1..60 s"),
+    ("calibrate", ["--device", "mock", "--out", "c.json", "--seconds", "1e9"], "--seconds", "0.5..60 s"),
     ("calibrate", ["--device", "mock", "--out", "c.json", "--countdown", "-5"], "--countdown", "0 or more"),
     ("vmc", ["--frames", "0"], "--frames", "at least 1"),
     ("vmc", ["--idle-timeout", "-1"], "--idle-timeout", "positive"),
