@@ -146,7 +146,11 @@ class Publisher:
         self.socket.setsockopt(zmq.LINGER, 200)  # ms: flush briefly on close, never hang at exit
         self.socket.setsockopt(zmq.XPUB_VERBOSE, 1)  # see every subscription (counted in status)
         if curve_secret_key is not None:
-            self._setup_curve(Path(curve_secret_key), curve_clients)
+            try:
+                self._setup_curve(Path(curve_secret_key), curve_clients)
+            except BaseException:  # a bad key or folder: leave no socket, context or authenticator thread behind
+                self.close()
+                raise
         try:
             self.socket.bind(endpoint)
         except zmq.ZMQError as exc:
@@ -205,9 +209,6 @@ class Publisher:
             return False
         self.sent[name] += 1
         return True
-
-    def publish_pose(self, pose: PoseFrame) -> bool:
-        return self._send(TOPIC_POSE, pose_payload(pose), "pose")
 
     def publish_payload(self, payload: dict[str, Any]) -> bool:
         """Send an already built pose payload (lets the caller time the publish call itself)."""

@@ -136,6 +136,22 @@ def test_an_unusable_client_key_folder_stops_the_daemon_with_one_line(tmp_path: 
     assert expected in err[0], err
 
 
+def test_a_refused_curve_set_up_leaves_no_thread_or_socket_behind(tmp_path: Path) -> None:
+    """The authenticator thread starts before the client folder is checked: a refusal must stop it again."""
+    import threading
+
+    from prosip.daemon.publisher import EndpointError, Publisher
+
+    zmq.auth.create_certificates(str(tmp_path), "server")
+    (tmp_path / "clients").mkdir()
+    before = set(threading.enumerate())
+    with pytest.raises(EndpointError, match="no client .key files"):
+        Publisher(free_tcp_endpoint(), curve_secret_key=tmp_path / "server.key_secret",
+                  curve_clients=tmp_path / "clients")
+    time.sleep(0.2)
+    assert set(threading.enumerate()) - before == set()
+
+
 # --- pickles -----------------------------------------------------------------------------------------------
 class _Exploit:
     """Unpickling this runs a shell command (the classic pickle attack)."""
