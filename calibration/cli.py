@@ -73,6 +73,10 @@ class FrameSource:
             device, samples = self.queue.get(timeout=timeout)
         except queue.Empty:
             return []
+        return self._assemble(device, samples)
+
+    def _assemble(self, device: int, samples) -> list[Frame]:
+        """The frames a reader's queue item completes; a ProsipError for its end marker (or its failure)."""
         if not isinstance(samples, list):  # a finite source ended, or its reader stopped on an error
             reader = self.readers[device]
             if reader.failed:
@@ -91,9 +95,7 @@ class FrameSource:
                 device, samples = self.queue.get_nowait()
             except queue.Empty:
                 return
-            if isinstance(samples, list):
-                for sample in samples:
-                    self.assembler.add(sample, device)
+            self._assemble(device, samples)  # a device that ended or failed meanwhile says so now
 
     def capture(self, n: int, label: str, show: bool, timeout: float = 10.0, settle: float = 5.0) -> list[Frame]:
         """The next n frames, starting at the first one with every site fresh (sensors that connect one by

@@ -227,6 +227,24 @@ def test_prosip_calibrate_non_interactive(tmp_path, capsys):
     assert code == 2 and "capture refused" in err and len(err.splitlines()) == 1 and not out2.exists()
 
 
+def test_prosip_calibrate_says_when_a_device_ended_while_the_person_got_ready():
+    """Interactive runs drop what arrived during the countdown; a source that ended meanwhile is named then,
+    not reported 10 s later as 'no data'."""
+    from prosip.calibration.cli import FrameSource
+    from prosip.daemon.config import DeviceConfig
+    from prosip.errors import ProsipError
+
+    recording = Path(__file__).resolve().parents[1] / "prosip" / "assets" / "demo_recording.prosiprec"
+    source = FrameSource([DeviceConfig(f"replay:{recording}", options={"speed": 0})])
+    try:
+        source.readers[0].join(timeout=30)  # a fast replay: every sample and the end marker are queued
+        assert not source.readers[0].is_alive()
+        with pytest.raises(ProsipError, match="ended before the capture was complete"):
+            source.discard()
+    finally:
+        source.close()
+
+
 def test_prosipd_console_script_is_installed():
     scripts = Path(sys.executable).parent
     assert (scripts / "prosipd").exists() and (scripts / "prosip-replay").exists()
