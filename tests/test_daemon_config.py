@@ -67,7 +67,8 @@ def test_device_arguments():
     ("[publisher]\nendpoint = '5555'\n", "not a ZeroMQ endpoint"),
     ("[calibration]\nheading_axis = 'up'\n", "calibration.heading_axis"),
     ("devices = 3\n", "devices: expected an array"),
-    ("[calibration]\ncapture_seconds = 0.2\n", "capture_seconds = 0.2 is out of range (expected a finite number in 0.5..60)"),
+    ("[calibration]\ncapture_seconds = 0.2\n",
+     "calibration.capture_seconds = 0.2 is out of range (expected a finite number in 0.5..60)"),
     # in range, but at 30 Hz too few frames for the T-pose check (the daemon would refuse every capture)
     ("[calibration]\ncapture_seconds = 0.6\n[assembler]\nfps = 30\n",
      "capture_seconds 0.6 s is 18 frames at 30 Hz; the T-pose check needs at least 30"),
