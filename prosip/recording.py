@@ -15,8 +15,10 @@ reader tries every later offset whose bytes look like the start of a record and 
 whose checksum holds.
 
 The first record is the header ``["h", metadata]``; then, in any order and any number:
-``["s", sensor_id, site, device_time, host_time, quat[4], acc[3], acc_frame, acc_includes_gravity, gyro[3]|nil]``
-(every field of `prosip.types.Sample`), ``["c", host_time, calibration]`` and ``["e", host_time, event]``.
+``["s", sensor_id, site, device_time, host_time, quat[4], acc[3], acc_frame, acc_includes_gravity, gyro[3]|nil,
+flags]`` (every field of `prosip.types.Sample`; format 3 added `flags`, the sensor's own quality bits, which
+readers take as 0 from the 10-field records of formats 1 and 2), ``["c", host_time, calibration]`` and
+``["e", host_time, event]``.
 
 Why it survives a crash: every record goes to the kernel in one `write()` as soon as it is produced (no
 user-space buffer), so `kill -9` can at most tear the record being written; `fsync` runs every
@@ -50,7 +52,7 @@ from prosip.errors import InputFileError, ProsipError
 from prosip.types import AccFrame, Sample
 
 MAGIC = b"PROSIPR\x00"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: sample records carry Sample.flags (2: sync markers; 1: neither)
 SYNC = b"\xc1PRS"
 _PREAMBLE = struct.Struct("<8sH")
 _RECORD_HEAD = struct.Struct("<II")  # version 1: length, crc32(payload)
@@ -108,11 +110,14 @@ def sample_to_record(s: Sample) -> list:
         AccFrame(s.acc_frame).value,
         bool(s.acc_includes_gravity),
         gyro,
+        int(s.flags),
     ]
 
 
 def record_to_sample(rec: list) -> Sample:
-    _, sensor_id, site, device_time, host_time, quat, acc, acc_frame, gravity, gyro = rec
+    """A stored sample record (10 fields up to format 2, 11 with `flags` since format 3) as a Sample."""
+    _, sensor_id, site, device_time, host_time, quat, acc, acc_frame, gravity, gyro = rec[:10]
+    flags = int(rec[10]) if len(rec) > 10 else 0
     return Sample(
         sensor_id=str(sensor_id),
         site=None if site is None else int(site),
@@ -123,6 +128,7 @@ def record_to_sample(rec: list) -> Sample:
         acc_frame=AccFrame(acc_frame),
         acc_includes_gravity=bool(gravity),
         gyro=None if gyro is None else np.asarray(gyro, dtype=np.float64),
+        flags=flags,
     )
 
 
@@ -483,8 +489,8 @@ def _records(reader: _Reader, path: Path) -> Iterator[tuple[str, Any]]:
 def _decode(rec: list) -> tuple[str, Any]:
     kind = rec[0]
     if kind == KIND_SAMPLE:
-        if len(rec) != 10:
-            raise ValueError(f"{len(rec)} fields, expected 10")
+        if len(rec) not in (10, 11):
+            raise ValueError(f"{len(rec)} fields, expected 10 or 11")
         return "sample", record_to_sample(rec)
     if kind == KIND_HEADER:
         raise ValueError("second header")

@@ -35,6 +35,7 @@ def make_samples(n: int, seed: int = 0) -> list[Sample]:
                 acc_frame=AccFrame.WORLD if i % 3 == 0 else AccFrame.SENSOR,
                 acc_includes_gravity=bool(i % 2),
                 gyro=None if i % 4 == 0 else rng.normal(size=3),
+                flags=i % 4,  # SampleFlag bits (an Xsens StatusWord's filter-invalid / clipped)
             )
         )
     return out
@@ -42,7 +43,7 @@ def make_samples(n: int, seed: int = 0) -> list[Sample]:
 
 def assert_same_sample(a: Sample, b: Sample) -> None:
     assert (a.sensor_id, a.site, a.device_time, a.host_time) == (b.sensor_id, b.site, b.device_time, b.host_time)
-    assert a.acc_frame == b.acc_frame and a.acc_includes_gravity == b.acc_includes_gravity
+    assert a.acc_frame == b.acc_frame and a.acc_includes_gravity == b.acc_includes_gravity and a.flags == b.flags
     np.testing.assert_array_equal(a.quat, b.quat)
     np.testing.assert_array_equal(a.acc, b.acc)
     if a.gyro is None:
@@ -65,7 +66,7 @@ def test_round_trip_all_fields(tmp_path: Path) -> None:
     rec = read_recording(path)
     assert not rec.torn_tail
     assert rec.metadata["devices"] == ["hub:/dev/ttyUSB0"] and rec.metadata["config"] == {"fps": 60}
-    assert rec.metadata["format_version"] == 2 and "start_time" in rec.metadata
+    assert rec.metadata["format_version"] == 3 and "start_time" in rec.metadata
     assert len(rec.samples) == 50
     for a, b in zip(samples, rec.samples, strict=True):
         assert_same_sample(a, b)
@@ -73,6 +74,26 @@ def test_round_trip_all_fields(tmp_path: Path) -> None:
     assert rec.events[0]["type"] == "calibrated" and "host_time" in rec.events[0]
     kinds = [k for k, _ in iter_records(path)]
     assert kinds[0] == "metadata" and kinds[21] == "calibration" and kinds[22] == "event"
+
+
+def test_a_format_2_recording_reads_with_no_sensor_flags(tmp_path: Path) -> None:
+    """Format 2 (before Sample.flags was recorded) stored 10-field sample records: they read as flags 0."""
+    import struct
+    import zlib
+
+    import msgpack
+
+    def record(payload: list) -> bytes:  # the documented layout: sync | length | crc32(length + payload) | payload
+        body = msgpack.packb(payload, use_bin_type=True)
+        length = struct.pack("<I", len(body))
+        return b"\xc1PRS" + length + struct.pack("<I", zlib.crc32(body, zlib.crc32(length))) + body
+
+    path = tmp_path / "v2.prosiprec"
+    sample = ["s", "hub:0", 0, 1.5, 1000.0, [1.0, 0.0, 0.0, 0.0], [0.0, 9.81, 0.0], "sensor", True, None]
+    path.write_bytes(b"PROSIPR\x00" + struct.pack("<H", 2) + record(["h", {"format_version": 2}]) + record(sample))
+    rec = read_recording(path)
+    assert rec.skipped == [] and len(rec.samples) == 1
+    assert rec.samples[0].flags == 0 and rec.samples[0].device_time == 1.5 and rec.samples[0].site == 0
 
 
 def test_torn_tail_at_every_cut_reads_back_complete_records(tmp_path: Path) -> None:
