@@ -93,8 +93,46 @@ class JsonContract:
         contract.validate(source)
         return contract
 
+    #: The fields whose JSON type `check_types` checks, beyond the window and the numbers every contract has.
+    STRING_FIELDS: ClassVar[tuple[str, ...]]
+    INT_LIST_FIELDS: ClassVar[tuple[str, ...]] = ()
+    OBJECT_FIELDS: ClassVar[tuple[str, ...]] = ("model", "training")
+
     def validate(self, source: str = "model") -> None:
         raise NotImplementedError
+
+    def check_types(self, source: str) -> None:
+        """Every field of the type and range the daemon relies on (a string fps, acc_scale 0, …): a contract is
+        read from a file, and a wrong type must be a one-line ContractError, not a TypeError further on."""
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def fail(name: str, expected: str) -> ContractError:
+            value = repr(getattr(self, name))
+            return ContractError(f"{source}: {self.KIND} field {name}={value[:60]} is not {expected}")
+
+        for name in self.STRING_FIELDS:
+            if not isinstance(getattr(self, name), str):
+                raise fail(name, "a string")
+        fps = self.fps
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) or not 1 <= fps <= 1000:
+            raise fail("fps", "a number in 1..1000")
+        for name in ("window_past", "window_future"):
+            if not is_int(getattr(self, name)) or not 0 <= getattr(self, name) <= 10_000:
+                raise fail(name, "an integer in 0..10000")
+        scale = self.acc_scale
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
+            raise fail("acc_scale", "a finite positive number")
+        if not isinstance(self.sensor_sites, list) or not all(isinstance(v, str) for v in self.sensor_sites):
+            raise fail("sensor_sites", "a list of strings")
+        for name in self.INT_LIST_FIELDS:
+            if not isinstance(getattr(self, name), list) or not all(is_int(v) for v in getattr(self, name)):
+                raise fail(name, "a list of integers")
+        if self.output_time_index is not None and not is_int(self.output_time_index):
+            raise fail("output_time_index", "an integer or null")
+        for name in self.OBJECT_FIELDS:
+            if not isinstance(getattr(self, name), dict):
+                raise fail(name, "an object")
 
 
 @dataclass
@@ -134,10 +172,13 @@ class ModelContract(JsonContract):
     contract_version: int = CONTRACT_VERSION
     KIND: ClassVar[str] = "contract"
     VERSION: ClassVar[int] = CONTRACT_VERSION
+    STRING_FIELDS: ClassVar[tuple[str, ...]] = ("input_layout", "input_name", "output_name", "output_convention",
+                                                "graph")
+    INT_LIST_FIELDS: ClassVar[tuple[str, ...]] = ("sensor_joints", "reduced_joints", "ignored_joints")
 
     def validate(self, source: str = "model") -> None:
         """Reject contracts this build of prosip cannot serve, naming the field."""
-        self._check_types(source)
+        self.check_types(source)
         if self.input_layout not in LAYOUTS:
             raise ContractError(f"{source}: contract field input_layout={self.input_layout!r} is unknown")
         if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
@@ -161,40 +202,6 @@ class ModelContract(JsonContract):
             raise ContractError(
                 f"{source}: contract field output_time_index={self.output_time_index} is outside the window"
             )
-
-
-    def _check_types(self, source: str) -> None:
-        """Every field of the type and range the daemon relies on (a string fps, acc_scale 0, …)."""
-        def is_int(v: Any) -> bool:
-            return isinstance(v, int) and not isinstance(v, bool)
-
-        def fail(name: str, expected: str) -> ContractError:
-            value = repr(getattr(self, name))
-            return ContractError(f"{source}: contract field {name}={value[:60]} is not {expected}")
-
-        for name in ("input_layout", "input_name", "output_name", "output_convention", "graph"):
-            if not isinstance(getattr(self, name), str):
-                raise fail(name, "a string")
-        fps = self.fps
-        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) or not 1 <= fps <= 1000:
-            raise fail("fps", "a number in 1..1000")
-        for name in ("window_past", "window_future"):
-            if not is_int(getattr(self, name)) or not 0 <= getattr(self, name) <= 10_000:
-                raise fail(name, "an integer in 0..10000")
-        scale = self.acc_scale
-        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
-            raise fail("acc_scale", "a finite positive number")
-        for name in ("sensor_sites",):
-            if not isinstance(getattr(self, name), list) or not all(isinstance(v, str) for v in getattr(self, name)):
-                raise fail(name, "a list of strings")
-        for name in ("sensor_joints", "reduced_joints", "ignored_joints"):
-            if not isinstance(getattr(self, name), list) or not all(is_int(v) for v in getattr(self, name)):
-                raise fail(name, "a list of integers")
-        if self.output_time_index is not None and not is_int(self.output_time_index):
-            raise fail("output_time_index", "an integer or null")
-        for name in ("model", "training"):
-            if not isinstance(getattr(self, name), dict):
-                raise fail(name, "an object")
 
 
 def read_onnx_contract(path: str | Path) -> ModelContract:

@@ -147,8 +147,12 @@ class TranslationContract(JsonContract):
     contract_version: int = TRANSLATION_CONTRACT_VERSION
     KIND: ClassVar[str] = "translation contract"
     VERSION: ClassVar[int] = TRANSLATION_CONTRACT_VERSION
+    STRING_FIELDS: ClassVar[tuple[str, ...]] = ("input_layout", "input_name", "contact_name", "velocity_name",
+                                                "contact_output", "velocity_output", "graph")
+    OBJECT_FIELDS: ClassVar[tuple[str, ...]] = ("contact_rule", "model", "training")
 
     def validate(self, source: str = "model") -> None:
+        self.check_types(source)
         if self.input_layout not in LAYOUTS:
             raise ContractError(f"{source}: translation contract field input_layout={self.input_layout!r} is unknown")
         if list(self.sensor_sites) != list(skeleton.SENSOR_SITES):
@@ -159,8 +163,6 @@ class TranslationContract(JsonContract):
         if self.velocity_output != "root_sensor_mps":
             raise ContractError(f"{source}: translation contract field velocity_output={self.velocity_output!r} "
                                 "is unknown")
-        if self.fps <= 0 or self.window_past < 0 or self.window_future < 0:
-            raise ContractError(f"{source}: translation contract fields fps/window_past/window_future are out of range")
         if self.stream is not None:
             check_stream_field(self.stream, source, "translation contract")
         if self.output_time_index is not None and not 0 <= self.output_time_index < self.window_length:

@@ -155,6 +155,22 @@ def test_bad_contract_fields_are_named(field: str, value) -> None:
     _one_line(err, "m.onnx", field)
 
 
+@pytest.mark.parametrize(("field", "value"), [
+    ("fps", "60"), ("fps", 0), ("window_past", "20"), ("window_future", -1), ("acc_scale", 0),
+    ("input_layout", ["x"]), ("sensor_sites", None), ("output_time_index", "3"), ("contact_name", 5),
+    ("contact_rule", []),
+])
+def test_bad_translation_contract_fields_are_named(field: str, value) -> None:
+    """The translation stage's contract is read as strictly as the pose model's (a string fps was a TypeError)."""
+    from prosip.translation import TranslationContract
+
+    data = json.loads(TranslationContract().to_json())
+    data[field] = value
+    with pytest.raises(ProsipError) as err:
+        TranslationContract.from_json(json.dumps(data), source="t.onnx")
+    _one_line(err, "t.onnx", field)
+
+
 # --- the same through the real programs: one line, exit 2, no traceback ------------------------------------
 def _contract_model(tmp_path: Path, tiny: Path, field: str, value) -> Path:
     import onnx
