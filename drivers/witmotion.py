@@ -334,8 +334,13 @@ class WitMotionDevice(SensorStreamDevice):
     """A WitMotion port: optional configuration at open, then the 0x55 stream."""
 
     configurator: WitMotionConfigurator | None = None
+    #: `@auto`: find the baud rate at every open (not when the spec is parsed), so that a port that is not
+    #: plugged in yet, or held by another program, goes through the reader's wait and retry like any other.
+    auto_baud: bool = False
 
     def open(self) -> None:
+        if self.auto_baud:
+            self.transport.baudrate = detect_baud(self.transport.port_name)
         super().open()
         if self.configurator is not None:
             assert isinstance(self.protocol, WitMotionProtocol)
@@ -358,7 +363,6 @@ def detect_baud(
     candidates: tuple[int, ...] = PROBE_BAUDS,
     listen_seconds: float = 0.4,
     min_frames: int = 3,
-    transport_factory: Any = serial_transport,
 ) -> int:
     """Find the baud rate a WitMotion port talks at: listen at each rate for valid checksummed frames.
 
@@ -366,7 +370,7 @@ def detect_baud(
     Needs an output rate of at least a few Hz (default 10 Hz is fine; 0.2 Hz is not).
     """
     for baud in candidates:
-        transport = transport_factory(path, baud)
+        transport = serial_transport(path, baud)
         transport.open()
         try:
             data = bytearray()
@@ -412,11 +416,10 @@ def open_witmotion(address: str, **options: Any) -> WitMotionDevice:
     if configurator is not None and configurator.rate_code is not None:
         rates = {code: hz for hz, code in RATE_CODES.items()}
         protocol.sample_period = 1.0 / rates[configurator.rate_code]
-    if baud == "auto":
-        baud = detect_baud(path)
     return WitMotionDevice(
-        transport=serial_transport(path, int(baud)),
+        transport=serial_transport(path, 9600 if baud == "auto" else int(baud)),  # auto: detected at open
         protocol=protocol,
         name=f"witmotion:{path}",
         configurator=configurator,
+        auto_baud=baud == "auto",
     )

@@ -206,13 +206,23 @@ def test_pty_configuration_without_save_is_detected() -> None:
 
 
 def test_pty_baud_detection_finds_the_device_rate() -> None:
-    with WitMotionSim(baud=9600, rate_hz=20) as sim:
+    with WitMotionSim(baud=230400, rate_hz=20) as sim:
         device = open_device(f"witmotion:{sim.path}@auto")
-        assert device.transport.baudrate == 9600
-        with device:
+        with device:  # detected at open, not when the spec is parsed
+            assert device.transport.baudrate == 230400
             samples = collect(device, 1.0, min_samples=5)
         assert len(samples) >= 5
         _assert_matches_truth(samples)
+
+
+def test_auto_baud_on_a_port_not_plugged_in_yet_is_waited_for() -> None:
+    """`@auto` used to open the port while the spec was parsed, so a missing port stopped the daemon at start."""
+    from prosip.daemon.reader import missing_path
+
+    device = open_device("witmotion:/dev/ttyNOT-PLUGGED-IN@auto")
+    assert missing_path(device) == "/dev/ttyNOT-PLUGGED-IN"  # what the reader waits for (hot-plug)
+    with pytest.raises(DeviceError, match="cannot open"):
+        device.open()
 
 
 def test_pty_baud_detection_fails_with_one_line() -> None:
