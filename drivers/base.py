@@ -178,9 +178,13 @@ class StreamDevice(Device):
         return message
 
     def status(self) -> dict[str, Any]:
+        """Name, the protocol's counters, a diagnosed problem, and what the protocol adds (`status_extra`)."""
         info = {"name": self.name, **self.protocol.stats.as_dict()}
         if self.watch.message:
             info["problem"] = self.watch.message
+        extra = getattr(self.protocol, "status_extra", None)
+        if callable(extra):
+            info.update(extra())
         return info
 
 

@@ -278,8 +278,9 @@ class HubProtocol(Protocol):
         self._last_host = host_time
         return self._device_us * 1e-6
 
-    def status(self) -> dict[str, Any]:
-        return {"last_text": self.last_text, **self.stats.as_dict()}
+    def status_extra(self) -> dict[str, Any]:
+        """The firmware's last text message (its version line at power-up) for the device status."""
+        return {"last_text": self.last_text}
 
 
 def open_hub_serial(address: str, **options: Any) -> StreamDevice:

@@ -155,7 +155,4 @@ class SensorStreamDevice(StreamDevice):
         world_frame = getattr(self.protocol, "world_frame", None)
         if world_frame:
             info["world_frame"] = world_frame
-        extra = getattr(self.protocol, "status_extra", None)
-        if callable(extra):
-            info.update(extra())
         return info

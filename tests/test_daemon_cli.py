@@ -19,7 +19,7 @@ import zmq
 
 from prosip.calibration.tpose import Calibration
 from prosip.daemon.main import main as prosipd_main
-from prosip.drivers.hub import HubReading, encode_frame
+from prosip.drivers.hub import HubReading, encode_frame, encode_text
 from prosip.drivers.mock import MockDevice
 from prosip.recording import read_recording
 
@@ -126,6 +126,7 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
 
     def write_frames() -> None:
         started.wait(20)
+        os.write(master, encode_text("prosip-hub 1.0 board=test"))  # as the firmware says at power-up
         for k in range(600):
             quat, acc, _ = mock.raw_frame(k)
             readings = [HubReading(quat=quat[s], acc=acc[s]) for s in range(6)]
@@ -157,6 +158,7 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
     assert poses[0]["seq"] == 0 and not any(any(p["stale"]) for p in poses)
     hub = statuses[-1]["devices"][0]["device"]
     assert hub["frames"] == 600 and hub["checksum_errors"] == 0
+    assert hub["last_text"] == "prosip-hub 1.0 board=test"  # the firmware's line reaches the status
     assert statuses[-1]["sensors"][0]["sensor_id"] == "hub:0"
     assert code == 0, err[-2000:]
 

@@ -201,11 +201,28 @@ def test_sequence_gaps_and_clock_unwrap() -> None:
     assert times[-1] >= times[-2] and proto.stats.clock_resets == 1
 
 
-def test_status_reports_counters() -> None:
-    proto = HubProtocol()
-    proto.feed(b"\x01\x02\x00" + encode_frame(0, 0, [HubReading([1, 0, 0, 0], [0, 0, 9.81])]), 0.0)
-    status = proto.status()
+def test_status_reports_counters_and_the_firmware_text() -> None:
+    """The hub device's status: the protocol's counters and the firmware's last text line (docs/HUB_FIRMWARE.md)."""
+    import os
+    import tty
+
+    from prosip.drivers.base import open_device
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    device = open_device(f"hub:{os.ttyname(slave)}")
+    try:
+        with device:
+            os.write(master, encode_text("prosip-hub 1.0") + b"\x01\x02\x00"
+                     + encode_frame(0, 0, [HubReading([1, 0, 0, 0], [0, 0, 9.81])]))
+            for _ in range(20):
+                device.read(0.05)
+            status = device.status()
+    finally:
+        os.close(master)
+        os.close(slave)
     assert status["frames"] == 1 and status["framing_errors"] == 1 and "dropped_frames" in status
+    assert status["last_text"] == "prosip-hub 1.0" and status["text_messages"] == 1
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
