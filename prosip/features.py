@@ -143,10 +143,7 @@ def reduced_to_full_local(reduced: np.ndarray, root: np.ndarray) -> np.ndarray:
     batch = reduced.shape[:-3]
     glob = np.broadcast_to(np.eye(3), (*batch, NUM_JOINTS, 3, 3)).copy()
     glob[..., list(REDUCED_JOINTS), :, :] = reduced
-    local = np.empty_like(glob)
-    local[..., 0, :, :] = glob[..., 0, :, :]
-    parents = np.asarray(PARENTS[1:])
-    local[..., 1:, :, :] = np.swapaxes(glob[..., parents, :, :], -1, -2) @ glob[..., 1:, :, :]
+    local = global_to_local(glob)
     local[..., list(IGNORED_JOINTS), :, :] = np.eye(3)
     local[..., 0, :, :] = root
     return local

@@ -49,7 +49,6 @@ MIRROR_SENSORS: tuple[int, ...] = (1, 0, 3, 2, 4, 5)
 
 # --- frame convention and timing --------------------------------------------------------------
 UP = np.array([0.0, 1.0, 0.0])
-FORWARD = np.array([0.0, 0.0, 1.0])
 LEFT = np.array([1.0, 0.0, 0.0])
 GRAVITY_M = np.array([0.0, -9.80665, 0.0])  # gravity vector in M (points down), m/s²
 #: Reflection that mirrors the body left <-> right in M (x is body-left).

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from prosip.motion.cache import save_cache
-from prosip.tools.bench import VARIANTS, main
+from prosip.tools.bench import VARIANTS, main, sample_windows
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +74,18 @@ def test_bad_arguments_are_one_line(tmp_path, capsys):
     assert str(missing) in err and len(err.splitlines()) == 1
     assert main(["--tiny", "--skip", "everything"]) == 2
     assert "unknown section" in capsys.readouterr().err
+
+
+def test_sample_windows_follow_the_models_layout(tiny_cache):
+    """A transpose72 model gets 72-feature windows of the cache's test data (it used to crash: prosip60 only)."""
+    wide = sample_windows(tiny_cache, "transpose72", 8, seed=1)
+    paper = sample_windows(tiny_cache, "prosip60", 8, seed=1)
+    assert wide.shape == (8, 26, 72) and paper.shape == (8, 26, 60)
+    # the same windows: the five root-relative orientations agree between the two layouts (not seeded noise)
+    np.testing.assert_array_equal(wide[..., 18:63].reshape(8, 26, 5, 9), paper.reshape(8, 26, 5, 12)[..., :9])
+    # transpose72's last nine features are the root sensor's own orientation: a rotation matrix
+    root = wide[..., 63:].reshape(-1, 3, 3).astype(np.float64)
+    np.testing.assert_allclose(root @ np.swapaxes(root, -1, -2), np.broadcast_to(np.eye(3), root.shape), atol=1e-5)
 
 
 def test_parallel_batches_give_the_same_poses(tiny_model_path):

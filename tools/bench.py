@@ -155,23 +155,26 @@ def export_variants(model, folder: Path, checkpoint: Path | None) -> dict[str, P
 
 
 # --- 1. inference per output frame --------------------------------------------------------------------
-def sample_windows(cache: Path | None, num_features: int, count: int, seed: int = 0) -> np.ndarray:
-    """Real input windows from the cache's test split when there is one, else seeded noise."""
+def sample_windows(cache: Path | None, layout: str, count: int, seed: int = 0) -> np.ndarray:
+    """Real input windows in the model's input `layout` from the cache's test split when there is one, else
+    seeded noise."""
+    from prosip.features import normalize_imu, num_features
+
     rng = np.random.default_rng(seed)
     window = skeleton.WINDOW_PAST + 1 + skeleton.WINDOW_FUTURE
+    features = num_features(layout)
     if cache is not None:
-        from prosip.features import normalize_imu
         from prosip.motion.cache import load_sequences
 
         seqs = [s for s in load_sequences(cache, "test") if len(s) >= window]
         if seqs:
-            out = np.empty((count, window, num_features), np.float32)
+            out = np.empty((count, window, features), np.float32)
             for k in range(count):
                 s = seqs[rng.integers(len(seqs))]
                 start = int(rng.integers(len(s) - window + 1))
-                out[k] = normalize_imu(s.ori[start : start + window], s.acc[start : start + window])
+                out[k] = normalize_imu(s.ori[start : start + window], s.acc[start : start + window], layout)
             return out
-    return rng.standard_normal((count, window, num_features)).astype(np.float32)
+    return rng.standard_normal((count, window, features)).astype(np.float32)
 
 
 def bench_inference(paths: dict[str, Path], windows: np.ndarray, iterations: int, warmup: int,
@@ -975,7 +978,7 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(tmp)
         paths = export_variants(model, folder / "models", args.checkpoint)
         results["daemon_graph"] = DAEMON_VARIANT
-        windows = sample_windows(cache, model.cfg.input_features, 256)
+        windows = sample_windows(cache, model.cfg.input_layout, 256)
         if "inference" not in skip:
             print("1. inference ...", file=sys.stderr, flush=True)
             results["inference"] = bench_inference(paths, windows, iterations, warmup=min(100, iterations),

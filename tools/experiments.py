@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.outputs import write_text
 
 CONFIG_DIR = Path("models/configs/experiments")
 #: Priority order: the default model first, then its ablations and the baseline, then the sweeps.
@@ -84,6 +85,17 @@ def _max_steps(config: Path) -> int:
     return int(tomllib.loads(config.read_text())["train"]["max_steps"])
 
 
+def _read_done(done: Path) -> dict:
+    """A finished arm's done.json; one line (delete it to run the arm again) when it is not what run_arm wrote."""
+    try:
+        result = json.loads(done.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputFileError(done, f"unreadable ({exc}); delete it to run the arm again") from None
+    if not isinstance(result, dict):
+        raise InputFileError(done, "is not a finished arm's record; delete it to run the arm again")
+    return result
+
+
 def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) -> dict:
     config = CONFIG_DIR / f"{arm}.toml"
     if not config.is_file():
@@ -93,7 +105,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
     done = out_dir / "done.json"
     if done.is_file():
         _log(f"{arm}: done already ({done})", main_log)
-        return json.loads(done.read_text())
+        return _read_done(done)
     prefix = ["nice", "-n", str(nice)] if nice else []
     steps = {}
     state = _training_state(out_dir)
@@ -111,7 +123,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
         steps["train_finish"] = _run(prefix + finish_cmd, out_dir / "train.log", main_log)
         train_cmds.append(finish_cmd)
     onnx = out_dir / "model.onnx"
-    # fp32: the arms are compared unquantised (prosip-export's deploy default is int8)
+    # fp32: the arms are compared unquantised (prosip-export's deploy default too, passed explicitly)
     export_cmd = [_bin("prosip-export"), str(out_dir / "best.pt"), "-o", str(onnx), "--precision", "fp32"]
     steps["export"] = _run(prefix + export_cmd, out_dir / "export.log", main_log)
     eval_cmd = [_bin("prosip-eval"), str(onnx), "--cache", eval_cache, "--out", str(out_dir / "eval"),
@@ -121,7 +133,7 @@ def run_arm(arm: str, threads: int, main_log: Path, eval_cache: str, nice: int) 
               "commands": {"train": " && ".join(shlex.join(c) for c in train_cmds), "export": shlex.join(export_cmd),
                            "eval": shlex.join(eval_cmd)},
               "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-    done.write_text(json.dumps(result, indent=1))
+    write_text(done, json.dumps(result, indent=1), "an arm's done.json")
     _log(f"{arm}: finished ({result['seconds']})", main_log)
     return result
 
@@ -160,8 +172,8 @@ def summarize(arms: list[str], threads: int, main_log: Path, eval_cache: str, ni
         raise ProsipError("no evaluated arm to summarise (run the arms first)")
     SUMMARY_DIR.mkdir(parents=True, exist_ok=True)
     evaluations = [load_evaluations(Path("runs/experiments") / a / "eval" / "results.json")[0] for a in finished]
-    (SUMMARY_DIR / "results.md").write_text(markdown_tables(evaluations))
-    (SUMMARY_DIR / "training.md").write_text(training_table(finished))
+    write_text(SUMMARY_DIR / "results.md", markdown_tables(evaluations), "a results table")
+    write_text(SUMMARY_DIR / "training.md", training_table(finished), "a training table")
     by_label = {ev.label: ev for ev in evaluations}
     hist = [a for a in ("arm1_prosip", "arm2_fixed_prior") if a in by_label]
     if hist:

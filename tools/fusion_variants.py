@@ -32,6 +32,7 @@ from prosip.evaluation.translation import (
     window_errors,
 )
 from prosip.evaluation.translation import network_outputs as evaluation_outputs
+from prosip.outputs import check_figure_file, save_figure
 from prosip.translation import RootFuser, contact_labels, floor_height, fuse_sequence, integrate_velocity
 
 #: A sequence counts as "nearly straight" when its end-to-end distance is at least this share of its path.
@@ -270,10 +271,10 @@ def plot(outputs: list[Outputs], name: str, path: Path) -> Path:
     axes[3].legend(loc="lower left", fontsize=8, ncol=4)
     fig.suptitle(f"{name}: where the fused root moves and the truth does not")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    try:
+        return save_figure(fig, path, "a fusion figure", dpi=80)
+    finally:
+        plt.close(fig)
 
 
 def excursions(o: Outputs) -> str:
@@ -315,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figure", type=Path, default=Path("runs/fusion_variants.png"), help="PNG for --plot")
     args = parser.parse_args(argv)
     subjects = tuple(s for s in args.subjects.split(",") if s)
+    if args.plot:
+        check_figure_file(args.figure, "a fusion figure")  # before the network runs over the split
     outputs = network_outputs(args.cache, args.split, args.pose_model, subjects, args.model)
     if args.plot:
         print(f"wrote {plot(outputs, args.plot, args.figure)}")

@@ -19,7 +19,6 @@ import numpy as np
 
 from prosip.cli import add_version_argument, positive_float
 from prosip.errors import ProsipError, cli_entry
-from prosip.features import local_to_global
 from prosip.outputs import check_figure_file, save_figure
 from prosip.skeleton import JOINT_NAMES, PARENTS
 from prosip.types import MotionClip
@@ -31,20 +30,9 @@ _MID = "#222222"
 
 def joint_positions(clip: MotionClip) -> tuple[np.ndarray, np.ndarray]:
     """Global rotations (N, 24, 3, 3) and joint positions (N, 24, 3) on the built-in body."""
-    try:
-        from prosip.motion.body import builtin_body
-    except ImportError:  # the body model is optional here: FK with the built-in offsets is enough
-        builtin_body = None
-    if builtin_body is not None:
-        return builtin_body().forward(clip.local_rot, clip.trans)
-    from prosip.motion.builtin_offsets import REST_OFFSETS
+    from prosip.motion.body import builtin_body
 
-    glob = local_to_global(clip.local_rot)
-    pos = np.zeros((len(clip), len(PARENTS), 3))
-    pos[:, 0] = clip.trans
-    for j in range(1, len(PARENTS)):
-        pos[:, j] = pos[:, PARENTS[j]] + glob[:, PARENTS[j]] @ REST_OFFSETS[j]
-    return glob, pos
+    return builtin_body().forward(clip.local_rot, clip.trans)
 
 
 def _colour(joint: int) -> str:

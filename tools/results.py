@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from prosip.errors import ProsipError, cli_entry
+from prosip.outputs import check_output_folder, write_text
 
 DATA_DIR = Path("../shared/data")
 #: (name, dataset folder, split) of every evaluation, in table order.
@@ -121,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="prosip-eval threads (the figures do not depend on it)")
     args = p.parse_args(argv)
     models = _parse_models(args.model or ["default=models/default.onnx"])
+    check_output_folder(args.out, "the reports")  # before the caches are prepared and the models evaluated
     rows = run(models, args.out, args.jobs, args.data, args.threads)
     table = summary_table(rows)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.md").write_text(table)
+    write_text(args.out / "summary.md", table, "a results summary")
     print(table, end="")
     return 0
 

@@ -32,6 +32,8 @@ import msgpack
 import numpy as np
 import zmq
 
+from prosip.errors import cli_entry
+from prosip.outputs import make_output_folder
 from prosip.skeleton import FPS, NUM_SENSORS
 
 RSS_LIMIT_MB = 5.0
@@ -301,6 +303,7 @@ def _mb(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.1f} MB"
 
 
+@cli_entry("prosip-soak")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="prosip-soak", description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=60.0, help="minutes of 60 Hz input (default 60)")
@@ -310,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.minutes > 0:
         parser.error("--minutes must be positive")
     if args.keep:
-        args.keep.mkdir(parents=True, exist_ok=True)
+        make_output_folder(args.keep, "the soak's recording and log")
         result = run_soak(args.minutes, args.keep, args.model)
     else:
         with tempfile.TemporaryDirectory(prefix="prosip-soak-") as tmp:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from prosip.cli import add_version_argument
 from prosip.errors import ProsipError, cli_entry
+from prosip.outputs import check_output_file, write_bytes
 from prosip.tools.demo import demo_recording_path
 
 
@@ -103,12 +104,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError
     except ValueError:
         raise ProsipError(f"--size {args.size!r}: expected WIDTHxHEIGHT, each at least 100") from None
+    check_output_file(args.output, "a screenshot")  # before the replay and the browser run
     with tempfile.TemporaryDirectory(prefix="prosip-screenshot-") as tmp:
         capture_path = args.keep_capture or Path(tmp) / "replay.posestream"
         poses = capture_replay(args.recording, args.model, args.seconds, capture_path)
         png = screenshot_capture(capture_path, args.min_frames, window, args.view)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_bytes(png)
+    write_bytes(args.output, png, "a screenshot")
     print(f"viewer_screenshot: {poses} poses of {args.recording.name} "
           f"({args.model or 'the packaged default model'}) -> {args.output} ({len(png):,} bytes)")
     return 0

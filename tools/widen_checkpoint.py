@@ -23,6 +23,7 @@ from pathlib import Path
 
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.outputs import check_output_file
 
 
 def _positions(kind: str, old, new, features: int) -> list[int]:
@@ -122,8 +123,6 @@ def widen_checkpoint(path: Path, width: int, lstm_hidden: int, latent: int, seed
 
 @cli_entry("widen_checkpoint")
 def main(argv: list[str] | None = None) -> int:
-    import torch
-
     parser = argparse.ArgumentParser(prog="python -m prosip.tools.widen_checkpoint",
                                      description=__doc__.splitlines()[0])
     add_version_argument(parser)
@@ -136,9 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.output.resolve() == args.checkpoint.resolve():
         raise ProsipError(f"{args.output}: would overwrite the checkpoint being widened")
+    check_output_file(args.output, "a checkpoint")  # a folder or an unwritable path fails before the widening
+    from prosip.models.checkpoint import save_state
+
     widened = widen_checkpoint(args.checkpoint, args.width, args.lstm_hidden, args.latent, args.seed)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(widened, args.output)
+    save_state(args.output, widened)
     cfg = widened["model_config"]
     print(f"{args.output}: width {cfg['width']}, lstm_hidden {cfg['lstm_hidden']}, latent {cfg['latent']}, "
           f"from {args.checkpoint}")
