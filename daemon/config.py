@@ -568,9 +568,19 @@ def share_device_context(devices: list[DeviceConfig], allow_remote: bool, sites:
         if dev.site is not None:
             dev.options.setdefault("site", dev.site)
         if macs:
-            trackers = dev.options.get("trackers") or {}
-            if isinstance(trackers, str):
-                trackers = trackers + "," + ",".join(f"{k}={v}" for k, v in macs.items())
-            else:
-                trackers = {**macs, **trackers}
-            dev.options["trackers"] = trackers
+            own = _tracker_pairs(dev.options.get("trackers") or {})
+            if own is not None:  # the device's own mapping wins; merging again changes nothing
+                dev.options["trackers"] = {**macs, **own}
+
+
+def _tracker_pairs(trackers: Any) -> dict | None:
+    """A device's `trackers` option as {key: site}, its "MAC=SITE,…" string form split; None when it is
+    neither (the driver names the problem when it opens)."""
+    if isinstance(trackers, dict):
+        return trackers
+    if not isinstance(trackers, str):
+        return None
+    items = [item.strip() for item in trackers.split(",") if item.strip()]
+    if not all("=" in item for item in items):
+        return None
+    return dict(item.rpartition("=")[::2] for item in items)

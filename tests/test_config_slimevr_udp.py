@@ -41,6 +41,18 @@ def test_sites_table_maps_tracker_macs_and_sensor_ids(tmp_path) -> None:
     assert cfg.devices[0].options["trackers"] == {MAC.upper(): 4, "02:5e:10:00:00:15/1": 5}
 
 
+@pytest.mark.parametrize("own", [f'"{MAC}=left_forearm"', f'{{ "{MAC}" = "left_forearm" }}'])
+def test_a_devices_own_trackers_win_over_sites_in_either_form(tmp_path, own: str) -> None:
+    """A device's `trackers` (string or table) beats `[sites]` for the same MAC, whichever form it is written in,
+    and the daemon's second pass over the config (build_config after load_config_file) changes nothing."""
+    path = tmp_path / "trackers.toml"
+    path.write_text(f'[[devices]]\nspec = "slimevr-udp:7000"\noptions = {{ trackers = {own} }}\n'
+                    f'[sites]\n"{MAC}" = "pelvis"\n"02:5e:10:00:00:15" = "head"\n')
+    cfg = build_config(args("--config", str(path)))
+    device = open_device(cfg.devices[0].spec, **cfg.devices[0].options)
+    assert device.sites == {MAC: 0, "02:5e:10:00:00:15": 4}
+
+
 def test_site_devices_and_the_remote_opt_in_reach_the_driver() -> None:
     devices = [parse_device_arg(f"head=slimevr-udp:7000:{MAC}"), parse_device_arg("slimevr-udp:0.0.0.0:7001")]
     cfg = build_config(args(), devices)
