@@ -4,7 +4,7 @@
     prosip-calibrate --device mock --out cal.json --non-interactive
     prosip-calibrate --device /dev/ttyUSB0 --method held --held-site pelvis --held-orientation left,up,forward
 
-See docs/CALIBRATION.md for the two ways of finding the world alignment and what each pose is for.
+See docs/CALIBRATION.md for the three ways of finding the world alignment and what each pose is for.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Model: R_MB(t) = R_MI · R_IS(t) · R_SB and a_M(t) = R_MI · a_I(t) (+ gravity removal) − offset.
 
-* R_MI (sensor world I -> model M) by one of two methods:
+* R_MI (sensor world I -> model M) by one of three methods:
   - ``held``: a sensor is held still in a known orientation R_MS (its axes named in body terms, e.g.
     x left, y up, z forward) before the T-pose: R_MI = R_MS · R̄_ISᵀ. With `held_slot` one sensor
     defines R_MI for all (their world frames must be shared, i.e. 9-axis sensors); with

@@ -25,7 +25,6 @@ jumped by more than `resync_after`, the grid was re-anchored).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -349,8 +348,3 @@ class FrameAssembler:
             })
         return {"frames": self.frames, "unmapped": self.unmapped, "resyncs": self.resyncs,
                 "clock": self.clock, "sensors": sensors}
-
-
-def mapping_from_sites(sensor_sites: Mapping[str, int] | None = None,
-                       device_sites: Mapping[int, int] | None = None) -> SiteMapping:
-    return SiteMapping(device_sites=dict(device_sites or {}), sensor_sites=dict(sensor_sites or {}))

@@ -128,7 +128,6 @@ class DaemonConfig:
     log_level: str = "info"
     wait_subscriber: float = 0.0  # seconds to wait for a first subscriber before reading devices
     body_height: float | None = None
-    exit_at_end: bool = True  # a finite source (replay) ending stops the daemon
     wait_for_devices: bool = True  # a device path that does not exist is waited for (False: exit 2)
     skip_frames: bool = True  # behind real time, infer only the newest frame (False: every frame, latency grows)
     source: str = "<command line>"

@@ -822,7 +822,7 @@ class Pipeline:
             for device, samples in self._take(0.05):
                 if samples is _END:
                     finite_left -= 1
-                    ended = finite_left == 0 and self.cfg.exit_at_end
+                    ended = finite_left == 0  # the last finite source (a replay) ended: stop
                 elif samples is _FAILED:
                     reader = self.readers[device]
                     raise DeviceError(f"device {reader.spec.spec}: {reader.failed}")
