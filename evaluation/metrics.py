@@ -151,11 +151,3 @@ def aggregate(per_sequence: Sequence[dict[str, tuple[float, float]]]) -> dict[st
         out[key] = (float(means.mean()) if means.size else float("nan"),
                     float(stds.mean()) if stds.size else float("nan"))
     return out
-
-
-def per_joint_means(errors: Sequence[FrameErrors]) -> dict[str, np.ndarray]:
-    """Per-joint angular and position error, each sequence's mean then unweighted mean over sequences."""
-    return {
-        "angle_deg": np.mean([e.angle_deg.mean(axis=0) for e in errors], axis=0),
-        "position_cm": np.mean([e.position_cm.mean(axis=0) for e in errors], axis=0),
-    }

@@ -16,7 +16,7 @@ import numpy as np
 
 from prosip.contract import ModelContract
 from prosip.evaluation.references import SENSORED_OUTPUTS, sensor_copy
-from prosip.features import normalize_imu, reduced_to_full_local
+from prosip.features import reduced_to_full_local
 from prosip.motion.augment import mirror_readings, mirror_rotations
 from prosip.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_sixd, rot_x, sixd_to_matrix
 from prosip.skeleton import MIRROR_JOINTS, REDUCED_JOINTS, ROOT_SENSOR
@@ -141,11 +141,6 @@ def online_window_indices(num_frames: int, past: int, future: int) -> np.ndarray
         raise ValueError("a sequence needs at least one frame")
     offsets = np.arange(-past, future + 1)
     return np.clip(np.arange(num_frames)[:, None] + offsets[None, :], 0, num_frames - 1)
-
-
-def sequence_features(seq: ImuSequence, contract: ModelContract) -> np.ndarray:
-    """The network input (N, F) for a sequence, in the model's own layout and acceleration scale."""
-    return normalize_imu(seq.ori, seq.acc, contract.input_layout, contract.acc_scale)
 
 
 def predict_pose(model: WindowModel, seq: ImuSequence, protocol: str = "online") -> np.ndarray:

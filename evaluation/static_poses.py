@@ -63,11 +63,12 @@ def static_pose_sequences(seconds: float = HOLD_SECONDS, names: Sequence[str] | 
     seconds (the lowest foot kept on the floor), then holds it: a pose reached as a user reaches it, so that a
     model with a memory could know a pose its sensors cannot tell at rest (sitting). `HELD_FROM` in the
     sequence's meta says where the hold begins."""
+    from prosip.motion.augment import tpose_height
     from prosip.motion.body import builtin_body
     from prosip.motion.imu import synthesize
     from prosip.rotations import matrix_to_quat, quat_to_matrix, slerp
 
-    body = builtin_body()
+    body, standing = builtin_body(), tpose_height()
     frames = max(2, int(round(seconds * FPS)))
     lead, ease = (int(round(FPS)), max(2, int(round(transition * FPS)))) if transition > 0 else (0, 0)
     out = []
@@ -82,7 +83,7 @@ def static_pose_sequences(seconds: float = HOLD_SECONDS, names: Sequence[str] | 
         _, joints = body.forward(local)
         lowest = joints[:, [7, 8, 10, 11], 1].min(axis=1)
         trans = np.zeros((len(local), 3))
-        trans[:, 1] = 0.95 - (lowest - lowest[0])  # the held pose of a cold start stands where the T-pose does
+        trans[:, 1] = standing - (lowest - lowest[0])  # the held pose of a cold start stands where the T-pose does
         prefix = "transition" if transition > 0 else "static"
         clip = MotionClip(name=f"{prefix}/{name}", local_rot=local, trans=trans, subject="static", source="static")
         seq = synthesize(clip, body, None)
@@ -117,10 +118,11 @@ def render_static_poses(out: str = "docs/figures/static_poses.png") -> None:
     """Draw the five poses (front and side), the figure in docs/RESULTS.md."""
     from pathlib import Path
 
+    from prosip.motion.augment import tpose_height
     from prosip.tools.render_clip import render
 
     local = np.stack(list(STATIC_POSES.values()))
-    clip = MotionClip(name="static poses", local_rot=local, trans=np.tile([0.0, 0.95, 0.0], (len(local), 1)))
+    clip = MotionClip(name="static poses", local_rot=local, trans=np.tile([0.0, tpose_height(), 0.0], (len(local), 1)))
     render(clip, Path(out), frames=list(range(len(local))), title="the static-pose check: " + ", ".join(STATIC_POSES))
 
 

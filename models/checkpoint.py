@@ -4,7 +4,8 @@ A checkpoint is a dict of tensors, numbers, strings, lists and dicts only, so th
 ``torch.load(path, weights_only=True)`` reads it (no pickled classes):
 
     format, format_version, input_layout, model_config (dict), config (the whole training config),
-    model_state, optimizer_state, trainer (step, best validation loss, RNG states, …), summary.
+    model_state, optimizer_state, trainer (step, best validation loss, …; no RNG states: batches and noise
+    are rebuilt from (seed, step)), summary.
 """
 
 from __future__ import annotations

@@ -1,11 +1,13 @@
 """`prosip-export`: a checkpoint -> an ONNX model carrying its contract (prosip.contract).
 
-Two graphs, both "prior-encoder mean -> dynamic decoder" (the paper's inference rule):
+Three graphs, all "prior-encoder mean -> dynamic decoder" (the paper's inference rule):
   * ``full``  : input [batch, time, F] of any length, output [batch, time, 15, 3, 3] (offline use).
   * ``deploy``: input one online window [batch, 26, F], output [batch, 1, 15, 3, 3] for window index
     20 only (conventions §8.3). It computes only what that frame needs: the μ half of F_φ (no
     log-variance, no posterior), the decoder's last BiLSTM layer only towards frame 20 from each side,
     and the decoder MLP + 6D decoding at one time step.
+  * ``stream``: input the newest frames [n, 1, F] and the kept state, output the pose 5 frames back and
+    the new state (prosip.models.stream_graph; the forward states carry over from frame to frame).
 
 The node-by-node deploy graph also carries what the daemon did per frame in numpy (the contract's
 ``pose_outputs``): SMPL local rotations, their axis-angle vectors and the joint positions by forward
@@ -125,8 +127,13 @@ class DeployGraph(nn.Module):
 
 def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None = None,
                   exporter: str = "torchscript", precision: str = "fp32",
-                  pose_outputs: dict[str, str] | None = None, stream: dict[str, Any] | None = None,
-                  stream_input: str = "imu_frame") -> ModelContract:
+                  pose_outputs: dict[str, str] | None = None, stream: dict[str, Any] | None = None) -> ModelContract:
+    """The contract of `graph`; a streaming one (`stream` given) reads frames from stream_graph.FRAME_INPUT."""
+    input_name = "imu"
+    if stream is not None:
+        from prosip.models.stream_graph import FRAME_INPUT
+
+        input_name = FRAME_INPUT
     model_info = {**cfg.to_dict(), "output_representation": "6d_gram_schmidt", "exporter": exporter,
                   "opset": OPSET, "precision": precision}
     return ModelContract(
@@ -138,7 +145,7 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         output_time_index=skeleton.WINDOW_PAST if graph in ("deploy", "stream") else None,
         graph=GRAPHS[graph] + {"fp32": "", "int8": "_int8", "int8-reverse": "_int8_reverse"}[precision],
         pose_outputs=dict(pose_outputs) if pose_outputs else None,
-        input_name=stream_input if stream is not None else "imu",
+        input_name=input_name,
         stream=stream,
         model=model_info,
         training=dict(training or {}),
@@ -186,7 +193,7 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
     if graph == "stream" and exporter != "nodes":
         raise ProsipError(f"the streaming graph is written node by node: --exporter nodes, not {exporter}")
     if exporter == "nodes" and graph == "full":
-        raise ProsipError("the nodes exporter writes only --graph deploy; use torchscript for --graph full")
+        raise ProsipError("the nodes exporter writes only --graph deploy or stream; use torchscript for --graph full")
     if exporter == "dynamo" and graph == "full":
         # Measured on torch 2.13: torch.export specialises the LSTMs' time axis to the example length.
         raise ProsipError("the dynamo exporter cannot export --graph full (it fixes the time axis); use torchscript")
@@ -198,11 +205,10 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
         tensors = POSE_TENSORS  # the node-by-node deploy graph carries the daemon's post-processing
     stream = None
     if graph == "stream":
-        from prosip.models.stream_graph import FRAME_INPUT, stream_contract
+        from prosip.models.stream_graph import stream_contract
 
         stream = stream_contract(model)
-    contract = make_contract(model.cfg, graph, training, exporter, precision, tensors, stream,
-                             FRAME_INPUT if stream else "imu")
+    contract = make_contract(model.cfg, graph, training, exporter, precision, tensors, stream)
     contract.validate(str(path))
     model = model.eval()
     window = contract.window_length

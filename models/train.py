@@ -30,7 +30,7 @@ import math
 import os
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +121,13 @@ class TrainConfig:
                 "source_file": self.source_file}
 
 
+#: The types of the fields without a default or with None, by annotation: (accepted, as the message names it).
+_ANNOTATED_TYPES: dict[Any, tuple[tuple[type, ...], str]] = {
+    "str": ((str,), "str"), "str | None": ((str, type(None)), "str"),
+    "dict[str, int] | None": ((dict, type(None)), "a table"),
+}
+
+
 def _build(cls: type, data: Any, where: str, path: Path) -> Any:
     if not isinstance(data, dict):
         raise InputFileError(path, f"[{where}] must be a table")
@@ -137,6 +144,9 @@ def _build(cls: type, data: Any, where: str, path: Path) -> Any:
         expected = {int: int, float: (int, float), str: str}.get(type(f.default)) if not callable(f.default) else None
         if expected is not None and (not isinstance(value, expected) or isinstance(value, bool)):
             raise InputFileError(path, f"field {where}.{f.name}={value!r} must be {type(f.default).__name__}")
+        wanted = _ANNOTATED_TYPES.get(f.type) if f.default is None or f.default is MISSING else None
+        if wanted is not None and not isinstance(value, wanted[0]):  # no default to take the type from
+            raise InputFileError(path, f"field {where}.{f.name}={value!r} must be {wanted[1]}")
         if f.default_factory is list and not isinstance(value, list):
             raise InputFileError(path, f"field {where}.{f.name}={value!r} must be a list")
     return obj
@@ -151,6 +161,7 @@ def out_of_range(cfg: TrainConfig) -> str | None:
               ("train.lr", train.lr > 0), ("train.betas", isinstance(train.betas, list) and len(train.betas) == 2
                              and all(isinstance(b, int | float) and 0 <= b < 1 for b in train.betas)),
               ("data.val_fraction", 0 <= data_cfg.val_fraction < 1), ("train.max_steps", train.max_steps >= 0),
+              ("train.stop_at_step", train.stop_at_step >= 0), ("train.warmup_steps", train.warmup_steps >= 0),
               ("train.max_minutes", math.isfinite(train.max_minutes) and train.max_minutes >= 0),
               ("train.device (cpu, cuda or auto)", train.device in ("cpu", "cuda", "auto")),
               ("train.lr_schedule (constant or cosine)", train.lr_schedule in ("constant", "cosine")),
@@ -354,6 +365,26 @@ def _seed_for(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, rank, step, 7]).generate_state(1)[0])
 
 
+def read_resume_checkpoint(path: Path, cfg: TrainConfig) -> dict[str, Any]:
+    """The checkpoint `--resume` continues from, checked: a run's own (optimiser and trainer state), same [model]."""
+    state = read_checkpoint(path)
+    if "optimizer_state" not in state or not isinstance(state.get("trainer"), dict):
+        raise InputFileError(path, "weights only (no optimiser state): use --init to start from it")
+    if state.get("model_config") != cfg.model.to_dict():
+        raise InputFileError(path, "checkpoint model does not match [model] of the config")
+    return state
+
+
+def read_init_checkpoint(path: Path, cfg: TrainConfig) -> dict[str, Any]:
+    """The checkpoint `--init` starts from, checked: its network has the shape of [model] in the config."""
+    state = read_checkpoint(path)
+    theirs, ours = dict(state.get("model_config") or {}), cfg.model.to_dict()
+    if any(theirs.get(k) != ours[k] for k in SHAPE_FIELDS):
+        raise InputFileError(path, "checkpoint network does not have the shape of [model] in the config "
+                                   f"({', '.join(k for k in SHAPE_FIELDS if theirs.get(k) != ours[k])} differ)")
+    return state
+
+
 def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
           init: Path | None = None) -> dict[str, Any]:
     """Run (or continue) a training; returns the summary also stored in the checkpoints."""
@@ -365,19 +396,18 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
     # CPU kernels are deterministic; on CUDA some (LSTM backward) are not, so only warn there.
     torch.use_deterministic_algorithms(True, warn_only=device.type == "cuda")
     out_dir = Path(t.out_dir)
+    # the checkpoints are read and checked before the data loads (a wrong file fails at once)
+    resumed = read_resume_checkpoint(resume, cfg) if resume is not None else None
+    initial = read_init_checkpoint(init, cfg) if init is not None else None
     data = prepare_datasets(cfg)
     torch.manual_seed(t.seed)
     model = ProSIP(cfg.model).to(device)
     optimizer = torch.optim.Adamax(model.parameters(), lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
     trainer = {"step": 0, "best_val": math.inf, "best_step": 0, "evals_since_best": 0, "elapsed_s": 0.0,
                "frames": 0}
-    if init is not None:  # fine-tuning: the weights only; optimiser, step count and best-so-far start afresh
-        state = read_checkpoint(init)
-        theirs, ours = dict(state.get("model_config") or {}), cfg.model.to_dict()
-        if any(theirs.get(k) != ours[k] for k in SHAPE_FIELDS):
-            raise InputFileError(init, "checkpoint network does not have the shape of [model] in the config "
-                                       f"({', '.join(k for k in SHAPE_FIELDS if theirs.get(k) != ours[k])} differ)")
-        model.load_state_dict(state["model_state"])
+    if initial is not None:  # fine-tuning: the weights only; optimiser, step count and best-so-far start afresh
+        theirs, ours = dict(initial.get("model_config") or {}), cfg.model.to_dict()
+        model.load_state_dict(initial["model_state"])
         trainer["init"] = str(init)
         if cfg.model.anchor_sensors and not theirs.get("anchor_sensors", False):
             start_anchored_at_the_sensors(model)
@@ -385,13 +415,10 @@ def train(cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
         changed = sorted(k for k in ours if k not in SHAPE_FIELDS and theirs.get(k, defaults[k]) != ours[k])
         if changed and is_main_process():
             print(f"prosip-train: --init {init}: same network, new {', '.join(changed)} from the config")
-    if resume is not None:
-        state = read_checkpoint(resume)
-        if state.get("model_config") != cfg.model.to_dict():
-            raise InputFileError(resume, "checkpoint model does not match [model] of the config")
-        model.load_state_dict(state["model_state"])
-        optimizer.load_state_dict(state["optimizer_state"])
-        trainer.update(state["trainer"])
+    if resumed is not None:
+        model.load_state_dict(resumed["model_state"])
+        optimizer.load_state_dict(resumed["optimizer_state"])
+        trainer.update(resumed["trainer"])
     objective: nn.Module = Objective(model)
     if world > 1:
         device_ids = [device] if device.type == "cuda" else None

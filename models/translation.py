@@ -143,13 +143,11 @@ class DeployTranslation(nn.Module):
 # --- data ------------------------------------------------------------------------------------------
 @dataclass
 class TranslationExamples:
-    """Per sequence: features (N, F), pelvis sensor R_5 (N, 3, 3), contact (N, 2), root-frame velocity (N, 3)."""
+    """Per sequence: features (N, F), contact (N, 2), root-frame velocity (N, 3)."""
 
     features: list[np.ndarray]
-    root: list[np.ndarray]
     contact: list[np.ndarray]
     velocity: list[np.ndarray]
-    names: list[str]
     skipped: int = 0
 
     @property
@@ -167,7 +165,7 @@ def build_examples(sequences: list[ImuSequence], window: int = skeleton.WINDOW_L
     from prosip.motion.body import builtin_body
 
     body = body or builtin_body()
-    out = TranslationExamples([], [], [], [], [])
+    out = TranslationExamples([], [], [])
     for seq in sequences:
         if len(seq) < window or not has_trajectory(seq):
             out.skipped += 1
@@ -175,10 +173,8 @@ def build_examples(sequences: list[ImuSequence], window: int = skeleton.WINDOW_L
         _, world = body.forward(seq.pose, seq.trans)
         world[..., 1] -= floor_height(world)
         out.features.append(normalize_imu(seq.ori, seq.acc, LAYOUT))
-        out.root.append(np.asarray(seq.ori[:, ROOT_SENSOR], dtype=np.float32))
         out.contact.append(contact_labels(world, seq.fps).astype(np.float32))
         out.velocity.append(root_velocity_targets(seq.trans, seq.ori[:, ROOT_SENSOR], seq.fps).astype(np.float32))
-        out.names.append(seq.name)
     return out
 
 
@@ -210,9 +206,9 @@ def window_batch(data: TranslationExamples, rng: np.random.Generator, count: int
 
 
 def merged(parts: list[TranslationExamples]) -> TranslationExamples:
-    out = TranslationExamples([], [], [], [], [])
+    out = TranslationExamples([], [], [])
     for part in parts:
-        for name in ("features", "root", "contact", "velocity", "names"):
+        for name in ("features", "contact", "velocity"):
             getattr(out, name).extend(getattr(part, name))
         out.skipped += part.skipped
     return out
@@ -242,6 +238,16 @@ def tiled_batches(data: TranslationExamples, window: int, max_windows: int = 409
 
 
 # --- loss ------------------------------------------------------------------------------------------
+def _cumulative_term(err: torch.Tensor, index: int, span: int) -> torch.Tensor:
+    """Squared accumulated-displacement error (m², batch mean) of the `span` frames ending at `index`, over the span.
+
+    A read index with fewer than `span` frames up to it (``--window-past`` under 19) sums the frames
+    there are, from the window's first, and divides by their count.
+    """
+    start = max(0, index + 1 - span)
+    return err[:, start : index + 1].sum(dim=1).div(FPS).square().sum(-1).mean() / (index + 1 - start)
+
+
 def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
                      index: int = skeleton.WINDOW_PAST) -> dict[str, torch.Tensor]:
     logits, pred = net(x)
@@ -249,8 +255,7 @@ def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor
     contact_loss = bce(logits, contact) + READ_INDEX_WEIGHT * bce(logits[:, index], contact[:, index])
     err = pred - velocity
     velocity_loss = err.square().mean() + READ_INDEX_WEIGHT * err[:, index].square().mean()
-    cumulative = sum(err[:, index + 1 - n : index + 1].sum(dim=1).div(FPS).square().sum(-1).mean() / n
-                     for n in CUMULATIVE_SPANS)
+    cumulative = sum(_cumulative_term(err, index, n) for n in CUMULATIVE_SPANS)
     total = contact_loss + velocity_loss + 10.0 * cumulative
     return {"loss": total, "contact": contact_loss, "velocity": velocity_loss, "cumulative": cumulative}
 

@@ -226,6 +226,15 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
             '[train]\nselect_on = "jae"\n[[data.sources]]\nname="x"\ngenerated={}\n',
         "data.window (the online terms":
             '[model]\nlambda_online = 1.0\n[data]\nwindow = 20\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "field data.sources[0].path=5 must be str": '[[data.sources]]\nname="x"\npath=5\n',
+        "field data.validation[0].path=[] must be str":
+            '[[data.sources]]\nname="x"\ngenerated={}\n[[data.validation]]\nname="v"\npath=[]\n',
+        "field data.sources[0].name=7 must be str": '[[data.sources]]\nname=7\ngenerated={}\n',
+        "field data.sources[0].generated=3 must be a table": '[[data.sources]]\nname="x"\ngenerated=3\n',
+        "field train.stop_at_step is out of range":
+            '[train]\nstop_at_step = -3\n[[data.sources]]\nname="x"\ngenerated={}\n',
+        "field train.warmup_steps is out of range":
+            '[train]\nwarmup_steps = -1\n[[data.sources]]\nname="x"\ngenerated={}\n',
     }
     for expected, text in cases.items():
         bad.write_text(text)
@@ -250,6 +259,33 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     paper = load_config(REPO / "models" / "configs" / "paper.toml")
     assert (paper.model.width, paper.model.latent, paper.train.batch_size) == (256, 1024, 128)
     assert [s.weight for s in paper.data.sources] == [0.8, 0.2]
+
+
+def test_resume_refuses_a_weights_only_checkpoint_before_loading_data(tmp_path: Path, capsys) -> None:
+    from prosip.models.checkpoint import save_checkpoint
+    from prosip.models.network import ProSIP
+
+    run = tmp_path / "run.pt"  # what training writes: weights, optimiser and trainer state
+    model = ProSIP(load_config(TINY_TOML).model)
+    save_checkpoint(run, model, optimizer_state=torch.optim.Adamax(model.parameters()).state_dict(),
+                    trainer={"step": 3, "frames": 90}, summary={"stop_reason": "max_steps"})
+    weights = tmp_path / "weights.pt"
+    assert export_main([str(run), "-o", str(tmp_path / "m.onnx"), "--weights", str(weights)]) == 0
+    capsys.readouterr()
+    assert train_main(["--config", str(TINY_TOML), "--out", str(tmp_path / "o"), "--no-progress",
+                       "--resume", str(weights)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "weights.pt" in err, err
+    assert "weights only (no optimiser state): use --init to start from it" in err
+    assert not (tmp_path / "o" / "last.pt").exists()
+    # the checkpoint is read before the data: a missing one is named, not the config's missing cache
+    config = tmp_path / "absent_cache.toml"
+    config.write_text('[[data.sources]]\nname="cmu"\npath="/nonexistent/cmu.npz"\n')
+    for option in ("--resume", "--init"):
+        assert train_main(["--config", str(config), "--out", str(tmp_path / "o"), option,
+                           str(tmp_path / "missing.pt")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "missing.pt: checkpoint file not found" in err, (option, err)
 
 
 @pytest.mark.parametrize("config", sorted((REPO / "models" / "configs").rglob("*.toml")), ids=lambda p: p.name)

@@ -460,12 +460,44 @@ def test_training_sizes_the_network_as_asked_and_the_export_serves_it(tmp_path):
     assert translator.contract.model["width"] == 12 and translator.contract.model["hidden"] == 10
 
 
+def _loss_with_velocity_error(window_past: int, error):
+    """translation_loss of a tiny network against targets that differ from its prediction by `error` (m/s)."""
+    import torch
+
+    from prosip.models.translation import TINY_CONFIG, TranslationNet, TranslationNetConfig, translation_loss
+
+    torch.manual_seed(0)
+    net = TranslationNet(TranslationNetConfig(**TINY_CONFIG, window_past=window_past))
+    x = torch.randn(4, net.cfg.window, net.cfg.input_features, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        _, pred = net(x)
+        err = torch.tensor(np.array(error(pred.shape)), dtype=pred.dtype)
+        return err, translation_loss(net, x, torch.zeros(*pred.shape[:2], 2), pred - err, window_past)
+
+
+def test_accumulated_displacement_loss_of_the_default_window():
+    rng = np.random.default_rng(2)
+    err, terms = _loss_with_velocity_error(20, lambda shape: rng.normal(size=shape))
+    expected = sum(float((err[:, 21 - n : 21].sum(dim=1) / FPS).square().sum(-1).mean()) / n for n in (5, 10, 20))
+    np.testing.assert_allclose(float(terms["cumulative"]), expected, rtol=1e-5)
+    total = float(terms["contact"]) + float(terms["velocity"]) + 10.0 * expected
+    np.testing.assert_allclose(float(terms["loss"]), total, rtol=1e-5)
+
+
+@pytest.mark.parametrize("window_past, spans", [(20, (5, 10, 20)), (10, (5, 10, 11)), (5, (5, 6, 6))])
+def test_accumulated_displacement_spans_stop_at_the_window_start(window_past, spans):
+    """A constant 1 m/s error over m frames is m/60 m of displacement: (m/60)² / m = m/3600 per span; a span
+    longer than the frames up to the read index takes the frames there are (no wrap-around to the future)."""
+    _, terms = _loss_with_velocity_error(window_past, lambda shape: np.broadcast_to([1.0, 0.0, 0.0], shape))
+    np.testing.assert_allclose(float(terms["cumulative"]), sum(spans) / FPS**2, rtol=1e-5)
+
+
 def test_batches_mix_the_caches_at_the_given_ratio_not_by_size():
     from prosip.models.translation import TranslationExamples, mixed_window_batch
 
     def part(value: float, frames: int) -> TranslationExamples:
-        return TranslationExamples([np.full((frames, 72), value, np.float32)], [np.tile(np.eye(3), (frames, 1, 1))],
-                                   [np.zeros((frames, 2), np.float32)], [np.zeros((frames, 3), np.float32)], ["x"])
+        return TranslationExamples([np.full((frames, 72), value, np.float32)], [np.zeros((frames, 2), np.float32)],
+                                   [np.zeros((frames, 3), np.float32)])
 
     big, small = part(1.0, 5000), part(2.0, 40)  # 125 times the frames, a quarter of the batch
     x, c, v = mixed_window_batch([big, small], (0.75, 0.25), np.random.default_rng(0), 16, 26)
