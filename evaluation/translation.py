@@ -61,6 +61,7 @@ from prosip.translation import (
     default_translation_path,
     floor_height,
     fuse_sequence,
+    has_trajectory,
     integrate_velocity,
     lock_feet_sequence,
     sole_heights,
@@ -337,8 +338,8 @@ def network_outputs(cache: str, split: str = "test", model: str | Path | None = 
         from prosip.daemon.pipeline import default_model_path
 
         poser = OnnxPoser(pose_model or default_model_path(), threads=threads)
-    sequences = [s for s in load_sequences(cache, split=split) if np.any(np.abs(s.trans) > 1e-6)
-                 and (not subjects or s.subject in subjects)]
+    sequences = [s for s in load_sequences(cache, split=split)
+                 if has_trajectory(s) and (not subjects or s.subject in subjects)]
     if not sequences:
         chosen = f" of subjects {', '.join(subjects)}" if subjects else ""
         raise ProsipError(f"{cache}: no sequence of split {split!r}{chosen} has a root trajectory")

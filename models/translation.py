@@ -48,6 +48,7 @@ from prosip.translation import (
     TranslationContract,
     contact_labels,
     floor_height,
+    has_trajectory,
     root_velocity_targets,
 )
 from prosip.types import ImuSequence
@@ -153,10 +154,6 @@ class TranslationExamples:
     @property
     def frames(self) -> int:
         return int(sum(len(f) for f in self.features))
-
-
-def has_trajectory(seq: ImuSequence) -> bool:
-    return bool(np.any(np.abs(np.asarray(seq.trans)) > 1e-6))
 
 
 def build_examples(sequences: list[ImuSequence], window: int = skeleton.WINDOW_LENGTH,

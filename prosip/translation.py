@@ -35,6 +35,7 @@ from prosip.errors import ContractError, InputFileError
 from prosip.features import ACC_SCALE, LAYOUTS, FeatureRing, normalize_imu, num_features
 from prosip.poser import KeptStateCall, SlidingWindowModel, check_stream_tensors, cpu_session
 from prosip.skeleton import FPS, NUM_SENSORS, ROOT_SENSOR
+from prosip.types import ImuSequence
 
 TRANSLATION_CONTRACT_VERSION = 1
 TRANSLATION_METADATA_KEY = "prosip_translation_contract"
@@ -102,6 +103,12 @@ def contact_labels(world_joints: np.ndarray, fps: float = FPS, height_m: float =
         speed[1:] = np.linalg.norm(np.diff(toes, axis=0), axis=-1) * fps
         speed[0] = speed[1]
     return (sole_heights(world_joints) < height_m) & (speed < speed_m_s)
+
+
+def has_trajectory(seq: ImuSequence) -> bool:
+    """Whether a prepared sequence carries a mocap root trajectory (DIP-IMU's are zeros): the translation
+    stage's ground truth."""
+    return bool(np.any(np.abs(np.asarray(seq.trans)) > 1e-6))
 
 
 def root_velocity_targets(trans: np.ndarray, root_ori: np.ndarray, fps: float = FPS) -> np.ndarray:
