@@ -197,7 +197,8 @@ class FrameAssembler:
         self._interval = [math.nan] * NUM_SENSORS  # smoothed sample interval per slot (rate display)
 
     # --- input ---------------------------------------------------------------------------------
-    def _slot_of(self, device: int, sample: Sample) -> int:
+    def slot_of(self, device: int, sample: Sample) -> int:
+        """The slot (0..5) a sample of `device` fills, or -1 when nothing maps it; cached per sensor."""
         key = (device, sample.sensor_id)
         slot = self._slot_cache.get(key)
         if slot is None:
@@ -212,7 +213,7 @@ class FrameAssembler:
 
     def add(self, sample: Sample, device: int = 0) -> list[Frame]:
         """Take one sample; return the frames (0, 1 or a few) that it completed."""
-        slot = self._slot_of(device, sample)
+        slot = self.slot_of(device, sample)
         if slot < 0:
             self.unmapped += 1
             return []

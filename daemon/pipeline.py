@@ -359,11 +359,11 @@ class Pipeline:
         """Record and assemble; the frames completed wait in `_pending` for `_process_pending`."""
         self._taken[device] += len(samples)
         for sample in samples:
-            slot = self.assembler._slot_of(device, sample)
+            slot = self.assembler.slot_of(device, sample)
             if self.recorder is not None:
                 rec = sample if slot < 0 or sample.site == slot else replace(sample, site=slot)
                 self._record(lambda r, s=rec: r.write_sample(s))
-            flags = getattr(sample, "flags", 0)
+            flags = sample.flags
             if slot >= 0:
                 self._slot_flags[slot] = flags
                 if flags:
