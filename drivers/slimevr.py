@@ -249,6 +249,11 @@ def refuse_ids(what: str, vid: int, pid: int) -> None:
 class SlimeVrHidDevice(SensorStreamDevice):
     """The HID stream device with the foreign-device checks (ids at open, report format on probation)."""
 
+    #: Each tracker's 6-axis fusion has its own arbitrary heading (no shared magnetometer reference), as for
+    #: the UDP trackers: calibration `auto` solves one per tracker (per_sensor_heading), shared-frame methods
+    #: are refused.
+    independent_headings = True
+
     def __init__(self, *args: Any, any_device: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.any_device = any_device

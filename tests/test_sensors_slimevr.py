@@ -144,6 +144,17 @@ def test_hid_driver_end_to_end_with_fake_hidapi_device() -> None:
     assert fake.closed
 
 
+def test_hid_trackers_are_calibrated_each_with_its_own_heading() -> None:
+    """Six-axis trackers share no heading: `auto` solves one per tracker, a shared-frame method is refused."""
+    from prosip.calibration.tpose import CalibrationError, resolve_method
+
+    device = open_device("slimevr-hid:1209:7690", device=FakeHidDevice([]))
+    assert device.independent_headings
+    assert resolve_method("auto", [device.name]) == "per_sensor_heading"
+    with pytest.raises(CalibrationError):
+        resolve_method("gravity_heading", [device.name])
+
+
 def test_hid_open_failure_is_one_line() -> None:
     with pytest.raises(DeviceError, match="cannot open") as info:
         open_device("slimevr-hid:1209:7692", device=FakeHidDevice([])).open()
