@@ -86,22 +86,17 @@ def resolve_site(site: int | str | None, what: str) -> int | None:
         raise DeviceError(f"{what}: {exc}") from None
 
 
-def split_serial_address(address: str, default_baud: int | str) -> tuple[str, int | str]:
-    """'/dev/ttyUSB3@115200' -> ('/dev/ttyUSB3', 115200); '/dev/ttyUSB3@auto' -> (…, 'auto')."""
-    path, sep, baud = address.rpartition("@")
-    if not sep:
-        path, baud = address, str(default_baud)
-    path = path.strip()
-    if not path:
-        raise DeviceError(f"serial address {address!r}: no port path")
-    baud = baud.strip().lower()
-    if baud == "auto":
-        return path, "auto"
-    if not baud.isdigit() or int(baud) <= 0:
-        raise DeviceError(f"serial address {address!r}: baud rate {baud!r} is not a positive integer or 'auto'")
-    from prosip.drivers.transports import check_baudrate
+def split_serial_address(address: str, default_baud: int) -> tuple[str, int | str]:
+    """'/dev/ttyUSB3@115200' -> ('/dev/ttyUSB3', 115200); '/dev/ttyUSB3@auto' -> (…, 'auto') for the drivers that
+    can detect the rate; otherwise prosip.drivers.transports.parse_serial_address."""
+    from prosip.drivers.transports import parse_serial_address
 
-    return path, check_baudrate(int(baud), address)
+    path, sep, baud = address.rpartition("@")
+    if sep and baud.strip().lower() == "auto":
+        if not path.strip():
+            raise DeviceError(f"serial address {address!r}: no port path")
+        return path.strip(), "auto"
+    return parse_serial_address(address, default_baud)
 
 
 def serial_transport(path: str, baud: int) -> Transport:

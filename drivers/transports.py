@@ -32,11 +32,12 @@ def parse_serial_address(address: str, default_baudrate: int = DEFAULT_BAUDRATE)
     """ "/dev/ttyUSB0@921600" -> ("/dev/ttyUSB0", 921600); no "@" -> the default baud rate."""
     port, sep, baud = address.rpartition("@")
     if not sep:
-        return address, default_baudrate
+        port, baud = address, str(default_baudrate)
+    port, baud = port.strip(), baud.strip()
+    if not port:
+        raise DeviceError(f"serial address {address!r}: no port path")
     if not baud.isdigit() or int(baud) <= 0:
         raise DeviceError(f"serial address {address!r}: baud rate {baud!r} is not a positive integer")
-    if not port:
-        raise DeviceError(f"serial address {address!r}: no port before '@'")
     return port, check_baudrate(int(baud), address)
 
 
