@@ -68,6 +68,10 @@ UNITS = {"m": 1.0, "cm": 100.0}
 BVH_ORDERS = ("ZYX", "ZXY", "XYZ", "XZY", "YXZ", "YZX")
 #: The output types by suffix, as error messages name them.
 OUTPUT_KINDS = {".bvh": "a BVH file", ".npz": "a motion .npz"}
+#: A replay stopped as hung after this long without a message (it sends a status every second at least) ...
+REPLAY_IDLE_S = 60.0
+#: ... or, before its first message, this long (start-up: imports, the model, the recording).
+REPLAY_START_S = 120.0
 #: .npz layouts: AMASS's SMPL+H files (the default) or plain SMPL.
 NPZ_LAYOUTS = ("smplh", "smpl")
 SMPLH_JOINTS = 52
@@ -265,12 +269,15 @@ def is_recording_file(path: Path) -> bool:
 
 
 def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
-                      timeout_s: float = 600.0, translation: Path | None = None) -> MotionClip:
+                      idle_timeout_s: float = REPLAY_IDLE_S, translation: Path | None = None,
+                      start_timeout_s: float = REPLAY_START_S) -> MotionClip:
     """Run a raw recording through the daemon's own pipeline, as fast as it goes, and collect the poses.
 
     This is `prosip-replay --fast` publishing on a private ipc:// socket that only this process
     subscribes to (the daemon waits for the subscriber and holds every message: no frame is lost),
     so the poses are exactly those the live daemon would have produced from the same samples.
+    Only silence is limited, not the whole replay (an hour of recording replays in ~20 minutes): a replay
+    that sends nothing for `idle_timeout_s` (`start_timeout_s` before its first message) is stopped.
     """
     if not is_recording_file(path):
         raise InputFileError(path, "neither a pose-stream capture nor a prosip recording")
@@ -293,7 +300,7 @@ def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
         sock = open_subscriber(ctx, endpoint, rcvhwm=0)
         daemon = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            count = _drain(sock, daemon, capture_path, deadline=time.monotonic() + timeout_s)
+            count = _drain(path, sock, daemon, capture_path, idle_timeout_s, start_timeout_s)
         finally:
             sock.close()
             if daemon.poll() is None:
@@ -311,19 +318,26 @@ def recording_to_clip(path: Path, model: Path | None, calibration: Path | None,
     return clip
 
 
-def _drain(sock: zmq.Socket, daemon: subprocess.Popen, capture_path: Path, deadline: float) -> int:
-    """Write the replay's messages to a capture until the daemon has exited and the socket is empty."""
+def _drain(recording: Path, sock: zmq.Socket, daemon: subprocess.Popen, capture_path: Path, idle_timeout_s: float,
+           start_timeout_s: float) -> int:
+    """Write the replay's messages to a capture until the daemon has exited and the socket is empty.
+
+    A working replay sends a status every second at least, so silence (not the total time) means it hung.
+    """
     with CaptureWriter(capture_path, "replay") as writer:
+        heard, limit, started = time.monotonic(), start_timeout_s, False
         while True:
-            if time.monotonic() > deadline:
-                raise ProsipError("replay took too long; stopped")
             exited = daemon.poll() is not None
             if sock.poll(200 if not exited else 100):
+                heard, limit, started = time.monotonic(), idle_timeout_s, True
                 message = split_message(sock.recv_multipart())
                 if message is not None and message[0] in ("pose", "status"):
                     writer.write(*message)
             elif exited:
                 return writer.poses
+            elif time.monotonic() - heard > limit:
+                when = "after its last message" if started else "after it started"
+                raise ProsipError(f"{recording}: the replay sent nothing for {limit:g} s {when}; stopped")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -338,7 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--translation-model", type=Path,
                         help="translation model for recordings (default: the daemon's; root translation in the export)")
     parser.add_argument("--units", choices=sorted(UNITS), default="m", help="BVH length unit (default m)")
-    parser.add_argument("--order", default="ZYX", help=f"BVH rotation channel order ({', '.join(BVH_ORDERS)})")
+    parser.add_argument("--order", type=str.upper, choices=BVH_ORDERS, default="ZYX",
+                        help="BVH rotation channel order, any case (default ZYX)")
     parser.add_argument("--gender", choices=("female", "male", "neutral"), default="neutral",
                         help="gender field of the .npz (the SMPL body models'; default neutral)")
     parser.add_argument("--npz-layout", choices=NPZ_LAYOUTS, default="smplh",

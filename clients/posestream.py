@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -51,6 +52,9 @@ CAPTURE_SUFFIX = ".posestream"
 CAPTURE_RECORD_START = b"\x83\xa5topic"
 #: A record larger than this is damage (a pose message is about 2 kB, a status a few kB).
 MAX_CAPTURE_RECORD_BYTES = 1 << 20
+#: The longest run of missing frames poses_to_clip fills between two received poses (a minute at 60 Hz): a larger
+#: jump in `seq` is not a subscriber that fell behind but a damaged record or another stream.
+MAX_FILLED_RUN = 3600
 _EXISTS = "already exists; refusing to overwrite it (choose another file name or remove it)"
 
 
@@ -67,7 +71,7 @@ def decode_pose(msg: dict) -> PoseFrame:
         value = msg.get(name)
         try:
             arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ContractError(f"pose message field {name!r} is not numeric") from None
         if arr.shape != (count,):
             raise ContractError(f"pose message field {name!r} has {arr.size} values, expected {count}")
@@ -77,20 +81,32 @@ def decode_pose(msg: dict) -> PoseFrame:
 
     pose = floats("pose", NUM_JOINTS * 3).reshape(NUM_JOINTS, 3)
     joints = floats("joints", NUM_JOINTS * 3).reshape(NUM_JOINTS, 3)
-    stale = np.asarray(msg.get("stale"), dtype=bool)
+    try:
+        stale = np.asarray(msg.get("stale"), dtype=bool)
+    except (TypeError, ValueError):  # a ragged list
+        raise ContractError("pose message field 'stale' is not a list of flags") from None
     if stale.shape != (NUM_SENSORS,):
         raise ContractError(f"pose message field 'stale' has {stale.size} values, expected {NUM_SENSORS}")
     for name in ("seq", "t"):
-        if not isinstance(msg.get(name), int | float) or isinstance(msg.get(name), bool):
+        value = msg.get(name)
+        if not isinstance(value, int | float) or isinstance(value, bool):
             raise ContractError(f"pose message field {name!r} is missing or not a number")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ContractError(f"pose message field {name!r} is {value}, expected a finite number")
+    if isinstance(msg["seq"], float) and not msg["seq"].is_integer():  # a counter: int() would truncate it
+        raise ContractError(f"pose message field 'seq' is {msg['seq']!r}, expected a whole number")
     latency = msg.get("latency_ms")  # None when the daemon could not measure it
     if latency is not None and (not isinstance(latency, int | float) or isinstance(latency, bool)):
         raise ContractError("pose message field 'latency_ms' is not a number")
     contact = msg.get("contact")
+    with np.errstate(all="ignore"):  # an axis-angle of 1e300 rad is finite but overflows to NaN rotations
+        local_rot = axis_angle_to_matrix(pose)
+    if not np.all(np.isfinite(local_rot)):
+        raise ContractError("pose message field 'pose' holds axis-angles too large to be rotations")
     return PoseFrame(
         seq=int(msg["seq"]),
         time=float(msg["t"]),
-        local_rot=axis_angle_to_matrix(pose),
+        local_rot=local_rot,
         joints=joints,
         stale=stale,
         latency_ms=float("nan") if latency is None else float(latency),
@@ -100,11 +116,17 @@ def decode_pose(msg: dict) -> PoseFrame:
 
 
 def message_trans(msg: dict) -> np.ndarray | None:
-    """The optional pelvis translation (3,) of a pose message, None when the daemon sends none."""
+    """The optional pelvis translation (3,) of a pose message, None when the daemon sends none.
+
+    ContractError for anything else than 3 finite numbers, so that readers skip just that message.
+    """
     trans = msg.get("trans")
     if trans is None:
         return None
-    arr = np.asarray(trans, dtype=np.float64)
+    try:
+        arr = np.asarray(trans, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):  # "abc", a ragged list, a map, an int beyond float
+        raise ContractError("pose message field 'trans' must be 3 finite numbers") from None
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise ContractError("pose message field 'trans' must be 3 finite numbers")
     return arr
@@ -356,9 +378,9 @@ def read_capture(path: str | Path) -> CapturedStream:
                 try:
                     msg = record.get("msg")
                     if record["topic"] == "pose":
-                        pose, trans = decode_pose(msg), message_trans(msg)
+                        pose = decode_pose(msg)
                         stream.poses.append(pose)
-                        stream.trans.append(trans)
+                        stream.trans.append(pose.root_pos)
                         stream.payloads.append(msg)
                     else:
                         stream.statuses.append(msg)
@@ -397,6 +419,11 @@ def poses_to_clip(poses: list[PoseFrame], trans: list[np.ndarray | None] | None 
     for pose, tr in zip(poses, trans, strict=True):
         by_seq.setdefault(pose.seq, (pose, tr))
     seqs = sorted(by_seq)
+    jumps = np.diff(seqs)
+    if jumps.size and jumps.max() > MAX_FILLED_RUN:
+        k = int(np.argmax(jumps))
+        raise ContractError(f"pose seq jumps from {seqs[k]} to {seqs[k + 1]}: more than {MAX_FILLED_RUN} frames "
+                            "missing (not one daemon's stream, or a damaged seq)")
     first, last = seqs[0], seqs[-1]
     n = last - first + 1
     quats = np.zeros((n, NUM_JOINTS, 4))
@@ -472,7 +499,10 @@ def standing_pelvis_height(offsets: np.ndarray) -> float:
 def capture_to_clip(path: str | Path) -> MotionClip:
     """Read a capture file straight into a MotionClip; what the reader skipped is in `meta["damage"]`."""
     stream = read_capture(path)
-    clip = poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+    try:
+        clip = poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+    except ContractError as exc:
+        raise InputFileError(path, str(exc)) from None
     clip.meta["damage"] = stream.damage()
     return clip
 
@@ -487,7 +517,9 @@ def capture(endpoint: str, path: str | Path, *, frames: int | None = None, durat
     (CaptureWriter) and is created only when the first pose arrives: a capture that gets nothing leaves
     no file behind; the status messages before that pose are kept and written first.
     """
-    check_output_file(path, "a pose-stream capture")  # before subscribing: a folder that cannot be written
+    if Path(path).is_file() and is_capture_file(path):  # check_output_file would call it "not a pose-stream capture"
+        raise OutputPathError(path, _EXISTS)
+    check_output_file(path, "a pose-stream capture")  # before subscribing: a folder, a recording, no write access
     if Path(path).is_file():
         raise OutputPathError(path, _EXISTS)
     ctx = context or zmq.Context.instance()

@@ -59,7 +59,6 @@ from prosip.clients.posestream import (
     add_stream_arguments,
     curve_from_args,
     decode_pose,
-    message_trans,
     open_subscriber,
     read_capture,
     split_message,
@@ -167,14 +166,13 @@ def pose_to_browser(payload: dict, sent_ms: float) -> dict:
     frame = decode_pose(payload)
     glob = local_to_global(frame.local_rot)
     quat_wxyz = matrix_to_quat(glob)
-    trans = message_trans(payload)
     return {
         "type": "pose",
         "seq": frame.seq,
         "t": frame.time,
         "joints": np.round(frame.joints, 4).ravel().tolist(),
         "quats": np.round(quat_wxyz[:, [1, 2, 3, 0]], 5).ravel().tolist(),
-        "trans": None if trans is None else np.round(trans, 4).tolist(),
+        "trans": None if frame.root_pos is None else np.round(frame.root_pos, 4).tolist(),
         "contact": None if frame.contact is None else np.round(frame.contact, 3).tolist(),
         "stale": [bool(s) for s in frame.stale],
         "latency_ms": frame.latency_ms if np.isfinite(frame.latency_ms) else None,

@@ -42,7 +42,6 @@ from prosip.clients.posestream import (
     curve_from_args,
     decode_pose,
     iter_messages,
-    message_trans,
     open_subscriber,
     skeleton_from_joints,
     standing_pelvis_height,
@@ -71,9 +70,6 @@ UNITY_BONES: dict[str, str] = {
     "left_wrist": "LeftHand", "right_wrist": "RightHand",
 }  # fmt: skip
 _BONE_JOINTS = [(JOINT_NAMES.index(smpl), unity) for smpl, unity in UNITY_BONES.items()]
-
-#: M -> Unity change of basis (x flips sign).
-M_TO_UNITY = np.diag([-1.0, 1.0, 1.0])
 
 
 def to_unity_position(p: np.ndarray) -> np.ndarray:
@@ -188,14 +184,13 @@ def relay(endpoint: str, sender: VmcSender, max_frames: int | None = None, idle_
             if topic != "pose":
                 continue
             try:
-                frame = decode_pose(payload)
-                trans = message_trans(payload)
+                frame = decode_pose(payload)  # the pelvis translation, if any, is frame.root_pos
             except ContractError as exc:
                 rejected += 1
                 if rejected in (1, 10, 100) or rejected % 1000 == 0:
                     log.warning("dropping a malformed pose message (%d so far): %s", rejected, exc)
                 continue
-            sender.send(frame, trans)
+            sender.send(frame, frame.root_pos)
             if max_frames is not None and sender.sent >= max_frames:
                 break
     finally:

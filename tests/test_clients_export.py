@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from clients_support import REST_OFFSETS, FakeDaemon, RealDaemon, pose_message, wave_pose
+from clients_support import REST_OFFSETS, FakeDaemon, RealDaemon, free_tcp_endpoint, pose_message, wave_pose
 
 from prosip.clients.export_motion import bvh_joint_order, clip_offsets, main, recording_to_clip, write_bvh
 from prosip.clients.posestream import CaptureWriter, capture, capture_to_clip, decode_pose, poses_to_clip, read_capture
+from prosip.errors import ProsipError
 from prosip.motion.amass import AMASS_TO_Y_UP, load_amass
 from prosip.motion.bvh import read_bvh
+from prosip.recording import RecordingWriter, iter_records
 from prosip.rotations import (
     axis_angle_to_matrix,
     euler_to_matrix,
@@ -25,6 +29,7 @@ from prosip.rotations import (
 from prosip.skeleton import JOINT_NAMES
 from prosip.types import MotionClip
 
+DEMO_RECORDING = Path(__file__).resolve().parents[1] / "prosip" / "assets" / "demo_recording.prosiprec"
 
 def write_capture(path, frames: int = 120, start_seq: int = 0, skip=()) -> None:
     with CaptureWriter(path, "test") as writer:
@@ -48,7 +53,7 @@ def test_skeleton_is_recovered_from_the_stream(tmp_path):
     np.testing.assert_allclose(offsets[1:], REST_OFFSETS[1:], atol=1e-9)
 
 
-@pytest.mark.parametrize(("order", "units"), [("ZYX", "m"), ("ZXY", "cm")])
+@pytest.mark.parametrize(("order", "units"), [("ZYX", "m"), ("zxy", "cm")])  # --order in any case
 def test_bvh_round_trip_through_the_motion_parser(tmp_path, order, units):
     capture = tmp_path / "wave.posestream"
     write_capture(capture, frames=150, skip={40, 41, 97})
@@ -190,7 +195,6 @@ def test_gap_filled_clip_writes_every_frame(tmp_path):
     [(["missing.posestream", "-o", "x.bvh"], "no such file"),
      (["{capture}", "-o", "x.fbx"], "unknown output type '.fbx'"),
      (["{capture}"], "at least one output"),
-     (["{capture}", "-o", "x.bvh", "--order", "ZYZ"], "channel order"),
      (["{notcapture}", "-o", "x.bvh"], "notcapture.bin")],
 )
 def test_bad_input_is_a_one_line_error(tmp_path, args, problem):
@@ -201,6 +205,60 @@ def test_bad_input_is_a_one_line_error(tmp_path, args, problem):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2, result.stderr
     assert problem in result.stderr and result.stderr.count("\n") == 1, result.stderr
+
+
+def test_a_bad_order_is_refused_before_any_work(tmp_path):
+    """argparse refuses it (usage, then one error line), before the input is even looked at."""
+    result = subprocess.run([sys.executable, "-m", "prosip.clients.export_motion", "missing.posestream",
+                             "-o", "x.bvh", "--order", "zyz"], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    errors = [line for line in result.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "argument --order: invalid choice: 'ZYZ'" in errors[0], result.stderr
+    assert "no such file" not in result.stderr and not (tmp_path / "x.bvh").exists()
+
+
+def test_capture_refuses_an_existing_capture_in_plain_words(tmp_path, capsys):
+    earlier = tmp_path / "take1.posestream"
+    write_capture(earlier, frames=5)
+    before = earlier.read_bytes()
+    assert main(["--capture", str(earlier), "--endpoint", free_tcp_endpoint(), "--duration", "0.2"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"prosip-export-motion: error: {earlier}: already exists; refusing to overwrite it "
+                     "(choose another file name or remove it)"]
+    assert earlier.read_bytes() == before
+
+
+@pytest.fixture(scope="module")
+def short_recording(tmp_path_factory) -> Path:
+    """The first 4 s (241 frames) of the bundled demo session, its calibration included, by the real recorder."""
+    path = tmp_path_factory.mktemp("recording") / "short.prosiprec"
+    first = None
+    with RecordingWriter(path, {"source": DEMO_RECORDING.name}, fsync_interval=-1) as writer:
+        for kind, item in iter_records(DEMO_RECORDING):
+            if kind == "calibration":
+                writer.write_calibration(item)
+            elif kind == "sample":
+                first = item.host_time if first is None else first
+                if item.host_time - first > 4.0:
+                    break
+                writer.write_sample(item)
+    return path
+
+
+def test_recording_export_under_an_idle_limit_keeps_every_frame(short_recording, tiny_model_path):
+    """Only silence is limited (an hour of recording replays for ~20 minutes): a replay that keeps sending is
+    exported whole. (A margin of seconds: a loaded CI machine can pause a process for a fraction of one.)"""
+    clip = recording_to_clip(short_recording, tiny_model_path, None, idle_timeout_s=5.0)
+    assert len(clip) == 241 and clip.meta["filled"] == 0 and clip.meta["damage"] is None
+
+
+def test_a_replay_that_stays_silent_is_stopped(short_recording, tiny_model_path):
+    """No replay gets its first message out within 50 ms of starting (the imports alone take longer)."""
+    started = time.monotonic()
+    with pytest.raises(ProsipError, match=r"short.prosiprec: the replay sent nothing for 0.05 s after it started"):
+        recording_to_clip(short_recording, tiny_model_path, None, start_timeout_s=0.05)
+    assert time.monotonic() - started < 10  # stopped at once, its daemon killed
 
 
 def _builtin_clip(frames: int = 20):
