@@ -19,8 +19,9 @@ import numpy as np
 from prosip.errors import InputFileError, refuse_directory
 from prosip.features import local_to_global
 from prosip.motion.asf import read_amc, read_asf
+from prosip.motion.augment import resample
 from prosip.motion.bvh import SourceMotion, read_bvh
-from prosip.motion.retarget import resample, retarget
+from prosip.motion.retarget import retarget
 from prosip.motion.rigs import RigMap, detect_rig, resolve_rig
 from prosip.motion.textfile import motion_stem, motion_suffix
 from prosip.rotations import geodesic_angle
@@ -209,7 +210,8 @@ def load_motion(path: str | Path, *, rig: str | None = None, skeleton: str | Pat
     if offsets.shape != (NUM_JOINTS, 3):
         raise ValueError(f"rest_offsets must be (24, 3), got {offsets.shape}")
     result = retarget(motion, rig_map, offsets, unit)
-    local_rot, trans = resample(result.local_rot, result.trans, src_fps, FPS)
+    at_60 = resample(MotionClip(name=path.name, local_rot=result.local_rot, trans=result.trans, fps=src_fps), FPS)
+    local_rot, trans = at_60.local_rot, at_60.trans
     shift = ground_offset(local_rot, trans, offsets) if ground else 0.0
     trans[:, 1] -= shift
     subject = str(row["subject"]) if row else path.parent.name

@@ -38,7 +38,7 @@ from prosip.errors import InputFileError
 from prosip.features import global_to_local
 from prosip.motion.bvh import SourceMotion, SourceSkeleton
 from prosip.motion.rigs import RigMap, normalize_name
-from prosip.rotations import euler_to_matrix, matrix_to_quat, quat_normalize, quat_to_matrix, rot_y, slerp
+from prosip.rotations import euler_to_matrix, matrix_to_quat, quat_normalize, quat_to_matrix, rot_y
 from prosip.skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS
 
 #: SMPL child that defines each joint's bone direction (None: no bone of its own to align).
@@ -264,26 +264,3 @@ def retarget(motion: SourceMotion, rig: RigMap, reference_offsets: np.ndarray, u
         scale = float(ref_leg / src_leg)
         trans = trans * scale
     return RetargetResult(local, trans, facing, align, scale)
-
-
-def resample(local_rot: np.ndarray, trans: np.ndarray, src_fps: float, dst_fps: float) -> tuple[np.ndarray, np.ndarray]:
-    """Resample onto a 1/dst_fps grid: slerp for rotations, linear for translation.
-
-    The grid starts at the first frame and ends at or before the last (120 -> 60 Hz keeps every
-    second frame exactly, so N frames become ceil(N / 2)).
-    """
-    n = local_rot.shape[0]
-    if n == 0 or abs(src_fps - dst_fps) < 1e-9:
-        return local_rot, trans
-    duration = (n - 1) / src_fps
-    count = int(np.floor(duration * dst_fps + 1e-6)) + 1
-    pos = np.arange(count) * (src_fps / dst_fps)
-    i0 = np.minimum(np.floor(pos + 1e-9).astype(int), n - 1)
-    i1 = np.minimum(i0 + 1, n - 1)
-    frac = np.clip(pos - i0, 0.0, 1.0)
-    if np.all(frac < 1e-9):
-        return local_rot[i0].copy(), trans[i0].copy()
-    q = matrix_to_quat(local_rot)
-    qi = slerp(q[i0], q[i1], np.broadcast_to(frac[:, None], (count, local_rot.shape[1])))
-    new_trans = trans[i0] * (1.0 - frac[:, None]) + trans[i1] * frac[:, None]
-    return quat_to_matrix(qi), new_trans

@@ -9,10 +9,12 @@ import pytest
 
 from prosip.errors import InputFileError
 from prosip.motion.asf import read_amc, read_asf
+from prosip.motion.augment import resample
 from prosip.motion.bvh import read_bvh
 from prosip.motion.load import load_motion
-from prosip.motion.retarget import align_directions, resample, twist_about
+from prosip.motion.retarget import align_directions, twist_about
 from prosip.rotations import euler_to_matrix, geodesic_angle, rot_x, rot_y, rot_z
+from prosip.types import MotionClip
 
 TINY_BVH = """HIERARCHY
 ROOT Hips
@@ -179,11 +181,12 @@ def test_resample_halves_120_and_slerps_fractional_rates() -> None:
     angles = np.linspace(0.0, np.pi / 2, n)
     rot = np.repeat(rot_z(angles)[:, None], 24, axis=1)
     trans = np.stack([angles, np.zeros(n), np.zeros(n)], axis=1)
-    half_rot, half_trans = resample(rot, trans, 120.0, 60.0)
+    half_rot = resample(MotionClip(name="x", local_rot=rot, trans=trans, fps=120.0), 60.0).local_rot
     assert len(half_rot) == 5  # ceil(9 / 2)
     np.testing.assert_allclose(half_rot, rot[::2], atol=1e-6)
     # 90 Hz -> 60 Hz: frames at 1.5-step positions; slerp keeps the constant angular rate exact
-    r60, t60 = resample(rot, trans, 90.0, 60.0)
+    at_60 = resample(MotionClip(name="x", local_rot=rot, trans=trans, fps=90.0), 60.0)
+    r60, t60 = at_60.local_rot, at_60.trans
     step = (np.pi / 2) / (n - 1)
     expected = np.arange(len(r60)) * 1.5 * step
     np.testing.assert_allclose(geodesic_angle(r60[:, 3], np.eye(3)), expected, atol=1e-9)
