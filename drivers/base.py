@@ -154,13 +154,16 @@ class StreamDevice(Device):
         self.protocol.start(self.transport)
 
     def read(self, timeout: float) -> list[Sample]:
+        data = self.transport.read(timeout)
+        return self._feed(data) if data else []
+
+    def _feed(self, data: bytes) -> list[Sample]:
+        """Parse what arrived now, and let the byte watch see it (bytes that never make a frame are diagnosed)."""
         import time
 
-        data = self.transport.read(timeout)
-        if not data:
-            return []
-        samples = self.protocol.feed(data, time.monotonic())
-        self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
+        now = time.monotonic()
+        samples = self.protocol.feed(data, now)
+        self.watch.saw(data, self.protocol.stats.frames, now)
         return samples
 
     def close(self) -> None:

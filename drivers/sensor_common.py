@@ -9,7 +9,6 @@ they catch corrupted or misconfigured streams, not fast motion.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -127,15 +126,13 @@ class SensorStreamDevice(StreamDevice):
         data = self.transport.read(timeout)
         if not data:
             return []
-        samples = self.protocol.feed(data, time.monotonic())
-        self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
+        samples = self._feed(data)
         if self.transport.message_oriented:
             for _ in range(self.max_messages_per_read - 1):
                 data = self.transport.read(0.0)
                 if not data:
                     break
-                samples.extend(self.protocol.feed(data, time.monotonic()))
-                self.watch.saw(data, self.protocol.stats.frames, time.monotonic())
+                samples.extend(self._feed(data))
         return samples
 
     def open(self) -> None:
