@@ -23,13 +23,12 @@ class CheckpointWindowModel:
     def __init__(self, path: str | Path, threads: int = 1, batch_windows: int = 256) -> None:
         import torch
 
-        from prosip.models.checkpoint import read_checkpoint
-        from prosip.models.export import load_checkpoint
+        from prosip.models.checkpoint import model_from_state, read_checkpoint
 
         torch.set_num_threads(max(1, int(threads)))
         self.path = Path(path)
-        self.model, self.cfg = load_checkpoint(self.path)
         state = read_checkpoint(self.path)
+        self.model, self.cfg = model_from_state(state, self.path)
         self.contract = ModelContract(input_layout=self.cfg.input_layout, acc_scale=ACC_SCALE, fps=FPS,
                                       window_past=WINDOW_PAST, window_future=WINDOW_FUTURE,
                                       graph="checkpoint", model=self.cfg.to_dict(),

@@ -82,7 +82,11 @@ def read_checkpoint(path: str | Path, fmt: str = CHECKPOINT_FORMAT, version: int
 
 def load_checkpoint(path: str | Path) -> tuple[ProSIP, ModelConfig]:
     """Rebuild the model of a checkpoint, in eval mode. Use read_checkpoint for the rest of the file."""
-    state = read_checkpoint(path)
+    return model_from_state(read_checkpoint(path), path)
+
+
+def model_from_state(state: dict[str, Any], path: str | Path) -> tuple[ProSIP, ModelConfig]:
+    """The model (eval mode) of a checkpoint already read with read_checkpoint (`path` names it in errors)."""
     try:
         cfg = ModelConfig.from_dict(dict(state["model_config"]))
         model = ProSIP(cfg)

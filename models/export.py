@@ -43,7 +43,7 @@ from prosip.cli import add_version_argument
 from prosip.contract import METADATA_KEY, ModelContract
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import ACC_SCALE
-from prosip.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from prosip.models.checkpoint import load_checkpoint, model_from_state, read_checkpoint, save_checkpoint
 from prosip.models.network import ANCHORED_OUTPUTS, ModelConfig, ProSIP
 from prosip.outputs import atomic_output, check_output_file
 
@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.weights is not None:
         check_output_file(args.weights, "a checkpoint")
     state = read_checkpoint(args.checkpoint)
-    model, _ = load_checkpoint(args.checkpoint)
+    model, _ = model_from_state(state, args.checkpoint)
     summary = checkpoint_training_summary(state, args.checkpoint)
     if args.anchor_smoothing is not None:
         set_anchor_smoothing(model, args.anchor_smoothing, args.checkpoint)
