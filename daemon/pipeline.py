@@ -55,6 +55,7 @@ RECORDING_SUFFIX = ".prosiprec"
 #: Reads (sample lists) queued between the device threads and the main loop. Bounded so that a source faster
 #: than the pipeline (a replay --fast, or a pipeline that fell behind) waits instead of growing memory.
 QUEUE_LIMIT = 256
+COMMANDS_PER_PASS = 8  # requests answered per pass of the main loop (20 passes a second at least)
 
 
 def default_model_path() -> Path:
@@ -483,7 +484,9 @@ class Pipeline:
         """Answer every command waiting on the command socket; one that cannot be done now gets its reason."""
         if self.control is None:
             return
-        while (request := self.control.take()) is not None:
+        for _ in range(COMMANDS_PER_PASS):  # a flood of requests must not hold up the frames
+            if (request := self.control.take()) is None:
+                break
             name = request["command"]
             try:
                 answer = {"ok": True, "command": name, **self.command(name, request)}

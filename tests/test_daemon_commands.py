@@ -175,6 +175,46 @@ def test_commands_answered_while_streaming(tiny_model_path, capsys):
     assert run.pipeline.control is None  # closed with the publisher
 
 
+def test_hostile_command_clients_cannot_stop_or_stall_the_stream(tiny_model_path):
+    """A request of two frames, a msgpack map keyed by a list (msgpack raises TypeError), and a client that
+    floods requests and never reads a reply: each used to stop or block the main loop. The poses go on, and a
+    well-behaved client is still answered."""
+    cfg = DaemonConfig(devices=[DeviceConfig("mock", options={"loop": True})], model=tiny_model_path,
+                       capture_seconds=1.0)
+    run = Running(cfg)
+    ctx = zmq.Context.instance()
+    try:
+        deadline = time.monotonic() + 20
+        while len(run.poses) < 30 and time.monotonic() < deadline:
+            run.take(0.1)
+        dealer = ctx.socket(zmq.DEALER)
+        dealer.setsockopt(zmq.LINGER, 0)
+        dealer.connect(run.control)
+        dealer.send_multipart([b"", msgpack.packb({"command": "status"}), b"extra"])
+        assert dealer.poll(3000)
+        two_frames = msgpack.unpackb(dealer.recv_multipart()[-1])
+        assert not two_frames["ok"] and "one message frame, not 2" in two_frames["error"]
+        dealer.send_multipart([b"", b"\x81\x91\x01\x01"])  # {[1]: 1}
+        assert dealer.poll(3000)
+        list_key = msgpack.unpackb(dealer.recv_multipart()[-1])
+        assert not list_key["ok"] and "not a msgpack request" in list_key["error"]
+        flood = ctx.socket(zmq.DEALER)
+        flood.setsockopt(zmq.LINGER, 0)
+        flood.connect(run.control)
+        request = msgpack.packb({"command": "status"})
+        for _ in range(3000):  # never read: its replies are dropped once its queue is full
+            flood.send_multipart([b"", request])
+        before = len(run.poses)
+        run.take(2.0)
+        assert len(run.poses) - before >= 20  # the stream goes on (a loaded machine may skip some frames)
+        status = send_command(run.control, "status", timeout_s=10)
+        assert status["ok"] and status["status"]["state"] == "running"
+        dealer.close()
+        flood.close()
+    finally:
+        run.finish(timeout=0)
+
+
 def test_recalibration_on_command_is_recorded_and_replays_as_it_ran(tiny_model_path, tmp_path, capsys):
     source = tmp_path / "session.prosiprec"
     truth = tpose_twice_recording(source)
