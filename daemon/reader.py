@@ -140,17 +140,14 @@ class DeviceReader(threading.Thread):
     def _run(self) -> None:
         delay = self.backoff_initial
         while not self.stop_event.is_set():
-            if not self.connected:
-                if not self._open():
-                    if self.waiting_for is not None:  # hot-plug: looking for a path is cheap, look often
-                        self.stop_event.wait(self.backoff_initial)
-                        continue
-                    log.warning("device %s unavailable (%s); retrying in %.2g s", self.spec.spec, self.last_error,
-                                delay)
-                    self.stop_event.wait(delay)
-                    delay = min(delay * 2.0, self.backoff_max)
+            if not self.connected and not self._open():
+                if self.waiting_for is not None:  # hot-plug: looking for a path is cheap, look often
+                    self.stop_event.wait(self.backoff_initial)
                     continue
-                delay = self.backoff_initial
+                log.warning("device %s unavailable (%s); retrying in %.2g s", self.spec.spec, self.last_error, delay)
+                self.stop_event.wait(delay)
+                delay = min(delay * 2.0, self.backoff_max)
+                continue
             try:
                 samples = self.device.read(0.05)
             except EndOfStream as exc:
@@ -165,8 +162,13 @@ class DeviceReader(threading.Thread):
                 self.connected = False  # first: a status read never shows the new error on a connected device
                 self._fail("lost", exc)
                 self._close()
+                # A device that opens but fails every read would otherwise be reopened in a busy loop: the
+                # backoff grows until a read delivers samples again.
+                self.stop_event.wait(delay)
+                delay = min(delay * 2.0, self.backoff_max)
                 continue
             if samples:
+                delay = self.backoff_initial
                 self.samples += len(samples)
                 self._put((self.index, samples))
             now = time.monotonic()

@@ -154,6 +154,36 @@ def test_reader_exceptions_are_logged_counted_and_the_device_retried(tiny_model_
     assert not live.errors
 
 
+def test_a_device_that_opens_but_never_reads_is_retried_with_backoff() -> None:
+    """Open succeeds, every read fails (a port that enumerates but gives EIO): the reader used to reopen it in a
+    busy loop (tens of thousands of opens a second, each logged). It backs off as after a failed open."""
+    import errno
+    import queue
+    import threading
+
+    from prosip.daemon.reader import DeviceReader
+
+    class Broken:
+        name, opens = "broken", 0
+
+        def open(self) -> None:
+            Broken.opens += 1
+
+        def read(self, timeout: float):
+            raise OSError(errno.EIO, "Input/output error")
+
+        def close(self) -> None:
+            pass
+
+    stop = threading.Event()
+    reader = DeviceReader(0, DeviceConfig("broken"), Broken(), queue.Queue(), stop)
+    reader.start()
+    time.sleep(1.5)  # backoff 0.25 + 0.5 s, then 1 s: three opens, four on a slow start
+    stop.set()
+    reader.join(5)
+    assert 1 <= Broken.opens <= 4 and reader.errors == Broken.opens and not reader.is_alive()
+
+
 def test_foreign_hid_device_stops_the_daemon_with_one_line(tiny_model_path, tmp_path) -> None:
     cfg = gated_config(tiny_model_path, tmp_path)
     node = tmp_path / "hidraw7"  # the node exists; hidapi (faked) reads a game pad's reports from it
