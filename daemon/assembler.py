@@ -82,8 +82,8 @@ def _plausible(sample: Sample) -> bool:
 class _SlotHistory:
     """The last few samples of one slot, preallocated."""
 
-    __slots__ = ("t", "quat", "acc", "arrival", "count", "head", "acc_world", "acc_gravity", "last_t", "source",
-                 "last_arrival")
+    __slots__ = ("t", "quat", "acc", "arrival", "flags", "count", "head", "acc_world", "acc_gravity", "last_t",
+                 "source", "last_arrival")
 
     def __init__(self) -> None:
         self.t = [-math.inf] * _HISTORY  # a list: value_at reads single entries, where floats beat numpy scalars
@@ -91,6 +91,7 @@ class _SlotHistory:
         self.quat[:, 0] = 1.0
         self.acc = np.zeros((_HISTORY, 3))
         self.arrival = np.zeros(_HISTORY)
+        self.flags = [0] * _HISTORY  # SampleFlag bits of each kept sample
         self.count = 0
         self.head = -1  # index of the newest sample
         self.acc_world = False
@@ -116,13 +117,15 @@ class _SlotHistory:
         self.quat[self.head] = sample.quat
         self.acc[self.head] = sample.acc
         self.arrival[self.head] = sample.host_time
+        self.flags[self.head] = int(sample.flags)
         self.last_arrival = float(sample.host_time)
         self.count = min(self.count + 1, _HISTORY)
         self.acc_world = sample.acc_frame == AccFrame.WORLD or sample.acc_frame == "world"
         self.acc_gravity = bool(sample.acc_includes_gravity)
 
-    def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray, max_gap: float) -> tuple[bool, float]:
-        """Write the value at time t; return (fresh, arrival).
+    def value_at(self, t: float, quat_out: np.ndarray, acc_out: np.ndarray,
+                 max_gap: float) -> tuple[bool, float, int]:
+        """Write the value at time t; return (fresh, arrival, the SampleFlag bits of the samples it comes from).
 
         Not fresh = held: no sample at/after t, or the samples around t are more than `max_gap` apart
         (the sensor was silent; interpolating across the gap would invent motion).
@@ -131,7 +134,7 @@ class _SlotHistory:
         if self.t[newest] < t - _SNAP:  # nothing at or after t: hold the last value
             quat_out[:] = self.quat[newest]
             acc_out[:] = self.acc[newest]
-            return False, float(self.arrival[newest])
+            return False, float(self.arrival[newest]), self.flags[newest]
         after = newest
         for k in range(1, self.count):
             i = (newest - k) % _HISTORY
@@ -140,23 +143,26 @@ class _SlotHistory:
                 if t1 - t <= _SNAP:  # a sample on the tick (up to rounding): no interpolation needed
                     quat_out[:] = self.quat[after]
                     acc_out[:] = self.acc[after]
+                    flags = self.flags[after]
                 elif t - t0 <= _SNAP:
                     quat_out[:] = self.quat[i]
                     acc_out[:] = self.acc[i]
+                    flags = self.flags[i]
                 elif t1 - t0 > max_gap:
                     quat_out[:] = self.quat[i]
                     acc_out[:] = self.acc[i]
-                    return False, float(self.arrival[i])
+                    return False, float(self.arrival[i]), self.flags[i]
                 else:
                     w = (t - t0) / (t1 - t0)
                     quat_out[:] = slerp(self.quat[i], self.quat[after], w)
                     acc_out[:] = self.acc[i] + w * (self.acc[after] - self.acc[i])
-                return True, float(self.arrival[after])
+                    flags = self.flags[i] | self.flags[after]
+                return True, float(self.arrival[after]), flags
             after = i
         # every kept sample is after t (the slot started after this tick): use the earliest one
         quat_out[:] = self.quat[after]
         acc_out[:] = self.acc[after]
-        return True, float(self.arrival[after])
+        return True, float(self.arrival[after]), self.flags[after]
 
 
 class FrameAssembler:
@@ -307,11 +313,12 @@ class FrameAssembler:
         acc_world = np.zeros(NUM_SENSORS, dtype=bool)
         acc_gravity = np.ones(NUM_SENSORS, dtype=bool)
         stale = acc_gravity.copy()
+        flags = np.zeros(NUM_SENSORS, dtype=np.int64)
         arrival = -math.inf
         for slot, hist in enumerate(self._slots):
             if not hist.count:
                 continue
-            fresh, arr = hist.value_at(t, quat[slot], acc[slot], self.max_gap)
+            fresh, arr, flags[slot] = hist.value_at(t, quat[slot], acc[slot], self.max_gap)
             stale[slot] = not fresh
             acc_world[slot] = hist.acc_world
             acc_gravity[slot] = hist.acc_gravity
@@ -319,7 +326,7 @@ class FrameAssembler:
         self.stale_frames += stale
         self.frames += 1
         return Frame(index=self._index_base + self._tick, time=t, quat=quat, acc=acc, acc_world=acc_world,
-                     acc_gravity=acc_gravity, stale=stale, arrival=arrival)
+                     acc_gravity=acc_gravity, stale=stale, arrival=arrival, flags=flags, epoch=self.resyncs)
 
     # --- reporting -----------------------------------------------------------------------------
     def sensor_ids(self) -> list[str | None]:

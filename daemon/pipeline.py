@@ -256,7 +256,6 @@ class Pipeline:
         # sensor presence and freshness (host clock of the main loop)
         self._counts_seen = np.zeros(NUM_SENSORS, dtype=np.int64)
         self._slot_seen = np.full(NUM_SENSORS, -math.inf)  # when each slot last delivered
-        self._slot_flags = np.zeros(NUM_SENSORS, dtype=np.int64)  # SampleFlag bits of each slot's newest sample
         self._flagged = np.zeros((NUM_SENSORS, 2), dtype=np.int64)  # samples filter-invalid / clipped per slot
         self._first_sample_at: float | None = None
         self._all_present = False
@@ -365,10 +364,8 @@ class Pipeline:
                 rec = sample if slot < 0 or sample.site == slot else replace(sample, site=slot)
                 self._record(lambda r, s=rec: r.write_sample(s))
             flags = sample.flags
-            if slot >= 0:
-                self._slot_flags[slot] = flags
-                if flags:
-                    self._flagged[slot] += (bool(flags & SampleFlag.FILTER_INVALID), bool(flags & SampleFlag.CLIPPED))
+            if flags and slot >= 0:
+                self._flagged[slot] += (bool(flags & SampleFlag.FILTER_INVALID), bool(flags & SampleFlag.CLIPPED))
             frames = self.assembler.add(sample, device)
             if frames:
                 self._pending.extend(frames)
@@ -406,13 +403,13 @@ class Pipeline:
         if not self._ids_checked and not frame.stale.any():
             self.calibration.check_sensor_ids(self.assembler.sensor_ids(), self.calibration_source)
             self._ids_checked = True
-        if self.assembler.resyncs != self._resyncs_seen:  # the clock jumped (device reset, replay loop)
-            self._resyncs_seen = self.assembler.resyncs
+        if frame.epoch != self._resyncs_seen:  # the clock jumped before this frame (device reset, replay loop)
+            self._resyncs_seen = frame.epoch
             self._restart_window()
         if self._recapture is not None:
             self._recapture_frame(frame)
         cal = self.calibration.apply(frame)
-        tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=self._slot_flags.copy())
+        tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=frame.flags)
         out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
         # the translation stage runs on every frame (its root path must not lose the frames a pose skips)
         moved = self.translation.push(cal.ori, cal.acc) if self.translation is not None else None

@@ -64,6 +64,9 @@ class Frame:
     acc_gravity: np.ndarray  # (6,) bool: acc includes gravity (specific force)
     stale: np.ndarray  # (6,) bool: no fresh sample for this slot; value held from the last one
     arrival: float  # host time the newest contributing sample arrived (latency reference)
+    #: (6,) SampleFlag bits of the samples this frame's value comes from (both, when interpolated between two)
+    flags: np.ndarray = field(default_factory=lambda: np.zeros(6, dtype=np.int64))
+    epoch: int = 0  # the assembler's grid: counts its resynchronisations (a clock jump) before this frame
 
 
 @dataclass(slots=True)

@@ -116,3 +116,30 @@ def test_a_second_sensor_for_a_site_is_refused_until_the_first_goes_quiet():
     late = 29 / 60 + TAKEOVER_AFTER + 0.1  # the first head sensor went quiet: the other one takes the site
     asm.add(sample(4, late, sensor_id="other:head"), 1)
     assert asm.sensor_ids()[4] == "other:head" and asm.conflicts[4] == 30 and asm.samples[4] == 31
+
+
+def test_each_frame_carries_the_flags_of_the_samples_it_is_made_of():
+    """Frames assembled in one batch each say which of their own samples the sensor flagged (the pipeline used
+    to give every frame of a batch the flags of the batch's last sample)."""
+    from dataclasses import replace
+
+    asm = FrameAssembler()
+    frames = []
+    for k in range(60):  # every sensor on the grid; slot 2's sample of tick 10 clipped (SampleFlag.CLIPPED)
+        for s in range(6):
+            item = sample(s, k / 60)
+            frames += asm.add(replace(item, flags=2) if (s, k) == (2, 10) else item)
+    flagged = {f.index: f.flags.tolist() for f in frames if f.flags.any()}
+    assert flagged == {10: [0, 0, 2, 0, 0, 0]}
+
+
+def test_frames_say_which_grid_they_belong_to_across_a_clock_jump():
+    """A resync (the clock jumped 10 s) starts a new epoch; frames of one batch from both sides of the jump say
+    which side they are on, so the pipeline restarts its window at the first frame after the jump."""
+    asm = FrameAssembler()
+    events = [(t0 + k / 60, s) for t0 in (0.0, 10.0) for k in range(30) for s in range(6)]
+    frames = feed(asm, events)
+    epochs = [f.epoch for f in frames]
+    assert asm.resyncs == 1 and epochs == sorted(epochs) and set(epochs) == {0, 1}
+    first_after = epochs.index(1)
+    assert frames[first_after].time >= 10 and all(f.time < 10 for f in frames[:first_after])

@@ -181,3 +181,31 @@ def test_looped_replay_loses_no_frame_at_the_seam(tiny_model_path):
     assert np.allclose(t[:1170], np.arange(1170) / 60, atol=1e-6)
     assert np.allclose(t[1170:1230], np.arange(60) / 60, atol=1e-6)
     assert pipeline.assembler.resyncs >= 1 and [p["seq"] for p in poses] == list(range(len(poses)))
+
+
+def test_a_flagged_sample_in_a_replay_flags_only_the_poses_made_from_it(tiny_model_path, tmp_path):
+    """A recording (format 3 keeps Sample.flags) replayed as fast as it goes: the frames of one batch each carry
+    their own samples' flags, so one clipped sample flags the one or two poses interpolated from it, no more."""
+    from dataclasses import replace
+
+    from prosip.recording import RecordingWriter, iter_records
+    from prosip.tools.demo import demo_recording_path
+
+    path = tmp_path / "flagged.prosiprec"
+    head_samples = 0
+    with RecordingWriter(path, {"source": "demo"}, fsync_interval=-1) as writer:
+        for kind, item in iter_records(demo_recording_path()):
+            if kind == "calibration":
+                writer.write_calibration(item)
+            elif kind == "sample":
+                if item.site == 4:
+                    head_samples += 1
+                    if head_samples == 600:  # 10 s in: the head sensor's sample clipped
+                        item = replace(item, flags=2)
+                writer.write_sample(item)
+                if head_samples > 900:
+                    break
+    cfg = DaemonConfig(devices=[DeviceConfig(f"replay:{path}", options={"speed": 0})], model=tiny_model_path)
+    poses, _, _ = run_pipeline(cfg)
+    flagged = [p["sensor_flags"] for p in poses if any(p["sensor_flags"])]
+    assert len(poses) > 800 and 1 <= len(flagged) <= 2 and all(f == [0, 0, 0, 0, 2, 0] for f in flagged), flagged
