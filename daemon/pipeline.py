@@ -271,6 +271,7 @@ class Pipeline:
         self._pending: list[Frame] = []
         self.skipped = 0
         self._skipped_since_pose = 0
+        self._untranslated: list[np.ndarray | None] = []  # skipped frames' velocities, for the next root step
 
     # --- set-up -----------------------------------------------------------------------------------
     def _load_calibration(self) -> None:
@@ -411,14 +412,16 @@ class Pipeline:
         cal = self.calibration.apply(frame)
         tag = FrameTag(index=frame.index, time=cal.time, stale=cal.stale, flags=frame.flags)
         out = self.window.push(cal.ori, cal.acc, tag, infer=infer)
-        # the translation stage runs on every frame (its root path must not lose the frames a pose skips)
-        moved = self.translation.push(cal.ori, cal.acc) if self.translation is not None else None
+        # every frame enters the translation stage; a skipped one costs no inference there either (a streaming
+        # graph steps its state anyway), and the root moves its frames' worth at the next pose (`_untranslated`)
+        moved = self.translation.push(cal.ori, cal.acc, infer=infer) if self.translation is not None else None
         self._last_arrival = frame.arrival
         if out is not None:
             self._publish(out, frame.arrival, moved)
         elif not infer and self.window.pushed > self.window.delay:
             self.skipped += 1  # this frame's pose was skipped: the pipeline is behind real time
             self._skipped_since_pose += 1
+            self._untranslated.append(None if moved is None else moved.velocity)
 
     def _capture_frame(self, frame: Frame) -> None:
         if not self._capture:
@@ -452,6 +455,7 @@ class Pipeline:
         if self.translation is not None:
             self.translation.reset()
             self.fuser.restart()
+            self._untranslated.clear()  # a new stretch: no step from the old one's frames
             if self.foot_lock is not None:
                 self.foot_lock.reset()
 
@@ -579,10 +583,16 @@ class Pipeline:
             if self._reset_requested:
                 self._reset_requested = False
                 self.fuser.reset()
+                self._untranslated.clear()
                 if self.foot_lock is not None:
                     self.foot_lock.reset()
                 log.info("translation reset: the body is back at the origin")
-            root_pos = self.fuser.step(joints, moved.contact, moved.velocity)
+            # the frames skipped since the last pose: the root moves by their mean velocity (the current one
+            # for those a windowed translation graph did not run on), their number of frames
+            known = [v for v in self._untranslated if v is not None] + [moved.velocity]
+            velocity = moved.velocity if len(known) == 1 else np.mean(known, axis=0)
+            root_pos = self.fuser.step(joints, moved.contact, velocity, frames=len(self._untranslated) + 1)
+            self._untranslated.clear()
             contact = moved.contact
         local_rot, axis_angle, joints_out = out.local_rot, out.axis_angle, out.joints
         if self.foot_lock is not None and root_pos is not None:

@@ -322,9 +322,11 @@ class TranslationStream:
         return TranslationOutput(contact=contact[0, self._pick].astype(np.float64),
                                  velocity=root @ velocity[0, self._pick].astype(np.float64))
 
-    def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
+    def push(self, ori: np.ndarray, acc: np.ndarray, infer: bool = True) -> TranslationOutput | None:
+        """The output for the frame `delay` back (None before the window is full, or when not `infer`: a frame
+        whose pose the daemon skips costs no inference here either)."""
         self._append(ori, acc)
-        return None if self.pushed <= self.delay else self._infer()
+        return None if self.pushed <= self.delay or not infer else self._infer()
 
     def flush(self) -> list[TranslationOutput]:
         if self._last is None:
@@ -363,9 +365,9 @@ class StreamingTranslation(TranslationStream):
         return TranslationOutput(contact=contact[0, 0].astype(np.float64),
                                  velocity=root @ velocity[0, 0].astype(np.float64))
 
-    def push(self, ori: np.ndarray, acc: np.ndarray) -> TranslationOutput | None:
+    def push(self, ori: np.ndarray, acc: np.ndarray, infer: bool = True) -> TranslationOutput | None:
         self._append(ori, acc)
-        out = self._run()  # every frame: the state follows the stream
+        out = self._run()  # every frame, `infer` or not: the state follows the stream
         return None if self.pushed <= self.delay else out
 
 
@@ -416,20 +418,22 @@ class RootFuser:
         w = (probability - self.blend_low) / (self.blend_high - self.blend_low)
         return min(1.0, max(0.0, w))
 
-    def _flight_fallback(self, foot: int, w: float, soles: tuple[float, float]) -> tuple[int, float]:
-        """Count this frame's flight; after `max_flight` frames with no contact, ease the anchor onto the lower
-        foot (and count the frame in `long_flight_frames`)."""
-        self.flight = self.flight + 1 if w <= 0.0 else 0
+    def _flight_fallback(self, foot: int, w: float, soles: tuple[float, float], frames: int = 1) -> tuple[int, float]:
+        """Count this step's flight (`frames` frames); after `max_flight` frames with no contact, ease the anchor
+        onto the lower foot (and count the frames in `long_flight_frames`)."""
+        self.flight = self.flight + frames if w <= 0.0 else 0
         if self.max_flight is None or self.flight <= self.max_flight:
             return foot, w
-        self.long_flight_frames += 1
+        self.long_flight_frames += frames
         return 0 if soles[0] <= soles[1] else 1, min(1.0, (self.flight - self.max_flight) / self.flight_ramp)
 
-    def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray, frames: int = 1) -> np.ndarray:
         """Root-relative joints (24, 3) in M, contact probabilities (2,), velocity (3,) m/s in M -> position (3,).
 
-        Plain float arithmetic on the four foot joints (the daemon calls it on every frame, where a numpy call
-        on a 3-vector costs more than its arithmetic); the same operations in the same order as array code."""
+        `frames`: how many frames this step covers (the daemon skipped the poses of the others when it was
+        behind real time): the velocity, their mean, moves the root that many frames' worth; the anchor foot's
+        displacement already spans them. Plain float arithmetic on the four foot joints (the daemon calls it on
+        every frame, where a numpy call on a 3-vector costs more than its arithmetic)."""
         ankle_l, toe_l, ankle_r, toe_r = np.asarray(joints, dtype=np.float64)[_FOOT_ROWS].tolist()
         soles = (min(ankle_l[1], toe_l[1]), min(ankle_r[1], toe_r[1]))
         anchors = (toe_l, toe_r)  # ANCHOR_JOINTS
@@ -439,9 +443,9 @@ class RootFuser:
         elif self._prev_anchor is None:  # after restart(): where we were, standing on the floor
             position = [float(self.position[0]), floor_height, float(self.position[2])]
         else:
-            foot, w = self._flight_fallback(*self.anchor_weight(contact), soles)
+            foot, w = self._flight_fallback(*self.anchor_weight(contact), soles, frames)
             before, prev = self.position.tolist(), self._prev_anchor[foot]
-            now, fps = anchors[foot], self.fps
+            now, fps = anchors[foot], self.fps / frames
             position = [before[i] + w * (prev[i] - now[i]) + (1.0 - w) * (float(velocity[i]) / fps) for i in range(3)]
             position[1] = max(w * -soles[foot] + (1.0 - w) * position[1], floor_height)
             self.distance += math.hypot(position[0] - before[0], position[2] - before[2])

@@ -110,3 +110,31 @@ def test_a_subscriber_that_never_reads_does_not_slow_the_publisher(tiny_model_pa
     seqs = [p["seq"] for p in live.poses]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # and loses nothing
     assert not live.errors
+
+
+def test_skipped_poses_still_move_the_root_their_frames_worth(tiny_model_path, tmp_path, gated) -> None:
+    """Behind real time the daemon skips poses, not frames: every frame after the window's warm-up is covered by
+    exactly one root step (the one at the next pose), so the body's path is not shortened by the skips."""
+    from prosip.models.translation import build_tiny_translation_onnx
+
+    translation = tmp_path / "translation.onnx"
+    build_tiny_translation_onnx(translation, seed=0)
+    cfg = _config(tiny_model_path, tmp_path, translation=translation)
+    pipeline = Pipeline(cfg)
+    covered: list[int] = []
+    step = pipeline.fuser.step
+
+    def counting_step(joints, contact, velocity, frames=1):
+        covered.append(frames)
+        return step(joints, contact, velocity, frames=frames)
+
+    pipeline.fuser.step = counting_step
+    pipeline.poser.session = SlowSession(pipeline.poser.session, 0.045)  # 45 ms per pose, 16.7 ms per frame
+    with LivePipeline(cfg, pipeline) as live:
+        assert live.wait_for(lambda lp: len(lp.poses) > 5, 10.0)
+        time.sleep(2.0)
+        pipeline.stop()
+    assert not live.errors
+    assert pipeline.skipped >= 30 and max(covered) > 1  # it was behind, and steps spanned the skipped frames
+    owed = len(covered) + pipeline.skipped - sum(covered)  # frames skipped after the last pose: its next step's
+    assert 0 <= owed <= 5, owed

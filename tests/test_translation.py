@@ -900,3 +900,23 @@ def test_training_options_give_one_line_errors(tmp_path, capsys):
         code = train_main([str(cache), str(cache), "-o", str(tmp_path / "run"), "--steps", "1", *extra])
         err = capsys.readouterr().err
         assert code != 0 and len(err.strip().splitlines()) == 1 and expected in err, (extra, err)
+
+
+def test_a_root_step_over_skipped_frames_moves_their_frames_worth():
+    """The daemon skips poses when it is behind real time; the next root step covers the skipped frames too
+    (`frames`), so the body does not walk short: one step over ten frames = ten steps of one, in flight."""
+    from prosip.motion.body import builtin_body
+    from prosip.translation import RootFuser
+
+    _, joints = builtin_body().forward(np.broadcast_to(np.eye(3), (1, 24, 3, 3)).copy())
+    joints = joints[0] - joints[0, 0]
+    no_contact, velocity = np.zeros(2), np.array([1.2, 0.0, 0.3])
+    every, skipping = RootFuser(max_flight_s=None), RootFuser(max_flight_s=None)
+    for fuser in (every, skipping):
+        fuser.step(joints, no_contact, velocity)
+    for _ in range(10):
+        every.step(joints, no_contact, velocity)
+    skipping.step(joints, no_contact, velocity, frames=10)
+    np.testing.assert_allclose(skipping.position, every.position, atol=1e-12)
+    assert every.flight == skipping.flight == 10  # the first step places the body, the next ten fly
+    np.testing.assert_allclose(every.position[[0, 2]], [1.2 * 10 / 60, 0.3 * 10 / 60], atol=1e-12)
