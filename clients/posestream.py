@@ -1,8 +1,8 @@
 """Subscribe to the daemon's pose stream, and capture it to a file the export tool can read.
 
 The daemon publishes on a ZeroMQ PUB socket, multipart ``[topic, msgpack payload]``:
-``b"pose"`` once per frame (schema version 1 or 2: ``v, seq, t, pose[72], joints[72], stale[6], latency_ms``,
-with a translation stage also ``trans[3]`` and, version 2, ``contact[2]``) and ``b"status"`` about once a
+``b"pose"`` once per frame (schema version 1 or 2: ``v, seq, t, pose[72], joints[72], stale[6], latency_ms``;
+version 2 with a translation stage also ``trans[3]`` and ``contact[2]``) and ``b"status"`` about once a
 second (a free-form dict). Every client (viewer, VMC sender, capture) goes through this module so the
 schema is checked in one place.
 

@@ -90,7 +90,7 @@ class PoseFrame:
     local_rot: np.ndarray  # (24, 3, 3) SMPL local rotations, root in M
     joints: np.ndarray  # (24, 3) root-relative joint positions, metres, M axes
     stale: np.ndarray  # (6,) bool
-    latency_ms: float  # from arrival of the frame's last sample to publish
+    latency_ms: float  # from the arrival of the newest sample of the newest frame in the window to publish
     root_pos: np.ndarray | None = None  # (3,) pelvis position in M, metres, floor at y = 0 (translation stage)
     contact: np.ndarray | None = None  # (2,) left/right foot-contact probability (translation stage)
 
