@@ -175,6 +175,13 @@ function drawPose(pose) {
     let minY = Infinity;
     for (let j = 0; j < joints.length / 3; j++) minY = Math.min(minY, joints[3 * j + 1]);
     body.position.set(0, -minY + 0.03, 0);
+    if (followed) {
+      // the translation stopped (a v1 stream, a daemon restarted without it): the camera comes back with the body
+      camera.position.x -= followed[0]; camera.position.z -= followed[1];
+      controls.target.x -= followed[0]; controls.target.z -= followed[1];
+      followed = null;
+    }
+    state.root = null;
   }
   for (const b of bones) {
     const a = jointVec(joints, b.parent), c = jointVec(joints, b.joint);
@@ -532,12 +539,12 @@ function animate() {
   renders.push([now]);
   windowed(renders, now);
   windowed(arrivals, now);
-  if (arrivals.length) el("fps").textContent = arrivals.length + " fps";
+  // the last second's figures; with nothing arriving (the daemon gone, a replay without latency) they say so
+  el("fps").textContent = arrivals.length + " fps";
   el("render-fps").textContent = renders.length + " fps";
-  if (latencies.length) {
-    const mean = latencies.reduce((s, x) => s + x[1], 0) / latencies.length;
-    el("latency").textContent = mean.toFixed(1) + " ms";
-  }
+  windowed(latencies, now);
+  el("latency").textContent = latencies.length
+    ? (latencies.reduce((s, x) => s + x[1], 0) / latencies.length).toFixed(1) + " ms" : "–";
   controls.update();
   renderer.render(scene, camera);
 }
