@@ -189,6 +189,13 @@ def drive_page(url: str, profile: Path, min_frames: int = 20, status: bool = Tru
         return _inspect_page(tools, min_frames, status)
 
 
+def drawn_after_click(tools: DevTools) -> None:
+    """Wait until the page has drawn two more poses since a click (dispatched before this reads the counter):
+    the screenshot then shows what the click changed, however few frames a second a busy Chromium draws."""
+    drawn = tools.evaluate("window.prosip.drawn")
+    tools.wait_for(f"window.prosip.drawn >= {drawn + 2}", timeout=30)
+
+
 def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     """Frame counter, two screenshots, the stale rows and a side-view screenshot."""
     ready = f"window.prosip && window.prosip.webgl && window.prosip.frames > {min_frames}"
@@ -215,7 +222,7 @@ def _inspect_page(tools: DevTools, min_frames: int, status: bool) -> dict:
     errors = tools.evaluate("window.prosip.errors")
     title = tools.evaluate("document.title")
     tools.click("#side")
-    time.sleep(0.3)
+    drawn_after_click(tools)
     side, _ = screenshot(tools)
     return {"frames": (frames_a, frames_b), "first": first, "second": second, "side": side, "png": png,
             "stale_rows": stale_rows, "title": title, "sensor_text": sensor_text, "errors": errors,
@@ -341,7 +348,7 @@ def test_viewer_skins_an_smpl_mesh(tmp_path):
             boxes = np.array(tools.evaluate("[...Array(192).keys()].map(i => window.prosip.meshVertex(i))"))
             with_mesh, _ = screenshot(tools)
             tools.click("#mesh")
-            time.sleep(0.5)
+            drawn_after_click(tools)
             skeleton, _ = screenshot(tools)
             errors = tools.evaluate("window.prosip.errors")
     assert errors == []

@@ -85,7 +85,8 @@ def test_bad_values_name_the_field(tmp_path, text: str, field: str) -> None:
     assert field in str(err.value) and "\n" not in str(err.value)
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.one_of(
     st.binary(max_size=80),
     st.builds(lambda kind, n, body: udp.server_packet(kind, n, body),

@@ -225,7 +225,8 @@ def test_status_reports_counters_and_the_firmware_text() -> None:
     assert status["last_text"] == "prosip-hub 1.0" and status["text_messages"] == 1
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=2000), st.integers(min_value=1, max_value=64))
 def test_arbitrary_bytes_never_raise(data: bytes, chunk: int) -> None:
     proto = HubProtocol()

@@ -85,9 +85,10 @@ def test_real_time_pacing(recording: Path, speed: float) -> None:
     got = []
     while time.monotonic() - start < 0.3:
         got.extend(dev.read(0.02))
+    elapsed = time.monotonic() - start  # the time actually spent: a late last read() brings every frame due by then
     frames = len(got) / 6
-    expected = 0.3 * 60 * speed
-    assert expected * 0.7 <= frames <= expected * 1.3 + 2
+    expected = elapsed * 60 * speed
+    assert expected * 0.7 - 2 <= frames <= expected * 1.3 + 2, (frames, elapsed)
     # nothing is delivered before its time, host times follow the scaled recorded gaps
     assert max(s.host_time for s in got) <= time.monotonic()
     gaps = np.diff([s.host_time for s in got[::6]])

@@ -196,7 +196,8 @@ def test_write_failures_raise_recording_error(tmp_path: Path) -> None:
             w.write_sample(s)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_after_the_header_are_a_torn_tail_or_records(tmp_path: Path, tail: bytes) -> None:
     path = tmp_path / "fuzz.prec"

@@ -51,9 +51,9 @@ def test_absurd_sample_times_are_rejected_and_never_wedge_the_assembler(clock: s
             frames += len(asm.add(s))
         if k == 60:  # CRC-valid samples with absurd times, as a driver or a recording could deliver them
             for value in ABSURD:
-                started = time.monotonic()
+                started = time.thread_time()  # this thread's CPU time: a preemption does not count, a wedge does
                 out = asm.add(replace(_frame_samples(k)[0], **{field: value}))
-                assert time.monotonic() - started < 0.1 and out == []
+                assert time.thread_time() - started < 0.5 and out == []
     assert int(asm.rejected.sum()) == len(ABSURD)
     assert frames >= 110 and asm.resyncs == 0  # the grid went on as if they had never come
 

@@ -321,11 +321,25 @@ def test_six_simulated_trackers_with_loss_reordering_and_a_reboot() -> None:
     port = free_udp_port()
     device = open_device(f"slimevr-udp:{port}")
     device.open()
-    trackers = sim.TrackerSim(port, rate_hz=100, still_seconds=10, loss=0.03, reorder=0.03, duplicate=0.02,
+    # still for longer than the deadline below: the last samples must still be the T-pose's
+    trackers = sim.TrackerSim(port, rate_hz=100, still_seconds=60, loss=0.03, reorder=0.03, duplicate=0.02,
                               reboot={2: 1.0}, seed=5)
+    wanted = {f"slimevr-udp:{t.mac_text}" for t in trackers.trackers}
+    rebooted = trackers.trackers[2].mac_text
     trackers.start()
     try:
-        samples = collect(device, 2.2)
+        # until every tracker has delivered > 100 samples (~1 s at 100 Hz, minus loss and the reboot) and the
+        # server has seen the reboot: a slow or busy host delivers them later, not fewer
+        samples: list = []
+        counts: collections.Counter = collections.Counter()
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            new = collect(device, 0.25)
+            samples += new
+            counts.update(s.sensor_id for s in new)
+            status = device.status()
+            if all(counts[k] > 100 for k in wanted) and status["trackers"].get(rebooted, {}).get("reboots"):
+                break
         status = device.status()
     finally:
         trackers.stop()
@@ -336,7 +350,7 @@ def test_six_simulated_trackers_with_loss_reordering_and_a_reboot() -> None:
     assert set(by_sensor) == {f"slimevr-udp:{t.mac_text}" for t in trackers.trackers}
     for t in trackers.trackers:
         got = by_sensor[f"slimevr-udp:{t.mac_text}"]
-        assert len(got) > 100, (t.style, len(got))  # ~2 s at 100 Hz, minus loss and a reboot
+        assert len(got) > 100, (t.style, len(got))  # > 1 s at 100 Hz, minus loss and a reboot
         assert all(b.device_time > a.device_time for a, b in zip(got, got[1:], strict=False))
         # still: the restored specific force is gravity, up in the tracker's world frame
         last = got[-1]

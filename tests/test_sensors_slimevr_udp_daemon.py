@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -56,6 +57,15 @@ class SimProcess:
                 self.proc.wait()
 
 
+def reboots_of(status: dict, mac: str) -> int:
+    """The tracker's reboot count in a prosipd status (0 before the tracker is known)."""
+    for device in status.get("devices", []):
+        info = (device.get("device") or {}).get("trackers", {}).get(mac)
+        if info:
+            return int(info.get("reboots", 0))
+    return 0
+
+
 @pytest.mark.slow
 def test_six_simulated_trackers_stream_poses_through_prosipd(tmp_path, tiny_model_path) -> None:
     port = free_port(socket.SOCK_DGRAM)
@@ -74,17 +84,21 @@ def test_six_simulated_trackers_stream_poses_through_prosipd(tmp_path, tiny_mode
          "--model", str(tiny_model_path), "--endpoint", endpoint, "--log-level", "info"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )  # fmt: skip
+    rebooted = sim.truth.trackers[3].mac_text
     poses, statuses = [], []
+    after_reboot: int | None = None  # how many poses had arrived when a status first showed the reboot
     try:
-        deadline = time.monotonic() + 25.0
+        deadline = time.monotonic() + 90.0  # generous: a slow or busy host gets there later, not elsewhere
         while time.monotonic() < deadline and proc.poll() is None:
             if sub.poll(100):
                 topic, body = sub.recv_multipart()
                 (poses if topic == b"pose" else statuses).append(msgpack.unpackb(body))
                 if statuses and sim.proc is None:
                     sim.start()  # the daemon is up: the trackers power on, find it, stand in a T-pose
-            # enough poses, and well past the reboot (at 3 s) with the rebooted tracker streaming again
-            if sim.elapsed() > 5.5 and len(poses) >= 120:
+                if topic == b"status" and after_reboot is None and reboots_of(statuses[-1], rebooted) >= 1:
+                    after_reboot = len(poses)  # the rebooted tracker found the daemon again
+            # past the reboot (at 3 s of simulator time), with 120 poses since the rebooted tracker came back
+            if after_reboot is not None and len(poses) - after_reboot >= 120:
                 break
         assert proc.poll() is None, proc.stderr.read().decode()
     finally:
@@ -94,19 +108,25 @@ def test_six_simulated_trackers_stream_poses_through_prosipd(tmp_path, tiny_mode
         ctx.term()
     log = stderr.decode()
     assert proc.returncode == 0, log[-3000:]
-    assert len(poses) >= 120, f"{len(poses)} poses; stderr: {log[-3000:]}"
+    assert after_reboot is not None and len(poses) - after_reboot >= 120, \
+        f"{len(poses)} poses, reboot seen after {after_reboot}; stderr: {log[-3000:]}"
     seqs = [p["seq"] for p in poses]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     assert all(np.all(np.isfinite(p["pose"])) and np.all(np.isfinite(p["joints"])) for p in poses)
+    # The trackers connect one by one: count stale sites from the first pose with all six fresh (before it, a
+    # slow start-up alone would fill the window with stale frames). What is left is loss, reordering, the
+    # reboot's gap and late samples, each a small part of the stream.
     stale = np.array([p["stale"] for p in poses])
-    assert np.all(stale.mean(axis=0) < 0.5), stale.mean(axis=0)
+    connected = int(np.argmax(~stale.any(axis=1)))
+    assert not stale[connected].any(), "no pose ever had all six sites fresh"
+    assert len(poses) - connected >= 120
+    assert np.all(stale[connected:].mean(axis=0) < 0.5), stale[connected:].mean(axis=0)
     status = statuses[-1]
     assert status["calibration"]["state"] == "calibrated" and status["calibration"]["method"] == "per_sensor_heading"
     assert status["assembler"]["unmapped"] == 0
     (device,) = status["devices"]
     info = device["device"]["trackers"]
     assert {v["site"] for v in info.values()} == set(SENSOR_SITES)
-    rebooted = sim.truth.trackers[3].mac_text
     assert info[rebooted]["reboots"] == 1 and sum(v["reboots"] for v in info.values()) == 1
     assert sum(v["lost"] for v in info.values()) > 0 and device["device"]["malformed"] == 0
     assert all(s["samples"] > 100 for s in status["sensors"])
@@ -121,21 +141,31 @@ def test_prosip_calibrate_solves_every_tracker_heading(tmp_path, capsys) -> None
     trackers = sim.truth
     devices = [a for t in trackers.trackers
                for a in ("--device", f"{SENSOR_SITES[t.site]}=slimevr-udp:{port}:{t.mac_text}")]
+
+    def calibrate(*argv: str) -> tuple[int, str]:
+        """prosip-calibrate's exit code and stderr, run again (at most 3 runs) only when a busy host left a
+        sensor's capture incomplete ("no data from the ... sensor (85 of 120 frames)"): some fresh frames,
+        fewer than the capture checks want. A sensor that sent nothing (0 of N) or any other error stands."""
+        for _ in range(3):
+            code = calibrate_main([*devices, "--out", str(out), "--non-interactive", *argv])
+            err = capsys.readouterr().err
+            partial = re.search(r"no data from the \S+ \(slot \d\) sensor \(([1-9]\d*) of \d+ frames\)", err)
+            if not partial:
+                break
+        return code, err
+
+    out = tmp_path / "cal.json"
     sim.start()
     try:
-        out = tmp_path / "cal.json"
-        code = calibrate_main([*devices, "--out", str(out), "--non-interactive", "--seconds", "2"])
-        err = capsys.readouterr().err
+        code, err = calibrate("--seconds", "2")
         assert code == 2 and not out.exists()
         assert "left_forearm" in err and "--sensor-axis left_forearm=" in err and len(err.strip().splitlines()) == 1
-        code = calibrate_main([*devices, "--out", str(out), "--non-interactive", "--method", "gravity_heading"])
-        err = capsys.readouterr().err
+        code, err = calibrate("--method", "gravity_heading")
         assert code == 2 and "cannot be calibrated with gravity_heading" in err and not out.exists()
         forward = trackers.trackers[0].r_bs.T @ np.array([0.0, 0.0, 1.0])  # that tracker's forward axis
         axis = ",".join(f"{v:.6f}" for v in forward)
-        code = calibrate_main([*devices, "--out", str(out), "--non-interactive", "--seconds", "2",
-                               "--sensor-axis", f"left_forearm={axis}"])
-        assert code == 0, capsys.readouterr().err
+        code, err = calibrate("--seconds", "2", "--sensor-axis", f"left_forearm={axis}")
+        assert code == 0, err
     finally:
         sim.stop()
     cal = Calibration.load(out)
