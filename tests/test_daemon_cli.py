@@ -119,8 +119,11 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
     sub = subscriber(endpoint)
     config = tmp_path / "prosipd.toml"
     config.write_text("[publisher]\nstatus_interval = 0.2\n")
+    # --no-skip: this test is about decoding the hub protocol, not real time. The hub is written at 4x real time,
+    # and a busy machine would otherwise (legitimately) skip to the newest window; without skipping every frame
+    # must become a pose, so the count below is exact.
     proc = start_daemon("--device", port, "--model", str(tiny_model_path), "--endpoint", endpoint,
-                        "--heading-axis", heading, "--config", str(config))
+                        "--heading-axis", heading, "--config", str(config), "--no-skip")
     started = threading.Event()
     done = threading.Event()
 
@@ -134,14 +137,25 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
             time.sleep(1 / 240)  # 4x real time; the grid runs on the hub's clock
         done.set()
 
+    # 600 hub frames: 120 go to the T-pose calibration, the window holds back the last 5.
+    want = 600 - 120 - 5
+
+    def hub_frames(batch: list[dict]) -> int:
+        return max((s["devices"][0]["device"]["frames"] for s in batch if s["devices"][0].get("device")), default=0)
+
     writer = threading.Thread(target=write_frames, daemon=True)
     writer.start()
     try:
-        poses, statuses = receive(sub, 600 - 120 - 5, timeout=40, proc=proc,
+        poses, statuses = receive(sub, want, timeout=90, proc=proc,
                                   on_status=lambda s: s["devices"][0]["connected"] and started.set())
-        done.wait(10)
-        time.sleep(0.3)
-        more, statuses2 = receive(sub, 10**6, timeout=1.5)
+        deadline = time.monotonic() + 60  # a generous deadline: the condition, not the clock, ends the wait
+        while not (len(poses) >= want and hub_frames(statuses) == 600) and time.monotonic() < deadline:
+            if proc.poll() is not None:
+                break
+            more, statuses2 = receive(sub, 10**6, timeout=0.5)
+            poses += more
+            statuses += statuses2
+        more, statuses2 = receive(sub, 10**6, timeout=0.5)  # nothing more may arrive: no extra poses
         poses += more
         statuses += statuses2
     finally:
@@ -149,11 +163,11 @@ def test_hub_protocol_over_a_pty_into_the_daemon(tiny_model_path, tmp_path):
         sub.close(linger=0)
         os.close(master)
         os.close(slave)
-    # 600 hub frames: 120 go to the T-pose calibration, the window holds back the last 5. The hub runs at 4x real
-    # time, so a busy machine may skip to the newest window: every frame is either a pose or counted as skipped.
+    assert done.is_set(), "the writer did not finish writing the 600 hub frames"
+    assert hub_frames(statuses) == 600, (hub_frames(statuses), err[-2000:])
     skipped = statuses[-1]["skipped"]
-    assert len(poses) + skipped == 600 - 120 - 5, (skipped, err[-2000:])
-    assert sum(p["skipped"] for p in poses) <= skipped and len(poses) >= (600 - 120 - 5) // 2, skipped
+    assert skipped == 0 and all(p["skipped"] == 0 for p in poses), (skipped, err[-2000:])
+    assert len(poses) == want, (len(poses), err[-2000:])
     check_stream(poses)
     assert poses[0]["seq"] == 0 and not any(any(p["stale"]) for p in poses)
     hub = statuses[-1]["devices"][0]["device"]

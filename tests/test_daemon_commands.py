@@ -168,7 +168,7 @@ def test_commands_answered_while_streaming(tiny_model_path, capsys):
             run.take(0.1)
         assert cal["capturing"] is None and cal["recalibrations"] == 0 and "moved" in cal["last_error"]
         assert cal["from"] == "T-pose at start"
-        assert control_main(["calibrate", "--control", run.control]) == 1  # waits, and says why it was refused
+        assert control_main(["calibrate", "--control", run.control, "--timeout", "30"]) == 1  # waits; says why refused
         assert "T-pose refused, the calibration in use is kept" in capsys.readouterr().err
     finally:
         run.finish(timeout=0)
@@ -223,11 +223,15 @@ def test_recalibration_on_command_is_recorded_and_replays_as_it_ran(tiny_model_p
                        capture_seconds=1.0, record=recorded, skip_frames=False)
     run = Running(cfg)
     code = None
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while code is None and time.monotonic() < deadline:
         run.take(0.05)
-        if run.poses and run.poses[-1]["t"] >= 4.3:  # inside the second still T-pose (4.0 … 6.5 s)
-            code = control_main(["calibrate", "--control", run.control])  # waits for the outcome
+        newest = run.poses[-1]["t"] if run.poses else 0.0
+        # The second still T-pose lasts 4.0 … 6.5 s: trigger only while the 1 s capture still fits inside it
+        # (a late test thread that first sees a pose past the window fails here, not with a confusing capture).
+        if newest >= 4.3:
+            assert newest <= 5.2, f"the test thread first saw t={newest:.2f} s, too late to capture the T-pose"
+            code = control_main(["calibrate", "--control", run.control, "--timeout", "30"])  # waits for it
     live = run.finish()
     out = capsys.readouterr().out
     assert code == 0 and "calibrated (T-pose on command)" in out, out
@@ -314,9 +318,9 @@ def test_prosip_control_exit_codes(tiny_model_path, capsys):
                        capture_seconds=1.0)
     run = Running(cfg)
     try:
-        assert control_main(["reset", "--control", run.control]) == 1
+        assert control_main(["reset", "--control", run.control, "--timeout", "30"]) == 1
         assert "no translation stage" in capsys.readouterr().err
-        assert control_main(["status", "--control", run.control]) == 0
+        assert control_main(["status", "--control", run.control, "--timeout", "30"]) == 0
         assert '"state"' in capsys.readouterr().out
     finally:
         run.finish(timeout=0)
@@ -337,7 +341,7 @@ def test_recording_started_and_stopped_by_command(tiny_model_path, tmp_path, cap
         taken = send_command(run.control, "record", name="kept")
         assert not taken["ok"] and "already exists; refusing to overwrite it" in taken["error"]
         assert (takes / "kept.prosiprec").read_bytes() == b"someone's take"
-        assert control_main(["record", "take1", "--control", run.control]) == 0
+        assert control_main(["record", "take1", "--control", run.control, "--timeout", "30"]) == 0
         assert "take1.prosiprec" in capsys.readouterr().out
         again = send_command(run.control, "record")
         assert not again["ok"] and "already recording to" in again["error"]
@@ -352,7 +356,7 @@ def test_recording_started_and_stopped_by_command(tiny_model_path, tmp_path, cap
         assert stopped["ok"] and stopped["records"] > 400
         auto = send_command(run.control, "record")  # no name: one from the date and time
         assert auto["ok"] and Path(auto["path"]).parent == takes and auto["path"].endswith(".prosiprec")
-        assert control_main(["stop_recording", "--control", run.control]) == 0
+        assert control_main(["stop_recording", "--control", run.control, "--timeout", "30"]) == 0
         assert control_main(["status", "take2", "--control", run.control]) == 2
         assert "takes no name" in capsys.readouterr().err
     finally:

@@ -76,21 +76,40 @@ def test_documented_newest_pose_recipe_runs(tiny_model_path):
 
 @pytest.mark.timeout(60)
 def test_conflate_breaks_two_frame_messages_as_the_doc_says(tiny_model_path):
-    """Why the doc warns against zmq.CONFLATE: no whole [topic, payload] message reaches such a subscriber."""
+    """Why the doc warns against zmq.CONFLATE: no whole [topic, payload] message reaches such a subscriber. A
+    CONFLATE subscriber to `pose` receives nothing, one to everything only bare payloads, while a plain
+    subscriber in the same window gets the whole pose messages (so the stream was there to be received)."""
     with running(mock_cfg(tiny_model_path)) as endpoint:
         ctx = zmq.Context.instance()
-        sub = ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.CONFLATE, 1)
-        sub.connect(endpoint)
-        sub.setsockopt(zmq.SUBSCRIBE, b"pose")
-        received = []
-        deadline = time.monotonic() + 1.5
-        while time.monotonic() < deadline:
-            if sub.poll(50):
-                received.append(sub.recv_multipart())
-        sub.close()
-    assert not any(len(parts) == 2 and parts[0] == b"pose" for parts in received)
+        plain = ctx.socket(zmq.SUB)
+        conflated_pose = ctx.socket(zmq.SUB)
+        conflated_all = ctx.socket(zmq.SUB)
+        for sock, topic in ((plain, b"pose"), (conflated_pose, b"pose"), (conflated_all, b"")):
+            sock.setsockopt(zmq.LINGER, 0)
+            if sock is not plain:
+                sock.setsockopt(zmq.CONFLATE, 1)
+            sock.connect(endpoint)
+            sock.setsockopt(zmq.SUBSCRIBE, topic)
+        received: dict[zmq.Socket, list[list[bytes]]] = {plain: [], conflated_pose: [], conflated_all: []}
+        poller = zmq.Poller()
+        for sock in received:
+            poller.register(sock, zmq.POLLIN)
+        start = time.monotonic()
+        deadline = start + 30  # generous: a busy machine is slow to start streaming
+        while time.monotonic() < deadline and (len(received[plain]) < 30 or time.monotonic() < start + 1.5):
+            for sock, _ in poller.poll(50):
+                received[sock].append(sock.recv_multipart())
+        for sock in received:
+            sock.close()
+    poses = [parts for parts in received[plain] if len(parts) == 2 and parts[0] == b"pose"]
+    assert len(poses) >= 30 and len(poses) == len(received[plain]), len(received[plain])
+    assert all(isinstance(msgpack.unpackb(parts[1]), dict) for parts in poses)
+    for sock in (conflated_pose, conflated_all):
+        assert not any(len(parts) == 2 for parts in received[sock]), "a whole message reached a CONFLATE socket"
+    assert received[conflated_pose] == []  # the doc: "a subscriber to `pose` receives nothing"
+    bare = received[conflated_all]  # the doc: "a subscriber to everything receives bare payloads"
+    assert bare and all(len(parts) == 1 and parts[0] not in (b"pose", b"status") for parts in bare), bare[:3]
+    assert all(isinstance(msgpack.unpackb(parts[0]), dict) for parts in bare)
 
 
 def test_only_loopback_without_allow_remote():

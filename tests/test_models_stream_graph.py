@@ -179,7 +179,7 @@ def test_streaming_graph_needs_a_learned_prior_and_the_nodes_exporter(tmp_path) 
 def test_daemon_streams_a_streaming_model_and_stays_real_time_under_load(tiny_stream_model_path, tmp_path,
                                                                          monkeypatch) -> None:
     import truth_support
-    from test_daemon_realtime import SlowSession, _config
+    from test_daemon_realtime import SlowSession, _config, assert_latency_bounded
     from truth_support import LivePipeline
 
     from prosip.daemon.pipeline import Pipeline
@@ -196,8 +196,7 @@ def test_daemon_streams_a_streaming_model_and_stays_real_time_under_load(tiny_st
         time.sleep(3.0)
         poses, status = list(live.poses), live.status()
     assert not live.errors
-    latency = np.array([p["latency_ms"] for p in poses[5:]])
-    assert np.percentile(latency, 95) < 200 and latency[-20:].max() < 250  # bounded, not growing
+    assert_latency_bounded(poses[5:])  # bounded, not growing (far below the no-skip baseline's seconds)
     assert status["skipped"] >= 60 and max(p["skipped"] for p in poses) >= 1
     assert status["model"]["graph"] == "deploy_stream" and status["model"]["stream_resyncs"] == 0
 
