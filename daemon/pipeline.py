@@ -421,7 +421,8 @@ class Pipeline:
         elif not infer and self.window.pushed > self.window.delay:
             self.skipped += 1  # this frame's pose was skipped: the pipeline is behind real time
             self._skipped_since_pose += 1
-            self._untranslated.append(None if moved is None else moved.velocity)
+            if self.translation is not None:
+                self._untranslated.append(None if moved is None else moved.velocity)
 
     def _capture_frame(self, frame: Frame) -> None:
         if not self._capture:
