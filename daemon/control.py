@@ -45,8 +45,9 @@ class ControlServer:
         self._envelope: list[bytes] = []  # the routing frames of the request taken last
 
     def take(self) -> dict[str, Any] | None:
-        """The next request waiting (None: none); malformed or unknown ones are answered here and skipped."""
-        while True:
+        """The next request waiting (None: none, or a run of malformed ones that waits for the next pass);
+        malformed or unknown ones are answered here and skipped."""
+        for _ in range(16):  # a flood of bad requests is served a few at a time, like good ones
             try:
                 parts = self.socket.recv_multipart(flags=zmq.NOBLOCK)
             except zmq.Again:
@@ -66,9 +67,11 @@ class ControlServer:
             if problem is None:
                 return request
             self.refused += 1
-            log.warning("command refused: %s", problem)
+            if self.refused <= 10 or self.refused % 1000 == 0:  # a flood is logged, not written out line by line
+                log.warning("command refused (%d so far): %s", self.refused, problem)
             name = request.get("command") if isinstance(request, dict) else None
             self.reply({"ok": False, "command": name if isinstance(name, str) else None, "error": problem})
+        return None
 
     def reply(self, answer: dict[str, Any]) -> None:
         """Answer the request taken last (exactly one answer per request)."""
