@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 
 import msgpack
 import numpy as np
 import pytest
-import zmq
-from clients_support import pose_message, wave_pose
+from clients_support import FakeDaemon, pose_message, wave_pose
 
 from prosip.clients.export_motion import main as export_main
 from prosip.clients.posestream import CaptureWriter, decode_pose, read_capture
@@ -82,18 +80,12 @@ def test_a_seq_far_from_the_others_is_refused_in_one_line(tmp_path, capsys):
     assert not out.exists()
 
 
-class Publisher:
-    """A PUB socket that sends, over and over, one bad pose message and then a good one."""
+class Publisher(FakeDaemon):
+    """The fake daemon's socket and thread, sending over and over one bad pose message and then a good one."""
 
     def __init__(self, bad: dict) -> None:
-        self._ctx = zmq.Context()
-        self._sock = self._ctx.socket(zmq.PUB)
-        self._sock.setsockopt(zmq.LINGER, 0)
-        self._sock.bind("tcp://127.0.0.1:*")
-        self.endpoint = self._sock.getsockopt(zmq.LAST_ENDPOINT).decode()
+        super().__init__()
         self._bad = msgpack.packb(bad)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         seq = 0
@@ -102,16 +94,6 @@ class Publisher:
             self._sock.send_multipart([b"pose", msgpack.packb(walking(seq))])
             seq += 1
             self._stop.wait(0.01)
-
-    def __enter__(self) -> Publisher:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self._sock.close()
-        self._ctx.term()
 
 
 @pytest.mark.parametrize(("change", "field"), BAD_MESSAGES[:5], ids=IDS[:5])
