@@ -1,7 +1,8 @@
 """The daemon's command protocol, shared by `prosipd` (the server) and its clients (docs/PROTOCOL.md, "Commands").
 
-Beside its pose stream the daemon binds a ZeroMQ REP socket. A client sends one msgpack map per request,
-``{"command": NAME, ...}``, and gets one map back: ``{"ok": true, "command": NAME, ...}`` or ``{"ok": false,
+Beside its pose stream the daemon binds a command socket that answers as a ZeroMQ REP (a ROUTER,
+prosip.daemon.control). A client (REQ) sends one msgpack map per request, ``{"command": NAME, ...}``, in one
+message frame, and gets one map back: ``{"ok": true, "command": NAME, ...}`` or ``{"ok": false,
 "command": NAME, "error": "one line"}``. The commands:
 
 * ``reset``: the translation stage puts the body back at the origin with the next pose (as SIGUSR1 does, but
