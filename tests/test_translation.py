@@ -885,6 +885,37 @@ def test_viewer_walks_the_body_over_the_floor_in_chromium(tmp_path):
     assert body_pixels(shot).sum() > 2000, "the camera follows the walking body: it is still in view"
 
 
+def test_viewer_camera_comes_back_with_the_body_when_the_translation_stops(tmp_path):
+    """A walk with translation, then the same stream without it (a v1 stream, a daemon restarted with
+    --no-translation): the camera follows the walking body, and when the body is drawn at the origin again the
+    camera comes back with it."""
+    from clients_support import pose_message, wave_pose
+    from test_clients_viewer import ViewerThread, page
+
+    from prosip.clients.posestream import CaptureWriter
+    from prosip.clients.viewer import capture_messages
+
+    path = tmp_path / "walk_then_still.posestream"
+    with CaptureWriter(path, "test") as writer:
+        for seq in range(720):  # 2 s walking 1 m/s forwards, then 10 s on the spot without translation
+            walking = seq < 120
+            trans = np.array([0.0, 0.93, seq / 60]) if walking else None
+            writer.write("pose", pose_message(seq, seq / 60, wave_pose(seq / 60), trans=trans))
+    with ViewerThread(lambda: capture_messages(path), source="capture") as viewer, \
+            page(viewer.url, tmp_path / "profile") as tools:  # skips without chromium (CI installs it)
+        tools.wait_for("window.prosip && window.prosip.webgl && window.prosip.root && window.prosip.root[2] > 1.0",
+                       timeout=60)
+        # it looks at the body, however late the page drew its first pose (a viewer joining a walk in progress)
+        tools.wait_for("window.prosip.root && Math.abs(window.prosip.target[1] - window.prosip.root[2]) < 0.01",
+                       timeout=10)
+        followed = tools.evaluate("window.prosip.target")
+        tools.wait_for("window.prosip.root === null && window.prosip.drawn > 0", timeout=30)
+        tools.wait_for("Math.hypot(...window.prosip.target) < 0.01", timeout=10)
+        errors = tools.evaluate("window.prosip.errors")
+    assert errors == [], "no script error in the page"
+    assert followed[1] > 1.0  # it had followed the walk (target z with the body)
+
+
 def test_training_options_give_one_line_errors(tmp_path, capsys):
     from prosip.models.translation import train_main
 

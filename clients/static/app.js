@@ -163,12 +163,12 @@ function drawPose(pose) {
   // Root position: the daemon's translation when it sends one, else the lowest joint on the floor.
   if (pose.trans) {
     body.position.set(pose.trans[0], pose.trans[1], pose.trans[2]);
-    // the camera follows the body over the floor (orbiting still works around it)
-    if (followed) {
-      const dx = pose.trans[0] - followed[0], dz = pose.trans[2] - followed[1];
-      camera.position.x += dx; camera.position.z += dz;
-      controls.target.x += dx; controls.target.z += dz;
-    }
+    // the camera follows the body over the floor (orbiting still works around it); from the origin on the first
+    // pose, so a viewer that joins a stream whose body has walked away finds it in view
+    const [fx, fz] = followed || [0, 0];
+    const dx = pose.trans[0] - fx, dz = pose.trans[2] - fz;
+    camera.position.x += dx; camera.position.z += dz;
+    controls.target.x += dx; controls.target.z += dz;
     followed = [pose.trans[0], pose.trans[2]];
     state.root = pose.trans;
   } else {
@@ -546,6 +546,7 @@ function animate() {
   el("latency").textContent = latencies.length
     ? (latencies.reduce((s, x) => s + x[1], 0) / latencies.length).toFixed(1) + " ms" : "–";
   controls.update();
+  state.target = [controls.target.x, controls.target.z]; // where the camera looks (read by the tests)
   renderer.render(scene, camera);
 }
 animate();
