@@ -142,33 +142,30 @@ def _write(path: Path, data: dict) -> Path:
 
 
 # --- model contracts --------------------------------------------------------------------------------------
-@pytest.mark.parametrize(("field", "value"), [
+POSE_CONTRACT_CASES = [
     ("fps", "60"), ("fps", 0), ("fps", float("inf")), ("fps", True), ("acc_scale", 0), ("acc_scale", -1.0),
     ("acc_scale", "30"), ("window_past", 1.5), ("window_future", -1), ("sensor_joints", "18,19"),
     ("output_time_index", "20"), ("model", [1]),
-])
-def test_bad_contract_fields_are_named(field: str, value) -> None:
-    data = json.loads(ModelContract().to_json())
-    data[field] = value
-    with pytest.raises(ProsipError) as err:
-        ModelContract.from_json(json.dumps(data), source="m.onnx")
-    _one_line(err, "m.onnx", field)
-
-
-@pytest.mark.parametrize(("field", "value"), [
+]
+#: The translation stage's contract is read as strictly as the pose model's (a string fps was a TypeError).
+TRANSLATION_CONTRACT_CASES = [
     ("fps", "60"), ("fps", 0), ("window_past", "20"), ("window_future", -1), ("acc_scale", 0),
     ("input_layout", ["x"]), ("sensor_sites", None), ("output_time_index", "3"), ("contact_name", 5),
     ("contact_rule", []),
-])
-def test_bad_translation_contract_fields_are_named(field: str, value) -> None:
-    """The translation stage's contract is read as strictly as the pose model's (a string fps was a TypeError)."""
+]
+
+
+@pytest.mark.parametrize(("kind", "field", "value"), [("pose", *case) for case in POSE_CONTRACT_CASES]
+                         + [("translation", *case) for case in TRANSLATION_CONTRACT_CASES])
+def test_bad_contract_fields_are_named(kind: str, field: str, value) -> None:
     from prosip.translation import TranslationContract
 
-    data = json.loads(TranslationContract().to_json())
+    contract = ModelContract if kind == "pose" else TranslationContract
+    data = json.loads(contract().to_json())
     data[field] = value
     with pytest.raises(ProsipError) as err:
-        TranslationContract.from_json(json.dumps(data), source="t.onnx")
-    _one_line(err, "t.onnx", field)
+        contract.from_json(json.dumps(data), source="m.onnx")
+    _one_line(err, "m.onnx", field)
 
 
 # --- the same through the real programs: one line, exit 2, no traceback ------------------------------------
