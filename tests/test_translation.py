@@ -903,17 +903,14 @@ def test_viewer_camera_comes_back_with_the_body_when_the_translation_stops(tmp_p
             writer.write("pose", pose_message(seq, seq / 60, wave_pose(seq / 60), trans=trans))
     with ViewerThread(lambda: capture_messages(path), source="capture") as viewer, \
             page(viewer.url, tmp_path / "profile") as tools:  # skips without chromium (CI installs it)
-        tools.wait_for("window.prosip && window.prosip.webgl && window.prosip.root && window.prosip.root[2] > 1.0",
-                       timeout=60)
-        # it looks at the body, however late the page drew its first pose (a viewer joining a walk in progress)
-        tools.wait_for("window.prosip.root && Math.abs(window.prosip.target[1] - window.prosip.root[2]) < 0.01",
-                       timeout=10)
-        followed = tools.evaluate("window.prosip.target")
+        # walking (more than 1 m out), the camera looks at the body, however late the page drew its first pose (a
+        # viewer joining a walk in progress); a slow page may be in the still part of the loop: the walk comes again
+        tools.wait_for("window.prosip && window.prosip.webgl && window.prosip.root && window.prosip.root[2] > 1.0"
+                       " && Math.abs(window.prosip.target[1] - window.prosip.root[2]) < 0.01", timeout=60)
         tools.wait_for("window.prosip.root === null && window.prosip.drawn > 0", timeout=30)
-        tools.wait_for("Math.hypot(...window.prosip.target) < 0.01", timeout=10)
+        tools.wait_for("window.prosip.root === null && Math.hypot(...window.prosip.target) < 0.01", timeout=30)
         errors = tools.evaluate("window.prosip.errors")
     assert errors == [], "no script error in the page"
-    assert followed[1] > 1.0  # it had followed the walk (target z with the body)
 
 
 def test_training_options_give_one_line_errors(tmp_path, capsys):
