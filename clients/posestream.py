@@ -287,11 +287,10 @@ class CaptureWriter:
 
 @dataclass(slots=True)
 class CapturedStream:
-    """What a capture file holds: decoded poses (in arrival order), their translations, status dicts."""
+    """What a capture file holds: decoded poses (in arrival order, each with its `root_pos`), status dicts."""
 
     header: dict
     poses: list[PoseFrame] = field(default_factory=list)
-    trans: list[np.ndarray | None] = field(default_factory=list)
     payloads: list[dict] = field(default_factory=list)  # the pose messages as the daemon sent them
     statuses: list[dict] = field(default_factory=list)
     skipped: list[SkippedRegion] = field(default_factory=list)  # damaged records, the intact ones after kept
@@ -380,7 +379,6 @@ def read_capture(path: str | Path) -> CapturedStream:
                     if record["topic"] == "pose":
                         pose = decode_pose(msg)
                         stream.poses.append(pose)
-                        stream.trans.append(pose.root_pos)
                         stream.payloads.append(msg)
                     else:
                         stream.statuses.append(msg)
@@ -403,21 +401,20 @@ def read_capture(path: str | Path) -> CapturedStream:
     return stream
 
 
-def poses_to_clip(poses: list[PoseFrame], trans: list[np.ndarray | None] | None = None,
-                  name: str = "capture", fps: float = FPS) -> MotionClip:
+def poses_to_clip(poses: list[PoseFrame], name: str = "capture", fps: float = FPS) -> MotionClip:
     """Poses (any order, possibly with dropped frames) -> a gap-free MotionClip on the `seq` grid.
 
     Frames missing between two received ones (a subscriber that fell behind) are filled by
-    slerp per joint and linear translation; how many were filled is kept in `meta["filled"]`.
+    slerp per joint and linear translation (the poses' `root_pos`, when the stream had one); how many were
+    filled is kept in `meta["filled"]`.
     Joint positions of received frames are kept in `meta["joints"]` (N, 24, 3; NaN where filled)
     so the exporter can recover the daemon's skeleton.
     """
     if not poses:
         raise ValueError("no poses to convert")
-    trans = trans if trans is not None else [None] * len(poses)
     by_seq: dict[int, tuple[PoseFrame, np.ndarray | None]] = {}
-    for pose, tr in zip(poses, trans, strict=True):
-        by_seq.setdefault(pose.seq, (pose, tr))
+    for pose in poses:
+        by_seq.setdefault(pose.seq, (pose, pose.root_pos))
     seqs = sorted(by_seq)
     jumps = np.diff(seqs)
     if jumps.size and jumps.max() > MAX_FILLED_RUN:
@@ -500,7 +497,7 @@ def capture_to_clip(path: str | Path) -> MotionClip:
     """Read a capture file straight into a MotionClip; what the reader skipped is in `meta["damage"]`."""
     stream = read_capture(path)
     try:
-        clip = poses_to_clip(stream.poses, stream.trans, name=Path(path).stem)
+        clip = poses_to_clip(stream.poses, name=Path(path).stem)
     except ContractError as exc:
         raise InputFileError(path, str(exc)) from None
     clip.meta["damage"] = stream.damage()
