@@ -28,6 +28,7 @@ import math
 import sys
 import time
 import warnings
+import weakref
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -246,37 +247,131 @@ def _cumulative_term(err: torch.Tensor, index: int, span: int) -> torch.Tensor:
 
 
 def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
-                     index: int = skeleton.WINDOW_PAST) -> dict[str, torch.Tensor]:
+                     index: int = skeleton.WINDOW_PAST, spans: tuple[int, ...] = CUMULATIVE_SPANS
+                     ) -> dict[str, torch.Tensor]:
     logits, pred = net(x)
     bce = nn.functional.binary_cross_entropy_with_logits
     contact_loss = bce(logits, contact) + READ_INDEX_WEIGHT * bce(logits[:, index], contact[:, index])
     err = pred - velocity
     velocity_loss = err.square().mean() + READ_INDEX_WEIGHT * err[:, index].square().mean()
-    cumulative = sum(_cumulative_term(err, index, n) for n in CUMULATIVE_SPANS)
+    cumulative = sum(_cumulative_term(err, index, n) for n in spans)
+    total = contact_loss + velocity_loss + 10.0 * cumulative
+    return {"loss": total, "contact": contact_loss, "velocity": velocity_loss, "cumulative": cumulative}
+
+
+# --- the streaming graph's schedule, for training -----------------------------------------------------
+_DIRECTIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _direction(lstm: nn.LSTM, layer: int, reverse: bool) -> nn.LSTM:
+    """A one-direction LSTM whose parameters *are* one direction of one layer of `lstm` (gradients reach them):
+    the streaming schedule runs the two directions over different spans."""
+    cached = _DIRECTIONS.setdefault(lstm, {})
+    key = (layer, reverse)
+    if key not in cached:
+        in_size = lstm.input_size if layer == 0 else 2 * lstm.hidden_size
+        with torch.random.fork_rng(devices=[]):  # its own initial weights are replaced at once
+            module = nn.LSTM(in_size, lstm.hidden_size, batch_first=True)
+        suffix = "_reverse" if reverse else ""
+        for name in list(module._flat_weights_names):
+            setattr(module, name, getattr(lstm, name.replace("_l0", f"_l{layer}") + suffix))
+        cached[key] = module
+    return cached[key]
+
+
+def stream_outputs(net: TranslationNet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the streaming graph (`build_translation_stream_graph`) outputs for frames 0 … L-6 of sequences x
+    [B, L, F] started from a zero state: contact logits [B, L-5, 2] and velocity [B, L-5, 3].
+
+    The windowed network restarts every direction at its window's edge; the streaming graph keeps each
+    layer's forward state over the whole stream and runs the backward directions over the 6 frames t … t+5
+    of each output frame t. So layer 1's forward pass runs over the sequence once; its backward pass over
+    every 6-frame window (a batch of B·(L-5) windows); layer 2's kept forward pass over the frames t, each
+    with the backward output its own window gave it; layer 2's backward pass over every window again.
+    """
+    span = skeleton.WINDOW_FUTURE + 1
+    e = net.embed(x)
+    batch, length = e.shape[:2]
+    outputs = length - span + 1
+
+    def windows(seq: torch.Tensor) -> torch.Tensor:  # [B, L, C] -> [B·(L-5), 6, C]
+        return seq.unfold(1, span, 1).permute(0, 1, 3, 2).reshape(batch * outputs, span, seq.shape[-1])
+
+    def backward(layer: int, seq: torch.Tensor) -> torch.Tensor:  # windows -> outputs at each window position
+        return torch.flip(_direction(net.lstm, layer, True)(torch.flip(seq, [1]))[0], [1])
+
+    if net.cfg.layers == 1:
+        forward = _direction(net.lstm, 0, False)(e)[0][:, :outputs]
+        reverse = backward(0, windows(e))[:, 0].reshape(batch, outputs, -1)
+    elif net.cfg.layers == 2:
+        fwd1 = _direction(net.lstm, 0, False)(e)[0]
+        in2 = torch.cat([windows(fwd1), backward(0, windows(e))], dim=-1)
+        forward = _direction(net.lstm, 1, False)(in2[:, 0].reshape(batch, outputs, -1))[0]
+        reverse = backward(1, in2)[:, 0].reshape(batch, outputs, -1)
+    else:
+        raise ProsipError(f"the streaming schedule covers 1 or 2 LSTM layers, not {net.cfg.layers}")
+    out = net.head(torch.cat([forward, reverse], dim=-1))
+    return out[..., :2], out[..., 2:]
+
+
+def _span_terms(err: torch.Tensor, span: int) -> torch.Tensor:
+    """Squared accumulated-displacement error (m²) of every `span` consecutive outputs, over the span (the
+    streaming schedule's consecutive outputs are the stream's own, so every span of them is one the root takes)."""
+    total = torch.cat([err.new_zeros(err.shape[0], 1, 3), err.cumsum(dim=1)], dim=1)
+    return (total[:, span:] - total[:, :-span]).div(FPS).square().sum(-1).mean() / span
+
+
+def stream_translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
+                            burn_in: int, spans: tuple[int, ...] = CUMULATIVE_SPANS) -> dict[str, torch.Tensor]:
+    """`translation_loss` on the streaming schedule: every output frame after the first `burn_in` is a read
+    index (so it carries both of the window loss's weights), and the accumulated displacement covers every
+    span of consecutive outputs."""
+    logits, pred = stream_outputs(net, x)
+    end = pred.shape[1]
+    logits, pred = logits[:, burn_in:], pred[:, burn_in:]
+    weight = 1.0 + READ_INDEX_WEIGHT
+    contact_loss = weight * nn.functional.binary_cross_entropy_with_logits(logits, contact[:, burn_in:end])
+    err = pred - velocity[:, burn_in:end]
+    velocity_loss = weight * err.square().mean()
+    cumulative = sum(_span_terms(err, n) for n in spans if n <= err.shape[1])
     total = contact_loss + velocity_loss + 10.0 * cumulative
     return {"loss": total, "contact": contact_loss, "velocity": velocity_loss, "cumulative": cumulative}
 
 
 @torch.no_grad()
 def validate(net: TranslationNet, batches: tuple[np.ndarray, np.ndarray, np.ndarray],
-             index: int = skeleton.WINDOW_PAST) -> dict[str, float]:
+             index: int = skeleton.WINDOW_PAST, spans: tuple[int, ...] = CUMULATIVE_SPANS,
+             stream: bool = False) -> dict[str, float]:
+    """Loss terms, contact accuracy and velocity RMSE at the read index of each window, or (`stream`: the
+    streaming schedule) at every output after the first `index` of each sequence."""
     net.eval()
     x, c, v = (torch.from_numpy(a) for a in batches)
     terms: dict[str, float] = {}
-    logits_all, pred_all = [], []
-    for start in range(0, len(x), 512):
-        sl = slice(start, start + 512)
-        for k, val in translation_loss(net, x[sl], c[sl], v[sl], index).items():
+    logits_all, pred_all, contact_all, velocity_all = [], [], [], []
+    chunk = 32 if stream else 512
+    for start in range(0, len(x), chunk):
+        sl = slice(start, start + chunk)
+        if not stream:
+            parts = translation_loss(net, x[sl], c[sl], v[sl], index, spans)
+            logits, pred = (t[:, index] for t in net(x[sl]))
+            contact, velocity = c[sl, index], v[sl, index]
+        else:
+            parts = stream_translation_loss(net, x[sl], c[sl], v[sl], index, spans)
+            logits, pred = (t[:, index:].flatten(0, 1) for t in stream_outputs(net, x[sl]))
+            end = index + len(logits) // len(x[sl])
+            contact, velocity = c[sl, index:end].flatten(0, 1), v[sl, index:end].flatten(0, 1)
+        for k, val in parts.items():
             terms[k] = terms.get(k, 0.0) + float(val) * len(x[sl])
-        logits, pred = net(x[sl])
-        logits_all.append(logits[:, index])
-        pred_all.append(pred[:, index])
+        logits_all.append(logits)
+        pred_all.append(pred)
+        contact_all.append(contact)
+        velocity_all.append(velocity)
     net.train()
     out = {k: val / len(x) for k, val in terms.items()}
     predicted = torch.cat(logits_all) > 0
-    truth = c[:, index] > 0.5
+    truth = torch.cat(contact_all) > 0.5
     out["contact_accuracy"] = float((predicted == truth).float().mean())
-    out["velocity_rmse_m_s"] = float((torch.cat(pred_all) - v[:, index]).square().sum(-1).mean().sqrt())
+    out["velocity_rmse_m_s"] = float((torch.cat(pred_all) - torch.cat(velocity_all)).square().sum(-1).mean().sqrt())
     return out
 
 
@@ -474,6 +569,19 @@ class TrainOptions:
     val_split: str | None = None
     #: Share of each cache in every batch (one per cache; None: windows drawn in proportion to each cache's size).
     weights: tuple[float, ...] | None = None
+    #: Train on sequences of this many frames on the streaming graph's schedule (`stream_outputs`: the forward
+    #: states kept over the whole sequence, the loss on every output after the first `window_past`), for a
+    #: network exported with ``--graph stream``; None: 26-frame windows for the windowed graph.
+    sequence: int | None = None
+    #: Spans (frames) of the accumulated-displacement loss.
+    spans: tuple[int, ...] = CUMULATIVE_SPANS
+    #: Start from this translation checkpoint's weights (same network sizes) instead of a random initialisation.
+    init: str | None = None
+
+    @property
+    def window(self) -> int:
+        """Frames per training example: the sequence, or the network's window."""
+        return self.sequence or self.window_past + 1 + skeleton.WINDOW_FUTURE
 
     @property
     def caches(self) -> tuple[str, ...]:
@@ -493,7 +601,11 @@ def load_training_data(options: TrainOptions) -> tuple[list[TranslationExamples]
     from prosip.models.data import split_by_subject
     from prosip.motion.cache import cache_summary, load_sequences
 
-    window = options.window_past + 1 + skeleton.WINDOW_FUTURE
+    window = options.window
+    if options.sequence is not None and options.sequence < options.window_past + skeleton.WINDOW_FUTURE + 2:
+        raise ProsipError(f"sequence {options.sequence}: a streaming sequence needs at least "
+                          f"{options.window_past + skeleton.WINDOW_FUTURE + 2} frames ({options.window_past} of "
+                          f"burn-in, 2 outputs, {skeleton.WINDOW_FUTURE} of look-ahead)")
     if options.weights is not None and len(options.weights) != len(options.caches):
         raise ProsipError(f"{len(options.weights)} weights for {len(options.caches)} caches: give one per cache")
     train_parts, val_seqs, per_cache = [], [], {}
@@ -540,13 +652,22 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
     last_path, best_path = out_dir / "last.pt", out_dir / "best.pt"
     if resume and not last_path.is_file():  # before loading the data: a mistyped -o fails at once
         raise InputFileError(last_path, "checkpoint file not found (nothing to resume)")
+    cfg = TranslationNetConfig(window_past=options.window_past, width=options.width, hidden=options.hidden)
+    initial = None
+    if options.init is not None and not resume:
+        initial = read_checkpoint(Path(options.init))
+        if initial.get("model_config") != cfg.to_dict():
+            raise InputFileError(options.init, f"checkpoint network {initial.get('model_config')} differs from "
+                                               f"this run's {cfg.to_dict()} (give the same --width / --hidden / "
+                                               "--window-past)")
     train_parts, val_data, data_summary = load_training_data(options)
     train_data = merged(train_parts)
-    cfg = TranslationNetConfig(window_past=options.window_past, width=options.width, hidden=options.hidden)
-    window, index = cfg.window, cfg.window_past
+    window, index = options.window, cfg.window_past
     val_batches = tiled_batches(val_data, window)
     torch.manual_seed(options.seed)
     net = TranslationNet(cfg)
+    if initial is not None:
+        net.load_state_dict(initial["model_state"])
     optimizer = torch.optim.AdamW(net.parameters(), lr=options.lr, weight_decay=options.weight_decay)
     trainer: dict[str, Any] = {"step": 0, "best_val": math.inf, "best_step": 0, "elapsed_s": 0.0, "best_metrics": {}}
     if resume:
@@ -597,7 +718,10 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
             x, c, v = (torch.from_numpy(a) for a in arrays)
             for group in optimizer.param_groups:
                 group["lr"] = _lr(options, step)
-            loss = translation_loss(net, x, c, v, index)["loss"]
+            if options.sequence:
+                loss = stream_translation_loss(net, x, c, v, index, options.spans)["loss"]
+            else:
+                loss = translation_loss(net, x, c, v, index, options.spans)["loss"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -605,7 +729,7 @@ def train(options: TrainOptions, resume: bool = False, progress: bool = True) ->
             trainer["step"] = step + 1
             bar.update(1)
             if trainer["step"] % options.eval_every == 0 or trainer["step"] == options.steps:
-                metrics = validate(net, val_batches, index)
+                metrics = validate(net, val_batches, index, options.spans, stream=bool(options.sequence))
                 bar.set_postfix(val=f"{metrics['loss']:.4f}", vel=f"{metrics['velocity_rmse_m_s']:.3f}",
                                 acc=f"{metrics['contact_accuracy']:.3f}")
                 if metrics["loss"] < trainer["best_val"]:
@@ -656,6 +780,15 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default=None,
                    help="comma-separated share of each cache in every batch, e.g. 0.45,0.25,0.15,0.15 "
                         "(default: in proportion to their sizes)")
+    p.add_argument("--sequence", type=positive_int, default=None, metavar="FRAMES",
+                   help="train on sequences of FRAMES frames on the streaming graph's schedule (the forward states "
+                        "kept over the sequence), for --graph stream; --export then writes that graph "
+                        "(default: 26-frame windows for the windowed graph)")
+    p.add_argument("--spans", default=",".join(map(str, CUMULATIVE_SPANS)),
+                   help="frames of the accumulated-displacement loss's spans, comma-separated "
+                        f"(default {','.join(map(str, CUMULATIVE_SPANS))})")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this translation checkpoint's weights (the same sizes) instead of random ones")
     p.add_argument("--minutes", type=positive_float, default=None,
                    help="wall-time cap of this invocation (resume later; default: none)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
@@ -673,10 +806,21 @@ def train_main(argv: list[str] | None = None) -> int:
             raise ProsipError(f"--weights {args.weights!r}: expected comma-separated numbers") from None
     if args.val_subjects and args.val_split is not None:
         raise ProsipError("--val-subjects and --val-split both choose the validation data: give one of them")
+    try:
+        spans = tuple(int(n) for n in args.spans.split(","))
+    except ValueError:
+        raise ProsipError(f"--spans {args.spans!r}: expected comma-separated frame counts") from None
+    if not spans or min(spans) < 1:
+        raise ProsipError(f"--spans {args.spans!r}: every span must be at least 1 frame")
+    if args.init is not None and args.resume:
+        raise ProsipError("--init and --resume both choose the starting weights: give one of them")
+    if args.init is not None and not args.init.is_file():
+        raise InputFileError(args.init, "checkpoint file not found (--init)")
     options = TrainOptions(cache=tuple(args.cache), out_dir=args.out, val_split=args.val_split, weights=weights,
                            steps=args.steps, batch=args.batch, lr=args.lr,
                            seed=args.seed, minutes=args.minutes, threads=args.threads, window_past=args.window_past,
-                           width=args.width, hidden=args.hidden,
+                           width=args.width, hidden=args.hidden, sequence=args.sequence, spans=spans,
+                           init=None if args.init is None else str(args.init),
                            val_subjects=tuple(s for s in args.val_subjects.split(",") if s))
     check_output_folder(args.out, "the training run")  # before training, not after it
     if args.export is not None:
@@ -694,7 +838,8 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.export is not None:
         best = Path(args.out) / "best.pt"
         net, state = load_net(best)
-        export_translation(net, args.export, training=checkpoint_training_summary(state, best))
+        export_translation(net, args.export, training=checkpoint_training_summary(state, best),
+                           graph="stream" if args.sequence else "window")
         print(f"wrote {args.export}")
     return 0
 

@@ -344,6 +344,70 @@ def test_two_layer_streaming_graph_runs_frame_by_frame(tmp_path):
                            graph="stream")
 
 
+@pytest.mark.parametrize("layers", [1, 2])
+def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path, layers):
+    """`stream_outputs` (the streaming schedule the trainer runs) against the exported streaming graph run frame by
+    frame: the same outputs once the graph's start-up (its zero rings and copies of the first frame) has
+    faded from the kept states, and different from the windowed network's, which restarts at every window."""
+    import torch
+
+    from prosip.models.data import generate_sequences
+    from prosip.models.translation import TranslationNet, TranslationNetConfig, export_translation, stream_outputs
+
+    torch.manual_seed(6)
+    net = TranslationNet(TranslationNetConfig(hidden=8, width=8, layers=layers)).eval()
+    export_translation(net, tmp_path / "s.onnx", graph="stream")
+    translator = OnnxTranslator(tmp_path / "s.onnx")
+    seq = generate_sequences(1, frames=160, seed=5)[0]
+    contact, velocity = translator.predict_sequence(seq.ori, seq.acc)
+    feats = torch.from_numpy(translator.features(seq.ori, seq.acc).astype(np.float32))
+    with torch.no_grad():
+        logits, root_velocity = stream_outputs(net, feats[None])
+        windowed = torch.sigmoid(net(feats[None])[0][0]).numpy()
+    assert logits.shape == (1, 155, 2) and root_velocity.shape == (1, 155, 3)
+    steady = slice(60, 155)
+    np.testing.assert_allclose(torch.sigmoid(logits[0, steady]).numpy(), contact[steady], atol=1e-5)
+    rotated = np.einsum("tij,tj->ti", np.asarray(seq.ori[steady, 5], np.float64), root_velocity[0, steady].numpy())
+    np.testing.assert_allclose(rotated, velocity[steady], atol=1e-5)
+    assert np.abs(windowed[steady] - contact[steady]).max() > 1e-3
+
+
+def test_streaming_schedule_training_resumes_and_exports_the_streaming_graph(tmp_path, capsys):
+    """--sequence trains on the streaming schedule from --init's weights; a stopped and resumed run equals the
+    uninterrupted one, and --export writes the streaming graph."""
+    import torch
+
+    from prosip.models.translation import read_checkpoint, train, train_main
+
+    cache = walking_cache(tmp_path / "walk.npz")
+    base = ["-o", str(tmp_path / "a"), "--steps", "6", "--batch", "4", "--width", "8", "--hidden", "8",
+            "--val-subjects", "s1", "--sequence", "40", "--spans", "5,30"]
+    assert train_main([str(cache), *base, "--export", str(tmp_path / "a.onnx")]) == 0
+    translator = OnnxTranslator(tmp_path / "a.onnx")
+    assert translator.contract.graph == "translation_stream"
+    first = read_checkpoint(tmp_path / "a" / "last.pt")
+    assert first["summary"]["options"]["sequence"] == 40 and first["summary"]["options"]["spans"] == [5, 30]
+    from prosip.models.translation import TrainOptions
+
+    options = dict(cache=str(cache), batch=4, steps=6, width=8, hidden=8, val_subjects=("s1",), sequence=40,
+                   spans=(5, 30), init=str(tmp_path / "a" / "last.pt"), eval_every=3, checkpoint_every=1)
+    whole = train(TrainOptions(out_dir=str(tmp_path / "whole"), **options), progress=False)
+    train(TrainOptions(out_dir=str(tmp_path / "part"), stop_after=2, **options), progress=False)
+    resumed = train(TrainOptions(out_dir=str(tmp_path / "part"), **options), resume=True, progress=False)
+    assert whole["steps"] == resumed["steps"] == 6
+    started = first["model_state"]
+    a = read_checkpoint(tmp_path / "whole" / "last.pt")["model_state"]
+    b = read_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
+    for key in a:
+        np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), atol=1e-5)
+    assert any(not torch.allclose(a[key], started[key]) for key in a)  # it trained, from --init's weights
+    assert whole["best_val"]["velocity_rmse_m_s"] > 0
+    wider = ["-o", str(tmp_path / "c"), "--steps", "1", "--width", "16", "--hidden", "8"]
+    assert train_main([str(cache), *wider, "--init", str(tmp_path / "a" / "last.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "differs from this run's" in err and "--width" in err
+
+
 def test_pose_model_is_refused_as_translation_model(tiny_model_path):
     with pytest.raises(InputFileError, match="prosip_translation_contract.*pose model"):
         OnnxTranslator(tiny_model_path)
@@ -923,6 +987,11 @@ def test_training_options_give_one_line_errors(tmp_path, capsys):
         ("--weights=-1,1",): "must be non-negative",
         ("--val-split", "val"): "no sequences in split 'val'",
         ("--hidden", "0"): "--width 48 / --hidden 0: both must be positive",
+        ("--spans", "5,x"): "--spans '5,x': expected comma-separated frame counts",
+        ("--spans", "0"): "every span must be at least 1 frame",
+        ("--sequence", "20"): "sequence 20: a streaming sequence needs at least 27 frames",
+        ("--init", "missing.pt"): "missing.pt: checkpoint file not found (--init)",
+        ("--init", "x.pt", "--resume"): "--init and --resume both choose the starting weights",
     }
     for extra, expected in cases.items():
         code = train_main([str(cache), str(cache), "-o", str(tmp_path / "run"), "--steps", "1", *extra])
