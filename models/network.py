@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn import functional
 
 from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
+from prosip.models import streaming
 from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
 from prosip.rotations import triangular_weights
 from prosip.skeleton import FPS, PARENTS, REDUCED_JOINTS, ROOT_SENSOR, SENSOR_JOINTS, WINDOW_LENGTH, WINDOW_PAST
@@ -91,6 +92,12 @@ class ModelConfig:
     #: of every encoder and of the decoder; inference (eval mode, the exported graph) is unchanged by it. The
     #: network fits the training people far better than the validation people (docs/RESULTS.md).
     dropout: float = 0.0
+    #: Weight of a term on what the streaming deploy graph runs (`stream_online`: the forward states kept over
+    #: the whole training window, the backward passes over the 6 frames of each output): the reconstruction
+    #: error of its poses of every frame after the window's first `WINDOW_PAST` (a burn-in), plus `lambda_joints`
+    #: times their joint-position error. The windowed terms train a function the daemon does not run
+    #: (docs/RESULTS.md, "Training on the streaming schedule"). Needs windows of at least 27 frames.
+    lambda_stream: float = 0.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -100,7 +107,7 @@ class ModelConfig:
         if self.input_layout not in LAYOUTS:
             raise ValueError(f"model field input_layout={self.input_layout!r} must be one of {', '.join(LAYOUTS)}")
         for name in ("lambda_online", "lambda_online_velocity", "lambda_prior_rec", "lambda_kl", "lambda_joints",
-                     "lambda_joint_velocity"):
+                     "lambda_joint_velocity", "lambda_stream"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"model field {name}={getattr(self, name)!r} must be >= 0")
         for name in ("width", "lstm_hidden", "lstm_layers", "latent", "mlp_layers"):
@@ -115,6 +122,10 @@ class ModelConfig:
             raise ValueError(f"model field joint_velocity_lag={self.joint_velocity_lag!r} must be a positive integer")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"model field dropout={self.dropout!r} must be in [0, 1)")
+        streamable = self.arch == "prosip" and self.prior == "learned" and self.lstm_layers == 2
+        if float(self.lambda_stream) > 0 and not streamable:
+            raise ValueError("model field lambda_stream > 0 needs arch 'prosip' with a learned prior and lstm_layers 2 "
+                             "(the streaming graph's network)")
         if self.mlp_layers < 2:
             raise ValueError(f"model field mlp_layers={self.mlp_layers!r} must be >= 2")
 
@@ -396,6 +407,48 @@ class ProSIP(nn.Module):
         poses = self(online_windows(x))[:, WINDOW_PAST]
         return poses.reshape(x.shape[0], steps, *poses.shape[1:])
 
+    def stream_online(self, x: torch.Tensor) -> torch.Tensor:
+        """The poses the streaming deploy graph (models/stream_graph.py) outputs for frames 0 … L-6 of x (B, L, F),
+        started from zero states: (B, L - 5, 15, 3, 3).
+
+        Every forward direction runs over the whole sequence (its state is kept in the graph), every backward
+        direction over the 6 frames t … t+5 of each output frame t; prior layer 2 and decoder layer 1 also run
+        forward over t+1 … t+5 from the kept state at t, on that window's inputs (prosip.models.streaming).
+        """
+        if self.prior_encoder is None or self.cfg.lstm_layers != 2:
+            raise ValueError("the streaming schedule needs a ProSIP model with a learned prior and 2-layer LSTMs")
+        batch, outputs = x.shape[0], x.shape[1] - streaming.SPAN + 1
+        count, hidden = batch * outputs, self.cfg.lstm_hidden
+        rate = float(self.cfg.dropout) if self.training else 0.0
+
+        def drop(h: torch.Tensor) -> torch.Tensor:  # where the BiLSTMs drop out in training
+            return functional.dropout(h, rate, True) if rate else h
+
+        def run_ahead(lstm: nn.LSTM, layer: int, inputs: torch.Tensor) -> torch.Tensor:
+            """Kept forward states over each window's first frame, then its 5 frames ahead from there: [N, 6, H]."""
+            h, c = streaming.forward_states(lstm, layer, inputs[:, 0].reshape(batch, outputs, -1))
+            h, c = h.reshape(count, hidden), c.reshape(count, hidden)
+            return torch.cat([h[:, None], streaming.forward(lstm, layer, inputs[:, 1:], (h, c))], dim=1)
+
+        prior = self.prior_encoder
+        lstm = prior.body.lstm
+        e = prior.body.embed(x)
+        e_windows = streaming.windows(e)
+        in2 = drop(torch.cat([streaming.windows(streaming.forward(lstm, 0, e)), streaming.backward(lstm, 0, e_windows)],
+                             dim=-1))
+        prior_out = drop(torch.cat([run_ahead(lstm, 1, in2), streaming.backward(lstm, 1, in2)], dim=-1))
+        mu = functional.linear(prior_out, prior.head.weight[: self.cfg.latent], prior.head.bias[: self.cfg.latent])
+        decoder = self.decoder.body
+        lstm = decoder.lstm
+        ed = decoder.embed(torch.cat([streaming.windows(x), mu], dim=-1))
+        in2 = drop(torch.cat([run_ahead(lstm, 0, ed), streaming.backward(lstm, 0, ed)], dim=-1))
+        kept = streaming.forward(lstm, 1, in2[:, 0].reshape(batch, outputs, -1))
+        ahead = streaming.backward(lstm, 1, in2)[:, 0].reshape(batch, outputs, -1)
+        features = drop(torch.cat([kept, ahead], dim=-1))
+        # the head anchors on the whole sequence's sensors, filtered over t-k … t+k as the graph's ring holds them
+        padded = torch.cat([features, features.new_zeros(batch, streaming.SPAN - 1, features.shape[-1])], dim=1)
+        return self.decoder.head(padded, x)[:, :outputs]
+
     def online_terms(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
         """Reconstruction and velocity error of the online poses (empty when both weights are 0)."""
         if self.cfg.lambda_online <= 0 and self.cfg.lambda_online_velocity <= 0:
@@ -407,8 +460,28 @@ class ProSIP(nn.Module):
             terms["online_vel"] = reconstruction_error(pred.diff(dim=1), target.diff(dim=1))
         return terms
 
+    def stream_terms(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Reconstruction and joint-position error of the streaming schedule's poses after the burn-in (empty when
+        `lambda_stream` is 0)."""
+        if self.cfg.lambda_stream <= 0:
+            return {}
+        if x.shape[1] < WINDOW_PAST + streaming.SPAN + 1:
+            raise ValueError(f"lambda_stream needs training windows of at least {WINDOW_PAST + streaming.SPAN + 1} "
+                             f"frames (a burn-in of {WINDOW_PAST}), got {x.shape[1]}")
+        pred = self.stream_online(x)[:, WINDOW_PAST:]
+        target = y[:, WINDOW_PAST : WINDOW_PAST + pred.shape[1]]
+        terms = {"stream_rec": reconstruction_error(pred, target)}
+        if self.cfg.lambda_joints > 0:
+            terms["stream_joints"] = joint_position_error(pred, target, self.bone_offsets)
+        return terms
+
     def _with_online(self, x: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
                      terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        stream = self.stream_terms(x, y)
+        if stream:
+            total = total + self.cfg.lambda_stream * (stream["stream_rec"]
+                                                      + self.cfg.lambda_joints * stream.get("stream_joints", 0.0))
+            terms = {**terms, **stream}
         online = self.online_terms(x, y)
         if online:
             total = total + self.cfg.lambda_online * online["online_rec"]

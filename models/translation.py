@@ -28,7 +28,6 @@ import math
 import sys
 import time
 import warnings
-import weakref
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,7 @@ from prosip import skeleton
 from prosip.cli import add_version_argument, positive_float, positive_int
 from prosip.errors import InputFileError, ProsipError, cli_entry
 from prosip.features import normalize_imu, num_features
+from prosip.models import streaming
 from prosip.models.export import checkpoint_training_summary
 from prosip.outputs import atomic_output, check_output_file, check_output_folder
 from prosip.skeleton import FPS, ROOT_SENSOR
@@ -260,57 +260,30 @@ def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor
 
 
 # --- the streaming graph's schedule, for training -----------------------------------------------------
-_DIRECTIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _direction(lstm: nn.LSTM, layer: int, reverse: bool) -> nn.LSTM:
-    """A one-direction LSTM whose parameters *are* one direction of one layer of `lstm` (gradients reach them):
-    the streaming schedule runs the two directions over different spans."""
-    cached = _DIRECTIONS.setdefault(lstm, {})
-    key = (layer, reverse)
-    if key not in cached:
-        in_size = lstm.input_size if layer == 0 else 2 * lstm.hidden_size
-        with torch.random.fork_rng(devices=[]):  # its own initial weights are replaced at once
-            module = nn.LSTM(in_size, lstm.hidden_size, batch_first=True)
-        suffix = "_reverse" if reverse else ""
-        for name in list(module._flat_weights_names):
-            setattr(module, name, getattr(lstm, name.replace("_l0", f"_l{layer}") + suffix))
-        cached[key] = module
-    return cached[key]
-
-
 def stream_outputs(net: TranslationNet, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """What the streaming graph (`build_translation_stream_graph`) outputs for frames 0 … L-6 of sequences x
     [B, L, F] started from a zero state: contact logits [B, L-5, 2] and velocity [B, L-5, 3].
 
     The windowed network restarts every direction at its window's edge; the streaming graph keeps each
     layer's forward state over the whole stream and runs the backward directions over the 6 frames t … t+5
-    of each output frame t. So layer 1's forward pass runs over the sequence once; its backward pass over
-    every 6-frame window (a batch of B·(L-5) windows); layer 2's kept forward pass over the frames t, each
-    with the backward output its own window gave it; layer 2's backward pass over every window again.
+    of each output frame t (prosip.models.streaming). So layer 1's forward pass runs over the sequence once,
+    its backward pass over every 6-frame window; layer 2's kept forward pass over the frames t, each with the
+    backward output its own window gave it; layer 2's backward pass over every window again.
     """
-    span = skeleton.WINDOW_FUTURE + 1
     e = net.embed(x)
-    batch, length = e.shape[:2]
-    outputs = length - span + 1
-
-    def windows(seq: torch.Tensor) -> torch.Tensor:  # [B, L, C] -> [B·(L-5), 6, C]
-        return seq.unfold(1, span, 1).permute(0, 1, 3, 2).reshape(batch * outputs, span, seq.shape[-1])
-
-    def backward(layer: int, seq: torch.Tensor) -> torch.Tensor:  # windows -> outputs at each window position
-        return torch.flip(_direction(net.lstm, layer, True)(torch.flip(seq, [1]))[0], [1])
-
+    batch, outputs = e.shape[0], e.shape[1] - streaming.SPAN + 1
+    lstm = net.lstm
     if net.cfg.layers == 1:
-        forward = _direction(net.lstm, 0, False)(e)[0][:, :outputs]
-        reverse = backward(0, windows(e))[:, 0].reshape(batch, outputs, -1)
+        kept = streaming.forward(lstm, 0, e)[:, :outputs]
+        ahead = streaming.backward(lstm, 0, streaming.windows(e))[:, 0].reshape(batch, outputs, -1)
     elif net.cfg.layers == 2:
-        fwd1 = _direction(net.lstm, 0, False)(e)[0]
-        in2 = torch.cat([windows(fwd1), backward(0, windows(e))], dim=-1)
-        forward = _direction(net.lstm, 1, False)(in2[:, 0].reshape(batch, outputs, -1))[0]
-        reverse = backward(1, in2)[:, 0].reshape(batch, outputs, -1)
+        fwd1 = streaming.forward(lstm, 0, e)
+        in2 = torch.cat([streaming.windows(fwd1), streaming.backward(lstm, 0, streaming.windows(e))], dim=-1)
+        kept = streaming.forward(lstm, 1, in2[:, 0].reshape(batch, outputs, -1))
+        ahead = streaming.backward(lstm, 1, in2)[:, 0].reshape(batch, outputs, -1)
     else:
         raise ProsipError(f"the streaming schedule covers 1 or 2 LSTM layers, not {net.cfg.layers}")
-    out = net.head(torch.cat([forward, reverse], dim=-1))
+    out = net.head(torch.cat([kept, ahead], dim=-1))
     return out[..., :2], out[..., 2:]
 
 

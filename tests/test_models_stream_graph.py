@@ -254,3 +254,38 @@ def test_int8_reverse_quantises_only_the_backward_passes_and_stays_close(tmp_pat
     assert 0.0 < difference < 0.05  # int8 rounding changes the poses, by little (mean |Δ| of matrix entries)
     with pytest.raises(ProsipError, match="use --graph stream"):
         export_onnx(model, tmp_path / "w.onnx", graph="deploy", precision="int8-reverse")
+
+
+def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path) -> None:
+    """`ProSIP.stream_online` (the schedule `lambda_stream` trains) against the exported streaming graph run frame
+    by frame: the same poses once the graph's start-up (copies of the first frame, zero rings) has faded from
+    its kept states; the windowed network's poses differ. The term trains: its gradient reaches both LSTMs."""
+    from prosip.features import normalize_imu
+    from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
+    from prosip.models.network import ModelConfig, ProSIP
+
+    cfg = ModelConfig(**{**TINY_MODEL_CONFIG, "anchor_sensors": True, "anchor_smoothing": 2, "lambda_stream": 1.0,
+                         "lambda_joints": 1.0})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = ProSIP(cfg).eval()
+    export_onnx(model, tmp_path / "s.onnx", graph="stream")
+    ori, acc = _readings(160, seed=3)
+    streamed = OnnxPoser(tmp_path / "s.onnx").predict_reduced(ori, acc)
+    x = torch.from_numpy(normalize_imu(ori, acc, cfg.input_layout).astype(np.float32))[None]
+    with torch.no_grad():
+        schedule = model.stream_online(x)[0].numpy()
+        windowed = model.online(x)[0].numpy()  # frames 20 … 154 through 26-frame windows
+    assert schedule.shape == (155, 15, 3, 3)
+    np.testing.assert_allclose(schedule[60:], streamed[60:155], atol=1e-5)
+    assert np.abs(windowed[40:] - streamed[60:155]).max() > 1e-3
+    model.train()
+    terms = model.loss(x, torch.from_numpy(np.broadcast_to(np.eye(3, dtype=np.float32), (1, 160, 15, 3, 3)).copy()))
+    assert {"stream_rec", "stream_joints"} <= set(terms) and torch.isfinite(terms["total"])
+    terms["stream_rec"].backward()
+    for lstm in (model.prior_encoder.body.lstm, model.decoder.body.lstm):
+        assert lstm.weight_hh_l1.grad is not None and lstm.weight_hh_l1_reverse.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="at least 27 frames"):
+        model.loss(x[:, :26], torch.zeros(1, 26, 15, 3, 3))
+    with pytest.raises(ValueError, match="lambda_stream > 0 needs arch 'prosip'"):
+        ModelConfig(**{**TINY_MODEL_CONFIG, "arch": "regressor", "lambda_stream": 1.0})
