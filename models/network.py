@@ -98,6 +98,9 @@ class ModelConfig:
     #: times their joint-position error. The windowed terms train a function the daemon does not run
     #: (docs/RESULTS.md, "Training on the streaming schedule"). Needs windows of at least 27 frames.
     lambda_stream: float = 0.0
+    #: How many of a batch's windows the streaming term runs on (0: all). Each frame of a window is in six of the
+    #: schedule's backward passes, so the term costs about six windowed passes per window it covers.
+    stream_windows: int = 0
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -118,6 +121,8 @@ class ModelConfig:
         if not 0 <= int(self.anchor_smoothing) <= 5:
             raise ValueError(f"model field anchor_smoothing={self.anchor_smoothing!r} must be 0 … 5 "
                              "(the window's future)")
+        if int(self.stream_windows) < 0:
+            raise ValueError(f"model field stream_windows={self.stream_windows!r} must be >= 0")
         if int(self.joint_velocity_lag) < 1:
             raise ValueError(f"model field joint_velocity_lag={self.joint_velocity_lag!r} must be a positive integer")
         if not 0.0 <= float(self.dropout) < 1.0:
@@ -468,8 +473,9 @@ class ProSIP(nn.Module):
         if x.shape[1] < WINDOW_PAST + streaming.SPAN + 1:
             raise ValueError(f"lambda_stream needs training windows of at least {WINDOW_PAST + streaming.SPAN + 1} "
                              f"frames (a burn-in of {WINDOW_PAST}), got {x.shape[1]}")
-        pred = self.stream_online(x)[:, WINDOW_PAST:]
-        target = y[:, WINDOW_PAST : WINDOW_PAST + pred.shape[1]]
+        count = int(self.cfg.stream_windows) or x.shape[0]
+        pred = self.stream_online(x[:count])[:, WINDOW_PAST:]
+        target = y[:count, WINDOW_PAST : WINDOW_PAST + pred.shape[1]]
         terms = {"stream_rec": reconstruction_error(pred, target)}
         if self.cfg.lambda_joints > 0:
             terms["stream_joints"] = joint_position_error(pred, target, self.bone_offsets)
