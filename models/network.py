@@ -96,7 +96,7 @@ class ModelConfig:
     #: the whole training window, the backward passes over the 6 frames of each output): the reconstruction
     #: error of its poses of every frame after the window's first `WINDOW_PAST` (a burn-in), plus `lambda_joints`
     #: times their joint-position error. The windowed terms train a function the daemon does not run
-    #: (docs/RESULTS.md, "Training on the streaming schedule"). Needs windows of at least 27 frames.
+    #: (docs/RESULTS.md, "Not kept: training on the streaming schedule"). Needs windows of at least 27 frames.
     lambda_stream: float = 0.0
     #: How many of a batch's windows the streaming term runs on (0: all). Each frame of a window is in six of the
     #: schedule's backward passes, so the term costs about six windowed passes per window it covers.
