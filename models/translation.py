@@ -295,11 +295,12 @@ def _span_terms(err: torch.Tensor, span: int) -> torch.Tensor:
 
 
 def stream_translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
-                            burn_in: int, spans: tuple[int, ...] = CUMULATIVE_SPANS) -> dict[str, torch.Tensor]:
+                            burn_in: int, spans: tuple[int, ...] = CUMULATIVE_SPANS,
+                            outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """`translation_loss` on the streaming schedule: every output frame after the first `burn_in` is a read
     index (so it carries both of the window loss's weights), and the accumulated displacement covers every
-    span of consecutive outputs."""
-    logits, pred = stream_outputs(net, x)
+    span of consecutive outputs. `outputs`: `stream_outputs(net, x)` when the caller has them already."""
+    logits, pred = outputs if outputs is not None else stream_outputs(net, x)
     end = pred.shape[1]
     logits, pred = logits[:, burn_in:], pred[:, burn_in:]
     weight = 1.0 + READ_INDEX_WEIGHT
@@ -329,8 +330,9 @@ def validate(net: TranslationNet, batches: tuple[np.ndarray, np.ndarray, np.ndar
             logits, pred = (t[:, index] for t in net(x[sl]))
             contact, velocity = c[sl, index], v[sl, index]
         else:
-            parts = stream_translation_loss(net, x[sl], c[sl], v[sl], index, spans)
-            logits, pred = (t[:, index:].flatten(0, 1) for t in stream_outputs(net, x[sl]))
+            outputs = stream_outputs(net, x[sl])
+            parts = stream_translation_loss(net, x[sl], c[sl], v[sl], index, spans, outputs)
+            logits, pred = (t[:, index:].flatten(0, 1) for t in outputs)
             end = index + len(logits) // len(x[sl])
             contact, velocity = c[sl, index:end].flatten(0, 1), v[sl, index:end].flatten(0, 1)
         for k, val in parts.items():
