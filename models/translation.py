@@ -247,9 +247,11 @@ def _cumulative_term(err: torch.Tensor, index: int, span: int) -> torch.Tensor:
 
 
 def translation_loss(net: TranslationNet, x: torch.Tensor, contact: torch.Tensor, velocity: torch.Tensor,
-                     index: int = skeleton.WINDOW_PAST, spans: tuple[int, ...] = CUMULATIVE_SPANS
-                     ) -> dict[str, torch.Tensor]:
-    logits, pred = net(x)
+                     index: int = skeleton.WINDOW_PAST, spans: tuple[int, ...] = CUMULATIVE_SPANS,
+                     outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+    """Contact BCE + velocity MSE (every step, and again at the read index) + the accumulated displacement.
+    `outputs`: `net(x)` when the caller has them already."""
+    logits, pred = outputs if outputs is not None else net(x)
     bce = nn.functional.binary_cross_entropy_with_logits
     contact_loss = bce(logits, contact) + READ_INDEX_WEIGHT * bce(logits[:, index], contact[:, index])
     err = pred - velocity
@@ -326,8 +328,9 @@ def validate(net: TranslationNet, batches: tuple[np.ndarray, np.ndarray, np.ndar
     for start in range(0, len(x), chunk):
         sl = slice(start, start + chunk)
         if not stream:
-            parts = translation_loss(net, x[sl], c[sl], v[sl], index, spans)
-            logits, pred = (t[:, index] for t in net(x[sl]))
+            outputs = net(x[sl])
+            parts = translation_loss(net, x[sl], c[sl], v[sl], index, spans, outputs)
+            logits, pred = (t[:, index] for t in outputs)
             contact, velocity = c[sl, index], v[sl, index]
         else:
             outputs = stream_outputs(net, x[sl])
