@@ -287,10 +287,12 @@ def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path) -
         assert lstm.weight_hh_l1.grad is not None and lstm.weight_hh_l1_reverse.grad.abs().sum() > 0
     model.eval()  # stream_windows: the term on the first windows of a batch only
     pair, truth = torch.cat([x, x.flip(1)]), torch.eye(3).expand(2, 160, 15, 3, 3)  # not zeros: |R|² is always 3
-    every = model.stream_terms(pair, truth)["stream_rec"]
-    model.cfg.stream_windows = 1
-    assert torch.isclose(model.stream_terms(pair, truth)["stream_rec"], model.stream_terms(x, truth[:1])["stream_rec"])
-    assert not torch.isclose(every, model.stream_terms(pair, truth)["stream_rec"])
+    with torch.no_grad():
+        every = model.stream_terms(pair, truth)["stream_rec"]
+        model.cfg.stream_windows = 1
+        first = model.stream_terms(pair, truth)["stream_rec"]
+        alone = model.stream_terms(x, truth[:1])["stream_rec"]
+    assert abs(float(first) - float(alone)) < 1e-5 and abs(float(every) - float(first)) > 1e-3
     with pytest.raises(ValueError, match="at least 27 frames"):
         model.loss(x[:, :26], torch.zeros(1, 26, 15, 3, 3))
     with pytest.raises(ValueError, match="lambda_stream > 0 needs arch 'prosip'"):

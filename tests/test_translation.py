@@ -375,7 +375,6 @@ def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path, l
 def test_streaming_schedule_training_resumes_and_exports_the_streaming_graph(tmp_path, capsys):
     """--sequence trains on the streaming schedule from --init's weights; a stopped and resumed run equals the
     uninterrupted one, and --export writes the streaming graph."""
-    import torch
 
     from prosip.models.translation import read_checkpoint, train, train_main
 
@@ -400,7 +399,7 @@ def test_streaming_schedule_training_resumes_and_exports_the_streaming_graph(tmp
     b = read_checkpoint(tmp_path / "part" / "last.pt")["model_state"]
     for key in a:
         np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), atol=1e-5)
-    assert any(not torch.allclose(a[key], started[key]) for key in a)  # it trained, from --init's weights
+    assert max(float((a[key] - started[key]).abs().max()) for key in a) > 1e-4  # it trained, from --init's weights
     assert whole["best_val"]["velocity_rmse_m_s"] > 0
     wider = ["-o", str(tmp_path / "c"), "--steps", "1", "--width", "16", "--hidden", "8"]
     assert train_main([str(cache), *wider, "--init", str(tmp_path / "a" / "last.pt")]) == 2
