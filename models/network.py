@@ -481,8 +481,9 @@ class ProSIP(nn.Module):
             terms["stream_joints"] = joint_position_error(pred, target, self.bone_offsets)
         return terms
 
-    def _with_online(self, x: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
-                     terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def _with_window_terms(self, x: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
+                           terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`total` and `terms` with the streaming-schedule and online terms of the window added (each when weighted)."""
         stream = self.stream_terms(x, y)
         if stream:
             total = total + self.cfg.lambda_stream * (stream["stream_rec"]
@@ -507,7 +508,7 @@ class ProSIP(nn.Module):
             terms = {"rec": reconstruction_error(pred, y)}
             total = terms["rec"]
             total = self._joint_terms(pred, y, total, terms)
-            return self._with_online(x, y, total, terms)
+            return self._with_window_terms(x, y, total, terms)
         mu_q, logvar_q = self.posterior(x, y)
         mu_p, logvar_p = self.prior(x)
         z = mu_q + torch.exp(0.5 * logvar_q) * torch.randn_like(mu_q)  # reparameterisation trick
@@ -522,7 +523,7 @@ class ProSIP(nn.Module):
                 terms["prior_rec"] = reconstruction_error(inferred, y)
                 total = total + self.cfg.lambda_prior_rec * terms["prior_rec"]
             total = self._joint_terms(inferred, y, total, terms)
-        return self._with_online(x, y, total, terms)
+        return self._with_window_terms(x, y, total, terms)
 
     def _joint_terms(self, pred: torch.Tensor, y: torch.Tensor, total: torch.Tensor,
                      terms: dict[str, torch.Tensor]) -> torch.Tensor:
