@@ -101,6 +101,11 @@ class ModelConfig:
     #: How many of a batch's windows the streaming term runs on (0: all). Each frame of a window is in six of the
     #: schedule's backward passes, so the term costs about six windowed passes per window it covers.
     stream_windows: int = 0
+    #: Where the streaming term's streams begin: "burn_in" starts each from zero states at the window's first
+    #: frame and scores the poses after `WINDOW_PAST` frames; "first_frame" starts each as the daemon starts a
+    #: stream (`WINDOW_PAST` copies of the window's first frame before it) and scores every pose of the window,
+    #: so the start-up the daemon shows first, a still calibration pose held from the first frame, is trained too.
+    stream_start: str = "burn_in"
 
     def __post_init__(self) -> None:
         if self.arch not in ("prosip", "regressor"):
@@ -121,6 +126,8 @@ class ModelConfig:
         if not 0 <= int(self.anchor_smoothing) <= 5:
             raise ValueError(f"model field anchor_smoothing={self.anchor_smoothing!r} must be 0 … 5 "
                              "(the window's future)")
+        if self.stream_start not in ("burn_in", "first_frame"):
+            raise ValueError(f"model field stream_start={self.stream_start!r} must be 'burn_in' or 'first_frame'")
         if int(self.stream_windows) < 0:
             raise ValueError(f"model field stream_windows={self.stream_windows!r} must be >= 0")
         if int(self.joint_velocity_lag) < 1:
@@ -466,16 +473,21 @@ class ProSIP(nn.Module):
         return terms
 
     def stream_terms(self, x: torch.Tensor, y: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Reconstruction and joint-position error of the streaming schedule's poses after the burn-in (empty when
-        `lambda_stream` is 0)."""
+        """Reconstruction and joint-position error of the streaming schedule's poses (after the burn-in, or from the
+        stream's start: `stream_start`; empty when `lambda_stream` is 0)."""
         if self.cfg.lambda_stream <= 0:
             return {}
-        if x.shape[1] < WINDOW_PAST + streaming.SPAN + 1:
-            raise ValueError(f"lambda_stream needs training windows of at least {WINDOW_PAST + streaming.SPAN + 1} "
-                             f"frames (a burn-in of {WINDOW_PAST}), got {x.shape[1]}")
+        burn_in = WINDOW_PAST if self.cfg.stream_start == "burn_in" else 0
+        if x.shape[1] < burn_in + streaming.SPAN + 1:
+            raise ValueError(f"lambda_stream needs training windows of at least {burn_in + streaming.SPAN + 1} "
+                             f"frames (a burn-in of {burn_in}), got {x.shape[1]}")
         count = int(self.cfg.stream_windows) or x.shape[0]
-        pred = self.stream_online(x[:count])[:, WINDOW_PAST:]
-        target = y[:count, WINDOW_PAST : WINDOW_PAST + pred.shape[1]]
+        x, y = x[:count], y[:count]
+        if burn_in:
+            pred = self.stream_online(x)[:, burn_in:]
+        else:  # the daemon's fill: the first frame's WINDOW_PAST copies go in before it
+            pred = self.stream_online(torch.cat([x[:, :1].expand(-1, WINDOW_PAST, -1), x], dim=1))[:, WINDOW_PAST:]
+        target = y[:, burn_in : burn_in + pred.shape[1]]
         terms = {"stream_rec": reconstruction_error(pred, target)}
         if self.cfg.lambda_joints > 0:
             terms["stream_joints"] = joint_position_error(pred, target, self.bone_offsets)

@@ -297,3 +297,37 @@ def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path) -
         model.loss(x[:, :26], torch.zeros(1, 26, 15, 3, 3))
     with pytest.raises(ValueError, match="lambda_stream > 0 needs arch 'prosip'"):
         ModelConfig(**{**TINY_MODEL_CONFIG, "arch": "regressor", "lambda_stream": 1.0})
+
+
+def test_stream_term_from_the_first_frame_trains_the_daemons_start(tmp_path) -> None:
+    """`stream_start = "first_frame"`: the term's streams begin as the exported graph's does in the daemon (the
+    first frame's copies filled in before it), so its poses follow the graph from the first output on, and the
+    term scores the start-up too, where "burn_in" skips the first `WINDOW_PAST` frames."""
+    from prosip.features import normalize_imu
+    from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
+    from prosip.models.network import ModelConfig, ProSIP
+
+    cfg = ModelConfig(**{**TINY_MODEL_CONFIG, "anchor_sensors": True, "anchor_smoothing": 2, "lambda_stream": 1.0,
+                         "stream_start": "first_frame"})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = ProSIP(cfg).eval()
+    export_onnx(model, tmp_path / "s.onnx", graph="stream")
+    ori, acc = _readings(80, seed=5)
+    streamed = OnnxPoser(tmp_path / "s.onnx").predict_reduced(ori, acc)[:75]
+    x = torch.from_numpy(normalize_imu(ori, acc, cfg.input_layout).astype(np.float32))[None]
+    truth = torch.from_numpy(np.concatenate([streamed, np.zeros((5, 15, 3, 3), np.float32)]))[None]
+    with torch.no_grad():
+        followed = float(model.stream_terms(x, truth)["stream_rec"])
+        model.cfg.stream_start = "burn_in"
+        skipped = float(model.stream_terms(x, truth)["stream_rec"])
+        off = truth.clone()
+        off[:, :10] = torch.eye(3)  # a start the poses do not follow
+        burn_in_off = float(model.stream_terms(x, off)["stream_rec"])
+        model.cfg.stream_start = "first_frame"
+        first_frame_off = float(model.stream_terms(x, off)["stream_rec"])
+    assert followed < 1e-4 and skipped < 1e-4  # the graph's poses, from its start and after the burn-in
+    assert abs(burn_in_off - skipped) < 1e-6  # the burn-in never sees the first 10 frames
+    assert first_frame_off > followed + 1e-2  # from the first frame on, it does
+    with pytest.raises(ValueError, match="stream_start='cold' must be"):
+        ModelConfig(**{**TINY_MODEL_CONFIG, "stream_start": "cold"})
