@@ -52,7 +52,7 @@ __all__ = ["build_tiny_onnx", "export_onnx", "load_checkpoint", "main", "TINY_MO
 OPSET = 18
 GRAPHS = {"deploy": "deploy_window", "full": "prior_mean_decoder", "stream": "deploy_stream"}
 EXPORTERS = ("nodes", "torchscript", "dynamo")
-PRECISIONS = ("fp32", "int8", "int8-reverse")
+PRECISIONS = ("fp32", "int8", "int8-reverse", "int8-lstm")
 #: What `prosip-export --graph deploy` writes unless told otherwise: float32. int8 dynamic quantisation is a
 #: third faster and keeps the mean errors, but nearly doubles the jitter of the pose stream (docs/RESULTS.md).
 DEFAULT_DEPLOY_PRECISION = "fp32"
@@ -143,7 +143,7 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         window_past=skeleton.WINDOW_PAST,
         window_future=skeleton.WINDOW_FUTURE,
         output_time_index=skeleton.WINDOW_PAST if graph in ("deploy", "stream") else None,
-        graph=GRAPHS[graph] + {"fp32": "", "int8": "_int8", "int8-reverse": "_int8_reverse"}[precision],
+        graph=GRAPHS[graph] + {"fp32": "", "int8": "_int8", "int8-reverse": "_int8_reverse", "int8-lstm": "_int8_lstm"}[precision],
         pose_outputs=dict(pose_outputs) if pose_outputs else None,
         input_name=input_name,
         stream=stream,
@@ -230,10 +230,11 @@ def export_onnx(model: ProSIP, path: str | Path, graph: str = "deploy", training
             from prosip.models.deploy_graph import quantize_int8
 
             proto = quantize_int8(proto)
-        elif precision == "int8-reverse":
+        elif precision in ("int8-reverse", "int8-lstm"):
             from prosip.models.deploy_graph import quantize_lstms_per_channel
 
-            proto = quantize_lstms_per_channel(proto, ("reverse",))
+            directions = ("reverse",) if precision == "int8-reverse" else ("forward", "reverse")
+            proto = quantize_lstms_per_channel(proto, directions)
         del proto.metadata_props[:]
         entry = proto.metadata_props.add()
         entry.key, entry.value = METADATA_KEY, contract.to_json()
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", choices=PRECISIONS, default=None,
                         help=f"deploy default {DEFAULT_DEPLOY_PRECISION}; int8 is ONNX Runtime dynamic quantisation "
                              "(docs/PERFORMANCE.md); int8-reverse (--graph stream): int8 weights, one scale per "
-                             "row, for the backward LSTM passes only")
+                             "row, for the backward LSTM passes only; int8-lstm: the same for every LSTM node")
     parser.add_argument("--no-pose-outputs", action="store_true",
                         help="deploy graph without the pose post-processing (local rotations, axis-angle, joints)")
     parser.add_argument("--weights", type=Path, metavar="PT",

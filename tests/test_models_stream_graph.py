@@ -254,6 +254,13 @@ def test_int8_reverse_quantises_only_the_backward_passes_and_stays_close(tmp_pat
     assert 0.0 < difference < 0.05  # int8 rounding changes the poses, by little (mean |Δ| of matrix entries)
     with pytest.raises(ProsipError, match="use --graph stream"):
         export_onnx(model, tmp_path / "w.onnx", graph="deploy", precision="int8-reverse")
+    every = export_onnx(model, tmp_path / "a.onnx", graph="stream", precision="int8-lstm")  # every LSTM node
+    assert every.graph == "deploy_stream_int8_lstm" and not lstms(tmp_path / "a.onnx", "LSTM")
+    assert len(lstms(tmp_path / "a.onnx", "DynamicQuantizeLSTM")) == len(lstms(tmp_path / "f.onnx", "LSTM"))
+    window = OnnxPoser(tmp_path / "a.onnx").online_window()
+    quantised = [window.push(o, a) for o, a in zip(ori, acc, strict=True)][5:]
+    difference = np.mean([np.abs(p.local_rot - q.local_rot).mean() for p, q in zip(poses[0], quantised, strict=True)])
+    assert 0.0 < difference < 0.05
 
 
 def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path) -> None:
