@@ -143,7 +143,7 @@ def make_contract(cfg: ModelConfig, graph: str, training: dict[str, Any] | None 
         window_past=skeleton.WINDOW_PAST,
         window_future=skeleton.WINDOW_FUTURE,
         output_time_index=skeleton.WINDOW_PAST if graph in ("deploy", "stream") else None,
-        graph=GRAPHS[graph] + {"fp32": "", "int8": "_int8", "int8-reverse": "_int8_reverse", "int8-lstm": "_int8_lstm"}[precision],
+        graph=GRAPHS[graph] + ("" if precision == "fp32" else "_" + precision.replace("-", "_")),
         pose_outputs=dict(pose_outputs) if pose_outputs else None,
         input_name=input_name,
         stream=stream,
