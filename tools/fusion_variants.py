@@ -114,6 +114,32 @@ class StillPelvisFuser(RootFuser):
         return position
 
 
+class TwoFootFuser(RootFuser):
+    """Both feet anchor the root at once, each by its contact weight: the step is the weighted mean of the two
+    toes' displacements (no switch from one anchor foot to the other, and two planted feet average their pose
+    noise); the network's velocity fills what the larger weight leaves, as in the shipped rule."""
+
+    def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        if self.position is None or self._prev_anchor is None:
+            return super().step(joints, contact, velocity)
+        foot_rows = np.asarray(joints, dtype=np.float64)[[7, 10, 8, 11]]  # ankle, toe; left, right
+        soles = (min(foot_rows[0, 1], foot_rows[1, 1]), min(foot_rows[2, 1], foot_rows[3, 1]))
+        toes = (foot_rows[1], foot_rows[3])
+        foot, w = self._flight_fallback(*self.anchor_weight(contact), soles)
+        weights = np.array([self.contact_weight(float(contact[0])), self.contact_weight(float(contact[1]))])
+        if self.flight > (self.max_flight or np.inf):  # a long flight: the lower foot alone, as shipped
+            weights = np.eye(2)[foot]
+        moved = [np.asarray(self._prev_anchor[k]) - toes[k] for k in (0, 1)]
+        step = (weights[0] * moved[0] + weights[1] * moved[1]) / weights.sum() if weights.sum() > 0 else moved[foot]
+        before = self.position.copy()
+        position = before + w * step + (1.0 - w) * np.asarray(velocity, dtype=np.float64) / self.fps
+        position[1] = max(w * -soles[foot] + (1.0 - w) * position[1], -min(soles))
+        self.distance += float(np.hypot(*(position - before)[[0, 2]]))
+        self.position = position
+        self._prev_anchor = (toes[0].tolist(), toes[1].tolist())
+        return self.position.copy()
+
+
 VARIANTS: dict[str, Callable[[float], RootFuser]] = {
     "shipped": RootFuser,
     "anchor hysteresis, keep >= 0.8": lambda fps: HysteresisFuser(fps, 0.8),
@@ -125,6 +151,7 @@ VARIANTS: dict[str, Callable[[float], RootFuser]] = {
     "double support -> network, both > 0.98": lambda fps: DoubleSupportFuser(fps, 0.98),
     "still pelvis, both > 0.8, speed < 0.1": lambda fps: StillPelvisFuser(fps, 0.8, 0.1),
     "still pelvis, both > 0.95, speed < 0.2": lambda fps: StillPelvisFuser(fps, 0.95, 0.2),
+    "both feet anchor, by contact weight": TwoFootFuser,
 }
 
 
