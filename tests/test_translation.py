@@ -1016,3 +1016,25 @@ def test_a_root_step_over_skipped_frames_moves_their_frames_worth():
     np.testing.assert_allclose(skipping.position, every.position, atol=1e-12)
     assert every.flight == skipping.flight == 10  # the first step places the body, the next ten fly
     np.testing.assert_allclose(every.position[[0, 2]], [1.2 * 10 / 60, 0.3 * 10 / 60], atol=1e-12)
+
+
+def test_two_foot_fusion_variant_steps_by_both_planted_feet():
+    """TwoFootFuser (a not-kept variant of docs/RESULTS.md): with both feet planted the root steps by the mean of
+    the two toes' displacements; with one foot in the air it steps as the shipped rule does."""
+    from prosip.tools.fusion_variants import TwoFootFuser
+
+    def joints(left_toe_x: float, right_toe_x: float) -> np.ndarray:
+        j = np.zeros((24, 3))
+        j[[7, 8, 10, 11], 1] = -0.9  # ankles and toes on the floor, 0.9 m below the pelvis
+        j[10, 0], j[11, 0] = left_toe_x, right_toe_x
+        return j
+
+    still = np.zeros(3)
+    for contact, expected in (((1.0, 1.0), -0.02), ((1.0, 0.0), -0.01)):
+        two, shipped = TwoFootFuser(60.0), RootFuser(60.0)
+        for fuser in (two, shipped):
+            fuser.step(joints(0.0, 0.0), np.array(contact), still)
+        moved = two.step(joints(0.01, 0.03), np.array(contact), still)  # the toes slid forward in the pose
+        assert abs(moved[0] - expected) < 1e-12 and abs(moved[1] - 0.9) < 1e-12
+        if contact[1] == 0.0:
+            assert np.abs(moved - shipped.step(joints(0.01, 0.03), np.array(contact), still)).max() < 1e-12
