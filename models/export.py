@@ -18,7 +18,9 @@ The deploy graph is written node by node (``--exporter nodes``, the default for 
 prosip.models.deploy_graph): the same function as `DeployGraph` with the prior's μ head folded into the
 decoder's first layer, float32 by default, optionally int8 (``--precision int8``, ONNX Runtime dynamic
 quantisation; docs/PERFORMANCE.md measures speed and accuracy of both). The contract's ``graph`` says which:
-"deploy_window" (float32) or "deploy_window_int8".
+"deploy_window" (float32) or "deploy_window_int8". The streaming graph can have int8 LSTM weights with one
+scale per gate row, for its backward passes (``int8-reverse``) or for every LSTM node (``int8-lstm``); both
+cost jitter (docs/PERFORMANCE.md), so the shipped graph is float32.
 
 The full graph's exporter is torch's TorchScript-based one (``dynamo=False``): on torch 2.13 it emits native ONNX
 LSTM nodes like the dynamo exporter does, but in about a second instead of fifteen. The dynamo
