@@ -98,8 +98,10 @@ class ModelConfig:
     #: times their joint-position error. The windowed terms train a function the daemon does not run
     #: (docs/RESULTS.md, "Not kept: training on the streaming schedule"). Needs windows of at least 27 frames.
     lambda_stream: float = 0.0
-    #: How many of a batch's windows the streaming term runs on (0: all). Each frame of a window is in six of the
-    #: schedule's backward passes, so the term costs about six windowed passes per window it covers.
+    #: How many of a batch's windows the streaming term runs on (0: all), evenly spread over the batch: a batch
+    #: holds each source's windows in one block (models/data.py, MixedBatches), so its first windows would all
+    #: be the first source's. Each frame of a window is in six of the schedule's backward passes, so the term
+    #: costs about six windowed passes per window it covers.
     stream_windows: int = 0
     #: Where the streaming term's streams begin: "burn_in" starts each from zero states at the window's first
     #: frame and scores the poses after `WINDOW_PAST` frames; "first_frame" starts each as the daemon starts a
@@ -481,8 +483,9 @@ class ProSIP(nn.Module):
         if x.shape[1] < burn_in + streaming.SPAN + 1:
             raise ValueError(f"lambda_stream needs training windows of at least {burn_in + streaming.SPAN + 1} "
                              f"frames (a burn-in of {burn_in}), got {x.shape[1]}")
-        count = int(self.cfg.stream_windows) or x.shape[0]
-        x, y = x[:count], y[:count]
+        count = min(int(self.cfg.stream_windows) or x.shape[0], x.shape[0])
+        chosen = torch.arange(count, device=x.device) * x.shape[0] // count  # spread over the batch's source blocks
+        x, y = x[chosen], y[chosen]
         if burn_in:
             pred = self.stream_online(x)[:, burn_in:]
         else:  # the daemon's fill: the first frame's WINDOW_PAST copies go in before it

@@ -300,6 +300,13 @@ def test_training_schedule_computes_what_the_streaming_graph_outputs(tmp_path) -
         first = model.stream_terms(pair, truth)["stream_rec"]
         alone = model.stream_terms(x, truth[:1])["stream_rec"]
     assert abs(float(first) - float(alone)) < 1e-5 and abs(float(every) - float(first)) > 1e-3
+    # spread over the batch, whose sources come in blocks: 2 of 4 windows are the 1st and the 3rd
+    blocks, truths = torch.cat([x, x, x.flip(1), x.flip(1)]), torch.eye(3).expand(4, 160, 15, 3, 3)
+    with torch.no_grad():
+        model.cfg.stream_windows = 2
+        spread = model.stream_terms(blocks, truths)["stream_rec"]
+        model.cfg.stream_windows = 0
+    assert abs(float(spread) - float(every)) < 1e-5  # = the term on [x, x.flip(1)], not on [x, x]
     with pytest.raises(ValueError, match="at least 27 frames"):
         model.loss(x[:, :26], torch.zeros(1, 26, 15, 3, 3))
     with pytest.raises(ValueError, match="lambda_stream > 0 needs arch 'prosip'"):
