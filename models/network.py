@@ -94,9 +94,10 @@ class ModelConfig:
     dropout: float = 0.0
     #: Weight of a term on what the streaming deploy graph runs (`stream_online`: the forward states kept over
     #: the whole training window, the backward passes over the 6 frames of each output): the reconstruction
-    #: error of its poses of every frame after the window's first `WINDOW_PAST` (a burn-in), plus `lambda_joints`
+    #: error of its poses (after a burn-in, or from the stream's start: `stream_start`), plus `lambda_joints`
     #: times their joint-position error. The windowed terms train a function the daemon does not run
-    #: (docs/RESULTS.md, "Not kept: training on the streaming schedule"). Needs windows of at least 27 frames.
+    #: (docs/RESULTS.md, "Not kept: training on the streaming schedule"). Needs windows of at least 27 frames
+    #: (7 from the stream's start).
     lambda_stream: float = 0.0
     #: How many of a batch's windows the streaming term runs on (0: all), evenly spread over the batch: a batch
     #: holds each source's windows in one block (models/data.py, MixedBatches), so its first windows would all
