@@ -33,7 +33,15 @@ from prosip.evaluation.translation import (
 )
 from prosip.evaluation.translation import network_outputs as evaluation_outputs
 from prosip.outputs import check_figure_file, save_figure
-from prosip.translation import RootFuser, contact_labels, floor_height, fuse_sequence, integrate_velocity
+from prosip.translation import (
+    ANCHOR_JOINTS,
+    FOOT_JOINTS,
+    RootFuser,
+    contact_labels,
+    floor_height,
+    fuse_sequence,
+    integrate_velocity,
+)
 
 #: A sequence counts as "nearly straight" when its end-to-end distance is at least this share of its path.
 STRAIGHT_SHARE = 0.7
@@ -122,9 +130,9 @@ class TwoFootFuser(RootFuser):
     def step(self, joints: np.ndarray, contact: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         if self.position is None or self._prev_anchor is None:
             return super().step(joints, contact, velocity)
-        foot_rows = np.asarray(joints, dtype=np.float64)[[7, 10, 8, 11]]  # ankle, toe; left, right
-        soles = (min(foot_rows[0, 1], foot_rows[1, 1]), min(foot_rows[2, 1], foot_rows[3, 1]))
-        toes = (foot_rows[1], foot_rows[3])
+        joints = np.asarray(joints, dtype=np.float64)
+        soles = tuple(float(joints[list(foot), 1].min()) for foot in FOOT_JOINTS)
+        toes = tuple(joints[toe] for toe in ANCHOR_JOINTS)
         foot, w = self._flight_fallback(*self.anchor_weight(contact), soles)
         weights = np.array([self.contact_weight(float(contact[0])), self.contact_weight(float(contact[1]))])
         if self.flight > (self.max_flight or np.inf):  # a long flight: the lower foot alone, as shipped
