@@ -9,7 +9,8 @@
 Subscribe to tcp://127.0.0.1:5555 (docs/PROTOCOL.md). SIGINT/SIGTERM stop cleanly: the recording is
 flushed and closed, the sockets are closed. Whatever the pipeline is doing, a signal always ends the
 process: if the main loop has not stopped `STOP_GRACE_S` after the first signal (or at a second
-signal) the main thread is interrupted (KeyboardInterrupt: shutdown still closes the recording), and
+signal, not the same one repeated within `REPEAT_WINDOW_S`) the main thread is interrupted
+(KeyboardInterrupt: shutdown still closes the recording), and
 `STOP_GRACE_S` after that the process exits at once (`os._exit`, exit code 128 + signal). Records
 reach the kernel as they are written, so even then nothing recorded is lost. SIGUSR1 puts the body back at the
 origin (translation stage).
@@ -24,6 +25,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -38,6 +40,9 @@ if TYPE_CHECKING:
 
 #: Seconds a stop request waits for the main loop before escalating (interrupt, then exit).
 STOP_GRACE_S = 5.0
+#: A second delivery of the same signal this soon is the same request: `timeout` (and a shell's job control)
+#: signals the process and then its process group, so one `timeout 60 prosipd` stop arrives twice.
+REPEAT_WINDOW_S = 0.5
 
 
 def setup_logging(level: str) -> None:
@@ -58,7 +63,7 @@ def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = Non
 
     log = logging.getLogger("prosip.daemon")
     finished = threading.Event()
-    signals: list[int] = []
+    signals: list[tuple[int, float]] = []  # (signal, when)
 
     def watchdog(signum: int) -> None:
         """Escalate when the main loop does not notice the stop request (a bug, a wedged stage)."""
@@ -74,7 +79,10 @@ def run_daemon(cfg: DaemonConfig, report: Callable[[Pipeline], int] | None = Non
         os._exit(128 + signum)
 
     def on_signal(signum, _frame) -> None:
-        signals.append(signum)
+        now = time.monotonic()
+        if signals and signals[-1][0] == signum and now - signals[-1][1] < REPEAT_WINDOW_S:
+            return
+        signals.append((signum, now))
         if len(signals) > 1:
             log.warning("signal %s again: interrupting", signal.Signals(signum).name)
             raise KeyboardInterrupt

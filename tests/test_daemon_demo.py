@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import signal
 import socket
+import subprocess
+import sys
+import time
 
 from prosip.calibration.tpose import Calibration
 from prosip.recording import read_recording
@@ -31,6 +35,43 @@ def test_demo_prints_streamed_poses(tiny_model_path, capsys):
     # real time: ~3 s of 60 Hz poses after start-up (~180); a busy machine may skip frames of the paced replay,
     # so the bound only proves that the poses stream, not that every frame became one
     assert received >= 30, received
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+def test_demo_stops_cleanly_on_sigterm_delivered_twice(tiny_model_path, tmp_path):
+    """`timeout 60 make run` sends SIGTERM to the demo and then to its process group, so the demo gets it twice,
+    the second often while it is already stopping; a user may press Ctrl-C twice. Neither may cut the stop
+    short (that finalised Python with the pipeline thread inside ONNX Runtime: an abort) nor orphan the viewer."""
+    out_path, err_path = tmp_path / "out.txt", tmp_path / "err.txt"
+    with open(out_path, "w") as out, open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "prosip.tools.demo", "--model", str(tiny_model_path),
+                                 "--endpoint", _free_endpoint(), "--viewer-port", "0"], stdout=out, stderr=err)
+        try:
+            deadline = time.monotonic() + 60
+            while "pose seq=1 " not in out_path.read_text() and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert proc.poll() is None, err_path.read_text()
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.03)  # the second one lands while the first stop is under way
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    out_text, err_text = out_path.read_text(), err_path.read_text()
+    assert rc == 0, (rc, err_text[-2000:])
+    assert "terminate called" not in err_text and "Traceback" not in err_text, err_text[-2000:]
+    assert "poses received; stopped" in out_text
+    viewer_url = out_text.split("live 3D view at ", 1)[1].split()[0]
+    port = int(viewer_url.rstrip("/").rsplit(":", 1)[1])
+    with socket.socket() as s:  # the viewer child went with it: its port is free again
+        assert s.connect_ex(("127.0.0.1", port)) != 0
 
 
 def test_shipped_model_draws_the_demo_opening_tpose_as_a_tpose():

@@ -8,6 +8,7 @@ import resource
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -129,3 +130,22 @@ def test_an_existing_recording_is_never_overwritten(tmp_path: Path, tiny_model_p
                       "(choose another file name or remove it)"]
     assert record.read_bytes() == before
     assert read_recording(record).events[0]["note"] == "precious"
+
+
+def test_sigterm_delivered_twice_is_one_clean_stop(tmp_path: Path, tiny_model_path: Path) -> None:
+    """`timeout 60 prosipd` signals prosipd and then its process group: one stop, delivered twice. It must stay
+    the clean stop (exit 0, the recording closed), not the escalation a second, later signal asks for."""
+    record = tmp_path / "session.prosiprec"
+    proc, collector = start_prosipd(tmp_path, tiny_model_path, record)
+    try:
+        assert collector.wait_for(lambda c: (recording_status(c).get("records") or 0) > 120, 30)
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.02)  # after the first handler has run, as the process-group delivery often lands
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        err = stop(proc, collector) if proc.poll() is None else err
+    assert proc.returncode == 0, err
+    assert "again: interrupting" not in err and "Traceback" not in err
+    rec = read_recording(record)
+    assert rec.torn is None and len(rec.samples) > 120

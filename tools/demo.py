@@ -14,6 +14,7 @@ can connect at the same time.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -74,8 +75,10 @@ def make_demo_recording(path: Path, seed: int = 0) -> dict:
     return {"frames": mock.frame, "bytes": path.stat().st_size}
 
 
-def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float) -> int:
-    """The tiny subscriber: a few poses in full, then one line per second."""
+def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float,
+                interrupted: threading.Event | None = None) -> int:
+    """The tiny subscriber: a few poses in full, then one line per second, until `stop` (the pipeline
+    ended), `interrupted` (a signal) or `duration`."""
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"pose")
     sub.connect(endpoint)
@@ -83,7 +86,8 @@ def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float
     started = time.monotonic()
     next_line = started + 1.0
     try:
-        while not stop.is_set() and (duration <= 0 or time.monotonic() - started < duration):
+        while (not stop.is_set() and not (interrupted is not None and interrupted.is_set())
+               and (duration <= 0 or time.monotonic() - started < duration)):
             if not sub.poll(100):
                 continue
             _, payload = sub.recv_multipart()
@@ -108,9 +112,23 @@ def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float
     return received
 
 
-def _interrupt(signum: int, _frame) -> None:
-    """SIGTERM as Ctrl-C: through the clean stop below, not Python's default exit that would orphan the viewer."""
-    raise KeyboardInterrupt
+#: How long the stop may take (the pipeline's shutdown joins its readers and publishes a last status).
+STOP_WAIT_S = 10.0
+
+
+def stop_on_signals(stop: threading.Event) -> dict[int, object]:
+    """SIGINT and SIGTERM only ask for the stop; the main thread then stops everything in order.
+
+    An exception raised by a signal handler can land anywhere, also in the middle of the stop: `timeout`
+    delivers its SIGTERM twice (to the child and to its process group), a user presses Ctrl-C twice. Had
+    that interrupted the join below, Python would have finalised with the pipeline thread inside an ONNX
+    Runtime call, which aborts the process ("terminate called without an active exception").
+    Returns the previous handlers.
+    """
+    def request_stop(signum: int, _frame) -> None:
+        stop.set()
+
+    return {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 @cli_entry("prosip-demo")
@@ -163,22 +181,26 @@ def main(argv: list[str] | None = None) -> int:
                              commands=control is not None)
         print(f"prosip demo: live 3D view at {url} (prosip-view)")
     thread = threading.Thread(target=run, name="prosipd", daemon=True)
-    thread.start()
-    signal.signal(signal.SIGTERM, _interrupt)  # `timeout 60 make run`, systemd: stop the viewer child too
+    interrupted = threading.Event()
+    previous = stop_on_signals(interrupted)  # Ctrl-C, `timeout 60 make run`, systemd: stop the viewer child too
     try:
-        received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration)
-    except KeyboardInterrupt:
-        received = None
+        thread.start()
+        received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration, interrupted)
     finally:
         pipeline.stop()
-        thread.join(10)
+        thread.join(STOP_WAIT_S)
         if viewer is not None:
             viewer.terminate()
-            viewer.wait(10)
+            viewer.wait(STOP_WAIT_S)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if thread.is_alive():  # wedged in a stage: leave without finalising under its feet (see stop_on_signals)
+        print(f"prosip demo: error: the pipeline did not stop within {STOP_WAIT_S:g} s; exiting", file=sys.stderr)
+        sys.stdout.flush()
+        os._exit(1)
     if errors:
         raise errors[0]
-    if received is not None:
-        print(f"prosip demo: {received} poses received; stopped")
+    print(f"prosip demo: {received} poses received; stopped")
     return 0
 
 
