@@ -58,6 +58,10 @@ def test_tiny_bench_writes_every_section(tiny_cache, tmp_path, capsys):
     state = data["stream_state"]
     assert state["calls"] > 0 and state["bound"]["cpu_p50"] > 0 and state["fed"]["cpu_p50"] > 0
     assert state["max_output_difference"] < 1e-5 and "1c. streaming graph call" in printed
+    # the floor under every ONNX Runtime call: an empty graph, paced and back to back, run and bound
+    floor = data["call_floor"]
+    assert floor["calls"] > 0 and "1d. an empty ONNX Runtime call" in printed
+    assert all(floor[f"{kind}_{pace}"]["cpu_p50"] > 0 for kind in ("run", "bound") for pace in ("paced", "warm"))
     assert data["throughput"]["threads_1"]["frames"] == data["throughput"]["threads_2"]["frames"] > 0
     accuracy = data["accuracy"]
     # the float32 graphs compute the torch model's function: the same errors to rounding

@@ -478,6 +478,49 @@ def bench_state_binding(path: Path, calls: int, rounds: int = 6) -> dict[str, An
     return result
 
 
+def bench_call_floor(calls: int, rounds: int = 6) -> dict[str, Any]:
+    """What one ONNX Runtime call costs before it does any work, on this machine: a one-node graph (Identity of
+    one frame's features) through `session.run` and through a bound call, paced at 60 Hz as the daemon calls
+    (the thread sleeps between frames, so the code and data of the call go cold) and back to back (warm);
+    thread CPU per call, the four in alternating rounds. The paced figures are a floor under every per-frame
+    stage that calls into ONNX Runtime; their distance from the warm ones is the machine, not the graph."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from prosip.poser import cpu_session
+
+    width = 72
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "floor",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1, width])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, width])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    session = cpu_session(model.SerializeToString())  # the daemon's session options
+    frame = np.zeros((1, 1, width), np.float32)
+    binding = session.io_binding()
+    binding.bind_cpu_input("x", frame)
+    binding.bind_ortvalue_output("y", ort.OrtValue.ortvalue_from_numpy(np.zeros_like(frame)))
+    calls_by_kind = {"run": lambda: session.run(None, {"x": frame}),
+                     "bound": lambda: session.run_with_iobinding(binding)}
+    cpu: dict[str, list[float]] = {f"{kind}_{pace}": [] for kind in calls_by_kind for pace in ("paced", "warm")}
+    per_round = max(1, calls // rounds)
+    for _ in range(rounds):
+        for kind, call in calls_by_kind.items():
+            for pace in ("paced", "warm"):
+                for _ in range(per_round):
+                    c0 = time.thread_time()
+                    call()
+                    cpu[f"{kind}_{pace}"].append((time.thread_time() - c0) * 1e3)
+                    if pace == "paced":
+                        time.sleep(1 / skeleton.FPS)
+    result: dict[str, Any] = {"what": "one-node ONNX Runtime graph, thread CPU ms per call, paced at 60 Hz or "
+                                      "back to back", "calls": per_round * rounds}
+    for key, values in cpu.items():
+        result[key] = {"cpu_p50": round(float(np.median(values)), 4), "cpu_mean": round(float(np.mean(values)), 4)}
+    return result
+
+
 def _free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -777,6 +820,12 @@ def table(results: dict[str, Any]) -> str:
         lines += ["", f"1c. streaming graph call, thread CPU per call paced at 60 Hz ({sb['calls']} calls each): "
                       f"state bound in place {sb['bound']['cpu_p50']:.3f} ms p50, fed through session.run "
                       f"{sb['fed']['cpu_p50']:.3f} ms (saves {sb['saved_ms_p50']:.3f} ms)"]
+    fl = results.get("call_floor")
+    if fl:
+        lines += ["", f"1d. an empty ONNX Runtime call (one Identity node), thread CPU p50 ({fl['calls']} calls "
+                      f"each): session.run {fl['run_paced']['cpu_p50']:.3f} ms paced at 60 Hz, "
+                      f"{fl['run_warm']['cpu_p50']:.3f} ms back to back; bound {fl['bound_paced']['cpu_p50']:.3f} / "
+                      f"{fl['bound_warm']['cpu_p50']:.3f} ms (the machine's floor under each per-frame call)"]
     for key, label in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -857,6 +906,13 @@ def markdown(results: dict[str, Any]) -> str:
                 f"| kept state fed through session.run | {sb['fed']['cpu_p50']:.3f} ms | "
                 f"{sb['fed']['cpu_mean']:.3f} ms |",
                 ""]
+    fl = results.get("call_floor")
+    if fl:
+        out += ["| an empty ONNX Runtime call (one Identity node) | paced at 60 Hz, p50 | back to back, p50 |",
+                "|---|---:|---:|"]
+        out += [f"| {label} | {fl[kind + '_paced']['cpu_p50']:.3f} ms | {fl[kind + '_warm']['cpu_p50']:.3f} ms |"
+                for kind, label in (("run", "session.run"), ("bound", "bound (IOBinding)"))]
+        out.append("")
     for key, title in DAEMON_RUNS.items():
         d = results.get(key)
         if not d:
@@ -995,6 +1051,9 @@ def main(argv: list[str] | None = None) -> int:
         if "stages" not in skip and "stream" not in skip and STREAM in paths:
             print("   streaming graph: state bound vs fed ...", file=sys.stderr, flush=True)
             results["stream_state"] = bench_state_binding(paths[STREAM], 120 if args.tiny else 1200)
+        if "stages" not in skip:
+            print("   the floor of an ONNX Runtime call ...", file=sys.stderr, flush=True)
+            results["call_floor"] = bench_call_floor(120 if args.tiny else 1200)
         if "daemon" not in skip:
             print("2/4. daemon over a pty ...", file=sys.stderr, flush=True)
             results["daemon"] = bench_daemon(paths[DAEMON_VARIANT], seconds, rss_after)
