@@ -27,7 +27,6 @@ import json
 import math
 import sys
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -104,7 +103,8 @@ class TranslationNet(nn.Module):
 
 
 class DeployTranslation(nn.Module):
-    """The exported graph: one 26-frame window -> probabilities and velocity at window index 20 only.
+    """What the exported window graph computes (`build_translation_window_graph` writes it node by node; the
+    tests hold the two together): one 26-frame window -> probabilities and velocity at window index 20 only.
 
     The same function as `TranslationNet` read at that index, with less work (as the pose model's deploy
     graph): the last BiLSTM layer runs forward over steps 0..k and backward over the last step..k only (its
@@ -400,21 +400,9 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
                                    graph=f"translation_{graph}", stream=stream,
                                    input_name=STREAM_INPUT if stream else "imu")
     contract.validate(str(path))
-    if graph == "stream":
-        proto = build_translation_stream_graph(net)
+    proto = (build_translation_stream_graph(net) if graph == "stream"
+             else build_translation_window_graph(net, contract.output_time_index))
     with atomic_output(path, "an ONNX model") as tmp:  # a full disk keeps the previous export
-        if graph == "window":
-            wrapper = DeployTranslation(net.eval(), contract.output_time_index)
-            example = torch.zeros(1, contract.window_length, net.cfg.input_features)
-            names = [contract.contact_name, contract.velocity_name]
-            axes = {contract.input_name: {0: "batch"}, **{n: {0: "batch"} for n in names}}
-            with warnings.catch_warnings(), torch.no_grad():
-                warnings.simplefilter("ignore")  # the LSTM batch-size note does not apply: h0/c0 are zeros per call
-                torch.onnx.export(wrapper, (example,), str(tmp), opset_version=OPSET, dynamo=False,
-                                  dynamic_axes=axes, input_names=[contract.input_name], output_names=names)
-            proto = onnx.load(str(tmp))
-            del proto.metadata_props[:]
-            proto.producer_name = "prosip-export-translation"
         entry = proto.metadata_props.add()
         entry.key, entry.value = TRANSLATION_METADATA_KEY, contract.to_json()
         onnx.save(proto, str(tmp))
@@ -506,6 +494,53 @@ def build_translation_stream_graph(net: TranslationNet):
     outputs = [info("contact", [1, 1, 2]), info("velocity", [1, 1, 3]),
                *[info(f"{n}_out", s) for n, s in shapes.items()]]
     graph = helper.make_graph(g.nodes, "prosip_translation_stream", inputs, outputs, g.initializers)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
+                              producer_name="prosip-export-translation")
+    proto.ir_version = 8
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def build_translation_window_graph(net: TranslationNet, index: int):
+    """`DeployTranslation` written node by node (as the pose model's deploy graph, models/deploy_graph.py):
+    input `imu` [batch, window, F] -> `contact` [batch, 1, 2] (sigmoid) and `velocity` [batch, 1, 3] at window
+    index `index`. The same function as the traced export, in 18 nodes instead of its 73 (2 layers): no shape arithmetic
+    for zero initial states (an ONNX LSTM starts from zeros), the last layer's backward pass an LSTM node's own
+    reverse direction instead of a flip. The daemon runs this graph once per frame, and each node costs it
+    a fixed overhead whatever it computes (docs/PERFORMANCE.md)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from prosip.models.deploy_graph import _GraphBuilder
+
+    cfg = net.eval().cfg
+    g = _GraphBuilder()
+    lstm, top = net.lstm, net.cfg.layers - 1
+    with torch.no_grad():
+        x = g.op("Transpose", ["imu"], perm=[1, 0, 2], name="time_major")  # [T, B, F]
+        linear = net.embed[0]
+        seq = g.op("Relu", [g.linear(x, linear.weight, linear.bias, "embed")], name="embed.relu")  # [T, B, W]
+        for layer in range(top):  # the lower layers, both directions over the whole window
+            y, _ = g.lstm(seq, lstm, layer, f"l{layer}")  # [T, 2, B, H]
+            seq = g.both_directions(y, 2 * cfg.hidden, f"l{layer}")  # [T, B, 2H]
+        _, forward_h = g.lstm(g.time_slice(seq, 0, index + 1, "top.to_t"), lstm, top, f"l{top}f", "forward")
+        _, reverse_h = g.lstm(g.time_slice(seq, index, 1 << 30, "top.from_t"), lstm, top, f"l{top}r", "reverse")
+        features = g.op("Concat", [forward_h, reverse_h], axis=2, name="features")  # [1, B, 2H]
+        out = g.op("Transpose", [g.linear(features, net.head.weight, net.head.bias, "head")], perm=[1, 0, 2],
+                   name="batch_major")  # [B, 1, 5]
+    axis = g.const("out.axis", np.array([2], np.int64))
+
+    def channels(start: int, stop: int, name: str) -> list[str]:
+        return [out, g.const(f"{name}.start", np.array([start], np.int64)),
+                g.const(f"{name}.stop", np.array([stop], np.int64)), axis]
+
+    g.nodes += [helper.make_node("Sigmoid", [g.op("Slice", channels(0, 2, "contact"), name="contact.slice")],
+                                 ["contact"], name="contact"),
+                helper.make_node("Slice", channels(2, 5, "velocity"), ["velocity"], name="velocity")]
+    inputs = [helper.make_tensor_value_info("imu", TensorProto.FLOAT, ["batch", cfg.window, cfg.input_features])]
+    outputs = [helper.make_tensor_value_info("contact", TensorProto.FLOAT, ["batch", 1, 2]),
+               helper.make_tensor_value_info("velocity", TensorProto.FLOAT, ["batch", 1, 3])]
+    graph = helper.make_graph(g.nodes, "prosip_translation_window", inputs, outputs, g.initializers)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                               producer_name="prosip-export-translation")
     proto.ir_version = 8

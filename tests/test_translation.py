@@ -484,6 +484,11 @@ def test_exported_graph_computes_the_network_at_its_read_index(tmp_path, layers)
     contact, root_velocity = OnnxTranslator(tmp_path / "t.onnx").run_windows(windows)
     np.testing.assert_allclose(contact, torch.sigmoid(logits[:, 20]).numpy(), atol=1e-6)
     np.testing.assert_allclose(root_velocity, velocity[:, 20].numpy(), atol=1e-5)
+    # written node by node: one LSTM node per lower layer and two for the last, no shape arithmetic
+    import onnx
+
+    ops = [n.op_type for n in onnx.load(tmp_path / "t.onnx").graph.node]
+    assert ops.count("LSTM") == layers + 1 and not {"Shape", "ConstantOfShape", "Gather"} & set(ops)
 
 
 def test_training_pools_caches_and_validates_on_their_val_splits(tmp_path):
