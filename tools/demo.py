@@ -75,10 +75,8 @@ def make_demo_recording(path: Path, seed: int = 0) -> dict:
     return {"frames": mock.frame, "bytes": path.stat().st_size}
 
 
-def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float,
-                interrupted: threading.Event | None = None) -> int:
-    """The tiny subscriber: a few poses in full, then one line per second, until `stop` (the pipeline
-    ended), `interrupted` (a signal) or `duration`."""
+def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float) -> int:
+    """The tiny subscriber: a few poses in full, then one line per second, until `stop` or `duration`."""
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.SUBSCRIBE, b"pose")
     sub.connect(endpoint)
@@ -86,8 +84,7 @@ def print_poses(endpoint: str, stop: threading.Event, show: int, duration: float
     started = time.monotonic()
     next_line = started + 1.0
     try:
-        while (not stop.is_set() and not (interrupted is not None and interrupted.is_set())
-               and (duration <= 0 or time.monotonic() - started < duration)):
+        while not stop.is_set() and (duration <= 0 or time.monotonic() - started < duration):
             if not sub.poll(100):
                 continue
             _, payload = sub.recv_multipart()
@@ -181,11 +178,10 @@ def main(argv: list[str] | None = None) -> int:
                              commands=control is not None)
         print(f"prosip demo: live 3D view at {url} (prosip-view)")
     thread = threading.Thread(target=run, name="prosipd", daemon=True)
-    interrupted = threading.Event()
-    previous = stop_on_signals(interrupted)  # Ctrl-C, `timeout 60 make run`, systemd: stop the viewer child too
+    previous = stop_on_signals(pipeline.stop_event)  # Ctrl-C, `timeout 60 make run`, systemd: the viewer too
     try:
         thread.start()
-        received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration, interrupted)
+        received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration)
     finally:
         pipeline.stop()
         thread.join(STOP_WAIT_S)
