@@ -65,9 +65,10 @@ def test_demo_stops_cleanly_on_sigterm_delivered_twice(tiny_model_path, tmp_path
                 proc.kill()
                 proc.wait()
     out_text, err_text = out_path.read_text(), err_path.read_text()
-    assert rc == 0, (rc, err_text[-2000:])
     assert "terminate called" not in err_text and "Traceback" not in err_text, err_text[-2000:]
-    assert "poses received; stopped" in out_text
+    assert "poses received; stopped" in out_text, (rc, err_text[-2000:])
+    # exit 0; or, on a machine so busy that the second signal came only after the whole stop, killed by it then
+    assert rc == 0 or rc == -signal.SIGTERM, (rc, err_text[-2000:])
     viewer_url = out_text.split("live 3D view at ", 1)[1].split()[0]
     port = int(viewer_url.rstrip("/").rsplit(":", 1)[1])
     with socket.socket() as s:  # the viewer child went with it: its port is free again

@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"prosip demo: live 3D view at {url} (prosip-view)")
     thread = threading.Thread(target=run, name="prosipd", daemon=True)
     previous = stop_on_signals(pipeline.stop_event)  # Ctrl-C, `timeout 60 make run`, systemd: the viewer too
+    received = None  # stays None when the subscriber itself failed
     try:
         thread.start()
         received = print_poses(endpoint, pipeline.stop_event, args.poses, args.duration)
@@ -188,15 +189,17 @@ def main(argv: list[str] | None = None) -> int:
         if viewer is not None:
             viewer.terminate()
             viewer.wait(STOP_WAIT_S)
-        for sig, handler in previous.items():
+        if thread.is_alive():  # wedged in a stage: leave without finalising under its feet (see stop_on_signals)
+            print(f"prosip demo: error: the pipeline did not stop within {STOP_WAIT_S:g} s; exiting",
+                  file=sys.stderr)
+            sys.stdout.flush()
+            os._exit(1)
+        if received is not None and not errors:
+            print(f"prosip demo: {received} poses received; stopped")
+        for sig, handler in previous.items():  # last: a signal after this finds everything stopped
             signal.signal(sig, handler)
-    if thread.is_alive():  # wedged in a stage: leave without finalising under its feet (see stop_on_signals)
-        print(f"prosip demo: error: the pipeline did not stop within {STOP_WAIT_S:g} s; exiting", file=sys.stderr)
-        sys.stdout.flush()
-        os._exit(1)
     if errors:
         raise errors[0]
-    print(f"prosip demo: {received} poses received; stopped")
     return 0
 
 
