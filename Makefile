@@ -43,6 +43,7 @@ V1 := e86e9d1
 V5 := d7d337f
 V6 := 763551a
 V7 := d4f1a1b
+V8 := 69afe70
 COMMERCIAL_V1 := b459197
 DATASETS := cmu hdm05 reactidle bandai
 CACHES := $(DATASETS:%=cache/%.npz)
@@ -75,6 +76,10 @@ runs/v7/default_v7.onnx:
 	mkdir -p runs/v7
 	git show $(V7):models/default.onnx > runs/v7/default_v7.onnx
 
+runs/v8/default_v8.onnx:
+	mkdir -p runs/v8
+	git show $(V8):models/default.onnx > runs/v8/default_v8.onnx
+
 runs/commercial_v1/commercial_v1.onnx:
 	mkdir -p runs/commercial_v1
 	git show $(COMMERCIAL_V1):models/commercial.onnx > runs/commercial_v1/commercial_v1.onnx
@@ -83,8 +88,9 @@ runs/commercial_v1/commercial_v1.onnx:
 # default.toml, then default_stage3.toml and default_stage4.toml: the rest stances, default_stage5.toml: the
 # joint-position term, default_stage6.toml and default_stage7.toml: dropout), widens the result to the paper's
 # widths computing the same function and trains that (default_stage8.toml), fine-tunes that with held crouches
-# (default_stage9.toml), and exports its last checkpoint as the streaming graph with the sensored bones' anchor
-# filtered over five frames (docs/RESULTS.md, "v8"); resumable: run it again after a stop.
+# (default_stage9.toml), then on the daemon's streaming schedule (default_stage10.toml), and exports its last
+# checkpoint as the streaming graph with the sensored bones' anchor filtered over five frames (docs/RESULTS.md,
+# "v9"); resumable: run it again after a stop.
 # One resumable training stage: $(call train_stage,CONFIG,RUN_DIR[,INIT_CHECKPOINT]) resumes RUN_DIR/last.pt
 # when a stop left one, else starts (from INIT_CHECKPOINT when given).
 train_stage = if [ -f $(2)/last.pt ]; then $(BIN)/prosip-train --config $(1) --resume --threads 1; \
@@ -102,7 +108,8 @@ model: $(CACHES) cache/cmu_crouch.npz runs/v1/default_v1.pt
 	  -o runs/default_stage8_init.pt --width 256 --lstm-hidden 128 --latent 1024
 	$(call train_stage,models/configs/default_stage8.toml,runs/default_stage8,runs/default_stage8_init.pt)
 	$(call train_stage,models/configs/default_stage9.toml,runs/default_stage9,runs/default_stage8/best.pt)
-	$(BIN)/prosip-export runs/default_stage9/step1000.pt -o models/default.onnx --weights models/default.pt \
+	$(call train_stage,models/configs/default_stage10.toml,runs/default_stage10,runs/default_stage9/step1000.pt)
+	$(BIN)/prosip-export runs/default_stage10/last.pt -o models/default.onnx --weights models/default.pt \
 	  --anchor-smoothing 2 --graph stream
 
 # The same network on the commercially usable sources only (CMU, HDM05, ReActIdle): models/commercial.onnx.
@@ -121,9 +128,9 @@ translation-model: cache/cmu.npz cache/hdm05.npz cache/reactidle.npz
 	  --export models/translation.onnx
 
 # Every table of docs/RESULTS.md "Pose quality" (prepares the evaluation caches it needs).
-results: $(STAMP) runs/v1/default_v1.onnx runs/v7/default_v7.onnx runs/commercial_v1/commercial_v1.onnx
+results: $(STAMP) runs/v1/default_v1.onnx runs/v8/default_v8.onnx runs/commercial_v1/commercial_v1.onnx
 	$(BIN)/python -m prosip.tools.results --model default=models/default.onnx --model commercial=models/commercial.onnx \
-	  --model v7=runs/v7/default_v7.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
+	  --model v8=runs/v8/default_v8.onnx --model commercial_v1=runs/commercial_v1/commercial_v1.onnx \
 	  --model v1=runs/v1/default_v1.onnx \
 	  --out docs/results --threads 2
 
