@@ -433,7 +433,6 @@ def build_translation_stream_graph(net: TranslationNet):
     Inputs `imu_frames` [n, 1, F] and the kept tensors; outputs contact [1, 1, 2] (sigmoid), velocity
     [1, 1, 3], then `<name>_out` for every kept tensor. With n > 1 the kept passes run over all n frames
     (a catch-up, or a fresh start on copies of the first frame)."""
-    import onnx
     from onnx import TensorProto, helper
 
     from prosip.models.deploy_graph import _GraphBuilder
@@ -468,13 +467,6 @@ def build_translation_stream_graph(net: TranslationNet):
                                      f"l{top}r")  # h … t
         kept.update({f"l{cfg.layers}_h_out": top_h, f"l{cfg.layers}_c_out": top_c})
         out = g.linear(cat([top_h, back_h], 2, "features"), net.head.weight, net.head.bias, "head")  # [1, 1, 5]
-    axis = g.const("out.axis", np.array([2], np.int64))
-    g.nodes.append(helper.make_node("Sigmoid", [g.op("Slice", [out, g.const("out.c0", np.array([0], np.int64)),
-                                                             g.const("out.c1", np.array([2], np.int64)), axis])],
-                                    ["contact"], name="contact"))
-    g.nodes.append(helper.make_node("Slice", [out, g.const("out.v0", np.array([2], np.int64)),
-                                              g.const("out.v1", np.array([5], np.int64)), axis],
-                                    ["velocity"], name="velocity"))
     shapes = stream_state_shapes(cfg)
     for name, shape in shapes.items():
         source = kept[f"{name}_out"]
@@ -493,12 +485,7 @@ def build_translation_stream_graph(net: TranslationNet):
     inputs = [info(STREAM_INPUT, ["frames", 1, cfg.input_features]), *[info(n, s) for n, s in shapes.items()]]
     outputs = [info("contact", [1, 1, 2]), info("velocity", [1, 1, 3]),
                *[info(f"{n}_out", s) for n, s in shapes.items()]]
-    graph = helper.make_graph(g.nodes, "prosip_translation_stream", inputs, outputs, g.initializers)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              producer_name="prosip-export-translation")
-    proto.ir_version = 8
-    onnx.checker.check_model(proto)
-    return proto
+    return _with_heads(g, out, "prosip_translation_stream", inputs, outputs)
 
 
 def build_translation_window_graph(net: TranslationNet, index: int):
@@ -508,7 +495,6 @@ def build_translation_window_graph(net: TranslationNet, index: int):
     for zero initial states (an ONNX LSTM starts from zeros), the last layer's backward pass an LSTM node's own
     reverse direction instead of a flip. The daemon runs this graph once per frame, and each node costs it
     a fixed overhead whatever it computes (docs/PERFORMANCE.md)."""
-    import onnx
     from onnx import TensorProto, helper
 
     from prosip.models.deploy_graph import _GraphBuilder
@@ -528,19 +514,28 @@ def build_translation_window_graph(net: TranslationNet, index: int):
         features = g.op("Concat", [forward_h, reverse_h], axis=2, name="features")  # [1, B, 2H]
         out = g.op("Transpose", [g.linear(features, net.head.weight, net.head.bias, "head")], perm=[1, 0, 2],
                    name="batch_major")  # [B, 1, 5]
+    inputs = [helper.make_tensor_value_info("imu", TensorProto.FLOAT, ["batch", cfg.window, cfg.input_features])]
+    outputs = [helper.make_tensor_value_info("contact", TensorProto.FLOAT, ["batch", 1, 2]),
+               helper.make_tensor_value_info("velocity", TensorProto.FLOAT, ["batch", 1, 3])]
+    return _with_heads(g, out, "prosip_translation_window", inputs, outputs)
+
+
+def _with_heads(g, out: str, name: str, inputs: list, outputs: list):
+    """Both translation graphs' ending: the head's five channels `out` [..., 5] split into `contact` (through a
+    sigmoid) and `velocity`, then the checked model."""
+    import onnx
+    from onnx import helper
+
     axis = g.const("out.axis", np.array([2], np.int64))
 
-    def channels(start: int, stop: int, name: str) -> list[str]:
-        return [out, g.const(f"{name}.start", np.array([start], np.int64)),
-                g.const(f"{name}.stop", np.array([stop], np.int64)), axis]
+    def channels(start: int, stop: int, tag: str) -> list[str]:
+        return [out, g.const(f"{tag}.start", np.array([start], np.int64)),
+                g.const(f"{tag}.stop", np.array([stop], np.int64)), axis]
 
     g.nodes += [helper.make_node("Sigmoid", [g.op("Slice", channels(0, 2, "contact"), name="contact.slice")],
                                  ["contact"], name="contact"),
                 helper.make_node("Slice", channels(2, 5, "velocity"), ["velocity"], name="velocity")]
-    inputs = [helper.make_tensor_value_info("imu", TensorProto.FLOAT, ["batch", cfg.window, cfg.input_features])]
-    outputs = [helper.make_tensor_value_info("contact", TensorProto.FLOAT, ["batch", 1, 2]),
-               helper.make_tensor_value_info("velocity", TensorProto.FLOAT, ["batch", 1, 3])]
-    graph = helper.make_graph(g.nodes, "prosip_translation_window", inputs, outputs, g.initializers)
+    graph = helper.make_graph(g.nodes, name, inputs, outputs, g.initializers)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                               producer_name="prosip-export-translation")
     proto.ir_version = 8
