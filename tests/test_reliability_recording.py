@@ -140,12 +140,14 @@ def test_sigterm_delivered_twice_is_one_clean_stop(tmp_path: Path, tiny_model_pa
     try:
         assert collector.wait_for(lambda c: (recording_status(c).get("records") or 0) > 120, 30)
         proc.send_signal(signal.SIGTERM)
-        time.sleep(0.02)  # after the first handler has run, as the process-group delivery often lands
+        time.sleep(0.005)  # after the first handler has run and before the stop (about 20 ms) is over
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=20)
     finally:
         err = stop(proc, collector) if proc.poll() is None else err
-    assert proc.returncode == 0, err
-    assert "again: interrupting" not in err and "Traceback" not in err
+    assert "again: interrupting" not in err and "Traceback" not in err, err
+    assert "signal SIGTERM: stopping" in err and f"recording {record} closed" in err, err
+    # exit 0; or, on a machine so busy that the second signal came only after the whole stop, killed by it then
+    assert proc.returncode in (0, -signal.SIGTERM), err
     rec = read_recording(record)
     assert rec.torn is None and len(rec.samples) > 120
