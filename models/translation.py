@@ -102,46 +102,6 @@ class TranslationNet(nn.Module):
         return out[..., :2], out[..., 2:]
 
 
-class DeployTranslation(nn.Module):
-    """What the exported window graph computes (`build_translation_window_graph` writes it node by node; the
-    tests hold the two together): one 26-frame window -> probabilities and velocity at window index 20 only.
-
-    The same function as `TranslationNet` read at that index, with less work (as the pose model's deploy
-    graph): the last BiLSTM layer runs forward over steps 0..k and backward over the last step..k only (its
-    output is needed at step k alone), and the head runs at that one step.
-    """
-
-    def __init__(self, net: TranslationNet, index: int = skeleton.WINDOW_PAST):
-        super().__init__()
-        self.net = net
-        self.index = index
-        lstm, cfg = net.lstm, net.cfg
-        last = lstm.num_layers - 1
-        self.lower = nn.LSTM(cfg.width, cfg.hidden, num_layers=last, batch_first=True, bidirectional=True) \
-            if last else None
-        last_input = 2 * cfg.hidden if last else cfg.width
-        self.last_forward = nn.LSTM(last_input, cfg.hidden, batch_first=True)
-        self.last_reverse = nn.LSTM(last_input, cfg.hidden, batch_first=True)
-        weights = dict(lstm.named_parameters())
-        with torch.no_grad():
-            if self.lower is not None:
-                for name, param in self.lower.named_parameters():
-                    param.copy_(weights[name])
-            for module, suffix in ((self.last_forward, ""), (self.last_reverse, "_reverse")):
-                for name, param in module.named_parameters():  # weight_ih_l0 <- weight_ih_l{last}{suffix}
-                    param.copy_(weights[name.replace("_l0", f"_l{last}") + suffix])
-
-    def forward(self, imu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.net.embed(imu)
-        if self.lower is not None:
-            h = self.lower(h)[0]
-        k = self.index
-        _, (forward_h, _) = self.last_forward(h[:, : k + 1])
-        _, (reverse_h, _) = self.last_reverse(torch.flip(h[:, k:], dims=[1]))
-        out = self.net.head(torch.cat([forward_h[-1], reverse_h[-1]], dim=-1))[:, None]
-        return torch.sigmoid(out[..., :2]), out[..., 2:]
-
-
 # --- data ------------------------------------------------------------------------------------------
 @dataclass
 class TranslationExamples:
@@ -489,12 +449,14 @@ def build_translation_stream_graph(net: TranslationNet):
 
 
 def build_translation_window_graph(net: TranslationNet, index: int):
-    """`DeployTranslation` written node by node (as the pose model's deploy graph, models/deploy_graph.py):
-    input `imu` [batch, window, F] -> `contact` [batch, 1, 2] (sigmoid) and `velocity` [batch, 1, 3] at window
-    index `index`. The same function as the traced export, in 18 nodes instead of its 73 (2 layers): no shape arithmetic
-    for zero initial states (an ONNX LSTM starts from zeros), the last layer's backward pass an LSTM node's own
-    reverse direction instead of a flip. The daemon runs this graph once per frame, and each node costs it
-    a fixed overhead whatever it computes (docs/PERFORMANCE.md)."""
+    """The exported window graph, node by node (as the pose model's deploy graph, models/deploy_graph.py):
+    input `imu` [batch, window, F] -> `contact` [batch, 1, 2] (sigmoid) and `velocity` [batch, 1, 3], the
+    network read at window index `index` only. Less work than the whole network: the last BiLSTM layer runs
+    forward over steps 0..index and backward over the last step..index (its output is needed at one step), the
+    head at that step. The same function as the export traced before, in 18 nodes instead of its 73 (2 layers):
+    no shape arithmetic for zero initial states (an ONNX LSTM starts from zeros), the last layer's backward pass
+    an LSTM node's own reverse direction instead of a flip. The daemon runs this graph once per frame, and each
+    node costs it a fixed overhead whatever it computes (docs/PERFORMANCE.md)."""
     from onnx import TensorProto, helper
 
     from prosip.models.deploy_graph import _GraphBuilder
