@@ -358,7 +358,7 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     contract = TranslationContract(input_layout=net.cfg.input_layout, model=net.cfg.to_dict(), training=training or {},
                                    window_past=net.cfg.window_past, output_time_index=net.cfg.window_past,
                                    graph=f"translation_{graph}", stream=stream,
-                                   input_name=STREAM_INPUT if stream else "imu")
+                                   input_name=STREAM_INPUT if stream else WINDOW_INPUT)
     contract.validate(str(path))
     proto = (build_translation_stream_graph(net) if graph == "stream"
              else build_translation_window_graph(net, contract.output_time_index))
@@ -369,7 +369,8 @@ def export_translation(net: TranslationNet, path: str | Path, training: dict[str
     return contract
 
 
-#: The streaming graph's frame input (time-major [n, 1, F]) and its kept tensors.
+#: The window graph's input ([batch, 26, F]) and the streaming graph's frame input (time-major [n, 1, F]).
+WINDOW_INPUT = "imu"
 STREAM_INPUT = "imu_frames"
 
 
@@ -465,7 +466,7 @@ def build_translation_window_graph(net: TranslationNet, index: int):
     g = _GraphBuilder()
     lstm, top = net.lstm, net.cfg.layers - 1
     with torch.no_grad():
-        x = g.op("Transpose", ["imu"], perm=[1, 0, 2], name="time_major")  # [T, B, F]
+        x = g.op("Transpose", [WINDOW_INPUT], perm=[1, 0, 2], name="time_major")  # [T, B, F]
         linear = net.embed[0]
         seq = g.op("Relu", [g.linear(x, linear.weight, linear.bias, "embed")], name="embed.relu")  # [T, B, W]
         for layer in range(top):  # the lower layers, both directions over the whole window
@@ -476,7 +477,7 @@ def build_translation_window_graph(net: TranslationNet, index: int):
         features = g.op("Concat", [forward_h, reverse_h], axis=2, name="features")  # [1, B, 2H]
         out = g.op("Transpose", [g.linear(features, net.head.weight, net.head.bias, "head")], perm=[1, 0, 2],
                    name="batch_major")  # [B, 1, 5]
-    inputs = [helper.make_tensor_value_info("imu", TensorProto.FLOAT, ["batch", cfg.window, cfg.input_features])]
+    inputs = [helper.make_tensor_value_info(WINDOW_INPUT, TensorProto.FLOAT, ["batch", cfg.window, cfg.input_features])]
     outputs = [helper.make_tensor_value_info("contact", TensorProto.FLOAT, ["batch", 1, 2]),
                helper.make_tensor_value_info("velocity", TensorProto.FLOAT, ["batch", 1, 3])]
     return _with_heads(g, out, "prosip_translation_window", inputs, outputs)
