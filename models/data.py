@@ -181,27 +181,33 @@ def generate_sequences(num_sequences: int = 8, frames: int = 240, seed: int = 0,
 
 def perturb_sensors(x: torch.Tensor, rotation_std_rad: float, acc_std: float,
                     generator: torch.Generator | None = None) -> torch.Tensor:
-    """Fresh sensor errors for normalised ``prosip60`` windows (B, T, 60), drawn anew every batch.
+    """Fresh sensor errors for normalised ``prosip60`` (or ``prosip63``) windows (B, T, 60 | 63), drawn anew
+    every batch.
 
     The prepared caches hold one draw of the sensor error model per sequence, which a network can learn by
     heart over many epochs. Here each window gets its own mounting rotation E_i per sensor (per-axis normal,
     `rotation_std_rad`, constant over the window, as a strap that sits differently): with the pelvis sensor's
-    E_5 the root-relative orientation becomes E_5ᵀ R̃_i E_i and the relative acceleration E_5ᵀ ã_i; then white
-    noise of `acc_std` (m/s², before the ACC_SCALE normalisation) is added to every acceleration value.
-    The targets are untouched: a strap's error does not move the body.
+    E_5 the root-relative orientation becomes E_5ᵀ R̃_i E_i, the relative acceleration E_5ᵀ ã_i and
+    ``prosip63``'s up direction E_5ᵀ R_5ᵀ ŷ; then white noise of `acc_std` (m/s², before the ACC_SCALE
+    normalisation) is added to every acceleration value. The targets are untouched: a strap's error does not
+    move the body.
     """
-    if x.shape[-1] != 60:
-        raise ValueError(f"perturb_sensors needs prosip60 inputs (60 features), got {x.shape[-1]}")
+    if x.shape[-1] not in (60, 63):
+        raise ValueError(f"perturb_sensors needs prosip60 or prosip63 inputs (60 or 63 features), got {x.shape[-1]}")
     batch, frames = x.shape[:2]
-    per_sensor = x.reshape(batch, frames, 5, 12)
+    per_sensor = x[..., :60].reshape(batch, frames, 5, 12)
     ori = per_sensor[..., :9].reshape(batch, frames, 5, 3, 3)
     acc = per_sensor[..., 9:]  # rows (R_5ᵀ (a_i − a_5))ᵀ / ACC_SCALE
+    up = x[..., 60:]  # prosip63: the row (R_5ᵀ ŷ)ᵀ; empty for prosip60
     if rotation_std_rad > 0:
         axis_angle = torch.randn(batch, 6, 3, generator=generator, dtype=x.dtype) * rotation_std_rad
         mount = torch_axis_angle_to_matrix(axis_angle)  # (B, 6, 3, 3)
         root = mount[:, None, 5:6]  # E_5, (B, 1, 1, 3, 3)
         ori = root.transpose(-1, -2) @ ori @ mount[:, None, :5]
         acc = (acc.unsqueeze(-2) @ root).squeeze(-2)  # row form of E_5ᵀ ã
+        if up.shape[-1]:
+            up = (up.unsqueeze(-2) @ mount[:, None, 5]).squeeze(-2)  # row form of E_5ᵀ (R_5ᵀ ŷ)
     if acc_std > 0:
         acc = acc + torch.randn(acc.shape, generator=generator, dtype=x.dtype) * (acc_std / ACC_SCALE)
-    return torch.cat([ori.reshape(batch, frames, 5, 9), acc], dim=-1).reshape(batch, frames, 60)
+    return torch.cat([torch.cat([ori.reshape(batch, frames, 5, 9), acc], dim=-1).reshape(batch, frames, 60), up],
+                     dim=-1)

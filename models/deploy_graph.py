@@ -39,6 +39,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from prosip import skeleton
+from prosip.features import PROSIP60_PREFIX
 from prosip.models.network import ANCHORED_OUTPUTS, NUM_OUTPUT_JOINTS, ProSIP, ResidualStack
 from prosip.rotations import triangular_weights
 
@@ -163,7 +164,11 @@ def _anchor_on_sensors(g: _GraphBuilder, x: str, delta: str, output: str, layout
     """
     k = smoothing
     step = g.time_slice(x, index - k, index + k + 1, "anchor.step")  # [2k + 1, B, F]
-    if layout == "prosip60":
+    if layout in PROSIP60_PREFIX:
+        if layout != "prosip60":  # the orientations are among the first 60 values
+            step = g.op("Slice", [step, g.const("anchor.f0", np.array([0], np.int64)),
+                                  g.const("anchor.f1", np.array([60], np.int64)),
+                                  g.const("anchor.f2", np.array([2], np.int64))], name="anchor.prosip60")
         per_sensor = g.op("Reshape", [step, g.const("anchor.per_sensor", np.array([0, -1, 5, 12], np.int64))])
         starts, ends = np.array([0], np.int64), np.array([9], np.int64)
         flat = g.op("Slice", [per_sensor, g.const("anchor.s0", starts), g.const("anchor.s1", ends),

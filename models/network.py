@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional
 
-from prosip.features import DEFAULT_LAYOUT, LAYOUTS, num_features
+from prosip.features import DEFAULT_LAYOUT, LAYOUTS, PROSIP60_PREFIX, num_features
 from prosip.models import streaming
 from prosip.models.rotations import matrix_to_sixd, sixd_to_matrix
 from prosip.rotations import triangular_weights
@@ -47,7 +47,7 @@ POSE_FEATURES = NUM_OUTPUT_JOINTS * 9  # Y ∈ R^{15×9}
 class ModelConfig:
     arch: str = "prosip"  # "prosip" | "regressor"
     prior: str = "learned"  # "learned" | "fixed" (N(0, I) ablation)
-    input_layout: str = DEFAULT_LAYOUT  # "prosip60" | "transpose72"
+    input_layout: str = DEFAULT_LAYOUT  # "prosip60" | "prosip63" | "transpose72"
     width: int = 256  # feature size of every E, of the BiLSTM output and of the MLP
     lstm_hidden: int = 128  # per direction; bidirectional output = 2 * lstm_hidden
     lstm_layers: int = 2
@@ -220,7 +220,7 @@ _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 def sensor_orientations(x: torch.Tensor, layout: str) -> torch.Tensor:
     """The five root-relative sensor orientations R̃_i (…, 5, 3, 3) inside a normalised input (…, F)."""
-    if layout == "prosip60":
+    if layout in PROSIP60_PREFIX:
         return x[..., :60].reshape(*x.shape[:-1], 5, 12)[..., :9].reshape(*x.shape[:-1], 5, 3, 3)
     return x[..., 18 : 18 + 45].reshape(*x.shape[:-1], 5, 3, 3)  # transpose72: 18 accelerations first
 

@@ -41,6 +41,7 @@ from torch import nn
 
 from prosip.cli import add_version_argument, non_negative_float, non_negative_int, positive_int, progress_bar
 from prosip.errors import InputFileError, ProsipError, cli_entry, refuse_directory
+from prosip.features import PROSIP60_PREFIX
 from prosip.models.checkpoint import read_checkpoint, save_checkpoint
 from prosip.models.data import (
     DEFAULT_WINDOW,
@@ -168,9 +169,9 @@ def out_of_range(cfg: TrainConfig) -> str | None:
               ("train.lr_schedule = cosine needs train.max_steps",
                train.lr_schedule == "constant" or train.max_steps > 0),
               ("train.lr_final_fraction", 0 <= train.lr_final_fraction <= 1),
-              ("data.augment_rotation_deg / augment_acc_std (>= 0, prosip60 inputs only)",
+              ("data.augment_rotation_deg / augment_acc_std (>= 0, prosip60 or prosip63 inputs only)",
                data_cfg.augment_rotation_deg >= 0 and data_cfg.augment_acc_std >= 0
-               and (model.input_layout == "prosip60"
+               and (model.input_layout in PROSIP60_PREFIX
                     or data_cfg.augment_rotation_deg == 0 == data_cfg.augment_acc_std)),
               ("train.select_on (val_loss or val_online_loss)", train.select_on in ("val_loss", "val_online_loss")),
               (f"data.window (the online terms and val_online_loss need >= {WINDOW_LENGTH} frames)",

@@ -5,8 +5,12 @@ Input layouts (conventions §4; the chosen one is recorded in every checkpoint a
     root-relative orientation R̃_i = R_5ᵀ R_i (9, row-major) then the root-relative acceleration
     ã_i = R_5ᵀ (a_i − a_5) / s (3). The root's own global orientation is not an input: the output
     root rotation comes from the pelvis sensor.
+  * ``prosip63``: ``prosip60`` then the world's up direction in the pelvis sensor's frame, R_5ᵀ ŷ (3): the
+    pelvis tilt. Free accelerations and root-relative orientations carry no gravity, so at rest a squat,
+    a lean and lying down read alike in ``prosip60``; R_5ᵀ ŷ tells them apart and, unlike ``transpose72``'s
+    R_5, does not depend on the heading.
   * ``transpose72``: [ã_0 … ã_4, R_5ᵀ a_5 / s] (18) then [R̃_0 … R̃_4, R_5] (54), as TransPose.
-The acceleration scale s is 30 m/s² for both (TransPose: accelerations lie within about ±30 m/s²).
+The acceleration scale s is 30 m/s² for all (TransPose: accelerations lie within about ±30 m/s²).
 
 Output: the 15 reduced joints as root-relative *global* rotations, 3×3 (conventions §5).
 """
@@ -18,7 +22,9 @@ import numpy as np
 from prosip.skeleton import IGNORED_JOINTS, NUM_JOINTS, NUM_SENSORS, PARENTS, REDUCED_JOINTS, ROOT_SENSOR
 
 ACC_SCALE = 30.0
-LAYOUTS: dict[str, int] = {"prosip60": 60, "transpose72": 72}
+LAYOUTS: dict[str, int] = {"prosip60": 60, "prosip63": 63, "transpose72": 72}
+#: The layouts that begin with prosip60's 60 values (per slot: R̃_i row-major, then ã_i).
+PROSIP60_PREFIX = ("prosip60", "prosip63")
 DEFAULT_LAYOUT = "prosip60"
 
 
@@ -41,9 +47,11 @@ def normalize_imu(ori: np.ndarray, acc: np.ndarray, layout: str = DEFAULT_LAYOUT
     rel_acc = (acc[..., :ROOT_SENSOR, :] - acc[..., ROOT_SENSOR : ROOT_SENSOR + 1, :])
     rel_acc = np.einsum("...ij,...kj->...ki", root_t, rel_acc) / acc_scale  # R_5ᵀ (a_i − a_5)
     batch = ori.shape[:-3]
-    if layout == "prosip60":
-        per_sensor = np.concatenate([rel_ori.reshape(*batch, 5, 9), rel_acc], axis=-1)
-        return per_sensor.reshape(*batch, 60).astype(np.float32, copy=False)
+    if layout in PROSIP60_PREFIX:
+        per_sensor = np.concatenate([rel_ori.reshape(*batch, 5, 9), rel_acc], axis=-1).reshape(*batch, 60)
+        if layout == "prosip63":  # R_5ᵀ ŷ is the middle row of R_5
+            per_sensor = np.concatenate([per_sensor, root[..., 1, :]], axis=-1)
+        return per_sensor.astype(np.float32, copy=False)
     root_acc = np.einsum("...ij,...j->...i", root_t, acc[..., ROOT_SENSOR, :]) / acc_scale
     accs = np.concatenate([rel_acc, root_acc[..., None, :]], axis=-2).reshape(*batch, 18)
     oris = np.concatenate([rel_ori, root[..., None, :, :]], axis=-3).reshape(*batch, 54)
@@ -120,10 +128,12 @@ class FeatureRing:
         np.subtract(self._acc32[:ROOT_SENSOR], self._acc32[ROOT_SENSOR], out=self._diff)
         np.matmul(self._diff, root, out=self._rel_acc)  # rows (R_5ᵀ (a_i − a_5))ᵀ
         np.divide(self._rel_acc, self._scale, out=self._rel_acc)
-        if self.layout == "prosip60":
-            per_sensor = row.reshape(ROOT_SENSOR, 12)
+        if self.layout in PROSIP60_PREFIX:
+            per_sensor = row[:60].reshape(ROOT_SENSOR, 12)
             per_sensor[:, :9] = self._rel_ori.reshape(ROOT_SENSOR, 9)
             per_sensor[:, 9:] = self._rel_acc
+            if self.layout == "prosip63":
+                row[60:63] = root[1]  # R_5ᵀ ŷ
         else:  # transpose72
             np.matmul(self._acc32[ROOT_SENSOR], root, out=self._root_acc)
             np.divide(self._root_acc, self._scale, out=self._root_acc)

@@ -36,13 +36,47 @@ def test_layouts_have_the_documented_sizes_and_values():
         features.normalize_imu(ori, acc, "nope")
 
 
+def test_prosip63_is_prosip60_then_the_pelvis_tilt():
+    """prosip63 = prosip60's 60 values, then the world's up direction seen from the pelvis sensor, R_5ᵀ ŷ: upright
+    (0, 1, 0); the pelvis pitched forward by 30° reads the same tilt whichever way the body faces."""
+    rng = np.random.default_rng(5)
+    ori, acc = _random_reading(rng)
+    x63 = features.normalize_imu(ori, acc, "prosip63")
+    assert x63.shape == (5, 63) and features.num_features("prosip63") == 63
+    np.testing.assert_allclose(x63[:, :60], features.normalize_imu(ori, acc, "prosip60"), atol=1e-7)
+    np.testing.assert_allclose(x63[:, 60:], np.swapaxes(ori[:, 5], -1, -2) @ np.array([0.0, 1.0, 0.0]), atol=1e-6)
+    upright = np.broadcast_to(np.eye(3), (1, 6, 3, 3)).copy()
+    np.testing.assert_allclose(features.normalize_imu(upright, np.zeros((1, 6, 3)), "prosip63")[0, 60:], [0, 1, 0])
+    pitch = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.5236), -np.sin(0.5236)], [0.0, np.sin(0.5236), np.cos(0.5236)]])
+    leaning = upright.copy()
+    leaning[0, 5] = pitch
+    tilt = features.normalize_imu(leaning, np.zeros((1, 6, 3)), "prosip63")[0, 60:]
+    assert np.degrees(np.arccos(tilt[1])) == pytest.approx(30.0, abs=0.01)
+    for heading in (0.7, 2.5):
+        turned = rot_y(heading) @ leaning
+        np.testing.assert_allclose(features.normalize_imu(turned, np.zeros((1, 6, 3)), "prosip63")[0, 60:], tilt,
+                                   atol=1e-6)
+
+
+@pytest.mark.parametrize("layout", ["prosip60", "prosip63", "transpose72"])
+def test_feature_ring_writes_what_normalize_imu_computes(layout: str):
+    """The daemon's ring (one frame at a time, in place) holds normalize_imu's rows, oldest first."""
+    rng = np.random.default_rng(6)
+    ori, acc = _random_reading(rng, n=9)
+    ring = features.FeatureRing(4, layout)
+    for o, a in zip(ori, acc, strict=True):
+        ring.push(o, a)
+    np.testing.assert_allclose(ring.window()[0], features.normalize_imu(ori[-4:], acc[-4:], layout), atol=1e-6)
+
+
 def test_inputs_do_not_depend_on_heading():
     """Root-relative inputs: turning the whole body (and its accelerations) changes nothing."""
     rng = np.random.default_rng(1)
     ori, acc = _random_reading(rng)
     turn = rot_y(0.7)
-    turned = features.normalize_imu(turn @ ori, np.einsum("ij,nkj->nki", turn, acc), "prosip60")
-    assert np.allclose(turned, features.normalize_imu(ori, acc, "prosip60"), atol=1e-5)
+    for layout in ("prosip60", "prosip63"):
+        turned = features.normalize_imu(turn @ ori, np.einsum("ij,nkj->nki", turn, acc), layout)
+        assert np.allclose(turned, features.normalize_imu(ori, acc, layout), atol=1e-5)
 
 
 def test_targets_reconstruct_the_pose_on_reduced_joints():

@@ -110,6 +110,7 @@ def test_tiny_model_fixture_is_a_deploy_model(tiny_model_path: Path) -> None:
                                     {"anchor_sensors": True},
                                     {"anchor_sensors": True, "input_layout": "transpose72"},
                                     {"anchor_sensors": True, "anchor_smoothing": 2},
+                                    {"anchor_sensors": True, "anchor_smoothing": 2, "input_layout": "prosip63"},
                                     {"anchor_sensors": True, "anchor_smoothing": 5, "input_layout": "transpose72"}])
 def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
     torch.manual_seed(0)
@@ -120,8 +121,10 @@ def test_switches_export_and_match_torch(switch: dict, tmp_path: Path) -> None:
         from prosip.rotations import random_rotations
 
         rots = random_rotations(2 * 26 * 5, np.random.default_rng(1)).astype(np.float32).reshape(2, 26, 5, 9)
-        if model.cfg.input_layout == "prosip60":
-            x.reshape(2, 26, 5, 12)[..., :9] = rots
+        if model.cfg.input_layout in ("prosip60", "prosip63"):
+            block = x[..., :60].reshape(2, 26, 5, 12)  # a copy for prosip63 (its last 3 values: the tilt)
+            block[..., :9] = rots
+            x[..., :60] = block.reshape(2, 26, 60)
         else:
             x[..., 18:63] = rots.reshape(2, 26, 45)
         assert np.allclose(sensor_orientations(torch.from_numpy(x), model.cfg.input_layout).numpy().reshape(rots.shape),

@@ -345,3 +345,34 @@ def test_stream_term_from_the_first_frame_trains_the_daemons_start(tmp_path) -> 
     assert first_frame_off > followed + 1e-2  # from the first frame on, it does
     with pytest.raises(ValueError, match="stream_start='cold' must be"):
         ModelConfig(**{**TINY_MODEL_CONFIG, "stream_start": "cold"})
+
+
+def test_prosip63_streams_and_reads_the_pelvis_tilt(tmp_path) -> None:
+    """A prosip63 network as the streaming graph: the poser's poses follow its training schedule, and the pelvis
+    tilt reaches them. The whole body pitched by 40° about the world's x axis (every sensor and acceleration
+    turned alike) leaves prosip60's root-relative values as they are and changes only R_5ᵀ ŷ."""
+    from prosip.features import normalize_imu
+    from prosip.models.export import TINY_MODEL_CONFIG, export_onnx
+    from prosip.models.network import ModelConfig, ProSIP
+    from prosip.rotations import axis_angle_to_matrix
+
+    cfg = ModelConfig(**{**TINY_MODEL_CONFIG, "anchor_sensors": True, "anchor_smoothing": 2,
+                         "input_layout": "prosip63"})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = ProSIP(cfg).eval()
+    contract = export_onnx(model, tmp_path / "s.onnx", graph="stream")
+    assert contract.input_layout == "prosip63"
+    ori, acc = _readings(120, seed=4)
+    poser = OnnxPoser(tmp_path / "s.onnx")
+    streamed = poser.predict_reduced(ori, acc)
+    x = torch.from_numpy(normalize_imu(ori, acc, "prosip63").astype(np.float32))[None]
+    with torch.no_grad():
+        schedule = model.stream_online(x)[0].numpy()
+    np.testing.assert_allclose(schedule[60:], streamed[60:115], atol=1e-5)
+    pitch = axis_angle_to_matrix(np.array([np.radians(40.0), 0.0, 0.0]))
+    pitched_ori, pitched_acc = pitch @ ori, acc @ pitch.T
+    np.testing.assert_allclose(normalize_imu(pitched_ori, pitched_acc, "prosip60"), normalize_imu(ori, acc, "prosip60"),
+                               atol=1e-5)
+    pitched = poser.predict_reduced(pitched_ori, pitched_acc)
+    assert np.abs(pitched[60:] - streamed[60:]).max() > 1e-3

@@ -368,6 +368,11 @@ def test_fresh_sensor_errors_are_a_mounting_rotation_of_each_sensor() -> None:
     assert float(delta[..., 9:].std()) * ACC_SCALE == pytest.approx(0.5, rel=0.05)
     with pytest.raises(ValueError, match="prosip60"):
         perturb_sensors(torch.zeros(1, 4, 72), 0.1, 0.0)
+    # prosip63: the pelvis tilt turns with the pelvis sensor's strap
+    x63 = torch.from_numpy(normalize_imu(ori, acc, "prosip63").astype(np.float32))[None]
+    out = perturb_sensors(x63, std, 0.0, torch.Generator().manual_seed(7))
+    np.testing.assert_allclose(out[0].numpy(), normalize_imu(ori @ mount.double().numpy()[None], acc, "prosip63"),
+                               atol=1e-5)
 
 
 def test_augmented_training_runs_and_refuses_other_layouts(tmp_path: Path) -> None:
@@ -439,3 +444,30 @@ def test_widen_checkpoint_tool_keeps_the_function_and_trains_on(tmp_path: Path, 
     assert widen_main([str(small_path), "-o", str(tmp_path / "x.pt"), "--width", "64", "--lstm-hidden", "16",
                        "--latent", "16"]) != 0
     assert "widen both or neither" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
+
+
+def test_widen_checkpoint_appends_the_pelvis_tilt_input(tmp_path: Path, capsys) -> None:
+    """--input-layout prosip63: the three tilt values are read through zero weights (the same poses, whatever the
+    tilt), the result starts a prosip63 run, and a layout that is not prosip60 plus values is refused."""
+    from prosip.tools.widen_checkpoint import main as widen_main
+
+    train(tiny_config(tmp_path / "run", max_steps=2, eval_every=2), progress=False)
+    small_path, tilt_path = tmp_path / "run" / "last.pt", tmp_path / "tilt.pt"
+    assert widen_main([str(small_path), "-o", str(tilt_path), "--input-layout", "prosip63"]) == 0
+    assert "input layout prosip63" in capsys.readouterr().out
+    small, _ = load_checkpoint(small_path)
+    tilted, cfg = load_checkpoint(tilt_path)
+    assert cfg.input_layout == "prosip63" and (cfg.width, cfg.lstm_hidden, cfg.latent) == (32, 16, 16)
+    x = torch.from_numpy(np.random.default_rng(4).normal(size=(2, 26, 60)).astype(np.float32))
+    x63 = torch.cat([x, torch.from_numpy(np.random.default_rng(5).normal(size=(2, 26, 3)).astype(np.float32))], -1)
+    y = torch.linalg.matrix_exp(torch.randn(2, 26, 15, 3, 3).mT - torch.randn(2, 26, 15, 3, 3))
+    with torch.no_grad():
+        torch.testing.assert_close(tilted(x63), small(x), rtol=0, atol=1e-5)
+        torch.testing.assert_close(tilted.posterior(x63, y)[0], small.posterior(x, y)[0], rtol=0, atol=1e-5)
+    run = tiny_config(tmp_path / "tilt_run", max_steps=2, eval_every=2)
+    run.model.input_layout = "prosip63"
+    assert train(run, progress=False, init=tilt_path)["steps"] == 2
+    assert read_checkpoint(tmp_path / "tilt_run" / "last.pt")["input_layout"] == "prosip63"
+    capsys.readouterr()
+    assert widen_main([str(tilt_path), "-o", str(tmp_path / "x.pt"), "--input-layout", "prosip60"]) != 0
+    assert "can only append" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()

@@ -3,6 +3,8 @@
     python -m prosip.tools.widen_checkpoint models/default.pt -o runs/wide/init.pt \\
         --width 256 --lstm-hidden 128 --latent 1024          # the paper's widths
     prosip-train --config experiments/paper_widths.toml --init runs/wide/init.pt
+    python -m prosip.tools.widen_checkpoint models/default.pt -o runs/tilt/init.pt \\
+        --input-layout prosip63                               # three more inputs: the pelvis tilt
 
 Training the paper's widths from scratch costs days of CPU; starting them from the shipped weights does
 not (Net2Net, Chen et al. 2016, in its simplest form). Every unit the small network has keeps its weights
@@ -10,7 +12,8 @@ and reads nothing new: a new unit's outgoing weights into an old unit (and into 
 so the old units, the latent the decoder reads and the pose are what they were. The new units start
 from PyTorch's default initialisation of the larger network (seeded), so they are not silent: their
 outgoing weights get gradients from the first step and training decides what they become. New latent
-dimensions are read by the decoder through zero weights too.
+dimensions are read by the decoder through zero weights too, and so are new input values (`--input-layout`
+prosip63: prosip60's values, then the pelvis tilt; prosip.features).
 
 The output checkpoint holds the weights and the larger configuration, no optimiser state: it is a start
 for `prosip-train --init`, not a run to resume.
@@ -23,6 +26,7 @@ from pathlib import Path
 
 from prosip.cli import add_version_argument
 from prosip.errors import InputFileError, ProsipError, cli_entry
+from prosip.features import PROSIP60_PREFIX
 from prosip.outputs import check_output_file
 
 
@@ -30,6 +34,12 @@ def _positions(kind: str, old, new, features: int) -> list[int]:
     """Where the old network's indices of one tensor axis sit in the new one (see `axis_kinds`)."""
     if kind == "fixed":
         return list(range(features))
+    if kind == "imu":  # the IMU features (a new layout appends values after the old ones)
+        return list(range(old.input_features))
+    if kind == "imu+pose":  # the posterior's input: the IMU features, then the true pose
+        from prosip.models.network import POSE_FEATURES
+
+        return list(range(old.input_features)) + [new.input_features + j for j in range(POSE_FEATURES)]
     if kind == "width":
         return list(range(old.width))
     if kind == "hidden":
@@ -41,8 +51,7 @@ def _positions(kind: str, old, new, features: int) -> list[int]:
     if kind == "stats":  # a Gaussian head's rows: [μ | log σ²], latent each
         return [d * new.latent + j for d in range(2) for j in range(old.latent)]
     if kind == "imu+latent":  # the decoder's input: the IMU features, then z
-        imu = new.input_features
-        return list(range(imu)) + [imu + j for j in range(old.latent)]
+        return list(range(old.input_features)) + [new.input_features + j for j in range(old.latent)]
     raise ValueError(kind)
 
 
@@ -68,15 +77,19 @@ def axis_kinds(name: str, cfg) -> tuple[str, ...]:
             in_kind = "bilstm"
         elif module.startswith("decoder.") and cfg.arch == "prosip":
             in_kind = "imu+latent"
-        else:
-            in_kind = "fixed"
+        elif module.startswith("posterior_encoder."):
+            in_kind = "imu+pose"
+        else:  # the prior's input, the regressor's decoder
+            in_kind = "imu"
     else:
         in_kind = features
     return (out_kind, in_kind) if leaf == "weight" else (out_kind,)
 
 
-def widen_checkpoint(path: Path, width: int, lstm_hidden: int, latent: int, seed: int = 0) -> dict:
-    """The widened checkpoint as a dict (module docstring); one-line errors for what cannot be widened."""
+def widen_checkpoint(path: Path, width: int | None = None, lstm_hidden: int | None = None, latent: int | None = None,
+                     seed: int = 0, input_layout: str | None = None) -> dict:
+    """The widened checkpoint as a dict (module docstring); one-line errors for what cannot be widened.
+    A size or layout left as None stays the checkpoint's own."""
     import torch
 
     from prosip.models.checkpoint import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint
@@ -84,10 +97,16 @@ def widen_checkpoint(path: Path, width: int, lstm_hidden: int, latent: int, seed
 
     state = read_checkpoint(path)
     old = ModelConfig.from_dict(dict(state["model_config"]))
-    for field, value in (("width", width), ("lstm_hidden", lstm_hidden), ("latent", latent)):
+    sizes = {"width": width, "lstm_hidden": lstm_hidden, "latent": latent}
+    sizes = {field: getattr(old, field) if value is None else value for field, value in sizes.items()}
+    for field, value in sizes.items():
         if value < getattr(old, field):
             raise InputFileError(path, f"its {field} is {getattr(old, field)}: widening cannot shrink it to {value}")
-    new = ModelConfig.from_dict({**old.to_dict(), "width": width, "lstm_hidden": lstm_hidden, "latent": latent})
+    layout = old.input_layout if input_layout is None else input_layout
+    if layout != old.input_layout and not (old.input_layout == "prosip60" and layout in PROSIP60_PREFIX):
+        raise InputFileError(path, f"its input layout is {old.input_layout}: widening can only append values to "
+                                   f"prosip60 ({', '.join(PROSIP60_PREFIX[1:])}), not make it {layout}")
+    new = ModelConfig.from_dict({**old.to_dict(), **sizes, "input_layout": layout})
     if (2 * old.lstm_hidden == old.width) != (2 * new.lstm_hidden == new.width):
         raise ProsipError("the decoder's MLP adds its input to its output only when 2 x lstm_hidden = width: "
                           f"widen both or neither ({path}: width {old.width}, lstm_hidden {old.lstm_hidden})")
@@ -128,9 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     add_version_argument(parser)
     parser.add_argument("checkpoint", type=Path, help="a prosip-train checkpoint")
     parser.add_argument("-o", "--output", type=Path, required=True, help="the widened checkpoint to write")
-    parser.add_argument("--width", type=int, required=True, help="feature width of every E and of the MLP")
-    parser.add_argument("--lstm-hidden", type=int, required=True, help="LSTM units per direction")
-    parser.add_argument("--latent", type=int, required=True, help="length of the latent z")
+    parser.add_argument("--width", type=int, help="feature width of every E and of the MLP (default: the checkpoint's)")
+    parser.add_argument("--lstm-hidden", type=int, help="LSTM units per direction (default: the checkpoint's)")
+    parser.add_argument("--latent", type=int, help="length of the latent z (default: the checkpoint's)")
+    parser.add_argument("--input-layout", choices=PROSIP60_PREFIX,
+                        help="input layout: prosip63 appends the pelvis tilt to prosip60 (default: the checkpoint's)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the new units' initialisation")
     args = parser.parse_args(argv)
     if args.output.resolve() == args.checkpoint.resolve():
@@ -138,11 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     check_output_file(args.output, "a checkpoint")  # a folder or an unwritable path fails before the widening
     from prosip.models.checkpoint import save_state
 
-    widened = widen_checkpoint(args.checkpoint, args.width, args.lstm_hidden, args.latent, args.seed)
+    widened = widen_checkpoint(args.checkpoint, args.width, args.lstm_hidden, args.latent, args.seed,
+                               args.input_layout)
     save_state(args.output, widened)
     cfg = widened["model_config"]
     print(f"{args.output}: width {cfg['width']}, lstm_hidden {cfg['lstm_hidden']}, latent {cfg['latent']}, "
-          f"from {args.checkpoint}")
+          f"input layout {cfg['input_layout']}, from {args.checkpoint}")
     return 0
 
 
