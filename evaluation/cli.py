@@ -20,7 +20,7 @@ from prosip.errors import InputFileError, ProsipError, cli_entry, refuse_directo
 from prosip.evaluation import plots
 from prosip.evaluation.evaluate import check_protocol, evaluate_sequences, load_model
 from prosip.evaluation.metrics import root_relative
-from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged, SensorCapped
+from prosip.evaluation.protocol import KNEE_HINGE_KEEPS, KneeHinged, MirrorAveraged, SensorCapped, TiltUpright
 from prosip.evaluation.report import ModelEvaluation, full_report, write_outputs
 from prosip.outputs import check_output_folder
 from prosip.types import ImuSequence
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-cap", type=positive_float, metavar="DEG",
                    help="experiment: every sensored bone kept within DEG degrees of its calibrated sensor "
                         "(not what the daemon runs)")
+    p.add_argument("--tilt-upright", action="store_true",
+                   help="ablation: every model given readings turned so that the pelvis tilt reads upright (the "
+                        "root-relative values unchanged): what a prosip63 model's tilt input brings")
     p.add_argument("--no-plots", action="store_true", help="write only the table and the JSON")
     p.add_argument("--no-references", action="store_true",
                    help="leave out the reference rows (sensor copy, mean pose of the cache's train split)")
@@ -217,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         models = [KneeHinged(m, args.knee_hinge) for m in models]
     if args.sensor_cap:
         models = [SensorCapped(m, args.sensor_cap) for m in models]
+    if args.tilt_upright:
+        models = [TiltUpright(m) for m in models]
     sequences = load_split(args.cache, args.split, args.limit)
     body, body_name = load_body(args.smpl)
     if args.sequence:

@@ -135,6 +135,29 @@ class SensorCapped(WrappedModel):
         return cap_sensored_bones(reduced, ori, self.degrees).astype(np.float32)
 
 
+def upright_turns(pelvis: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) world rotations T that stand each pelvis orientation R_5 (N, 3, 3) upright, (T R_5)ᵀ ŷ = ŷ: the
+    smallest turn taking R_5 ŷ onto ŷ, about the horizontal axis R_5 ŷ × ŷ (identity where it is upright)."""
+    up = np.asarray(pelvis, np.float64)[:, :, 1]  # R_5 ŷ: the pelvis sensor's y axis in the world
+    axis = np.cross(up, [0.0, 1.0, 0.0])
+    sin = np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = np.arctan2(sin, up[:, 1:2])
+    return axis_angle_to_matrix(np.where(sin > 1e-12, axis / np.maximum(sin, 1e-12) * angle, 0.0))
+
+
+class TiltUpright(WrappedModel):
+    """The model given readings whose pelvis tilt reads upright (`prosip-eval --tilt-upright`): an ablation of
+    the prosip63 input. Each frame's readings are turned as a whole by `upright_turns` of its pelvis sensor, so
+    every root-relative value (prosip60's) stays as it is and R_5ᵀ ŷ becomes ŷ; what a prosip63 model loses
+    here is what its tilt input brings. A prosip60 model's estimate does not change.
+    """
+
+    def predict_reduced(self, ori: np.ndarray, acc: np.ndarray, online: bool = True) -> np.ndarray:
+        ori, acc = np.asarray(ori, np.float64), np.asarray(acc, np.float64)
+        turn = upright_turns(ori[:, ROOT_SENSOR])
+        return self.model.predict_reduced(turn[:, None] @ ori, acc @ np.swapaxes(turn, -1, -2), online=online)
+
+
 def online_window_indices(num_frames: int, past: int, future: int) -> np.ndarray:
     """(N, past+1+future) frame indices of the window whose index `past` is frame k (clamped)."""
     if num_frames <= 0:

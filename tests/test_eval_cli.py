@@ -238,3 +238,14 @@ def test_sensor_caps_tool_gives_the_evaluations_sensored_bones_and_the_cap_flag_
     with pytest.raises(SystemExit):
         caps(["--cache", str(tiny_cache), "--caps", "0"])
     assert "each cap must be positive" in capsys.readouterr().err
+
+
+def test_tilt_upright_flag_leaves_a_prosip60_model_as_it_is(tiny_model_path, tiny_cache, tmp_path, capsys):
+    """--tilt-upright turns the readings a prosip60 model cannot see the tilt of: the same figures."""
+    common = ["--cache", tiny_cache, "--quiet", "--no-plots", "--no-static", "--no-references"]
+    assert _run(capsys, tiny_model_path, *common, "--out", tmp_path / "plain")[0] == 0
+    assert _run(capsys, tiny_model_path, *common, "--out", tmp_path / "upright", "--tilt-upright")[0] == 0
+    plain, upright = (json.loads((tmp_path / folder / "results.json").read_text())["models"][0]
+                      for folder in ("plain", "upright"))
+    for metric in ("jae", "jpe", "sip"):
+        assert plain["pooled"][metric]["mean"] == pytest.approx(upright["pooled"][metric]["mean"], abs=1e-3), metric

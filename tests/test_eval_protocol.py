@@ -194,3 +194,30 @@ def test_sensor_cap_keeps_each_sensored_bone_within_the_cap_of_its_sensor(tiny_m
     np.testing.assert_allclose(out[:, unsensored], direct[:, unsensored], atol=1e-6)
     with pytest.raises(ValueError, match="must be positive"):
         SensorCapped(Fixed(), 0.0)
+
+
+def test_tilt_upright_reads_the_pelvis_upright_and_keeps_every_root_relative_value(tiny_model_path):
+    """--tilt-upright: the wrapped model sees each frame turned so that R_5ᵀ ŷ = ŷ (prosip63's tilt upright)
+    while prosip60's root-relative values stay; a prosip60 model's poses are the same with and without it."""
+    from prosip.evaluation.protocol import TiltUpright, upright_turns
+
+    seq = _sequence(30, 4)
+    seen = {}
+
+    class Recorder:
+        contract = OnnxPoser(tiny_model_path).contract
+
+        def predict_reduced(self, ori, acc, online=True):
+            seen["ori"], seen["acc"] = ori, acc
+            return np.zeros((len(ori), 15, 3, 3))
+
+    TiltUpright(Recorder()).predict_reduced(seq.ori, seq.acc)
+    before, after = normalize_imu(seq.ori, seq.acc, "prosip63"), normalize_imu(seen["ori"], seen["acc"], "prosip63")
+    assert np.abs(before[:, 60:] - [0.0, 1.0, 0.0]).max() > 0.5  # random pelvis orientations: tilted
+    np.testing.assert_allclose(after[:, 60:], np.broadcast_to([0.0, 1.0, 0.0], (30, 3)), atol=1e-6)
+    np.testing.assert_allclose(after[:, :60], before[:, :60], atol=1e-5)
+    identity = np.broadcast_to(np.eye(3), (2, 3, 3))
+    np.testing.assert_allclose(upright_turns(identity), identity)
+    poser = OnnxPoser(tiny_model_path)  # prosip60
+    np.testing.assert_allclose(TiltUpright(poser).predict_reduced(seq.ori, seq.acc),
+                               poser.predict_reduced(seq.ori, seq.acc), atol=1e-4)
