@@ -137,12 +137,14 @@ class SensorCapped(WrappedModel):
 
 def upright_turns(pelvis: np.ndarray) -> np.ndarray:
     """(N, 3, 3) world rotations T that stand each pelvis orientation R_5 (N, 3, 3) upright, (T R_5)ᵀ ŷ = ŷ: the
-    smallest turn taking R_5 ŷ onto ŷ, about the horizontal axis R_5 ŷ × ŷ (identity where it is upright)."""
+    smallest turn taking R_5 ŷ onto ŷ, about the horizontal axis R_5 ŷ × ŷ (identity where it is upright, half a
+    turn about x where it is upside down)."""
     up = np.asarray(pelvis, np.float64)[:, :, 1]  # R_5 ŷ: the pelvis sensor's y axis in the world
     axis = np.cross(up, [0.0, 1.0, 0.0])
     sin = np.linalg.norm(axis, axis=-1, keepdims=True)
     angle = np.arctan2(sin, up[:, 1:2])
-    return axis_angle_to_matrix(np.where(sin > 1e-12, axis / np.maximum(sin, 1e-12) * angle, 0.0))
+    flip = np.where(up[:, 1:2] < 0, [np.pi, 0.0, 0.0], 0.0)  # upside down: half a turn about x
+    return axis_angle_to_matrix(np.where(sin > 1e-12, axis / np.maximum(sin, 1e-12) * angle, flip))
 
 
 class TiltUpright(WrappedModel):

@@ -218,6 +218,8 @@ def test_tilt_upright_reads_the_pelvis_upright_and_keeps_every_root_relative_val
     np.testing.assert_allclose(after[:, :60], before[:, :60], atol=1e-5)
     identity = np.broadcast_to(np.eye(3), (2, 3, 3))
     np.testing.assert_allclose(upright_turns(identity), identity)
+    upside_down = np.diag([1.0, -1.0, -1.0])[None]
+    np.testing.assert_allclose((upright_turns(upside_down) @ upside_down)[0, :, 1], [0.0, 1.0, 0.0], atol=1e-12)
     poser = OnnxPoser(tiny_model_path)  # prosip60
     np.testing.assert_allclose(TiltUpright(poser).predict_reduced(seq.ori, seq.acc),
                                poser.predict_reduced(seq.ori, seq.acc), atol=1e-4)
